@@ -1,0 +1,194 @@
+"""Exact stochastic simulation of SI broadcast.
+
+With constant rates, the informed times of SI broadcast are first-passage times: once node
+``j`` is informed at ``T_j``, the transmission ``j -> i`` completes after an independent
+``Exp(W[i, j])`` delay (memorylessness), so ``T_i = min_j (T_j + E_ji)``, i.e. shortest-path
+distances from the informed set with exponential edge weights. One sample therefore costs
+one Dijkstra run (scipy's compiled csgraph), O(|E| log n).
+
+With rates that change at sample times ``t_k = k dt`` the same holds inside every interval:
+memorylessness lets each interval start with fresh exponential clocks, and a Dijkstra run
+limited to ``dt`` gives the exact informed times inside it (:func:`simulate_sampled`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from rhcast.comms._validate import as_rng, check_rates, check_x0
+from rhcast.errors import InputError
+
+__all__ = ["broadcast_times", "sample_broadcast_times", "simulate_sampled", "SampledRun", "informed_counts"]
+
+
+def _first_passage(WT: sp.csr_matrix, sources: np.ndarray, rng: np.random.Generator,
+                   limit: float = np.inf) -> np.ndarray:
+    """Shortest-path times from ``sources`` on ``WT`` (csgraph orientation: ``WT[j, i]`` = rate j -> i)
+    with independent ``Exp(rate)`` edge weights; ``inf`` beyond ``limit`` or unreachable."""
+    G = WT.copy()
+    # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
+    # (csgraph would read a weight of exactly 0 as a missing edge).
+    G.data = np.maximum(rng.standard_exponential(G.data.size) / G.data, np.finfo(float).tiny)
+    if sources.size == 0:
+        return np.full(WT.shape[0], np.inf)
+    return dijkstra(G, directed=True, indices=sources, min_only=True, limit=limit)
+
+
+def broadcast_times(W, x0, *, rng) -> np.ndarray:
+    """One exact sample of every node's informed time under constant rates.
+
+    Args:
+        W: ``(n, n)`` rate matrix, ``W[i, j]`` = Poisson rate of j -> i (dense or sparse).
+        x0: 0/1 vector of length ``n`` with at least one 1 (informed at time 0).
+        rng: numpy Generator or int seed (keyword-only; never the global state).
+
+    Returns:
+        Array ``(n,)`` of informed times: 0 for ``x0 == 1``, ``inf`` for nodes that are never
+        informed (unreachable along positive rates).
+
+    Example:
+        >>> import numpy as np
+        >>> T = broadcast_times(np.array([[0, 0], [1.0, 0]]), [1, 0], rng=0)
+        >>> bool(T[0] == 0.0 and 0 < T[1] < np.inf)
+        True
+    """
+    Ws, n = check_rates(W, sparse=True)
+    x = check_x0(x0, n)
+    gen = as_rng(rng)
+    return _first_passage(Ws.T.tocsr(), np.flatnonzero(x), gen)
+
+
+def sample_broadcast_times(W, x0, size: int, *, rng) -> np.ndarray:
+    """``size`` independent samples of :func:`broadcast_times`, shape ``(size, n)``."""
+    if not isinstance(size, (int, np.integer)) or size < 1:
+        raise InputError(f"size must be a positive integer; got {size!r}")
+    Ws, n = check_rates(W, sparse=True)
+    x = check_x0(x0, n)
+    gen = as_rng(rng)
+    WT = Ws.T.tocsr()
+    src = np.flatnonzero(x)
+    return np.array([_first_passage(WT, src, gen) for _ in range(int(size))])
+
+
+def informed_counts(times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Number of informed nodes ``S(t)`` at each time in ``t`` from informed times.
+
+    ``times`` is ``(n,)`` or ``(samples, n)``; the result is ``(len(t),)`` or ``(samples, len(t))``.
+    """
+    times = np.asarray(times, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    return (times[..., None, :] <= t[:, None]).sum(axis=-1)
+
+
+@dataclass(frozen=True)
+class SampledRun:
+    """Result of :func:`simulate_sampled`.
+
+    Attributes:
+        informed_times: ``(n,)`` informed time of every node (``inf`` if never informed).
+        sample_times: ``(K,)`` the decision times ``t_k = k dt`` at which the policy was called.
+        decisions: what the policy returned at each sample time (a rate matrix or a decision
+            object with a ``W`` attribute), in order.
+        states: ``(K, n)`` boolean informed state seen by the policy at each sample time.
+        n_events: number of transmissions that informed a node.
+        n_decisions: number of policy calls (``K``).
+        policy_seconds: total wall-clock time spent inside the policy.
+        status: ``"complete"`` (every node informed) or ``"t_max"`` (stopped at ``t_max``).
+    """
+
+    informed_times: np.ndarray
+    sample_times: np.ndarray
+    decisions: list = field(repr=False)
+    states: np.ndarray = field(repr=False)
+    n_events: int
+    n_decisions: int
+    policy_seconds: float
+    status: str
+
+    @property
+    def broadcast_time(self) -> float:
+        """Time at which the last node was informed (``inf`` if some never was)."""
+        return float(self.informed_times.max())
+
+
+Policy = Callable[[float, np.ndarray], Any]
+
+
+def _rates_of(decision) -> Any:
+    return decision.W if hasattr(decision, "W") else decision
+
+
+def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng) -> SampledRun:
+    """Exact SI simulation with rates chosen by ``policy`` at every ``t_k = k dt``.
+
+    At each sample time the policy is called as ``policy(t_k, x)`` with ``x`` the boolean
+    informed state (a copy); it returns the rate matrix ``W`` (``W[i, j]`` = rate j -> i) to
+    hold on ``[t_k, t_k + dt)``, or an object with such a ``W`` attribute (e.g. a controller
+    ``Decision``), which is recorded as is. Within the interval informed times are exact
+    (first-passage with fresh exponential clocks, valid by memorylessness).
+
+    Args:
+        policy: callable ``(t_k: float, x: ndarray[bool]) -> W or decision``.
+        x0: 0/1 initial state with at least one 1.
+        dt: sample period (> 0).
+        t_max: stop once every node is informed or at ``t_max`` (> 0).
+        rng: numpy Generator or int seed (keyword-only).
+
+    Raises:
+        InputError: bad ``x0``, ``dt``, ``t_max`` or a returned ``W`` of the wrong shape.
+    """
+    if not (np.isfinite(dt) and dt > 0):
+        raise InputError(f"dt must be a finite number > 0; got {dt!r}")
+    if not (np.isfinite(t_max) and t_max > 0):
+        raise InputError(f"t_max must be a finite number > 0; got {t_max!r}")
+    x0a = np.asarray(x0)
+    if x0a.ndim != 1:
+        raise InputError(f"x0 must be a 1-D 0/1 vector; got shape {x0a.shape}")
+    n = x0a.shape[0]
+    x = check_x0(x0a, n)
+    gen = as_rng(rng)
+    T = np.where(x, 0.0, np.inf)
+    decisions, states, stimes = [], [], []
+    n_events, policy_s, k = 0, 0.0, 0
+    status = "t_max"
+    while True:
+        tk = k * dt
+        if tk >= t_max - 1e-12 * dt:
+            break
+        informed = np.isfinite(T)
+        if informed.all():
+            status = "complete"
+            break
+        t0 = time.perf_counter()
+        decision = policy(tk, informed.copy())
+        policy_s += time.perf_counter() - t0
+        Wk, nk = check_rates(_rates_of(decision), name="W returned by policy", sparse=True)
+        if nk != n:
+            raise InputError(f"W returned by policy must be {n} x {n}; got {nk} x {nk}")
+        decisions.append(decision)
+        states.append(informed)
+        stimes.append(tk)
+        horizon = min(dt, t_max - tk)
+        d = _first_passage(Wk.T.tocsr(), np.flatnonzero(informed), gen, limit=horizon)
+        new = ~informed & (d < horizon)
+        T[new] = tk + d[new]
+        n_events += int(new.sum())
+        k += 1
+    if np.isfinite(T).all():
+        status = "complete"
+    return SampledRun(
+        informed_times=T,
+        sample_times=np.array(stimes),
+        decisions=decisions,
+        states=np.array(states, dtype=bool).reshape(len(states), n),
+        n_events=n_events,
+        n_decisions=len(decisions),
+        policy_seconds=policy_s,
+        status=status,
+    )
