@@ -228,6 +228,7 @@ class ReachableChain:
             return v.copy()
         steps = max(1, int(np.ceil(lam * h / _MAX_POISSON_MEAN)))
         a = lam * h / steps
+        tol = tol / steps  # keep the summed truncation error of all series below tol
         for _ in range(steps):
             term = v
             w = np.exp(-a)

@@ -13,7 +13,8 @@ and lower bound on ``p_i = Pr(X_i = 1)``) and ``un, ln`` (upper and lower bound 
     E[X_i(t)] in [ max(li_i, 1 - un_i), min(ui_i, 1 - ln_i) ]            (Lemma 1)
 
 Each right-hand side costs O(|E|) (edge gathers and one ``bincount`` per vector). The
-right-hand side is Lipschitz but not smooth, so the integrators are explicit: an adaptive
+right-hand side is Lipschitz but not smooth, and is evaluated on the state clipped to
+[0, 1] (see :meth:`Closure.rhs`), so the integrators are explicit: an adaptive
 Dormand-Prince 8(5,3) by default (tight tolerances, the bounds then hold to ~1e-10), or a
 fixed-step RK4 for speed when a coarser answer is enough.
 """
@@ -58,6 +59,10 @@ class Closure:
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         """Right-hand side of the 4n ODEs at stacked state ``y``."""
         n, r, c, w = self.n, self.rows, self.cols, self.w
+        # Every variable bounds a probability, so only its value in [0, 1] is meaningful.
+        # Clipping here also removes an instability: a lower bound rounded above 1 (or an
+        # upper bound below 0) would otherwise feed back on itself and grow exponentially.
+        y = np.clip(y, 0.0, 1.0)
         ui, li, un, ln = y[:n], y[n : 2 * n], y[2 * n : 3 * n], y[3 * n :]
         out = np.empty(4 * n)
         out[:n] = np.bincount(r, w * np.minimum(np.minimum(1.0 - ui, un)[r], ui[c]), minlength=n)

@@ -1,0 +1,18 @@
+"""Shared test helpers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def random_rates(rng: np.random.Generator, n: int, p: float, scale: float = 2.0) -> np.ndarray:
+    """Directed random graph with edge probability ``p`` and uniform(0, scale] rates."""
+    A = rng.random((n, n)) < p
+    np.fill_diagonal(A, False)
+    return A * rng.uniform(1e-3, scale, size=(n, n))
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
