@@ -15,8 +15,11 @@ and lower bound on ``p_i = Pr(X_i = 1)``) and ``un, ln`` (upper and lower bound 
 Each right-hand side costs O(|E|) (edge gathers and one ``bincount`` per vector). The
 right-hand side is Lipschitz but not smooth, and is evaluated on the state clipped to
 [0, 1] (see :meth:`Closure.rhs`), so the integrators are explicit: an adaptive
-Dormand-Prince 8(5,3) by default (tight tolerances, the bounds then hold to ~1e-10), or a
-fixed-step RK4 for speed when a coarser answer is enough.
+Dormand-Prince 8(5,3) by default (tight tolerances, the bounds then hold to ~1e-10; the
+kinks make it reject many steps, ~7 s at n = 10^4), or a fixed-step RK4 for speed (~0.4 s
+at n = 10^4 with ``step=0.01``). RK4's error shrinks only like ``step^2`` across the kinks:
+at ``step=0.01`` the upper bound can sit up to ~2e-5 below the accurate one, so use the
+default wherever the bounds must hold to better than that.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ c. :func:`bench_stochastic`: one exact broadcast sample, same graphs, against
    ``EoN.fast_SIR`` (optional extra ``bench``) when it is installed.
 
 Speed targets are reported (``met``), never asserted: benchmarks are not tests.
-:func:`run_models` runs all three; :mod:`rhcast.tools.bench_tables` renders them.
+:func:`run_models` runs all three; :mod:`rhcast.tools.tables` renders them.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import json
 import platform
 import statistics
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -84,7 +85,7 @@ class BenchConfig:
     @classmethod
     def quick(cls, repeat: int = 2, seed: int = 0) -> "BenchConfig":
         """Small sizes for a smoke run (a few seconds)."""
-        return cls(exact_sizes=(8, 12), closure_sizes=(100, 1_000), stochastic_sizes=(1_000, 10_000),
+        return cls(exact_sizes=(10, 15), closure_sizes=(100, 1_000), stochastic_sizes=(1_000, 10_000),
                    repeat=repeat, eon_repeat_large=1, eon_large_n=10_000, seed=seed)
 
     def eon_repeat(self, n: int) -> int:
@@ -273,7 +274,9 @@ class StochasticRow:
 
 def _import_eon() -> Any | None:
     try:
-        import EoN  # optional extra "bench"
+        with warnings.catch_warnings():  # EoN imports a deprecated scipy.ndimage namespace
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import EoN  # optional extra "bench"
     except ImportError:
         return None
     return EoN
@@ -364,7 +367,7 @@ def run_models(config: BenchConfig | None = None, *, ticks: dict[str, Tick] | No
     Example:
         >>> report = run_models(BenchConfig.quick(repeat=1))  # doctest: +SKIP
         >>> [r.n for r in report.exact]  # doctest: +SKIP
-        [8, 12]
+        [10, 15]
     """
     config = config or BenchConfig()
     ticks = ticks or {}

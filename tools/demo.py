@@ -23,7 +23,9 @@ from rhcast.comms import exact, moment_closure, stochastic
 from rhcast.errors import ConfigError
 from rhcast.tools.graphs import connected_gnp, unit_rates
 
-__all__ = ["OPTION_RULES", "DemoConfig", "DemoResult", "check_option", "demo_graph", "run_demo", "to_json", "write_json"]
+__all__ = [
+    "OPTION_RULES", "DemoConfig", "DemoResult", "check_option", "demo_graph", "run_demo", "to_json", "write_json",
+]
 
 #: Two-sided 95 % normal quantile.
 Z95 = 1.959963984540054
@@ -53,7 +55,11 @@ def check_option(name: str, value: Any) -> str | None:
         ``None`` when valid, else the message saying what is allowed.
     """
     ok, allowed = OPTION_RULES[name]
-    return None if ok(value) else f"{allowed}; got {value!r}"
+    try:
+        valid = bool(ok(value))
+    except TypeError:  # e.g. a string where a number is expected (Python callers)
+        valid = False
+    return None if valid else f"{allowed}; got {value!r}"
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,7 @@ def plot_demo(result: DemoResult, path: Path, *, dpi: int = 120) -> Path:
                       linewidth=0, label="MC 95% band")
     ax_s.plot(t, result.mc_mean, "o", ms=2.5, color="tab:blue", label=f"MC mean ({cfg.samples} runs)")
     ax_s.plot(t, result.exact_mean, "-", color="black", lw=1.2, label="exact")
-    ax_s.set(xlabel="t", ylabel="E[S(t)]", ylim=(0, cfg.n + 0.5), xlim=(t[0], t[-1]),
+    ax_s.set(xlabel="t", ylabel=r"$E[S(t)]$", ylim=(0, cfg.n + 0.5), xlim=(t[0], t[-1]),
              title=f"Informed nodes, n = {cfg.n}, p = {cfg.p:g}")
     ax_s.legend(loc="lower right", fontsize="small")
 
@@ -54,8 +54,8 @@ def plot_demo(result: DemoResult, path: Path, *, dpi: int = 120) -> Path:
               color="tab:blue", lw=1.0, label="empirical")
     ax_c.plot(t, result.cdf_exact, "-", color="black", lw=1.2, label="exact")
     ax_c.axvline(result.expected_tb_exact, color="gray", ls="--", lw=0.8,
-                 label=f"exact E[t_b] = {result.expected_tb_exact:.3f}")
-    ax_c.set(xlabel="t", ylabel="Pr(t_b <= t)", ylim=(0, 1.02), xlim=(t[0], t[-1]),
+                 label=rf"exact $E[t_b]$ = {result.expected_tb_exact:.3f}")
+    ax_c.set(xlabel="t", ylabel=r"$\Pr(t_b \leq t)$", ylim=(0, 1.02), xlim=(t[0], t[-1]),
              title="Broadcast-time CDF")
     ax_c.legend(loc="lower right", fontsize="small")
 

@@ -1,0 +1,50 @@
+"""The result of one controller step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["Decision", "STATUSES"]
+
+#: ``optimal``: the prediction constraint holds at the returned rates (no slack);
+#: ``relaxed``: slack was needed (the step was infeasible, or the solver stopped short);
+#: ``fallback``: the solver failed and the auxiliary law was applied.
+STATUSES = ("optimal", "relaxed", "fallback")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Rates chosen at one sample time, with the solve's report.
+
+    Attributes:
+        t: sample time.
+        W: ``(n, n)`` rate matrix to hold on ``[t, t + dt)`` (``W[i, j]`` = rate j -> i).
+        omega: ``(E,)`` the same rates on the controller's edge list.
+        status: one of :data:`STATUSES`.
+        slack: total constraint violation of the predictor at ``omega`` (0 when optimal).
+        q: ``(n,)`` predicted ``Pr(X_i(t + dt) = 0 | X(t))`` at ``omega`` (the predictor's value).
+        target: ``(n,)`` (per-node) or ``(1,)`` (network) right-hand side of the constraint.
+        cost: control cost at ``omega``.
+        iterations: convex solves used.
+        solve_time: wall-clock seconds spent in the step.
+        message: short human-readable note (solver failures, stopping reason).
+    """
+
+    t: float
+    W: np.ndarray = field(repr=False)
+    omega: np.ndarray = field(repr=False)
+    status: str
+    slack: float
+    q: np.ndarray = field(repr=False)
+    target: np.ndarray = field(repr=False)
+    cost: float
+    iterations: int
+    solve_time: float
+    message: str = ""
+
+    @property
+    def optimal(self) -> bool:
+        """True when the constraint holds without slack."""
+        return self.status == "optimal"

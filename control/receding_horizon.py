@@ -1,0 +1,317 @@
+"""Sampled-data receding-horizon controller of broadcast rates (design section 4, paper eq. 5).
+
+At every sample time ``t_k`` the controller sees the informed state ``X(t_k)`` and picks
+edge rates ``omega`` in the budget set U, held on ``[t_k, t_k + dt)``, solving::
+
+    minimise   C(omega) + slack_weight * sum(s)
+    subject to omega in U,  s >= 0,
+               q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt) + s_i      (per-node, paper eq. 5)
+         or    sum_i q_i(t_k + dt) <= (n - S(X(t_k))) exp(-r dt) + s  (network)
+
+with ``q_i = Pr(X_i(t_k + dt) = 0 | X(t_k))`` from a predictor (``exact``, ``rmc`` or
+``onehop``). ``onehop`` is convex and solved once; ``exact`` and ``rmc`` are non-convex and
+solved by sequential convex programming: the constraint is linearised with exact gradients
+at the current iterate, the convex subproblem (cvxpy, compiled once per topology with
+Parameters/DPP) is solved inside an infinity-norm trust region, and the step is accepted on
+the actual decrease of the merit ``C + slack_weight * violation``.
+
+Slack makes every step solvable: the status says ``optimal`` (no slack at the returned
+rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) or
+``fallback`` (the solver failed; the auxiliary law of :meth:`Budget.auxiliary` is applied).
+:meth:`decide` never raises for a valid state and never returns NaN.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import cvxpy as cp
+import numpy as np
+
+from rhcast.comms.exact import EXACT_MAX_UNINFORMED
+from rhcast.control.budget import Budget
+from rhcast.control.decision import Decision
+from rhcast.control.predictors import PREDICTORS, onehop_q
+from rhcast.errors import ConfigError, InputError
+
+__all__ = ["RecedingHorizonController", "CONSTRAINTS"]
+
+#: Constraint forms accepted by ``constraint``.
+CONSTRAINTS = ("per-node", "network")
+
+CostFn = Callable[[cp.Expression], cp.Expression]
+
+
+def _positive(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{name} must be a number > 0; got {value!r}") from exc
+    if not (np.isfinite(v) and v > 0):
+        raise ConfigError(f"{name} must be a finite number > 0; got {value!r}")
+    return v
+
+
+class RecedingHorizonController:
+    """Receding-horizon broadcast controller on a fixed topology.
+
+    Args:
+        adjacency: ``(n, n)`` 0/1 matrix, ``adjacency[i, j] = 1`` when j can send to i.
+        mu: transmission budget per node (scalar or length n), > 0.
+        r: desired exponential decay rate of the expected number of uninformed nodes, > 0.
+        dt: sample period and prediction horizon, > 0.
+        budget: budget model, ``"receiver"`` (paper), ``"sender"`` or ``"link"``.
+        predictor: ``"exact"`` (2^n-state chain, n <= 23), ``"rmc"`` (moment-closure upper
+            bound, any n) or ``"onehop"`` (informed in-neighbours only; convex).
+        constraint: ``"per-node"`` (paper eq. 5) or ``"network"`` (summed over nodes).
+        omega_min: lower bound on every edge rate (a positive value keeps Assumption 1).
+        cost: ``None`` for ``sum omega^2``, or a callable ``cost(omega) -> cvxpy expression``
+            that is convex in the cvxpy variable ``omega`` (length E, ordered as
+            :attr:`edges`).
+        slack_weight: penalty per unit of constraint violation; large values make the
+            controller spend its budget on infeasible steps to shrink the violation.
+        max_iter: cap on convex solves per step (SCP predictors).
+        tol: SCP stops when the predicted merit decrease falls below ``tol`` (relative).
+        feas_tol: a step is ``optimal`` when the predictor's violation is at most this.
+        trust_radius: initial infinity-norm trust radius (default ``mu_max / 2``).
+        solver: cvxpy solver name (default Clarabel).
+
+    Attributes:
+        budget: the :class:`~rhcast.control.budget.Budget` (edge list, U).
+        edges: ``(E, 2)`` array of ``(i, j)`` pairs: edge ``e`` is the rate ``j -> i``.
+    """
+
+    def __init__(self, adjacency, *, mu, r: float, dt: float, budget: str = "receiver",
+                 predictor: str = "exact", constraint: str = "per-node", omega_min: float = 0.0,
+                 cost: CostFn | None = None, slack_weight: float = 1e3, max_iter: int = 15,
+                 tol: float = 1e-7, feas_tol: float = 1e-7, trust_radius: float | None = None,
+                 solver: str = "CLARABEL"):
+        self.r = _positive("r", r)
+        self.dt = _positive("dt", dt)
+        self.slack_weight = _positive("slack_weight", slack_weight)
+        if predictor not in PREDICTORS:
+            raise ConfigError(f"predictor must be one of {', '.join(PREDICTORS)}; got {predictor!r}")
+        if constraint not in CONSTRAINTS:
+            raise ConfigError(f"constraint must be one of {', '.join(CONSTRAINTS)}; got {constraint!r}")
+        if not isinstance(max_iter, (int, np.integer)) or max_iter < 1:
+            raise ConfigError(f"max_iter must be an integer >= 1; got {max_iter!r}")
+        self.budget = Budget.build(adjacency, mu=mu, kind=budget, omega_min=omega_min)
+        n = self.budget.n
+        if predictor == "exact" and n - 1 > EXACT_MAX_UNINFORMED:
+            raise ConfigError(
+                f"predictor 'exact' needs n <= {EXACT_MAX_UNINFORMED + 1} (2^(n-1) states); got n = {n}. "
+                "Use predictor='rmc' (moment closure) for larger networks."
+            )
+        self.predictor = predictor
+        self.constraint = constraint
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.feas_tol = float(feas_tol)
+        self.trust_radius = float(trust_radius) if trust_radius is not None else 0.5 * self.budget.omega_max
+        self.solver = solver
+        self._cost_fn = cost if cost is not None else cp.sum_squares
+        self._last_omega: np.ndarray | None = None
+        self._build_problems()
+
+    # ------------------------------------------------------------------ set-up
+    @property
+    def n(self) -> int:
+        """Number of nodes."""
+        return self.budget.n
+
+    @property
+    def edges(self) -> np.ndarray:
+        """``(E, 2)`` decision edges ``(i, j)`` (rate of j -> i)."""
+        return np.column_stack([self.budget.rows, self.budget.cols])
+
+    def _build_problems(self) -> None:
+        E = self.budget.n_edges
+        K = self.n if self.constraint == "per-node" else 1
+        self._omega = cp.Variable(E, name="omega")
+        self._slack = cp.Variable(K, nonneg=True, name="slack")
+        cost_expr = self._cost_fn(self._omega)
+        self._eval_param = cp.Parameter(E, name="omega_eval")
+        self._cost_eval = self._cost_fn(self._eval_param)
+        objective = cp.Minimize(cost_expr + self.slack_weight * cp.sum(self._slack))
+        U = self.budget.cvxpy_constraints(self._omega) if E else []
+        if self.predictor == "onehop":
+            # q_i = exp(-dt * sum of informed in-neighbour rates): convex, one solve
+            self._mask = cp.Parameter((self.n, E), nonneg=True, name="informed_mask")
+            self._rhs = cp.Parameter(K, name="rhs")
+            expo = cp.exp(-self.dt * (self._mask @ self._omega)) if E else np.ones(self.n)
+            lhs = expo if K == self.n else cp.sum(expo, keepdims=True)
+            cons = U + [lhs <= self._rhs + self._slack]
+        else:
+            self._jac = cp.Parameter((K, E), name="jacobian")
+            self._offset = cp.Parameter(K, name="offset")
+            self._center = cp.Parameter(E, name="center")
+            self._radius = cp.Parameter(nonneg=True, name="radius")
+            lin = self._jac @ self._omega if E else np.zeros(K)
+            cons = U + [lin + self._offset <= self._slack]
+            if E:
+                cons += [cp.abs(self._omega - self._center) <= self._radius]
+        self._problem = cp.Problem(objective, cons)
+        if not self._problem.is_dcp(dpp=True):
+            raise ConfigError("cost must be convex in omega (a DCP cvxpy expression)")
+
+    # ------------------------------------------------------------------ helpers
+    def _targets(self, x: np.ndarray) -> np.ndarray:
+        decay = np.exp(-self.r * self.dt)
+        b = (~x).astype(np.float64) * decay
+        return b if self.constraint == "per-node" else np.array([b.sum()])
+
+    def _violation(self, q: np.ndarray, b: np.ndarray) -> float:
+        if self.constraint == "per-node":
+            return float(np.maximum(q - b, 0.0).sum())
+        return float(max(q.sum() - b[0], 0.0))
+
+    def _cost(self, omega: np.ndarray) -> float:
+        if omega.size == 0:
+            return 0.0
+        self._eval_param.value = omega
+        return float(self._cost_eval.value)
+
+    def _predict(self, omega: np.ndarray, x: np.ndarray, with_jac: bool = True):
+        b = self.budget
+        if self.predictor == "onehop":
+            return onehop_q(b.to_matrix(omega), x, self.dt), None
+        return PREDICTORS[self.predictor](b.to_matrix(omega), x, self.dt, b.rows, b.cols)
+
+    def _solve(self) -> tuple[np.ndarray | None, str]:
+        try:
+            self._problem.solve(solver=self.solver, warm_start=True)
+        except (cp.SolverError, ValueError, ArithmeticError) as exc:  # solver failure is a status
+            return None, f"solver error: {exc}"
+        status = self._problem.status
+        w = self._omega.value
+        if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or w is None or not np.all(np.isfinite(w)):
+            return None, f"solver status {status}"
+        return self.budget.repair(w), status
+
+    # ------------------------------------------------------------------ the step
+    def decide(self, t: float, x) -> Decision:
+        """Choose the rates for ``[t, t + dt)`` given the informed state ``x``.
+
+        Args:
+            t: sample time (recorded in the decision).
+            x: 0/1 (or boolean) vector of length n, 1 = informed.
+
+        Returns:
+            A :class:`~rhcast.control.decision.Decision`; never raises for a valid ``x``.
+
+        Raises:
+            InputError: ``x`` is not a 0/1 vector of length n.
+        """
+        start = time.perf_counter()
+        x = self._check_state(x)
+        b = self._targets(x)
+        omega = self._last_omega if self._last_omega is not None else self.budget.even_split()
+        if x.all() or self.budget.n_edges == 0:
+            return self._finish(t, omega, x, b, 0, start, "nothing to decide" if x.all() else "no edges")
+        try:
+            if self.predictor == "onehop":
+                return self._decide_onehop(t, x, b, start)
+            return self._decide_scp(t, x, b, omega, start)
+        except (InputError, FloatingPointError, np.linalg.LinAlgError) as exc:  # pragma: no cover
+            return self._fallback(t, x, b, start, f"predictor failed: {exc}")
+
+    __call__ = decide
+
+    def reset(self) -> None:
+        """Forget the warm start (call between independent runs)."""
+        self._last_omega = None
+
+    def _check_state(self, x) -> np.ndarray:
+        xa = np.asarray(x)
+        if xa.shape != (self.n,) or not np.all((xa == 0) | (xa == 1)):
+            raise InputError(f"x must be a 0/1 vector of length n = {self.n}; got shape {xa.shape}")
+        return xa.astype(bool)
+
+    def _decide_onehop(self, t, x, b, start) -> Decision:
+        bud = self.budget
+        useful = (x[bud.cols] & ~x[bud.rows]).astype(np.float64)
+        M = np.zeros((self.n, bud.n_edges))
+        M[bud.rows, np.arange(bud.n_edges)] = useful
+        self._mask.value = M
+        # informed rows of the mask are zero, so their exp term is exactly 1
+        self._rhs.value = np.where(x, 1.0, b) if self.constraint == "per-node" else b + x.sum()
+        omega, msg = self._solve()
+        if omega is None:
+            return self._fallback(t, x, b, start, msg)
+        self._last_omega = omega
+        return self._finish(t, omega, x, b, 1, start, msg)
+
+    def _decide_scp(self, t, x, b, omega, start) -> Decision:
+        rho = self.slack_weight
+        q, J = self._predict(omega, x)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
+            return self._fallback(t, x, b, start, "predictor returned non-finite values")
+        merit = self._cost(omega) + rho * self._violation(q, b)
+        radius = self.trust_radius
+        iterations, message, solved_once = 0, "max_iter reached", False
+        while iterations < self.max_iter:
+            if self.constraint == "per-node":
+                Jk, qk = np.where(x[:, None], 0.0, J), np.where(x, 0.0, q)
+            else:
+                Jk, qk = J.sum(axis=0, keepdims=True), np.array([q.sum()])
+            self._jac.value = Jk
+            self._offset.value = qk - Jk @ omega - b
+            self._center.value = omega
+            self._radius.value = radius
+            cand, msg = self._solve()
+            iterations += 1
+            if cand is None:
+                if not solved_once:
+                    return self._fallback(t, x, b, start, msg, iterations)
+                message = f"stopped: {msg}"
+                break
+            solved_once = True
+            model = float(self._problem.value)
+            predicted = merit - model
+            if predicted <= self.tol * (1.0 + abs(merit)):
+                message = "converged"
+                break
+            q_new, J_new = self._predict(cand, x)
+            if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(J_new))):
+                radius *= 0.25
+                continue
+            merit_new = self._cost(cand) + rho * self._violation(q_new, b)
+            ratio = (merit - merit_new) / predicted
+            if ratio > 1e-4:
+                step = float(np.max(np.abs(cand - omega)))
+                omega, q, J, merit = cand, q_new, J_new, merit_new
+                if ratio > 0.75 and step > 0.99 * radius:
+                    radius = min(2.0 * radius, self.budget.omega_max)
+                if step <= 1e-9 * (1.0 + self.budget.omega_max):
+                    message = "converged"
+                    break
+            else:
+                radius *= 0.25
+                if radius < 1e-9 * self.budget.omega_max:
+                    message = "trust region collapsed"
+                    break
+        self._last_omega = omega
+        return self._finish(t, omega, x, b, iterations, start, message, q=q)
+
+    def _finish(self, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
+        if q is None:
+            q = self._predict(omega, x)[0] if not x.all() else np.zeros(self.n)
+        q = np.where(x, 0.0, q)
+        slack = self._violation(q, b)
+        if status is None:
+            status = "optimal" if slack <= self.feas_tol else "relaxed"
+        return Decision(t=float(t), W=self.budget.to_matrix(omega), omega=omega.copy(), status=status,
+                        slack=slack, q=q, target=b, cost=self._cost(omega), iterations=iterations,
+                        solve_time=time.perf_counter() - start, message=message)
+
+    def _fallback(self, t, x, b, start, message, iterations=0) -> Decision:
+        omega = self.budget.auxiliary(x)
+        self._last_omega = None
+        try:
+            q = self._predict(omega, x)[0]
+            if not np.all(np.isfinite(q)):
+                raise FloatingPointError
+        except Exception:  # noqa: BLE001 - the fallback must never raise
+            q = np.where(x, 0.0, 1.0)
+        return self._finish(t, omega, x, b, iterations, start, message, q=q, status="fallback")
