@@ -24,10 +24,13 @@ rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) 
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Callable
 
 import cvxpy as cp
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import shortest_path
 
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control.budget import Budget
@@ -73,9 +76,15 @@ class RecedingHorizonController:
             controller spend its budget on infeasible steps to shrink the violation.
         max_iter: cap on convex solves per step (SCP predictors).
         tol: SCP stops when the predicted merit decrease falls below ``tol`` (relative).
+        rel_stop: SCP also stops at a feasible iterate whose actual merit decrease was below
+            ``rel_stop`` (relative): the remaining gains are below the noise of the run.
         feas_tol: a step is ``optimal`` when the predictor's violation is at most this.
         trust_radius: initial infinity-norm trust radius (default ``mu_max / 2``).
         solver: cvxpy solver name (default Clarabel).
+        jacobian_hops: sparsity of the linearised constraint in the SCP subproblem: ``None``
+            keeps the dense Jacobian, an integer ``h`` keeps the edges whose receiver is
+            within ``h - 1`` hops upstream of the constrained node, ``"auto"`` is dense for
+            small problems (``n * E <= 4000``) and 3 otherwise.
 
     Attributes:
         budget: the :class:`~rhcast.control.budget.Budget` (edge list, U).
@@ -85,8 +94,8 @@ class RecedingHorizonController:
     def __init__(self, adjacency, *, mu, r: float, dt: float, budget: str = "receiver",
                  predictor: str = "exact", constraint: str = "per-node", omega_min: float = 0.0,
                  cost: CostFn | None = None, slack_weight: float = 1e3, max_iter: int = 15,
-                 tol: float = 1e-7, feas_tol: float = 1e-7, trust_radius: float | None = None,
-                 solver: str = "CLARABEL"):
+                 tol: float = 1e-7, rel_stop: float = 1e-4, feas_tol: float = 1e-7, trust_radius: float | None = None,
+                 solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto"):
         self.r = _positive("r", r)
         self.dt = _positive("dt", dt)
         self.slack_weight = _positive("slack_weight", slack_weight)
@@ -107,9 +116,13 @@ class RecedingHorizonController:
         self.constraint = constraint
         self.max_iter = int(max_iter)
         self.tol = float(tol)
+        self.rel_stop = float(rel_stop)
         self.feas_tol = float(feas_tol)
         self.trust_radius = float(trust_radius) if trust_radius is not None else 0.5 * self.budget.omega_max
         self.solver = solver
+        if not (jacobian_hops in (None, "auto") or (isinstance(jacobian_hops, (int, np.integer)) and jacobian_hops >= 1)):
+            raise ConfigError(f"jacobian_hops must be None (dense), 'auto' or an integer >= 1; got {jacobian_hops!r}")
+        self.jacobian_hops = jacobian_hops
         self._cost_fn = cost if cost is not None else cp.sum_squares
         self._last_omega: np.ndarray | None = None
         self._build_problems()
@@ -128,32 +141,91 @@ class RecedingHorizonController:
     def _build_problems(self) -> None:
         E = self.budget.n_edges
         K = self.n if self.constraint == "per-node" else 1
+        if E == 0:  # no links: nothing to decide, every step returns at once
+            self._problem = None
+            return
         self._omega = cp.Variable(E, name="omega")
         self._slack = cp.Variable(K, nonneg=True, name="slack")
         cost_expr = self._cost_fn(self._omega)
         self._eval_param = cp.Parameter(E, name="omega_eval")
         self._cost_eval = self._cost_fn(self._eval_param)
         objective = cp.Minimize(cost_expr + self.slack_weight * cp.sum(self._slack))
-        U = self.budget.cvxpy_constraints(self._omega) if E else []
+        U = self.budget.cvxpy_constraints(self._omega)
+        bud = self.budget
         if self.predictor == "onehop":
-            # q_i = exp(-dt * sum of informed in-neighbour rates): convex, one solve
-            self._mask = cp.Parameter((self.n, E), nonneg=True, name="informed_mask")
+            # q_i = exp(-dt * sum of informed in-neighbour rates): convex, one solve. The mask
+            # is a vector over edges so the problem data keep the graph's sparsity.
+            self._mask = cp.Parameter(E, nonneg=True, name="informed_mask")
             self._rhs = cp.Parameter(K, name="rhs")
-            expo = cp.exp(-self.dt * (self._mask @ self._omega)) if E else np.ones(self.n)
+            R = sp.csr_matrix((np.ones(E), (bud.rows, np.arange(E))), shape=(self.n, E))
+            expo = cp.exp(-self.dt * (R @ cp.multiply(self._mask, self._omega)))
             lhs = expo if K == self.n else cp.sum(expo, keepdims=True)
             cons = U + [lhs <= self._rhs + self._slack]
         else:
-            self._jac = cp.Parameter((K, E), name="jacobian")
+            # linearised constraint J omega + offset <= slack, with J on a fixed sparsity
+            # pattern (see _jacobian_pattern) held as a parameter vector
+            self._pat_rows, self._pat_edges = self._jacobian_pattern(K)
+            P = self._pat_rows.size
+            S = sp.csr_matrix((np.ones(P), (self._pat_rows, np.arange(P))), shape=(K, P))
+            self._jac = cp.Parameter(P, name="jacobian")
             self._offset = cp.Parameter(K, name="offset")
             self._center = cp.Parameter(E, name="center")
             self._radius = cp.Parameter(nonneg=True, name="radius")
-            lin = self._jac @ self._omega if E else np.zeros(K)
-            cons = U + [lin + self._offset <= self._slack]
-            if E:
-                cons += [cp.abs(self._omega - self._center) <= self._radius]
+            lin = S @ cp.multiply(self._jac, self._omega[self._pat_edges])
+            cons = U + [lin + self._offset <= self._slack,
+                        cp.abs(self._omega - self._center) <= self._radius]
         self._problem = cp.Problem(objective, cons)
         if not self._problem.is_dcp(dpp=True):
             raise ConfigError("cost must be convex in omega (a DCP cvxpy expression)")
+        self._compile()
+
+    def _compile(self) -> None:
+        """Compile the DPP problem once, so every step re-solves through the same cached path.
+
+        cvxpy's very first solve builds the parameter map and its floating-point result can
+        differ (by ~1e-14) from later re-solves; compiling here makes a step's result depend
+        only on its inputs, so runs are bit-for-bit reproducible on a reused controller.
+        """
+        for p in self._problem.parameters():
+            p.value = np.zeros(p.shape)
+        if self.predictor == "onehop":
+            self._rhs.value = np.ones(self._rhs.shape)
+        else:
+            self._center.value = self.budget.even_split()
+            self._radius.value = self.trust_radius
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                self._problem.solve(solver=self.solver)
+        except cp.SolverError as exc:
+            if "not installed" in str(exc):
+                raise ConfigError(f"solver {self.solver!r} is not available: {exc}") from exc
+
+    def _jacobian_pattern(self, K: int) -> tuple[np.ndarray, np.ndarray]:
+        """Entries ``(constraint row, edge)`` of the Jacobian kept in the convex subproblem.
+
+        ``q_i`` depends on every edge upstream of ``i``, but over one horizon the influence
+        of an edge falls off like ``(omega dt)^h / h!`` with its hop distance ``h``. A dense
+        ``n x E`` block makes the interior-point KKT systems dense, so for large problems
+        only edges whose receiver is within ``jacobian_hops - 1`` hops upstream of ``i`` are
+        kept. The truncation only changes the local model: every iterate is judged with the
+        full predictor, and the trust region and the acceptance test absorb the difference.
+        """
+        bud = self.budget
+        E = bud.n_edges
+        if K == 1:
+            return np.zeros(E, dtype=np.int64), np.arange(E)
+        hops = self.jacobian_hops
+        if hops is None or hops == "auto":
+            hops = None if self.n * E <= 4000 else 3
+        if hops is None:
+            return np.repeat(np.arange(self.n), E), np.tile(np.arange(E), self.n)
+        G = sp.csr_matrix((np.ones(E), (bud.cols, bud.rows)), shape=(self.n, self.n))  # j -> i
+        dist = shortest_path(G, directed=True, unweighted=True)  # dist[a, b]: hops a -> b
+        near = dist[bud.rows, :] <= hops - 1  # (E, n): edge e's receiver reaches node i
+        e_idx, i_idx = np.nonzero(near)
+        order = np.lexsort((e_idx, i_idx))
+        return i_idx[order].astype(np.int64), e_idx[order].astype(np.int64)
 
     # ------------------------------------------------------------------ helpers
     def _targets(self, x: np.ndarray) -> np.ndarray:
@@ -180,7 +252,9 @@ class RecedingHorizonController:
 
     def _solve(self) -> tuple[np.ndarray | None, str]:
         try:
-            self._problem.solve(solver=self.solver, warm_start=True)
+            with warnings.catch_warnings():  # an inaccurate solve is reported in the message
+                warnings.simplefilter("ignore")
+                self._problem.solve(solver=self.solver)
         except (cp.SolverError, ValueError, ArithmeticError) as exc:  # solver failure is a status
             return None, f"solver error: {exc}"
         status = self._problem.status
@@ -231,9 +305,7 @@ class RecedingHorizonController:
     def _decide_onehop(self, t, x, b, start) -> Decision:
         bud = self.budget
         useful = (x[bud.cols] & ~x[bud.rows]).astype(np.float64)
-        M = np.zeros((self.n, bud.n_edges))
-        M[bud.rows, np.arange(bud.n_edges)] = useful
-        self._mask.value = M
+        self._mask.value = useful
         # informed rows of the mask are zero, so their exp term is exactly 1
         self._rhs.value = np.where(x, 1.0, b) if self.constraint == "per-node" else b + x.sum()
         omega, msg = self._solve()
@@ -247,7 +319,11 @@ class RecedingHorizonController:
         q, J = self._predict(omega, x)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
             return self._fallback(t, x, b, start, "predictor returned non-finite values")
-        merit = self._cost(omega) + rho * self._violation(q, b)
+        cost = self._cost(omega)
+        merit = cost + rho * self._violation(q, b)
+        # SCP iterates approach the (curved) constraint from outside: remember the cheapest
+        # iterate that meets it, and return it if the last iterate still needs slack.
+        best = (cost, omega, q) if self._violation(q, b) <= self.feas_tol else None
         radius = self.trust_radius
         iterations, message, solved_once = 0, "max_iter reached", False
         while iterations < self.max_iter:
@@ -255,8 +331,10 @@ class RecedingHorizonController:
                 Jk, qk = np.where(x[:, None], 0.0, J), np.where(x, 0.0, q)
             else:
                 Jk, qk = J.sum(axis=0, keepdims=True), np.array([q.sum()])
-            self._jac.value = Jk
-            self._offset.value = qk - Jk @ omega - b
+            jv = Jk[self._pat_rows, self._pat_edges]
+            self._jac.value = jv
+            lin0 = np.bincount(self._pat_rows, weights=jv * omega[self._pat_edges], minlength=Jk.shape[0])
+            self._offset.value = qk - lin0 - b
             self._center.value = omega
             self._radius.value = radius
             cand, msg = self._solve()
@@ -267,8 +345,7 @@ class RecedingHorizonController:
                 message = f"stopped: {msg}"
                 break
             solved_once = True
-            model = float(self._problem.value)
-            predicted = merit - model
+            predicted = merit - float(self._problem.value)
             if predicted <= self.tol * (1.0 + abs(merit)):
                 message = "converged"
                 break
@@ -276,21 +353,32 @@ class RecedingHorizonController:
             if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(J_new))):
                 radius *= 0.25
                 continue
-            merit_new = self._cost(cand) + rho * self._violation(q_new, b)
+            cost_new = self._cost(cand)
+            viol_new = self._violation(q_new, b)
+            merit_new = cost_new + rho * viol_new
+            if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
+                best = (cost_new, cand, q_new)
             ratio = (merit - merit_new) / predicted
             if ratio > 1e-4:
                 step = float(np.max(np.abs(cand - omega)))
+                decrease = merit - merit_new
                 omega, q, J, merit = cand, q_new, J_new, merit_new
                 if ratio > 0.75 and step > 0.99 * radius:
                     radius = min(2.0 * radius, self.budget.omega_max)
                 if step <= 1e-9 * (1.0 + self.budget.omega_max):
                     message = "converged"
                     break
+                if viol_new <= self.feas_tol and decrease <= self.rel_stop * (1.0 + abs(merit)):
+                    message = "converged (relative decrease)"
+                    break
             else:
                 radius *= 0.25
                 if radius < 1e-9 * self.budget.omega_max:
                     message = "trust region collapsed"
                     break
+        if self._violation(q, b) > self.feas_tol and best is not None:
+            _, omega, q = best
+            message += "; returned the cheapest iterate that meets the constraint"
         self._last_omega = omega
         return self._finish(t, omega, x, b, iterations, start, message, q=q)
 
