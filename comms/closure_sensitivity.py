@@ -17,45 +17,62 @@ propagated forward through every RK4 stage alongside the state.
 row of the edge's receiver, with ``g_m`` a min/max of two or three state entries (one at the
 receiver, one at the sender). Its tangent is
 
-    d f / d w_e = g_e(y) [row of e]  +  sum_m w_m * dg_m/dy * S
+    d f / d w_e = g_e(y) [rows of e's receiver]  +  sum_m w_m * dg_m/dy * S
 
 The first (direct) part is four entries per column; the second is a sparse ``4n x 4n``
-matrix, rebuilt each stage from the active branch of every min/max (a fixed sparsity
-pattern, only its values change) and applied to ``S`` with one sparse-dense product.
+matrix built each stage from the active branch of every min/max (a fixed sparsity pattern
+of ~6n + 4|E| slots, of which only the active ones are kept) and applied to ``S`` with one
+sparse-by-dense product. Informed nodes are exactly stationary under the closure (every
+term into them is 0), so they have no tangent rows: ``q = 0`` there, their rows of ``J`` are
+0, and so are the columns of decision edges into them.
 
-**Kinks.** ``min``/``max`` are differentiated through the branch that is active. At an
-*exact* tie (and for a state exactly on the clip boundary 0 or 1), the rule is the same
-everywhere: take the branch that is active for a small *increase* of the rate being
-differentiated, i.e. the elementwise min/max of the branch tangents in that column (the
-clip keeps a boundary tangent that points into ``[0, 1]`` and drops one that points out; a
-state strictly outside is treated as constant). Where ``q`` is differentiable this is its
-derivative; at a kink ``J[i, e]`` is the exact right derivative ``d+ q_i / d w_e``. Exact
-ties are not rare: nodes not yet reached at some stage sit exactly at their initial values
-(``un = ln = 1``, ``ui = li = 0``), so a decision edge at rate 0 that would open a path to
-them meets ties; a fixed tie rule would give them a zero (or wrong-signed) sensitivity,
-whereas the right derivative is the one that matters for a rate at its lower bound 0.
-Such ties are found by exact comparison and only where the tangents involved can be
-nonzero, so they cost nothing when every rate is positive.
+**Kinks.** ``min``/``max`` are differentiated through the active branch. At a tie, and for a
+state on the clip boundary 0 or 1, the rule is the same everywhere: take the branch that is
+active for a small *increase* of the rate being differentiated, i.e. the elementwise
+min/max of the branch tangents in that column; the clip keeps a boundary tangent that
+points into ``[0, 1]`` and drops one that points out, and a state outside is constant.
+Where ``q`` is differentiable this is its derivative; at a kink, ``J[i, e]`` is the right
+derivative ``d+ q_i / d w_e``, the one that matters for a rate at its lower bound 0. Ties
+are common, not accidents:
 
-**Informed nodes** are exactly stationary under the closure (every term into them is 0),
-so they are left out of the tangent: ``q = 0`` there and their rows of ``J`` are 0, and so
-are the columns of decision edges into them.
+- nodes not reached yet sit exactly at their initial values (``ui = li = 0``,
+  ``un = ln = 1``), so a decision edge at rate 0 that would open a path to them meets ties
+  in every term downstream (a fixed tie rule gives such an edge a zero or wrong sensitivity
+  beyond its own receiver);
+- the closure is often locally exact, and then ``1 - ui = un`` and ``1 - li = ln`` hold
+  identically (up to rounding) until a perturbation separates them.
+
+So values closer than :data:`TIE_TOL` (1e-13, a few hundred rounding errors of a value in
+[0, 1]) count as tied: ``J`` is the one-sided derivative that finite differences with steps
+well above 1e-13 see, not an artefact of which side the rounding fell. Ties are only
+treated this way where the tangents involved can be nonzero (a boolean support of ``S`` is
+propagated with the values), so they cost little when every rate is positive.
+
+**Passes.** (1) values: the RK4 steps, recording per stage the active branches, the ties and
+the clip status; (2) need: a backward boolean sweep giving, per step, the tangent rows that
+can still reach the requested ``q`` rows (``q`` reads ``un`` and ``li``, which feed on
+``ui``/``ln`` only through inner ties and ``ln`` branches, so after the first steps the
+tangent typically shrinks to about half); (3) tangent: forward propagation of those rows
+over all decision columns.
 
 **Step.** ``steps = ceil(dt / step)`` equal steps of ``dt / steps``. By default
 ``steps = max(4, ceil(dt * lam_max / 0.1))``, with ``lam_max = max_i sum_j W[i, j]`` over
-the uninformed nodes ``i`` (the largest total in-rate), so ``step * lam_max <= 0.1``;
-against the adaptive solution this gives ``q`` to ~1e-6 or better. Note that the default
-step count depends on ``W``, so finite differences of ``q`` should pass ``step``
-explicitly.
+the uninformed nodes ``i`` (the largest total in-rate), so ``step * lam_max <= 0.1``:
+against the adaptive solution ``q`` is then good to ~1e-6 absolute (for one link, RK4 is off by
+``x exp(-x) (step * lam_max)**4 / 120``, x = lam_max * dt). The default step count depends on
+``W``, so finite differences of ``q`` should pass ``step`` explicitly.
 
-Cost: ``4 * steps`` stages, each O(|E|) vector work plus a sparse (~6n + 4|E| nonzeros) by
-dense (``4n x E``) product; for 100 nodes, ~500 edges and 4 steps a few milliseconds.
+**Cost.** ``4 * steps`` stages, each O(|E|) vector work plus one sparse-by-dense product with
+``E`` columns; forward mode, so the work grows with ``n * E``. Receiver-split network with
+100 nodes, ~530 directed edges, ``dt = 0.1`` (4 steps): ~10 ms.
 """
 
 from __future__ import annotations
 
 import math
 import numbers
+import threading
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -63,13 +80,16 @@ import scipy.sparse as sp
 from rhcast.comms._validate import check_rates, check_x0
 from rhcast.errors import InputError
 
-__all__ = ["DEFAULT_RATE_STEP", "MIN_STEPS", "default_steps", "q_upper_jacobian"]
+__all__ = ["DEFAULT_RATE_STEP", "MIN_STEPS", "TIE_TOL", "default_steps", "q_upper_jacobian"]
 
 #: Default target for ``step * (largest total in-rate of an uninformed node)``.
 DEFAULT_RATE_STEP = 0.1
 
 #: Fewest RK4 steps taken with the default step.
 MIN_STEPS = 4
+
+#: Two stage values closer than this count as tied (see the module docstring on kinks).
+TIE_TOL = 1e-13
 
 
 def default_steps(W, x0, dt: float) -> int:
@@ -91,8 +111,8 @@ def default_steps(W, x0, dt: float) -> int:
     return _default_steps(Ws, x, _check_dt(dt))
 
 
-def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
+                     nodes=None) -> tuple[np.ndarray, np.ndarray]:
     """RMC upper bound on ``Pr(X_i(dt) = 0)`` and its exact Jacobian in the decision rates.
 
     Args:
@@ -104,16 +124,20 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None
             in ``W`` (its derivative is still computed) and may repeat (equal columns).
         step: largest RK4 step; ``steps = ceil(dt / step)``. Default: see
             :func:`default_steps` (``step * max in-rate <= 0.1``, at least 4 steps).
+        nodes: optional node indices whose rows of ``J`` are wanted (e.g. the constraints
+            still active); ``J`` then has one row per entry of ``nodes``, in that order, and
+            only the tangent that can reach those rows is propagated. Default: every node.
 
     Returns:
         ``(q, J)``: ``q`` of shape ``(n,)`` with ``q_i = min(un_i, 1 - li_i)`` at ``dt`` (0 for
-        informed nodes), and ``J`` of shape ``(n, E)`` with ``J[i, e] = d q_i / d W[rows[e],
-        cols[e]]``, the derivative of the discrete RK4 map (at a kink, the right derivative;
-        see the module docstring).
+        informed nodes), and ``J`` of shape ``(n, E)`` (``(len(nodes), E)`` with ``nodes``)
+        with ``J[i, e] = d q_i / d W[rows[e], cols[e]]``, the derivative of the discrete RK4
+        map (at a kink, the right derivative; see the module docstring).
 
     Raises:
-        InputError: bad ``W``, ``x0``, ``dt``, ``step``, ``rows`` or ``cols`` (wrong length or
-            shape, non-integer, out of range, or a self-loop ``rows[e] == cols[e]``).
+        InputError: bad ``W``, ``x0``, ``dt``, ``step`` or ``nodes``, or bad ``rows`` /
+            ``cols`` (not 1-D, different lengths, non-integer, out of range, or a self-loop
+            ``rows[e] == cols[e]``).
 
     Example:
         >>> import numpy as np
@@ -127,12 +151,12 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None
     er, ec = _check_edges(rows, cols, n)
     if step is not None:
         step = _check_step(step)
+    out_nodes = None if nodes is None else _check_index_array(nodes, "nodes", n)
     q = np.where(x, 0.0, 1.0)
-    J = np.zeros((n, er.size))
     if dt == 0.0 or x.all():
-        return q, J
+        return q, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
     steps = _default_steps(Ws, x, dt) if step is None else max(1, int(math.ceil(dt / step - 1e-12)))
-    return _Propagator(Ws, x, er, ec).run(dt, steps)
+    return _Propagator(Ws, x, er, ec).run(dt, steps, out_nodes)
 
 
 # --------------------------------------------------------------------------------------
@@ -172,7 +196,7 @@ def _check_index_array(a, name: str, n: int) -> np.ndarray:
     bad = np.flatnonzero((idx < 0) | (idx >= n))
     if bad.size:
         k = int(bad[0])
-        raise InputError(f"{name} must hold node indices in 0..{n - 1}; got {name}[{k}] = {arr[k]!r}")
+        raise InputError(f"{name} must hold node indices in 0..{n - 1}; got {name}[{k}] = {arr[k].item()!r}")
     return idx
 
 
@@ -204,12 +228,109 @@ _A1, _A2, _A3, _B1, _B2, _BX, _C1, _C2, _D1, _D2 = range(10)
 _COEF = np.array([-1.0, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
 
 
+def _find_csr_matvecs():
+    """scipy's CSR x dense kernel, if it can write into a preallocated array.
+
+    ``A @ X`` allocates a fresh result each stage, and at these sizes (~1 MB) the page faults
+    of a fresh allocation cost about as much as the product itself; the kernel that ``A @ X``
+    calls (``scipy.sparse._sparsetools.csr_matvecs``, private) can accumulate into a reused
+    buffer. It is checked once on a small product; any failure falls back to ``A @ X``.
+    """
+    try:
+        from scipy.sparse._sparsetools import csr_matvecs
+        X = np.arange(6.0).reshape(3, 2)
+        out = np.zeros((2, 2))
+        indptr = np.array([0, 2, 3], dtype=np.int32)
+        indices = np.array([0, 2, 1], dtype=np.int32)
+        data = np.array([1.0, 2.0, 3.0])
+        csr_matvecs(2, 3, 2, indptr, indices, data, X.ravel(), out.ravel())
+        expected = sp.csr_matrix((data, indices, indptr), shape=(2, 3)) @ X
+        return csr_matvecs if np.array_equal(out, expected) else None
+    except Exception:  # pragma: no cover - depends on the scipy build
+        return None
+
+
+_CSR_MATVECS = _find_csr_matvecs()
+
+
+#: Largest total size (bytes) of the tangent work buffers kept between calls, per thread.
+_WORKSPACE_CACHE_BYTES = 64 * 2**20
+_WORKSPACE = threading.local()
+
+
+def _workspace(count: int, size: int) -> list[np.ndarray]:
+    """``count`` flat float arrays of at least ``size`` elements, reused between calls.
+
+    Fresh ~MB arrays cost page faults on first touch, comparable to the arithmetic here, so
+    small workspaces (up to :data:`_WORKSPACE_CACHE_BYTES`) are kept per thread.
+    """
+    if count * size * 8 > _WORKSPACE_CACHE_BYTES:
+        return [np.empty(size) for _ in range(count)]
+    bufs = getattr(_WORKSPACE, "bufs", None)
+    if bufs is None or len(bufs) < count or bufs[0].size < size:
+        bufs = [np.empty(size) for _ in range(count)]
+        _WORKSPACE.bufs = bufs
+    return bufs[:count]
+
+
+def _spmm_into(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, X: np.ndarray,
+               out: np.ndarray) -> None:
+    """``out[:] = A @ X`` for the CSR matrix ``A = (data, indices, indptr)`` (C-contiguous arrays)."""
+    if _CSR_MATVECS is not None:
+        out.fill(0.0)
+        _CSR_MATVECS(out.shape[0], X.shape[0], X.shape[1], indptr, indices, data, X.reshape(-1),
+                     out.reshape(-1))
+    else:  # pragma: no cover - fallback for a scipy without the private kernel
+        out[...] = sp.csr_matrix((data, indices, indptr), shape=(out.shape[0], X.shape[0])) @ X
+
+
+@dataclass
+class _Stage:
+    """What the tangent of one right-hand-side evaluation needs (local tangent rows).
+
+    Attributes:
+        krow, kcol, data: active entries of the linear part ``sum_m w_m dg_m/dy`` (unscaled).
+        dvals: direct part ``+-g_e`` at the ``4K`` entries ``_Propagator.dir_rows``.
+        ta_n, ta_w, tb_n, tb_w: nodes whose inner ``min(1 - ui, un)`` (``max(1 - li, ln)``) is
+            tied, and the total rate of the edges into each that use the inner value.
+        ea, eb, ec, ed: edge-level ties of the ``a``, ``b``, ``c``, ``d`` terms (output row,
+            operand rows, inner-branch and inner-tie flags, rate).
+        clip_out, clip_lo, clip_hi: rows with a state outside [0, 1], at 0, at 1.
+        any_nz: whether the input tangent can be nonzero at all (else only the direct part).
+    """
+
+    krow: np.ndarray
+    kcol: np.ndarray
+    data: np.ndarray
+    dvals: np.ndarray
+    ta_n: np.ndarray
+    ta_w: np.ndarray
+    tb_n: np.ndarray
+    tb_w: np.ndarray
+    ea: tuple
+    eb: tuple
+    ec: tuple
+    ed: tuple
+    clip_out: np.ndarray
+    clip_lo: np.ndarray
+    clip_hi: np.ndarray
+    any_nz: bool
+
+
 class _Propagator:
     """State and tangent of the RK4 map for one rate matrix, informed set and decision set.
 
     Tangent rows are local: row ``b * m + k`` is variable ``b`` (0 ui, 1 li, 2 un, 3 ln) of
-    the ``k``-th uninformed node; one extra row ``4m`` stands for every informed node's
-    variables and is always 0.
+    the ``k``-th uninformed node; row ``D = 4m`` stands for every informed node's variables
+    (constant, so always 0). The computation has three passes:
+
+    1. values (:meth:`_values`): the RK4 steps, recording per stage the active branches,
+       the ties whose tangents can be nonzero (a boolean support of the tangent is
+       propagated alongside) and the clip status;
+    2. need (:meth:`_need`): a backward boolean sweep giving, per step, the tangent rows that
+       can influence the requested outputs;
+    3. tangent (:meth:`_tangent`): forward propagation of those rows over all ``K``
+       decision columns.
     """
 
     def __init__(self, Ws: sp.csr_matrix, x: np.ndarray, er: np.ndarray, ec: np.ndarray):
@@ -217,6 +338,7 @@ class _Propagator:
         self.n = n
         self.x = x
         unin = np.flatnonzero(~x)
+        self.unin = unin
         m = unin.size
         self.m = m
         D = 4 * m
@@ -238,8 +360,7 @@ class _Propagator:
         kw = ~x[coo.row]
         w[np.searchsorted(keys, keys_w[kw])] = coo.data[kw]
         self.w = w
-        M = keys.size
-        self.M = M
+        self.M = keys.size
 
         # Decision columns: unique decision edges into uninformed nodes.
         ud, inv = np.unique(keys_d, return_inverse=True)
@@ -252,6 +373,7 @@ class _Propagator:
         self.K = K
 
         lr = loc[self.r]
+        self.lr = lr
         lc = loc[self.c]
         cin = lc >= 0
         self.UIr, self.LIr, self.UNr, self.LNr = lr, m + lr, 2 * m + lr, 3 * m + lr
@@ -263,121 +385,169 @@ class _Propagator:
                     self.LNr, self.LNr]
         grp_cols = [self.UIr, self.UNr, self.UIc, self.LIr, self.LNr, self.LIc, self.UNr, self.LIc,
                     self.LNr, self.UIc]
-        rr = np.concatenate(grp_rows)
-        cc = np.concatenate(grp_cols)
-        key = rr * (D + 1) + cc
+        key = np.concatenate(grp_rows) * (D + 1) + np.concatenate(grp_cols)
         uk, slot = np.unique(key, return_inverse=True)
         self.slot = slot.reshape(-1)
         self.nnz = uk.size
-        self.indices = (uk % (D + 1)).astype(np.int32)
-        self.indptr = np.searchsorted(uk // (D + 1), np.arange(D + 2)).astype(np.int32)
+        self.pat_row = uk // (D + 1)
+        self.pat_col = uk % (D + 1)
         self.wcoef = _COEF[:, None] * w[None, :]  # (10, M)
 
         # Local tangent row -> index into the full stacked state [ui, li, un, ln].
         self.full_of_local = (np.arange(4)[:, None] * n + unin[None, :]).ravel()
-        # Direct-term rows of each tangent column.
+        # Direct-part entries: the receiver's ui, li, un, ln rows of every column.
         ce = self.col_edge
-        self.dir_rows = (self.UIr[ce], self.LIr[ce], self.UNr[ce], self.LNr[ce])
-        self.dir_cols = np.arange(K)
+        self.dir_rows = np.concatenate([self.UIr[ce], self.LIr[ce], self.UNr[ce], self.LNr[ce]])
+        self.dir_cols = np.tile(np.arange(K), 4)
 
     # ----------------------------------------------------------------------------------
 
-    def run(self, dt: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        n, m, D, K = self.n, self.m, self.D, self.K
+    def run(self, dt: float, steps: int, out_nodes: np.ndarray | None
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """``q`` for every node and ``J`` for the rows ``out_nodes`` (all nodes if None)."""
+        n, m, D = self.n, self.m, self.D
+        record = self.K > 0
+        stages, y = self._values(dt, steps, record)
+        yc = np.clip(y, 0.0, 1.0)
+        q = np.zeros(n)
+        un_f = yc[2 * n + self.unin]
+        oml_f = 1.0 - yc[n + self.unin]
+        q[self.unin] = np.minimum(un_f, oml_f)
+        nodes = np.arange(n) if out_nodes is None else out_nodes
+        J = np.zeros((nodes.size, self.col_inverse.size))
+        loc = np.full(n, -1, dtype=np.int64)
+        loc[self.unin] = np.arange(m)
+        kn = loc[nodes]
+        want = np.flatnonzero(kn >= 0)
+        if record and want.size:
+            kw = kn[want]
+            need = np.zeros(D + 1, dtype=bool)
+            need[2 * m + kw] = True
+            need[m + kw] = True
+            keep = self._need(stages, need)
+            S, pos = self._tangent(stages, keep, dt / steps)
+            # Final clip (directional) and min(un, 1 - li), ties by the smaller tangent.
+            Sc = self._clip_tangent(self._clip_rows(y, np.ones(D + 1, dtype=bool)), S, pos, None)
+            Tun = Sc[pos[2 * m + kw]]
+            Tli = Sc[pos[m + kw]]
+            Tli *= -1.0
+            diff = oml_f[kw] - un_f[kw]
+            use_li = np.flatnonzero(diff < -TIE_TOL)
+            if use_li.size:
+                Tun[use_li] = Tli[use_li]
+            tie = np.abs(diff) <= TIE_TOL
+            if tie.any():  # (in place: these arrays are large)
+                np.minimum(Tun, Tli, out=Tun, where=tie[:, None])
+            T = Tun
+            # Output column e is tangent column live_pos[col_inverse[e]] (-1: edge into an
+            # informed node, derivative 0).
+            live_pos = np.full(self.ncol_unique, -1, dtype=np.int64)
+            live_pos[self.live_cols] = np.arange(self.K)
+            src = live_pos[self.col_inverse]
+            e_live = np.flatnonzero(src >= 0)
+            if e_live.size == J.shape[1] and want.size == J.shape[0]:
+                J[:] = T[:, src]
+            else:
+                J[np.ix_(want, e_live)] = T[:, src[e_live]]
+        return q, J
+
+    # ---------------------------------------------------------------- pass 1: values
+
+    def _values(self, dt: float, steps: int, record: bool) -> tuple[list, np.ndarray]:
         xf = self.x.astype(np.float64)
         y = np.concatenate([xf, xf, 1.0 - xf, 1.0 - xf])  # Closure.initial(x)
-        S = np.zeros((D + 1, K))
-        nzS = np.zeros(D + 1, dtype=bool)
+        nzS = np.zeros(self.D + 1, dtype=bool)
         hh = dt / steps
-        buf = np.empty_like(S)
+        stages = []
+        if not record:
+            for _ in range(steps):
+                k1 = self._stage(y, nzS, False)[0]
+                k2 = self._stage(y + hh / 2 * k1, nzS, False)[0]
+                k3 = self._stage(y + hh / 2 * k2, nzS, False)[0]
+                k4 = self._stage(y + hh * k3, nzS, False)[0]
+                y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+            return stages, y
         for _ in range(steps):
-            k1, K1, z1 = self._stage(y, S, nzS, copy=True)
-            nz = nzS | z1
-            np.multiply(K1, hh / 2, out=buf)
-            buf += S
-            k2, K2, z2 = self._stage(y + hh / 2 * k1, buf, nz, copy=False)
-            nz = nzS | z2
-            np.multiply(K2, hh / 2, out=buf)
-            buf += S
-            k3, K3, z3 = self._stage(y + hh / 2 * k2, buf, nz, copy=False)
-            nz = nzS | z3
-            np.multiply(K3, hh, out=buf)
-            buf += S
-            k4, K4, z4 = self._stage(y + hh * k3, buf, nz, copy=False)
+            k1, s1, z1 = self._stage(y, nzS, True)
+            k2, s2, z2 = self._stage(y + hh / 2 * k1, nzS | z1, True)
+            k3, s3, z3 = self._stage(y + hh / 2 * k2, nzS | z2, True)
+            k4, s4, z4 = self._stage(y + hh * k3, nzS | z3, True)
             y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            # S += hh/6 (K1 + 2 K2 + 2 K3 + K4), in place
-            K2 += K3
-            K2 *= 2.0
-            K2 += K1
-            K2 += K4
-            K2 *= hh / 6
-            S += K2
             nzS = nzS | z1 | z2 | z3 | z4
-        return self._final(y, S, nzS)
+            stages.append((s1, s2, s3, s4))
+        return stages, y
 
-    def _clip_tangent(self, y: np.ndarray, S: np.ndarray, nz: np.ndarray, copy: bool
-                      ) -> tuple[np.ndarray, np.ndarray]:
-        """Directional derivative of ``clip(y, 0, 1)`` applied to the local tangent rows."""
+    def _clip_rows(self, y: np.ndarray, nz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         yl = y[self.full_of_local]
         nzl = nz[: self.D]
-        out = np.flatnonzero(((yl < 0.0) | (yl > 1.0)) & nzl)
-        lo = np.flatnonzero((yl == 0.0) & nzl)
-        hi = np.flatnonzero((yl == 1.0) & nzl)
-        if out.size or lo.size or hi.size:
-            if copy:
-                S = S.copy()
-            nz = nz.copy()
-            if out.size:
-                S[out] = 0.0
-                nz[out] = False
-            if lo.size:
-                S[lo] = np.maximum(S[lo], 0.0)
-            if hi.size:
-                S[hi] = np.minimum(S[hi], 0.0)
-        return S, nz
+        return (np.flatnonzero(((yl < -TIE_TOL) | (yl > 1.0 + TIE_TOL)) & nzl),
+                np.flatnonzero((np.abs(yl) <= TIE_TOL) & nzl),
+                np.flatnonzero((np.abs(yl - 1.0) <= TIE_TOL) & nzl))
 
-    def _stage(self, y: np.ndarray, Sin: np.ndarray, nz: np.ndarray, copy: bool
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One right-hand-side evaluation: value, tangent and (conservative) tangent support."""
-        n, r, c, w, D = self.n, self.r, self.c, self.w, self.D
+    def _stage(self, y: np.ndarray, nz: np.ndarray, record: bool):
+        """One right-hand-side evaluation ``f(y)``, the record its tangent needs, and the
+        (conservative) support of that tangent given the support ``nz`` of the input's."""
+        n, m, r, c, w, D = self.n, self.m, self.r, self.c, self.w, self.D
         yc = np.clip(y, 0.0, 1.0)
         ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
 
-        # Values, exactly as Closure.rhs computes them; ties pick the first operand.
-        a1 = (1.0 - ui)[r]
+        # Values, exactly as Closure.rhs computes them.
+        omu = 1.0 - ui
+        a1 = omu[r]
         a2 = un[r]
         a3 = ui[c]
-        sel_a2 = a2 < a1
-        a_in = np.minimum(a1, a2)
-        sel_a3 = a3 < a_in
+        a_in = np.minimum(omu, un)[r]
         ga = np.minimum(a_in, a3)
-        b1 = (1.0 - li)[r]
+        oml = 1.0 - li
+        b1 = oml[r]
         b2 = ln[r]
-        sel_b2 = b2 > b1
-        xb = np.maximum(b1, b2) + li[c] - 1.0
-        act_b = xb > 0.0
+        xb = np.maximum(oml, ln)[r] + li[c] - 1.0
         gb = np.maximum(0.0, xb)
         xc = un[r] + li[c] - 1.0
-        act_c = xc > 0.0
         gc = np.maximum(0.0, xc)
         d1 = ln[r]
         d2 = ui[c]
-        sel_d2 = d2 < d1
         gd = np.minimum(d1, d2)
         f = np.empty(4 * n)
         f[:n] = np.bincount(r, w * ga, minlength=n)
         f[n : 2 * n] = np.bincount(r, w * gb, minlength=n)
         f[2 * n : 3 * n] = -np.bincount(r, w * gc, minlength=n)
         f[3 * n :] = -np.bincount(r, w * gd, minlength=n)
+        if not record:
+            return f, None, None
 
-        K = self.K
-        if K == 0:
-            return f, np.zeros((D + 1, 0)), np.zeros(D + 1, dtype=bool)
-        Sc, nz = self._clip_tangent(y, Sin, nz, copy)
-
-        # Linear part: active-branch masks (10, M).
-        mask = np.empty((10, self.M))
+        clip_out, clip_lo, clip_hi = self._clip_rows(y, nz)
+        if clip_out.size:
+            nz = nz.copy()
+            nz[clip_out] = False
+        UIr, LIr, UNr, LNr, UIc, LIc, lr = self.UIr, self.LIr, self.UNr, self.LNr, self.UIc, self.LIc, self.lr
+        nz_ui, nz_li, nz_un, nz_ln = nz[:m], nz[m : 2 * m], nz[2 * m : 3 * m], nz[3 * m : D]
+        nzc_ui, nzc_li = nz[UIc], nz[LIc]
+        # Inner min(1 - ui, un) and max(1 - li, ln) are per receiver node. A tie whose
+        # operands may have nonzero tangents is taken as 1 - ui (1 - li) in the linear part
+        # and corrected to the directional value per column (_stage_tangent).
+        uni = self.unin
+        ta_node = (np.abs(omu[uni] - un[uni]) <= TIE_TOL) & (nz_ui | nz_un)
+        tb_node = (np.abs(oml[uni] - ln[uni]) <= TIE_TOL) & (nz_li | nz_ln)
+        sel_a2 = (a2 < a1) & ~ta_node[lr]
+        sel_b2 = (b2 > b1) & ~tb_node[lr]
+        sel_a3 = a3 < a_in
+        act_b = xb > 0.0
+        act_c = xc > 0.0
+        sel_d2 = d2 < d1
         a_not3 = ~sel_a3
+
+        # Edge-level ties (outer min of a, the max(0, .) of b and c, the min of d) whose
+        # operands may have nonzero tangents: differentiated directionally, per column.
+        a_nz = np.where(sel_a2, nz_un[lr], nz_ui[lr]) | (ta_node[lr] & nz_un[lr])
+        b_nz = np.where(sel_b2, nz_ln[lr], nz_li[lr]) | (tb_node[lr] & nz_ln[lr])
+        ia = np.flatnonzero((np.abs(a3 - a_in) <= TIE_TOL) & (a_nz | nzc_ui))
+        ib = np.flatnonzero((np.abs(xb) <= TIE_TOL) & (b_nz | nzc_li))
+        ic = np.flatnonzero((np.abs(xc) <= TIE_TOL) & (nz_un[lr] | nzc_li))
+        id_ = np.flatnonzero((np.abs(d1 - d2) <= TIE_TOL) & (nz_ln[lr] | nzc_ui))
+
+        # Linear part: active-branch masks (10, M), times the signed rates.
+        mask = np.empty((10, self.M))
         mask[_A1] = a_not3 & ~sel_a2
         mask[_A2] = a_not3 & sel_a2
         mask[_A3] = sel_a3
@@ -388,87 +558,252 @@ class _Propagator:
         mask[_C2] = act_c
         mask[_D1] = ~sel_d2
         mask[_D2] = sel_d2
-
-        # Exact ties whose tangents can be nonzero go to the directional part instead.
-        UIr, LIr, UNr, LNr, UIc, LIc = self.UIr, self.LIr, self.UNr, self.LNr, self.UIc, self.LIc
-        tie_a = ((a3 == a_in) & (nz[UIr] | nz[UNr] | nz[UIc])) | ((a1 == a2) & a_not3 & (nz[UIr] | nz[UNr]))
-        tie_b = ((xb == 0.0) & (nz[LIr] | nz[LNr] | nz[LIc])) | ((b1 == b2) & act_b & (nz[LIr] | nz[LNr]))
-        tie_c = (xc == 0.0) & (nz[UNr] | nz[LIc])
-        tie_d = (d1 == d2) & (nz[LNr] | nz[UIc])
-        ia, ib, ic, id_ = (np.flatnonzero(t) for t in (tie_a, tie_b, tie_c, tie_d))
         if ia.size:
-            mask[_A1:_A3 + 1, ia] = 0.0
+            mask[_A1 : _A3 + 1, ia] = 0.0
         if ib.size:
-            mask[_B1:_BX + 1, ib] = 0.0
+            mask[_B1 : _BX + 1, ib] = 0.0
         if ic.size:
-            mask[_C1:_C2 + 1, ic] = 0.0
+            mask[_C1 : _C2 + 1, ic] = 0.0
         if id_.size:
-            mask[_D1:_D2 + 1, id_] = 0.0
-
+            mask[_D1 : _D2 + 1, id_] = 0.0
         mask *= self.wcoef
         data = np.bincount(self.slot, mask.ravel(), minlength=self.nnz)
-        A = sp.csr_matrix((data, self.indices, self.indptr), shape=(D + 1, D + 1))
-        Kt = A @ Sc if nz.any() else np.zeros((D + 1, K))
+        keep = np.flatnonzero(data)
+        krow, kcol, data = self.pat_row[keep], self.pat_col[keep], data[keep]
+
+        ta_n = np.flatnonzero(ta_node)
+        tb_n = np.flatnonzero(tb_node)
+        ta_w = -np.bincount(lr, mask[_A1], minlength=m)[ta_n]  # mask[_A1] holds -w
+        tb_w = -np.bincount(lr, mask[_B1], minlength=m)[tb_n]
+        ea = (UIr[ia], UNr[ia], UIc[ia], sel_a2[ia], ta_node[lr[ia]], w[ia])
+        eb = (LIr[ib], LNr[ib], LIc[ib], sel_b2[ib], tb_node[lr[ib]], w[ib])
+        ec = (UNr[ic], LIc[ic], w[ic])
+        ed = (LNr[id_], UIc[id_], w[id_])
+
+        ce = self.col_edge
+        dvals = np.concatenate([ga[ce], gb[ce], -gc[ce], -gd[ce]])
+
+        # Support of the tangent of f.
         nzK = np.zeros(D + 1, dtype=bool)
-        if nz.any():
-            Aabs = sp.csr_matrix((np.abs(data), self.indices, self.indptr), shape=(D + 1, D + 1))
-            nzK |= (Aabs @ nz.astype(np.float64)) > 0.0
-
-        # Directional part at exact ties: elementwise min/max of the branch tangents.
-        if ia.size:
-            T1, T2, T3 = -Sc[UIr[ia]], Sc[UNr[ia]], Sc[UIc[ia]]
-            tin = np.where(sel_a2[ia, None], T2, T1)
-            tie = (a1[ia] == a2[ia])[:, None]
-            tin = np.where(tie, np.minimum(T1, T2), tin)
-            ta = np.where(sel_a3[ia, None], T3, tin)
-            ta = np.where((a3[ia] == a_in[ia])[:, None], np.minimum(tin, T3), ta)
-            np.add.at(Kt, UIr[ia], w[ia, None] * ta)
-            nzK[UIr[ia]] = True
-        if ib.size:
-            T1, T2, T3 = -Sc[LIr[ib]], Sc[LNr[ib]], Sc[LIc[ib]]
-            tin = np.where(sel_b2[ib, None], T2, T1)
-            tin = np.where((b1[ib] == b2[ib])[:, None], np.maximum(T1, T2), tin)
-            tx = tin + T3
-            tb = np.where(act_b[ib, None], tx, 0.0)
-            tb = np.where((xb[ib] == 0.0)[:, None], np.maximum(tx, 0.0), tb)
-            np.add.at(Kt, LIr[ib], w[ib, None] * tb)
-            nzK[LIr[ib]] = True
-        if ic.size:
-            tc = np.maximum(Sc[UNr[ic]] + Sc[LIc[ic]], 0.0)
-            np.add.at(Kt, UNr[ic], -w[ic, None] * tc)
-            nzK[UNr[ic]] = True
-        if id_.size:
-            td = np.minimum(Sc[LNr[id_]], Sc[UIc[id_]])
-            np.add.at(Kt, LNr[id_], -w[id_, None] * td)
-            nzK[LNr[id_]] = True
-
-        # Direct part: d(w_e g_e)/d w_e = g_e, four rows per column.
-        ce, cols = self.col_edge, self.dir_cols
-        for rows_b, g, sign in zip(self.dir_rows, (ga, gb, gc, gd), (1.0, 1.0, -1.0, -1.0)):
-            ge = g[ce]
-            Kt[rows_b, cols] += sign * ge
-            nzK[rows_b[ge != 0.0]] = True
+        nzK[krow[nz[kcol]]] = True
+        nzK[self.dir_rows[dvals != 0.0]] = True
+        nzK[ta_n] = True
+        nzK[m + tb_n] = True
+        nzK[ea[0]] = True
+        nzK[eb[0]] = True
+        nzK[ec[0]] = True
+        nzK[ed[0]] = True
         nzK[D] = False
-        Kt[D] = 0.0
-        return f, Kt, nzK
+        rec = _Stage(krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea, eb, ec, ed,
+                     clip_out, clip_lo, clip_hi, bool(nz.any()))
+        return f, rec, nzK
 
-    def _final(self, y: np.ndarray, S: np.ndarray, nz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``q = min(un, 1 - li)`` of the clipped final state, and its Jacobian."""
-        n, m = self.n, self.m
-        yc = np.clip(y, 0.0, 1.0)
-        unin = self.full_of_local[:m]
-        q = np.zeros(n)
-        un = yc[2 * n + unin]
-        oml = 1.0 - yc[n + unin]
-        q[unin] = np.minimum(un, oml)
-        Ju = np.zeros((n, self.ncol_unique))
-        if self.K:
-            Sc, _ = self._clip_tangent(y, S, nz, copy=True)
-            Tun = Sc[2 * m : 3 * m]
-            Tli = -Sc[m : 2 * m]
-            T = np.where((oml < un)[:, None], Tli, Tun)
-            tie = np.flatnonzero(oml == un)
-            if tie.size:
-                T[tie] = np.minimum(Tun[tie], Tli[tie])
-            Ju[np.ix_(unin, self.live_cols)] = T
-        return q, Ju[:, self.col_inverse]
+    # ---------------------------------------------------------------- pass 2: need
+
+    def _dep(self, st: _Stage, need: np.ndarray) -> np.ndarray:
+        """Rows of a stage input that the tangent rows ``need`` of its output depend on."""
+        m, D = self.m, self.D
+        out = np.zeros(D + 1, dtype=bool)
+        out[st.kcol[need[st.krow]]] = True
+        # Inner ties: both operands (ui and un, li and ln rows of the node).
+        k = st.ta_n[need[st.ta_n]]
+        out[k] = True
+        out[2 * m + k] = True
+        k = st.tb_n[need[m + st.tb_n]]
+        out[m + k] = True
+        out[3 * m + k] = True
+        # Edge ties: the inner operand(s) that can be selected, and the sender's row.
+        for rows, r2, r3, sel2, ntie, _ in (st.ea, st.eb):
+            sel = need[rows]
+            out[rows[sel & (~sel2 | ntie)]] = True
+            out[r2[sel & (sel2 | ntie)]] = True
+            out[r3[sel]] = True
+        for rows, r2 in (st.ec[:2], st.ed[:2]):
+            sel = need[rows]
+            out[rows[sel]] = True
+            out[r2[sel]] = True
+        out[D] = False
+        return out
+
+    def _need(self, stages: list, need_final: np.ndarray) -> list:
+        """Per step, the tangent rows that can influence the rows ``need_final`` at the end."""
+        N = need_final.copy()
+        keep = [None] * len(stages)
+        for k in range(len(stages) - 1, -1, -1):
+            s1, s2, s3, s4 = stages[k]
+            in4 = self._dep(s4, N)
+            in3 = self._dep(s3, N | in4)
+            in2 = self._dep(s2, N | in3)
+            in1 = self._dep(s1, N | in2)
+            N = N | in1 | in2 | in3 | in4
+            keep[k] = N
+        return keep
+
+    # ---------------------------------------------------------------- pass 3: tangent
+
+    def _tangent(self, stages: list, keep: list, hh: float) -> tuple[np.ndarray, np.ndarray]:
+        """Forward tangent over all steps; returns ``S`` on the last row set and its ``pos``."""
+        D, K = self.D, self.K
+        rows0 = int(keep[0][:D].sum()) + 1
+        pool = _workspace(5, rows0 * K)  # S, S_alt, stage input, accumulator, stage output
+        S = None
+        pos_prev = None
+        for k, (s1, s2, s3, s4) in enumerate(stages):
+            idx = np.flatnonzero(keep[k][:D])
+            dummy = idx.size
+            pos = np.full(D + 1, dummy, dtype=np.int32)
+            pos[idx] = np.arange(dummy, dtype=np.int32)
+            # Direct-part entries on the kept rows (flat indices into a stage output).
+            pd = pos[self.dir_rows]
+            dsel = np.flatnonzero(pd != dummy)
+            direct = (dsel, pd[dsel].astype(np.int64) * K + self.dir_cols[dsel])
+            size = (dummy + 1) * K
+            if S is None:
+                S = pool[0][:size].reshape(dummy + 1, K)
+                S.fill(0.0)
+            elif dummy + 1 != S.shape[0]:  # rows only ever drop out
+                S_new = pool[1][:size].reshape(dummy + 1, K)
+                np.take(S, np.append(pos_prev[idx], pos_prev[D]), axis=0, out=S_new)
+                pool[0], pool[1] = pool[1], pool[0]
+                S = S_new
+            S_alt, buf, acc, P = (b[:size].reshape(dummy + 1, K) for b in pool[1:])
+            pos_prev = pos
+            # Stage i gives P_i = c_i K_i (c = h/2, h/2, h, h/6): stage inputs are S + P_i and
+            # S_next = S + (P1 + 2 P2 + P3) / 3 + P4.
+            self._stage_tangent(s1, S, pos, direct, hh / 2, acc, S_alt)
+            np.add(S, acc, out=buf)
+            self._stage_tangent(s2, buf, pos, direct, hh / 2, P, buf)
+            acc += P
+            acc += P
+            np.add(S, P, out=buf)
+            self._stage_tangent(s3, buf, pos, direct, hh, P, buf)
+            acc += P
+            np.add(S, P, out=buf)
+            self._stage_tangent(s4, buf, pos, direct, hh / 6, P, buf)
+            acc *= 1.0 / 3.0
+            acc += P
+            S += acc
+        return S, pos_prev  # S is a workspace view: use it before the next call
+
+    @staticmethod
+    def _clip_tangent(clip: tuple, S: np.ndarray, pos: np.ndarray, scratch: np.ndarray | None) -> np.ndarray:
+        """Directional derivative of ``clip(y, 0, 1)`` applied to the tangent rows, given the
+        rows ``clip = (out, lo, hi)`` with a state outside [0, 1], at 0 and at 1.
+
+        ``S`` is left alone if ``scratch`` is given (the result is written there when rows
+        change), else it is modified in place; the result is returned either way.
+        """
+        dummy = S.shape[0] - 1
+        out = pos[clip[0]]
+        out = out[out != dummy]
+        lo = pos[clip[1]]
+        lo = lo[lo != dummy]
+        if lo.size:
+            lo = lo[(S[lo] < 0.0).any(axis=1)]  # only tangents pointing out need a change
+        hi = pos[clip[2]]
+        hi = hi[hi != dummy]
+        if hi.size:
+            hi = hi[(S[hi] > 0.0).any(axis=1)]
+        if out.size or lo.size or hi.size:
+            if scratch is not None and scratch is not S:
+                np.copyto(scratch, S)
+                S = scratch
+            S[out] = 0.0
+            if lo.size:
+                S[lo] = np.maximum(S[lo], 0.0)
+            if hi.size:
+                S[hi] = np.minimum(S[hi], 0.0)
+        return S
+
+    def _stage_tangent(self, st: _Stage, Sin: np.ndarray, pos: np.ndarray, direct: tuple,
+                       scale: float, Kt: np.ndarray, scratch: np.ndarray) -> None:
+        """Write ``scale`` times the tangent of one right-hand-side evaluation into ``Kt``.
+
+        ``Sin`` is the tangent of the stage input on the kept rows (``pos`` maps a local row
+        to its position, dropped rows to the zero row at the end); ``direct`` holds the kept
+        direct-part entries; ``scratch`` (which may be ``Sin`` itself) receives the clipped
+        input when that differs.
+        """
+        m = self.m
+        dummy = Sin.shape[0] - 1
+        Sc = self._clip_tangent((st.clip_out, st.clip_lo, st.clip_hi), Sin, pos, scratch)
+
+        # Linear part on the kept rows (an entry from a kept row to a dropped one only feeds
+        # rows nothing needed depends on, see _need).
+        if not st.any_nz:  # zero input tangent (the first stage): only the direct part
+            Kt.fill(0.0)
+            self._add_direct(st, direct, scale, Kt)
+            return
+        pr, pc = pos[st.krow], pos[st.kcol]
+        sel = np.flatnonzero((pr != dummy) & (pc != dummy))
+        indptr = np.zeros(dummy + 2, dtype=np.int32)
+        np.cumsum(np.bincount(pr[sel], minlength=dummy + 1), out=indptr[1:])
+        _spmm_into(indptr, pc[sel], st.data[sel] * scale, Sc, Kt)
+
+        # Inner ties at a node: the linear part used 1 - ui (1 - li); the directional value is
+        # min(-S_ui, S_un) = -S_ui + min(0, S_un + S_ui) (resp. -S_li + max(0, S_ln + S_li)),
+        # shared by every edge into the node whose term uses the inner value.
+        if st.ta_n.size:
+            pu, pn = pos[st.ta_n], pos[2 * m + st.ta_n]
+            ok = pu != dummy
+            if ok.any():
+                corr = Sc[pn[ok]] + Sc[pu[ok]]
+                np.minimum(corr, 0.0, out=corr)
+                corr *= (st.ta_w[ok] * scale)[:, None]
+                Kt[pu[ok]] += corr
+        if st.tb_n.size:
+            pl, pn = pos[m + st.tb_n], pos[3 * m + st.tb_n]
+            ok = pl != dummy
+            if ok.any():
+                corr = Sc[pn[ok]] + Sc[pl[ok]]
+                np.maximum(corr, 0.0, out=corr)
+                corr *= (st.tb_w[ok] * scale)[:, None]
+                Kt[pl[ok]] += corr
+
+        # Edge-level ties: elementwise min/max of the branch tangents (right derivative).
+        rows, r2, r3, sel2, ntie, w = st.ea
+        if rows.size:
+            o = pos[rows]
+            ok = o != dummy
+            if ok.any():
+                T1, T2 = -Sc[o[ok]], Sc[pos[r2[ok]]]
+                tin = np.where(sel2[ok, None], T2, T1)
+                tin = np.where(ntie[ok, None], np.minimum(T1, T2), tin)
+                ta = np.minimum(tin, Sc[pos[r3[ok]]])
+                ta *= (w[ok] * scale)[:, None]
+                np.add.at(Kt, o[ok], ta)
+        rows, r2, r3, sel2, ntie, w = st.eb
+        if rows.size:
+            o = pos[rows]
+            ok = o != dummy
+            if ok.any():
+                T1, T2 = -Sc[o[ok]], Sc[pos[r2[ok]]]
+                tin = np.where(sel2[ok, None], T2, T1)
+                tin = np.where(ntie[ok, None], np.maximum(T1, T2), tin)
+                tb = np.maximum(tin + Sc[pos[r3[ok]]], 0.0)
+                tb *= (w[ok] * scale)[:, None]
+                np.add.at(Kt, o[ok], tb)
+        rows, r2, w = st.ec
+        if rows.size:
+            o = pos[rows]
+            ok = o != dummy
+            if ok.any():
+                tc = np.maximum(Sc[o[ok]] + Sc[pos[r2[ok]]], 0.0)
+                tc *= (-w[ok] * scale)[:, None]
+                np.add.at(Kt, o[ok], tc)
+        rows, r2, w = st.ed
+        if rows.size:
+            o = pos[rows]
+            ok = o != dummy
+            if ok.any():
+                td = np.minimum(Sc[o[ok]], Sc[pos[r2[ok]]])
+                td *= (-w[ok] * scale)[:, None]
+                np.add.at(Kt, o[ok], td)
+
+        self._add_direct(st, direct, scale, Kt)
+
+    @staticmethod
+    def _add_direct(st: _Stage, direct: tuple, scale: float, Kt: np.ndarray) -> None:
+        """Direct part d(w_e g_e)/d w_e = g_e at the receiver's four rows of column e."""
+        dsel, flat = direct
+        Kt.reshape(-1)[flat] += st.dvals[dsel] * scale  # distinct entries
