@@ -11,7 +11,7 @@ import scipy.sparse as sp
 
 from rhcast.errors import InputError
 
-__all__ = ["check_rates", "check_x0", "check_times", "as_rng"]
+__all__ = ["check_rates", "check_x0", "check_times", "check_index", "check_edges", "as_rng"]
 
 
 def check_rates(W, *, name: str = "W", sparse: bool = False):
@@ -98,6 +98,43 @@ def check_times(t, *, name: str = "t") -> np.ndarray:
     if np.any(np.diff(tt) < 0):
         raise InputError(f"{name} must be non-decreasing (increasing times)")
     return tt
+
+
+def check_index(a, name: str, n: int) -> np.ndarray:
+    """Validate a 1-D integer array of node indices in ``[0, n)``; returns it as int64."""
+    try:
+        arr = np.asarray(a)
+    except (TypeError, ValueError) as exc:  # pragma: no cover - numpy accepts almost anything
+        raise InputError(f"{name} must be a 1-D integer array of node indices") from exc
+    if arr.ndim != 1:
+        raise InputError(f"{name} must be a 1-D integer array of node indices; got shape {arr.shape}")
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"{name} must hold integer node indices; got dtype {arr.dtype}")
+    if arr.min() < 0 or arr.max() >= n:
+        raise InputError(
+            f"{name} must hold node indices in [0, n) with n = {n}; got values in [{arr.min()}, {arr.max()}]"
+        )
+    return arr.astype(np.int64)
+
+
+def check_edges(rows, cols, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Validate an edge list: edge ``e`` is the rate ``W[rows[e], cols[e]]`` (cols[e] -> rows[e])."""
+    r = check_index(rows, "rows", n)
+    c = check_index(cols, "cols", n)
+    if r.size != c.size:
+        raise InputError(
+            f"rows and cols must have the same length (one entry per edge); got {r.size} and {c.size}"
+        )
+    loops = np.flatnonzero(r == c)
+    if loops.size:
+        e = int(loops[0])
+        raise InputError(
+            f"rows and cols must not describe self-loops (W[i, i] is not a rate); "
+            f"rows[{e}] = cols[{e}] = {int(r[e])}"
+        )
+    return r, c
 
 
 def as_rng(rng) -> np.random.Generator:

@@ -77,7 +77,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from rhcast.comms._validate import check_rates, check_x0
+from rhcast.comms._validate import check_edges, check_index, check_rates, check_x0
 from rhcast.errors import InputError
 
 __all__ = ["DEFAULT_RATE_STEP", "MIN_STEPS", "TIE_TOL", "default_steps", "q_upper_jacobian"]
@@ -148,10 +148,10 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
     Ws, n = check_rates(W, sparse=True)
     x = check_x0(x0, n)
     dt = _check_dt(dt)
-    er, ec = _check_edges(rows, cols, n)
+    er, ec = check_edges(rows, cols, n)
     if step is not None:
         step = _check_step(step)
-    out_nodes = None if nodes is None else _check_index_array(nodes, "nodes", n)
+    out_nodes = None if nodes is None else check_index(nodes, "nodes", n)
     q = np.where(x, 0.0, 1.0)
     if dt == 0.0 or x.all():
         return q, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
@@ -178,40 +178,8 @@ def _check_step(step) -> float:
     return float(step)
 
 
-def _check_index_array(a, name: str, n: int) -> np.ndarray:
-    try:
-        arr = np.asarray(a)
-    except (TypeError, ValueError) as exc:  # pragma: no cover - numpy accepts almost anything
-        raise InputError(f"{name} must be a 1-D array of node indices") from exc
-    if arr.ndim != 1:
-        raise InputError(f"{name} must be a 1-D array of node indices; got shape {arr.shape}")
-    if arr.size == 0:
-        return np.zeros(0, dtype=np.int64)
-    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
-        raise InputError(f"{name} must hold integer node indices; got dtype {arr.dtype}")
-    if np.issubdtype(arr.dtype, np.floating):
-        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
-            raise InputError(f"{name} must hold integer node indices; found a non-integer value")
-    idx = arr.astype(np.int64)
-    bad = np.flatnonzero((idx < 0) | (idx >= n))
-    if bad.size:
-        k = int(bad[0])
-        raise InputError(f"{name} must hold node indices in 0..{n - 1}; got {name}[{k}] = {arr[k].item()!r}")
-    return idx
 
 
-def _check_edges(rows, cols, n: int) -> tuple[np.ndarray, np.ndarray]:
-    r = _check_index_array(rows, "rows", n)
-    c = _check_index_array(cols, "cols", n)
-    if r.size != c.size:
-        raise InputError(f"cols must have the same length as rows (one entry per decision edge); "
-                         f"got len(rows) = {r.size}, len(cols) = {c.size}")
-    loops = np.flatnonzero(r == c)
-    if loops.size:
-        k = int(loops[0])
-        raise InputError(f"rows/cols: decision edge {k} is a self-loop (rows[{k}] == cols[{k}] == {r[k]}); "
-                         "an edge must join two different nodes")
-    return r, c
 
 
 def _default_steps(Ws: sp.csr_matrix, x: np.ndarray, dt: float) -> int:

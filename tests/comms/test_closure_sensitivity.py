@@ -262,12 +262,12 @@ GOOD = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 @pytest.mark.parametrize(
     "rows, cols, match",
     [
-        ([1, 2], [0], r"cols must have the same length as rows"),
-        ([[1, 2]], [0, 1], r"rows must be a 1-D array"),
-        ([1], [[0]], r"cols must be a 1-D array"),
-        ([3], [0], r"rows must hold node indices in 0\.\.2; got rows\[0\] = 3"),
-        ([1], [-1], r"cols must hold node indices in 0\.\.2; got cols\[0\] = -1"),
-        ([1, 2], [0, 2], r"rows/cols: decision edge 1 is a self-loop"),
+        ([1, 2], [0], r"rows and cols must have the same length"),
+        ([[1, 2]], [0, 1], r"rows must be a 1-D integer array"),
+        ([1], [[0]], r"cols must be a 1-D integer array"),
+        ([3], [0], r"rows must hold node indices in \[0, n\) with n = 3; got values in \[3, 3\]"),
+        ([1], [-1], r"cols must hold node indices in \[0, n\) with n = 3"),
+        ([1, 2], [0, 2], r"must not describe self-loops .* rows\[1\] = cols\[1\] = 2"),
         ([1.5], [0], r"rows must hold integer node indices"),
         (["a"], [0], r"rows must hold integer node indices"),
         ([True], [0], r"rows must hold integer node indices"),
@@ -285,7 +285,7 @@ def test_bad_edges_name_the_argument(rows, cols, match):
         (dict(dt=np.inf), "dt must be finite and >= 0"),
         (dict(dt="1"), "dt must be a real number"),
         (dict(step=0.0), "step must be a finite number > 0"),
-        (dict(nodes=[5]), r"nodes must hold node indices in 0\.\.2"),
+        (dict(nodes=[5]), r"nodes must hold node indices in \[0, n\) with n = 3"),
         (dict(W=-GOOD), "non-negative"),
         (dict(x0=[0, 0, 0]), "x0 must have at least one informed node"),
     ],
@@ -298,9 +298,9 @@ def test_bad_arguments(kwargs, match):
         q_upper_jacobian(args["W"], args["x0"], args["dt"], [1], [0], **extra)
 
 
-def test_integral_float_indices_are_accepted():
-    _, J1 = q_upper_jacobian(GOOD, [1, 0, 0], 1.0, np.array([1.0, 2.0]), np.array([0.0, 1.0]))
-    _, J2 = q_upper_jacobian(GOOD, [1, 0, 0], 1.0, [1, 2], [0, 1])
-    np.testing.assert_array_equal(J1, J2)
+def test_float_indices_are_rejected_and_empty_edge_lists_accepted():
+    # edge lists are integer arrays (as np.nonzero gives them), shared with the exact predictor
+    with pytest.raises(InputError, match="rows must hold integer node indices"):
+        q_upper_jacobian(GOOD, [1, 0, 0], 1.0, np.array([1.0, 2.0]), np.array([0.0, 1.0]))
     _, J3 = q_upper_jacobian(GOOD, [1, 0, 0], 1.0, [], [])
     assert J3.shape == (3, 0)
