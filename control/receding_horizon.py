@@ -186,6 +186,9 @@ class RecedingHorizonController:
         differ (by ~1e-14) from later re-solves; compiling here makes a step's result depend
         only on its inputs, so runs are bit-for-bit reproducible on a reused controller.
         """
+        # cvxpy's COO canonicalisation backend (cvxpy >= 1.8) compiles these parameter-heavy problems ~8x
+        # faster than the default (n = 100: 1 s instead of 8 s) with identical results
+        self._backend = "COO"
         for p in self._problem.parameters():
             p.value = np.zeros(p.shape)
         if self.predictor == "onehop":
@@ -196,7 +199,7 @@ class RecedingHorizonController:
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                self._problem.solve(solver=self.solver)
+                self._problem.solve(solver=self.solver, canon_backend=self._backend)
         except cp.SolverError as exc:
             if "not installed" in str(exc):
                 raise ConfigError(f"solver {self.solver!r} is not available: {exc}") from exc
@@ -254,7 +257,7 @@ class RecedingHorizonController:
         try:
             with warnings.catch_warnings():  # an inaccurate solve is reported in the message
                 warnings.simplefilter("ignore")
-                self._problem.solve(solver=self.solver)
+                self._problem.solve(solver=self.solver, canon_backend=self._backend)
         except (cp.SolverError, ValueError, ArithmeticError) as exc:  # solver failure is a status
             return None, f"solver error: {exc}"
         status = self._problem.status

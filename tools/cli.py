@@ -142,6 +142,106 @@ def models(
         console.print(f"wrote {write_report(report, out)}")
 
 
+@bench_app.command(help="Time the controller's steps in closed loop (exact n=15, rmc n=100, onehop).")
+def controller(
+    runs: Annotated[int, typer.Option(min=1, help="Closed-loop runs per case.")] = 5,
+    quick: Annotated[bool, typer.Option("--quick", help="Only the first step of one run per case.")] = False,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the graphs and simulator.")] = 0,
+    out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
+) -> None:
+    """Run :func:`rhcast.tools.bench_controller.bench_controller` and print its table.
+
+    Args:
+        runs: closed-loop runs per case.
+        quick: one first step per case (smoke run).
+        seed: graph and simulator seed.
+        out: JSON file for the rows.
+    """
+    import json
+
+    from rhcast.tools.bench_controller import CASES, bench_controller, controller_table
+
+    with _progress() as progress:
+        task = progress.add_task("controller", total=len(CASES) * (1 if quick else runs), label="")
+        rows = bench_controller(runs, seed=seed, quick=quick,
+                                tick=lambda label: progress.update(task, advance=1, label=label))
+    Console(width=max(140, Console().width)).print(controller_table(rows))
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps([r.as_dict() for r in rows], indent=2))
+        Console().print(f"wrote {out}")
+
+
+def _cells(value: str) -> str:
+    """Typer callback: ``--cells`` is a comma-separated subset of the paper's cells."""
+    from rhcast.tools.paper import CELLS
+
+    names = [c.strip() for c in value.split(",") if c.strip()]
+    bad = [c for c in names if c not in CELLS]
+    if not names or bad or len(set(names)) != len(names):
+        raise typer.BadParameter(f"must be a comma-separated subset of {','.join(CELLS)} without repeats; "
+                                 f"got {value!r}")
+    return value
+
+
+@app.command(help="Reproduce the paper's Table 1 and Figures 2-3 with many paired trials "
+                  "(--sweep: the cost-versus-speed sweep over r instead).")
+def paper(
+    trials: Annotated[Optional[int], typer.Option(min=1, help="Paired trials per cell (200; 20 with --quick; "
+                                                              "sweep: 30, 8 with --quick).")] = None,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/paper"),
+    seed: Annotated[int, typer.Option(min=0, help="Root seed of every graph, source and simulation.")] = 0,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (results do not depend on it).")] = 2,
+    quick: Annotated[bool, typer.Option("--quick", help="Fewer trials for a smoke run (< 3 min on 2 cores).")]
+    = False,
+    cells: Annotated[str, typer.Option(callback=_cells, help="Cells to run, comma-separated: 15, 100.")]
+    = "15,100",
+    sweep: Annotated[bool, typer.Option("--sweep", help="Run the cost-versus-speed sweep over r on the "
+                                                        "15-node cell (cost_speed.png/json) instead.")] = False,
+) -> None:
+    """Run :func:`rhcast.tools.paper.run_paper` (or :func:`~rhcast.tools.paper.run_sweep`) and write
+    ``OUT/table1.json``, ``table1.md``, ``timing.json``, ``trials.json`` and the four figures.
+
+    Args:
+        trials: paired trials per cell.
+        out: output folder.
+        seed: root seed.
+        workers: worker processes.
+        quick: smoke-run trial counts.
+        cells: comma-separated cell names.
+        sweep: run the cost-versus-speed sweep instead of Table 1.
+    """
+    from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize,
+                                    sweep_summary, write_outputs, write_sweep)
+    from rhcast.tools.paper_tables import gains_table, sweep_table, table1_table
+
+    console = Console()
+    if sweep:
+        config = SweepConfig(trials=trials or (8 if quick else 30), seed=seed)
+        total = config.trials * (len(config.r_values) + 1)
+        with _progress() as progress:
+            task = progress.add_task("sweep", total=total, label=f"r in {list(config.r_values)}")
+            result = run_sweep(config, workers=workers, tick=lambda _: progress.update(task, advance=1))
+        paths = write_sweep(result, out)
+        console.print(sweep_table(sweep_summary(result)))
+        console.print(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
+    else:
+        names = [c.strip() for c in cells.split(",") if c.strip()]
+        config = PaperConfig(trials=trials or (20 if quick else 200), seed=seed,
+                             cells=tuple(CELLS[c] for c in names))
+        with _progress() as progress:
+            bars = {c: progress.add_task(f"{c} nodes", total=config.trials, label="") for c in names}
+            result = run_paper(config, workers=workers, tick=lambda c: progress.update(bars[c], advance=1))
+        paths = write_outputs(result, out)
+        doc = summarize(result)
+        console.print(table1_table(doc))
+        if doc["gains"]:
+            console.print(gains_table(doc))
+        console.print(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
+                      f"full report in {paths['table1.md']}")
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
 def main() -> None:
     """Console-script entry point: run :data:`app`."""
     app()

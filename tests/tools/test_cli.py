@@ -139,3 +139,15 @@ def test_receiver_split_rates_spend_the_budget():
     W = receiver_split_rates(G, mu=2.0)
     np.testing.assert_allclose(np.asarray(W.sum(axis=1)).ravel(), 2.0)
     assert np.array_equal(W.toarray() > 0, unit_rates(G).toarray() > 0)
+
+
+def test_bench_controller_quick_writes_rows(tmp_path):
+    out = tmp_path / "ctrl.json"
+    res = runner.invoke(app, ["bench", "controller", "--quick", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert "controller solve time per step" in res.output
+    rows = json.loads(out.read_text())
+    assert [(r["n"], r["predictor"]) for r in rows] == [(15, "exact"), (15, "rmc"), (15, "onehop"),
+                                                        (100, "rmc"), (100, "onehop")]
+    for r in rows:
+        assert r["steps"] == 1 and r["optimal_share"] + r["relaxed_share"] + r["fallback_share"] == 1.0
