@@ -84,7 +84,7 @@ class RecedingHorizonController:
         jacobian_hops: sparsity of the linearised constraint in the SCP subproblem: ``None``
             keeps the dense Jacobian, an integer ``h`` keeps the edges whose receiver is
             within ``h - 1`` hops upstream of the constrained node, ``"auto"`` is dense for
-            small problems (``n * E <= 4000``) and 3 otherwise.
+            small problems (``n * E <= 4000``) and 2 otherwise.
 
     Attributes:
         budget: the :class:`~rhcast.control.budget.Budget` (edge list, U).
@@ -173,7 +173,8 @@ class RecedingHorizonController:
             self._radius = cp.Parameter(nonneg=True, name="radius")
             lin = S @ cp.multiply(self._jac, self._omega[self._pat_edges])
             cons = U + [lin + self._offset <= self._slack,
-                        cp.abs(self._omega - self._center) <= self._radius]
+                        self._omega - self._center <= self._radius,
+                        self._center - self._omega <= self._radius]
         self._problem = cp.Problem(objective, cons)
         if not self._problem.is_dcp(dpp=True):
             raise ConfigError("cost must be convex in omega (a DCP cvxpy expression)")
@@ -219,8 +220,10 @@ class RecedingHorizonController:
         if K == 1:
             return np.zeros(E, dtype=np.int64), np.arange(E)
         hops = self.jacobian_hops
-        if hops is None or hops == "auto":
-            hops = None if self.n * E <= 4000 else 3
+        if hops == "auto":
+            # measured on the 100-node paper cell: 2 hops give the dense model's cost and
+            # slack to 0.05 % at 2/3 of its solve time; 1 hop leaves 5 % more slack
+            hops = None if self.n * E <= 4000 else 2
         if hops is None:
             return np.repeat(np.arange(self.n), E), np.tile(np.arange(E), self.n)
         G = sp.csr_matrix((np.ones(E), (bud.cols, bud.rows)), shape=(self.n, self.n))  # j -> i

@@ -167,3 +167,24 @@ def test_open_loop_is_the_even_split_and_runs_are_reproducible():
     r2 = run_network(ctrl, x0, rng=7, t_max=40.0)
     np.testing.assert_array_equal(r1.informed_times, r2.informed_times)
     assert isinstance(share_optimal(r1), bool)
+
+
+def test_jacobian_pattern_sizes_and_truncated_model_reaches_the_same_status():
+    A = _graph(n=12, p=0.3, seed=5)
+    E = int(A.sum())
+    dense = RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc", jacobian_hops=None)
+    one = RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc", jacobian_hops=1)
+    assert dense._pat_rows.size == 12 * E
+    # one hop keeps exactly the edges into each node
+    assert one._pat_rows.size == E
+    np.testing.assert_array_equal(one.budget.rows[one._pat_edges], one._pat_rows)
+    x = np.eye(12, dtype=int)[0]
+    d_dense, d_one = dense.decide(0.0, x), one.decide(0.0, x)
+    for ctrl, d in ((dense, d_dense), (one, d_one)):
+        _assert_decision_sane(ctrl, d)
+    # every iterate is judged by the full predictor: the reported q is the predictor's, not the model's
+    from rhcast.control.predictors import rmc_predictor
+    q_full, _ = rmc_predictor(d_one.W, x.astype(bool), 1.0, one.budget.rows, one.budget.cols)
+    np.testing.assert_allclose(d_one.q, q_full, atol=1e-12)
+    with pytest.raises(ConfigError, match="jacobian_hops must be"):
+        RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc", jacobian_hops=0)
