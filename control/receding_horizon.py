@@ -250,7 +250,8 @@ class RecedingHorizonController:
         self._eval_param.value = omega
         return float(self._cost_eval.value)
 
-    def _predict(self, omega: np.ndarray, x: np.ndarray, with_jac: bool = True):
+    def _predict(self, omega: np.ndarray, x: np.ndarray):
+        """``(q, J)`` of the predictor at ``omega`` (``J`` is None for ``onehop``)."""
         b = self.budget
         if self.predictor == "onehop":
             return onehop_q(b.to_matrix(omega), x, self.dt), None
