@@ -76,9 +76,8 @@ class RecedingHorizonController:
             controller spend its budget on infeasible steps to shrink the violation.
         max_iter: cap on convex solves per step (SCP predictors).
         tol: SCP stops when the predicted merit decrease falls below ``tol`` (relative).
-        rel_stop: SCP also stops after an accepted step whose actual merit decrease was below
-            ``rel_stop`` (relative). On the 100-node paper cell this cuts the convex solves of
-            relaxed steps by a third for 0.01 % more slack.
+        rel_stop: SCP also stops at a feasible iterate whose actual merit decrease was below
+            ``rel_stop`` (relative): the remaining gains are below the noise of the run.
         feas_tol: a step is ``optimal`` when the predictor's violation is at most this.
         trust_radius: initial infinity-norm trust radius (default ``mu_max / 2``).
         solver: cvxpy solver name (default Clarabel).
@@ -376,7 +375,7 @@ class RecedingHorizonController:
                 if step <= 1e-9 * (1.0 + self.budget.omega_max):
                     message = "converged"
                     break
-                if decrease <= self.rel_stop * (1.0 + abs(merit)):
+                if viol_new <= self.feas_tol and decrease <= self.rel_stop * (1.0 + abs(merit)):
                     message = "converged (relative decrease)"
                     break
             else:
