@@ -135,42 +135,27 @@ class ReachableChain:
         Row ``b`` holds the diagonal ``-total[b]`` and one entry per uninformed bit ``k`` of
         ``b`` (column ``b + 2^k``, possibly an explicit zero), in increasing column order.
         """
-        N, m = self.n_states, self.m
-        b = np.arange(N, dtype=np.int64)
-        cols = np.empty((N, m + 1), dtype=np.int64)
-        vals = np.empty((N, m + 1))
-        keep = np.empty((N, m + 1), dtype=bool)
-        cols[:, 0], vals[:, 0], keep[:, 0] = b, -self.total, True
-        for k in range(m):
-            cols[:, k + 1] = b + (1 << k)
-            vals[:, k + 1] = self.rates[k]
-            keep[:, k + 1] = ((b >> k) & 1) == 0
-        counts = keep.sum(axis=1)
-        indptr = np.zeros(N + 1, dtype=np.int64)
-        np.cumsum(counts, out=indptr[1:])
-        idx_dtype = np.int32 if indptr[-1] < 2**31 else np.int64
-        return sp.csr_matrix(
-            (vals[keep], cols[keep].astype(idx_dtype), indptr.astype(idx_dtype)), shape=(N, N)
-        )
+        return self._assemble(transpose=False, uniformized=False)
 
     @cached_property
-    def _uniform_rate(self) -> float:
+    def uniform_rate(self) -> float:
+        """Uniformization rate ``Lambda``: the largest total exit rate of any state."""
         return float(self.total.max())
 
-    def _jump_matrix(self, transpose: bool) -> sp.csr_matrix:
-        """Uniformized jump matrix ``P = I + Q / Lambda`` (``P^T`` if ``transpose``), as CSR.
+    def _assemble(self, *, transpose: bool, uniformized: bool) -> sp.csr_matrix:
+        """``Q`` or the jump matrix ``P = I + Q / Lambda`` (``^T`` if ``transpose``), as CSR.
 
-        Built in one pass with sorted column indices: ``P`` row ``b`` holds ``b`` then
-        ``b + 2^k`` (bit ``k`` clear, increasing ``k``); ``P^T`` row ``b`` holds ``b - 2^k``
-        (bit ``k`` set, decreasing ``k``) then ``b``.
+        Built in one pass with sorted column indices: the ``Q`` / ``P`` row ``b`` holds ``b``
+        then ``b + 2^k`` (bit ``k`` clear, increasing ``k``); the transposed row ``b`` holds
+        ``b - 2^k`` (bit ``k`` set, decreasing ``k``) then ``b``.
         """
         N, m = self.n_states, self.m
-        lam = max(self._uniform_rate, 1e-300)
+        lam = max(self.uniform_rate, 1e-300) if uniformized else 1.0
         b = np.arange(N, dtype=np.int64)
         cols = np.empty((N, m + 1), dtype=np.int32)
         vals = np.empty((N, m + 1))
         keep = np.empty((N, m + 1), dtype=bool)
-        diag = 1.0 - self.total / lam
+        diag = (1.0 if uniformized else 0.0) - self.total / lam
         if transpose:
             for j, k in enumerate(range(m - 1, -1, -1)):
                 bit = 1 << k
@@ -195,12 +180,14 @@ class ReachableChain:
         return M
 
     @cached_property
-    def _P(self) -> sp.csr_matrix:
-        return self._jump_matrix(transpose=False)
+    def P(self) -> sp.csr_matrix:
+        """Uniformized jump matrix ``P = I + Q / Lambda`` (rows = from), built once."""
+        return self._assemble(transpose=False, uniformized=True)
 
     @cached_property
-    def _PT(self) -> sp.csr_matrix:
-        return self._jump_matrix(transpose=True)
+    def PT(self) -> sp.csr_matrix:
+        """``P^T`` as CSR (the forward propagation operator), built once."""
+        return self._assemble(transpose=True, uniformized=True)
 
     # ------------------------------------------------------------------ operators
     def forward(self, v: np.ndarray) -> np.ndarray:
@@ -223,7 +210,7 @@ class ReachableChain:
         return out
 
     def _uniformize(self, v: np.ndarray, h: float, P: sp.csr_matrix, tol: float) -> np.ndarray:
-        lam = self._uniform_rate
+        lam = self.uniform_rate
         if h <= 0 or lam <= 0:
             return v.copy()
         steps = max(1, int(np.ceil(lam * h / _MAX_POISSON_MEAN)))
@@ -247,11 +234,11 @@ class ReachableChain:
 
     def propagate(self, v: np.ndarray, h: float, *, tol: float = DEFAULT_TOL) -> np.ndarray:
         """Distribution after time ``h`` from distribution ``v``: ``v expm(Q h)``."""
-        return self._uniformize(np.asarray(v, dtype=np.float64), float(h), self._PT, tol)
+        return self._uniformize(np.asarray(v, dtype=np.float64), float(h), self.PT, tol)
 
     def propagate_back(self, c: np.ndarray, h: float, *, tol: float = DEFAULT_TOL) -> np.ndarray:
         """Expected reward ``expm(Q h) c`` (``c`` indexed by the final state)."""
-        return self._uniformize(np.asarray(c, dtype=np.float64), float(h), self._P, tol)
+        return self._uniformize(np.asarray(c, dtype=np.float64), float(h), self.P, tol)
 
     def node_marginals(self, v: np.ndarray) -> np.ndarray:
         """``E[X_i]`` for every node ``i`` (length ``n``) under the distribution ``v``."""
@@ -290,17 +277,15 @@ class ReachableChain:
         return h
 
 
-def _solve(W, x0, t, tol):
+def _transients(W, x0, t, tol):
+    """The chain and its transient distribution at every time in ``t``."""
     chain = ReachableChain.build(W, x0)
-    times = check_times(t)
-    v = chain.initial()
-    prev = 0.0
-    dists = []
-    for tk in times:
+    v, prev, dists = chain.initial(), 0.0, []
+    for tk in check_times(t):
         v = chain.propagate(v, tk - prev, tol=tol)
         prev = tk
         dists.append(v)
-    return chain, times, dists
+    return chain, dists
 
 
 def marginals(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
@@ -326,7 +311,7 @@ def marginals(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
         >>> bool(np.isclose(p[1, 1], 1 - np.exp(-1.0)))
         True
     """
-    chain, _, dists = _solve(W, x0, t, tol)
+    chain, dists = _transients(W, x0, t, tol)
     return np.array([chain.node_marginals(v) for v in dists])
 
 
@@ -340,7 +325,7 @@ def broadcast_cdf(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
 
     Arguments as in :func:`marginals`. Returns an array of shape ``(len(t),)``.
     """
-    chain, _, dists = _solve(W, x0, t, tol)
+    chain, dists = _transients(W, x0, t, tol)
     return np.clip(np.array([v[chain.full] for v in dists]), 0.0, 1.0)
 
 

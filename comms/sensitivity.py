@@ -388,9 +388,9 @@ def uninformed_jacobian(
         return q, J
 
     # ---- uniformization and pieces
-    # the same rate as chain._P = I + Q / max(L, 1e-300) (the identity when L = 0, where any
+    # the same rate as chain.P = I + Q / max(L, 1e-300) (the identity when L = 0, where any
     # positive rate is valid); the series below never divide by it
-    L = max(chain._uniform_rate, 1e-300)
+    L = max(chain.uniform_rate, 1e-300)
     mu = L * T
     steps = max(1, math.ceil(mu / _MAX_PIECE_MEAN))
     while True:
@@ -405,7 +405,7 @@ def uninformed_jacobian(
     pois = _poisson_pmf(mu_h, Kf)  # Pois(j; L h), j = 0..Kf
     beta = np.zeros(K + 1)  # beta_j = Pois(j; L h) / L = h Pois(j - 1; L h) / j
     beta[1:] = h * pois[:K] / np.arange(1, K + 1)
-    P = chain._P if Kf > 1 else None  # not needed (nor built) when L = 0
+    P = chain.P if Kf > 1 else None  # not needed (nor built) when L = 0
 
     def forward(v: np.ndarray) -> np.ndarray:
         U = np.empty((Kf, N))

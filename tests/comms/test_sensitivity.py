@@ -165,7 +165,7 @@ def test_large_uniformization_mean_is_split_and_exact():
     W[1, 0], W[3, 0] = 0.6, 0.2
     x0 = np.eye(n, dtype=int)[0]
     dt = 1.5
-    L = exact.ReachableChain.build(W, x0)._uniform_rate
+    L = exact.ReachableChain.build(W, x0).uniform_rate
     assert L * dt > 2 * sensitivity._MAX_PIECE_MEAN  # at least three pieces
     rows, cols = all_pairs(n)
     q, J = uninformed_jacobian(W, x0, dt, rows, cols)
@@ -202,7 +202,7 @@ def test_chunking_and_kernels_do_not_change_the_result(monkeypatch, chunk):
     rows, cols = all_pairs(7)
     q0, J0 = uninformed_jacobian(W, x0, 1.0, rows, cols)
     chain = exact.ReachableChain.build(W, x0)
-    K = sensitivity._truncation(chain._uniform_rate * 1.0, 1e-12)
+    K = sensitivity._truncation(chain.uniform_rate * 1.0, 1e-12)
     size = {"K-1": K - 1, "all": K}.get(chunk, chunk)  # K - 1: a last chunk of one z_a
     monkeypatch.setattr(sensitivity, "_chunk_size", lambda K, zbytes: size)
     q1, J1 = uninformed_jacobian(W, x0, 1.0, rows, cols)
