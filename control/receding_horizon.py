@@ -333,16 +333,8 @@ class RecedingHorizonController:
         best = (cost, omega, q) if self._violation(q, b) <= self.feas_tol else None
         radius = self.trust_radius
         iterations, message, solved_once = 0, "max_iter reached", False
+        self._linearize(omega, q, J, x, b)
         while iterations < self.max_iter:
-            if self.constraint == "per-node":
-                Jk, qk = np.where(x[:, None], 0.0, J), np.where(x, 0.0, q)
-            else:
-                Jk, qk = J.sum(axis=0, keepdims=True), np.array([q.sum()])
-            jv = Jk[self._pat_rows, self._pat_edges]
-            self._jac.value = jv
-            lin0 = np.bincount(self._pat_rows, weights=jv * omega[self._pat_edges], minlength=Jk.shape[0])
-            self._offset.value = qk - lin0 - b
-            self._center.value = omega
             self._radius.value = radius
             cand, msg = self._solve()
             iterations += 1
@@ -370,6 +362,7 @@ class RecedingHorizonController:
                 step = float(np.max(np.abs(cand - omega)))
                 decrease = merit - merit_new
                 omega, q, J, merit = cand, q_new, J_new, merit_new
+                self._linearize(omega, q, J, x, b)
                 if ratio > 0.75 and step > 0.99 * radius:
                     radius = min(2.0 * radius, self.budget.omega_max)
                 if step <= 1e-9 * (1.0 + self.budget.omega_max):
@@ -388,6 +381,23 @@ class RecedingHorizonController:
             message += "; returned the cheapest iterate that meets the constraint"
         self._last_omega = omega
         return self._finish(t, omega, x, b, iterations, start, message, q=q)
+
+    def _linearize(self, omega, q, J, x, b) -> None:
+        """Set the subproblem's linearised constraint and trust-region centre at ``omega``.
+
+        Only accepted steps move the linearisation; a rejected step changes the radius alone.
+        """
+        rows, edges = self._pat_rows, self._pat_edges
+        if self.constraint == "per-node":
+            jv = np.where(x[rows], 0.0, J[rows, edges])
+            qk = np.where(x, 0.0, q)
+        else:
+            jv = J.sum(axis=0)[edges]
+            qk = np.array([q.sum()])
+        self._jac.value = jv
+        lin0 = np.bincount(rows, weights=jv * omega[edges], minlength=qk.size)
+        self._offset.value = qk - lin0 - b
+        self._center.value = omega
 
     def _finish(self, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
         if q is None:
