@@ -1,6 +1,6 @@
 """Rate sensitivity of the robust-moment-closure (RMC) bound on ``Pr(X_i(dt) = 0)``.
 
-The controller's ``rmc`` predictor (design section 4) bounds ``q_i(t_k + dt) = Pr(X_i = 0)``
+The controller's ``rmc`` predictor (docs/controller.md) bounds ``q_i(t_k + dt) = Pr(X_i = 0)``
 from above by ``min(un_i, 1 - li_i)`` of the closure of :mod:`rhcast.comms.moment_closure`,
 and sequential convex programming needs its gradient with respect to the decision rates.
 :func:`q_upper_jacobian` returns both, for one horizon ``dt`` from a known 0/1 state.

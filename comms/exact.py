@@ -1,4 +1,4 @@
-"""Exact 2^n-state continuous-time Markov chain of SI broadcast (design section 3).
+"""Exact 2^n-state continuous-time Markov chain of SI broadcast (docs/models.md).
 
 State ``s = sum_k X_k 2^k``. From ``s``, an uninformed node ``m`` becomes informed at rate
 ``lambda_m(s) = sum_k W[m, k] X_k``. Informed nodes stay informed, so from a known state

@@ -1,6 +1,6 @@
 """Robust moment closure (RMC) of SI broadcast: 4n ODEs that bound every marginal.
 
-SI case of Watkins, Nowzari and Pappas (CDC 2018), as written in design section 3 (the
+SI case of Watkins, Nowzari and Pappas (CDC 2018), as written in docs/models.md (the
 paper's Lemma 1). Four n-vectors are integrated from the known ``X(0)``: ``ui, li`` (upper
 and lower bound on ``p_i = Pr(X_i = 1)``) and ``un, ln`` (upper and lower bound on
 ``q_i = Pr(X_i = 0)``)::

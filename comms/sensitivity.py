@@ -1,4 +1,4 @@
-"""Exact derivatives of the uninformed probabilities of the SI chain (design sections 3-4).
+"""Exact derivatives of the uninformed probabilities of the SI chain (docs/models.md, docs/controller.md).
 
 For constant rates ``W`` held over ``[0, dt]`` and a known initial state ``x0``,
 :func:`uninformed_jacobian` returns ``q_i = Pr(X_i(dt) = 0 | X(0) = x0)`` and the Jacobian

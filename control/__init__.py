@@ -1,4 +1,4 @@
-"""Receding-horizon control of broadcast rates (design section 4).
+"""Receding-horizon control of broadcast rates (docs/controller.md).
 
 Public API:
 

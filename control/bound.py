@@ -1,4 +1,4 @@
-"""Expected broadcast-time bound of the paper's Section 3.2 (design section 4)."""
+"""Expected broadcast-time bound of the paper's Section 3.2 (docs/controller.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Budget models: the admissible set U of edge rates (design section 4), all linear.
+"""Budget models: the admissible set U of edge rates (docs/controller.md), all linear.
 
 Decision variables are the rates ``omega_e`` of the directed edges ``e = (j -> i)`` of the
 communication graph, listed once per topology as ``rows[e] = i`` (receiver) and

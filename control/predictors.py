@@ -1,4 +1,4 @@
-"""Predictors of ``q_i = Pr(X_i(t + dt) = 0 | X(t))`` and their Jacobians (design section 4).
+"""Predictors of ``q_i = Pr(X_i(t + dt) = 0 | X(t))`` and their Jacobians (docs/controller.md).
 
 Every predictor is a function ``(W, x, dt, rows, cols) -> (q, J)`` with ``q`` of shape
 ``(n,)`` (0 for informed nodes) and ``J[i, e] = d q_i / d W[rows[e], cols[e]]``.

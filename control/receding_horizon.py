@@ -1,4 +1,4 @@
-"""Sampled-data receding-horizon controller of broadcast rates (design section 4, paper eq. 5).
+"""Sampled-data receding-horizon controller of broadcast rates (docs/controller.md, paper eq. 5).
 
 At every sample time ``t_k`` the controller sees the informed state ``X(t_k)`` and picks
 edge rates ``omega`` in the budget set U, held on ``[t_k, t_k + dt)``, solving::

@@ -35,7 +35,7 @@ class ControllerCase:
     target_s: float | None
 
 
-#: (n, p, mu, dt, r) as in design section 7, one row per predictor.
+#: (n, p, mu, dt, r) as in docs/paper.md, one row per predictor.
 CASES = (
     ControllerCase(15, 0.3, 2.0, 1.0, 0.22, "exact", 0.2),
     ControllerCase(15, 0.3, 2.0, 1.0, 0.22, "rmc", None),

@@ -62,7 +62,7 @@ def receiver_split_rates(G: nx.Graph, mu: float = 2.0) -> sp.csr_array:
     """Receiver-budget even split: ``W[i, j] = mu / deg_in(i)`` for every edge ``(j, i)``.
 
     Every node spends its budget ``mu`` evenly over its in-neighbours (the open-loop baseline
-    of design section 4, ``receiver`` budget). Isolated nodes get no rates.
+    of docs/controller.md, ``receiver`` budget). Isolated nodes get no rates.
     """
     A = unit_rates(G)
     deg = np.asarray(A.sum(axis=1)).ravel()

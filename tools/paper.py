@@ -1,4 +1,4 @@
-"""The paper's Table 1 and Figures 2-3 with many paired trials (``rhcast paper``, design section 7).
+"""The paper's Table 1 and Figures 2-3 with many paired trials (``rhcast paper``, docs/paper.md).
 
 Two cells (:data:`CELLS`):
 
@@ -75,7 +75,7 @@ METHODS: Mapping[str, str | None] = MappingProxyType({"ctmc": "exact", "rmc": "r
 #: The paper's row labels.
 METHOD_LABELS: Mapping[str, str] = MappingProxyType({"ctmc": "CTMC", "rmc": "RMC", "open_loop": "Open-Loop"})
 
-#: Protocol settings of every controlled method (design section 7); everything else is the
+#: Protocol settings of every controlled method (docs/paper.md); everything else is the
 #: default of :class:`~rhcast.control.RecedingHorizonController` (recorded by :func:`controller_settings`).
 CONTROLLER: Mapping[str, Any] = MappingProxyType({"budget": "receiver", "constraint": "per-node"})
 
@@ -143,7 +143,7 @@ class CellSpec:
             raise ConfigError(f"cell {self.name!r}: stream must be in 0..{BOOTSTRAP_STREAM - 1}")
 
 
-#: The paper's two cells (design section 7).
+#: The paper's two cells (docs/paper.md).
 CELLS: Mapping[str, CellSpec] = MappingProxyType({
     "15": CellSpec("15", n=15, p=0.3, mu=2.0, dt=1.0, r=0.22, methods=("ctmc", "rmc", "open_loop"),
                    t_max=200.0, interval=1.0833, stream=0),
@@ -151,7 +151,7 @@ CELLS: Mapping[str, CellSpec] = MappingProxyType({
                     t_max=50.0, interval=0.2609, stream=1),
 })
 
-#: The paper's Table 1 as printed (mean seconds over its 10 trials; design section 7 rounds them).
+#: The paper's Table 1 as printed (mean seconds over its 10 trials; docs/paper.md rounds them).
 PAPER_TABLE1: Mapping[str, Mapping[str, tuple[float, ...]]] = MappingProxyType({
     "15": MappingProxyType({"ctmc": (2.0571, 2.4084, 2.7997, 3.7673, 4.5902),
                             "rmc": (2.2174, 2.7436, 3.3202, 4.1394, 5.0324),

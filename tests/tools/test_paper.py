@@ -49,7 +49,7 @@ def test_table1_json_has_the_required_shape(doc):
             assert all(v is not None and v >= 0 for v in doc["ci95"][key][m])
     assert doc["n_trials"] == {"15": 3, "100": 3}
     assert set(doc["gains"]["15"]) == {"ctmc", "rmc"} and set(doc["gains"]["100"]) == {"rmc"}
-    # the paper's Table 1 (design section 7 quotes it rounded to 2 decimals)
+    # the paper's Table 1 (docs/paper.md quotes it rounded to 2 decimals)
     np.testing.assert_allclose(doc["paper"]["table1"]["15"]["ctmc"], [2.06, 2.41, 2.80, 3.77, 4.59], atol=0.005)
     np.testing.assert_allclose(doc["paper"]["table1"]["100"]["open_loop"], [0.25, 0.33, 0.46, 0.64, 2.98],
                                atol=0.005)
