@@ -1,0 +1,771 @@
+"""Robots in the forest: pymunk discs driven by a bounded-speed, bounded-acceleration controller.
+
+Robots are dynamic pymunk circles of radius ``r_b`` that do not rotate. The controller
+runs at ``control_hz`` (every ``T = physics_hz / control_hz`` physics steps of length
+``h``), vectorised over robots with numpy. It
+
+1. computes a goal velocity toward the robot's goal (its target, or the next waypoint of a
+   planned path) with the arrival profile
+   ``s(d) = min(v_max, sqrt((a T / 2)^2 + 2 a d) - a T / 2, d / T)``, ``a = a_max``: the
+   fastest speed, held for ``T``, from which the robot can still stop within the distance
+   to go ``d``;
+2. bends it around trees within ``avoidance_range``: the approaching normal component is
+   removed and the same amount added along the tangent, weighted by
+   ``w = (1 - gap / avoidance_range)^2``; every tree of a cluster (trees a robot cannot
+   pass between) is passed on the same side, and the robot remembers that side;
+3. does the same around robots within ``robot_avoidance_range`` (everyone turns the same
+   way, so two robots meeting head on pass each other);
+4. limits the approach speed to a tree or box edge to ``sqrt(a_max * gap)`` (so it can
+   still brake), and the speed to that of the goal velocity.
+
+Every physics step the velocity moves toward the held command by at most ``a_max h`` (so
+``|v| <= v_max`` and ``|v_k - v_{k-1}| <= a_max h`` hold), pymunk steps (robot-robot
+contacts), and any robot that overlaps a tree or left the box is moved to the nearest free
+point (a counted, perfectly inelastic contact).
+
+A robot that gains no progress for a while plans a path on a grid (see
+:mod:`rhcast.sim.planner`) and follows its waypoints. ``docs/world.md`` gives the
+equations, the gains and why, and the guarantees.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pymunk
+from scipy.spatial import cKDTree
+
+from rhcast.errors import InputError
+from rhcast.sim.config import RobotConfig
+from rhcast.sim.forest import ROBOT_CATEGORY, TREE_CATEGORY, Forest, NeighbourGrid
+from rhcast.sim.planner import GridPlanner
+
+try:  # the batch API (pymunk >= 7) moves all robot states in one call
+    import pymunk.batch as _batch
+
+    _HAS_BATCH = hasattr(_batch, "set_space_bodies") and hasattr(_batch, "get_space_bodies")
+except ImportError:  # pragma: no cover - older pymunk
+    _HAS_BATCH = False
+
+__all__ = ["RobotTeam", "arrival_time"]
+
+#: Distance (m) a projected robot is put beyond the touching distance, so that the
+#: non-overlap check holds despite rounding.
+PROJECTION_MARGIN = 1e-7
+#: Progress (m) on the distance to go that resets the no-progress clock.
+PROGRESS_STEP = 0.5
+#: Seconds without progress before a robot first reacts (plans a path, or turns back);
+#: the patience doubles with every further stall in a row, up to 8 times.
+NO_PROGRESS_TIME = 4.0
+#: Extra gap (m) beyond the robot diameter that two trees need for a robot to pass between.
+PASS_MARGIN = 0.05
+#: Within this distance (m) of its goal a robot that has not stalled ignores its cluster
+#: commitment and slides toward the goal around each tree.
+LOCAL_RANGE = 2.0
+#: A path follower aims at the first waypoint at least this far (m) ahead.
+PATH_LOOKAHEAD = 1.0
+#: Cell (m) of the coarse planning grid (built when a robot first gets stuck).
+PLAN_CELL = 0.25
+#: Cell (m) of the fine planning grid (built when the coarse one finds no path).
+FINE_PLAN_CELL = 0.1
+#: Seconds between recorded positions (the track a wedged robot retraces).
+HISTORY_EVERY = 0.5
+#: Number of recorded positions kept.
+HISTORY_LENGTH = 20
+#: pymunk's allowed overlap (m); small, since the projection handles the rest.
+COLLISION_SLOP = 1e-4
+#: Below this many robots the robot-robot neighbours are found by brute force.
+BRUTE_FORCE_ROBOTS = 32
+
+
+def arrival_time(distance: float, max_speed: float, max_accel: float) -> float:
+    """Minimum time to travel ``distance`` from rest to rest with bounded speed and acceleration.
+
+    Bang-coast-bang: ``2 sqrt(D / a)`` when ``D <= v^2 / a`` (the robot never reaches
+    ``v``), else ``D / v + v / a``.
+    """
+    if distance <= max_speed ** 2 / max_accel:
+        return 2.0 * math.sqrt(distance / max_accel)
+    return distance / max_speed + max_speed / max_accel
+
+
+def _scale_to(v: np.ndarray, cap: np.ndarray) -> None:
+    """Scale the rows of ``v`` in place so that ``|v_i| <= cap_i``."""
+    s = np.hypot(v[:, 0], v[:, 1])
+    over = s > cap
+    if over.any():
+        v[over] *= (cap[over] / s[over])[:, None]
+
+
+class RobotTeam:
+    """The robots of one world: pymunk bodies, targets and the motion controller.
+
+    Built by :class:`rhcast.sim.World`; usable on its own with any pymunk space that
+    holds the forest's trees.
+
+    Args:
+        space: the pymunk space (the robots are added to it).
+        forest: the trees in ``space`` (for avoidance and the overlap projection).
+        config: the robot parameters.
+        positions: ``(n, 2)`` start positions, clear of trees (see
+            :func:`rhcast.sim.placement.place_robots`).
+        h: physics step (s).
+        substeps: pymunk steps per physics step.
+        control_hz: rate of the controller (default ``config.control_hz``); ``1 / h`` must be
+            a whole multiple of it.
+
+    Attributes:
+        n: number of robots.
+        radius: robot radius ``r_b`` (m).
+        bodies: the pymunk bodies, in robot order.
+        corrections_total: robot positions corrected after pymunk steps so far (out of a
+            tree or back into the box).
+        reverts_total: corrections that could not project clear and put the robot back
+            at its start-of-step position.
+        replans_total: grid paths planned so far.
+    """
+
+    def __init__(self, space: pymunk.Space, forest: Forest, config: RobotConfig, positions, *,
+                 h: float, substeps: int = 1, control_hz: float | None = None) -> None:
+        n = config.count
+        p = np.array(positions, dtype=np.float64)
+        if p.shape != (n, 2) or not np.all(np.isfinite(p)):
+            raise InputError(f"positions must be a finite ({n}, 2) array; got shape {p.shape}")
+        self.space = space
+        self.forest = forest
+        self.config = config
+        self.n = n
+        self.h = float(h)
+        if control_hz is None:
+            control_hz = config.control_hz
+        ratio = 1.0 / (self.h * control_hz)
+        if not (ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6):
+            raise InputError(f"control_hz must divide the physics rate 1 / h = {1 / self.h:g} Hz; got {control_hz}")
+        self.substeps = int(substeps)
+        self.radius = float(config.radius)
+        self._vmax, self._amax = float(config.max_speed), float(config.max_accel)
+        self._A = float(config.avoidance_range)
+        self._Ar = float(config.robot_avoidance_range)
+        self._p = p
+        self._v = np.zeros_like(p)
+        self._targets = p.copy()
+        self._lo = np.array([self.radius, self.radius])
+        self._hi = np.array([forest.width - self.radius, forest.height - self.radius])
+        self.corrections_total = 0
+        self.reverts_total = 0
+        self.replans_total = 0
+        # Cluster side memory: the cluster a robot committed to and the side (+1 = turn right).
+        self._commit_label = np.full(n, -1, dtype=np.int64)
+        self._commit_side = np.ones(n)
+        # Progress watchdog.
+        self._best = np.full(n, np.inf)
+        self._stuck_for = np.zeros(n)
+        self._stalls = np.zeros(n, dtype=np.int64)
+        # Planned paths: robot -> (waypoints (k, 2), path length after each waypoint, next index).
+        self._paths: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
+        self._planner: GridPlanner | None = None
+        self._fine_planner: GridPlanner | None = None
+        self._steps = 0
+        self._hist_every = max(1, round(HISTORY_EVERY / self.h))
+        self._hist = np.zeros((HISTORY_LENGTH, n, 2))
+        self._hist_count = 0
+
+        space.collision_slop = COLLISION_SLOP
+        # pymunk resolves robot-robot contacts; robot-tree contacts are the exact projection
+        # of settle(), since pymunk's own (soft, delayed) correction would push a robot a
+        # second time for an overlap that the projection already removed.
+        flt = pymunk.ShapeFilter(categories=ROBOT_CATEGORY, mask=pymunk.ShapeFilter.ALL_MASKS() ^ TREE_CATEGORY)
+        self.bodies: list[pymunk.Body] = []
+        for x, y in p.tolist():
+            b = pymunk.Body(1.0, math.inf)
+            b.position = (x, y)
+            s = pymunk.Circle(b, self.radius)
+            s.filter = flt
+            s.friction = 0.0
+            s.elasticity = 0.0
+            space.add(b, s)
+            self.bodies.append(b)
+
+        self._trees = forest.n_trees > 0
+        self.grid = NeighbourGrid(forest, self.radius + forest.max_radius + max(self._A, 0.5) + 1e-9)
+        self._cx, self._cy = self.grid.centers[:, 0].copy(), self.grid.centers[:, 1].copy()
+        self._rr = self.grid.radii + self.radius  # touching distance per tree
+        labels = forest.clusters(self.radius, PASS_MARGIN)
+        self._n_labels = int(labels.max()) + 2 if labels.size else 1
+        self._labels = np.append(labels, self._n_labels - 1)  # the sentinel is its own cluster
+        self._A_reach = self.grid.reach - self.radius - forest.max_radius  # gap covered by the grid
+        self._every = int(round(1.0 / (self.h * control_hz)))
+        self._T = self._every * self.h
+        self._dv_max = np.full(n, self._amax * self.h)
+        self._vd = np.zeros_like(p)
+        self._budget = np.zeros(n)  # forces a full check after the first step
+        self._setup_batch()
+
+    # --- pymunk state transfer -------------------------------------------------------
+    def _setup_batch(self) -> None:
+        self._batch = _HAS_BATCH
+        if not self._batch:  # pragma: no cover - pymunk without the batch API
+            return
+        ids = _batch.Buffer()
+        _batch.get_space_bodies(self.space, _batch.BodyFields.BODY_ID, ids)
+        native = np.frombuffer(ids.int_buf(), dtype=np.uintp).copy()
+        where = {int(v): k for k, v in enumerate(native)}
+        # Row of robot i in pymunk's native body order (static bodies have rows too).
+        self._rows = np.array([where[b.id] for b in self.bodies], dtype=np.int64)
+        self._vel_rec = np.zeros((native.size, 2))
+        self._vel_buf = _batch.Buffer()
+        self._vel_buf.set_float_buf(self._vel_rec.reshape(-1))
+        self._pos_buf = _batch.Buffer()
+
+    def _push_velocities(self, v: np.ndarray) -> None:
+        if self._batch:
+            self._vel_rec[self._rows] = v
+            _batch.set_space_bodies(self.space, _batch.BodyFields.VELOCITY, self._vel_buf)
+        else:  # pragma: no cover
+            for b, (vx, vy) in zip(self.bodies, v.tolist()):
+                b.velocity = (vx, vy)
+
+    def _pull_positions(self) -> np.ndarray:
+        if self._batch:
+            self._pos_buf.clear()
+            _batch.get_space_bodies(self.space, _batch.BodyFields.POSITION, self._pos_buf)
+            return np.frombuffer(self._pos_buf.float_buf(), dtype=np.float64).reshape(-1, 2)[self._rows]
+        return np.array([tuple(b.position) for b in self.bodies])  # pragma: no cover
+
+    # --- public state ------------------------------------------------------------------
+    @property
+    def positions(self) -> np.ndarray:
+        """``(n, 2)`` robot centres (m), a copy."""
+        return self._p.copy()
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """``(n, 2)`` velocities commanded over the last step (m/s), a copy."""
+        return self._v.copy()
+
+    @property
+    def targets(self) -> np.ndarray:
+        """``(n, 2)`` current target points (m, after :meth:`set_targets` moved blocked ones), a copy."""
+        return self._targets.copy()
+
+    @property
+    def following_path(self) -> np.ndarray:
+        """``(n,)`` bool: which robots follow a planned path right now."""
+        out = np.zeros(self.n, bool)
+        out[list(self._paths)] = True
+        return out
+
+    def set_targets(self, points) -> None:
+        """Set every robot's target point.
+
+        A target the robot disc cannot occupy is moved first: into the box (inset by the
+        robot radius), then out of any tree it overlaps along the normal from the tree
+        centre, and if it is wedged between trees to the nearest free cell of the planning
+        grid (:attr:`targets` shows the result). A robot whose target moves by more than
+        :data:`PROGRESS_STEP` drops its path and its cluster commitment.
+
+        Args:
+            points: ``(n, 2)`` finite target points (m).
+
+        Raises:
+            InputError: wrong shape or non-finite values.
+        """
+        t = np.array(points, dtype=np.float64)
+        if t.shape != (self.n, 2):
+            raise InputError(f"targets must have shape (n, 2) = ({self.n}, 2); got {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise InputError("targets must be finite")
+        t, _, bad, _ = self._project_out(t)
+        if bad.any():
+            t[bad] = self._planner_grid().nearest_free_point(t[bad])
+        moved = np.hypot(t[:, 0] - self._targets[:, 0], t[:, 1] - self._targets[:, 1]) > PROGRESS_STEP
+        if moved.any():
+            self._commit_label[moved] = -1
+            self._stalls[moved] = 0
+            self._best[moved] = np.inf
+            self._stuck_for[moved] = 0.0
+            for i in np.flatnonzero(moved).tolist():
+                self._paths.pop(i, None)
+        self._targets = t
+
+    # --- one physics step --------------------------------------------------------------
+    def step(self) -> np.ndarray:
+        """One physics step: (every ``physics_hz / control_hz`` steps) the controller, then
+        the acceleration-limited velocity update, ``substeps`` pymunk steps and the contacts.
+
+        Returns:
+            ``(n,)`` bool: which robots had a contact with a tree or a box edge this step.
+        """
+        if self._steps % self._every == 0:
+            self._control()
+        dv = self._vd - self._v
+        _scale_to(dv, self._dv_max)
+        self._v = self._v + dv
+        self._push_velocities(self._v)
+        dt = self.h / self.substeps
+        for _ in range(self.substeps):
+            self.space.step(dt)
+        return self._settle()
+
+    def _control(self) -> None:
+        """The controller: the desired velocity ``vd`` held until the next control step."""
+        p = self._p
+        goal, beyond = self._path_goals(p) if self._paths else (self._targets, None)
+        ex, ey = goal[:, 0] - p[:, 0], goal[:, 1] - p[:, 1]
+        dg = np.hypot(ex, ey)
+        d = dg if beyond is None else dg + beyond
+        a, T = self._amax, self._T
+        aT2 = 0.5 * a * T
+        # The braking profile of a speed held for T: s T / 2 + s^2 / (2 a) <= d; and never
+        # more than the distance to go in one hold.
+        s_goal = np.minimum(np.minimum(self._vmax, np.sqrt(aT2 * aT2 + 2.0 * a * d) - aT2), d / T)
+        k = np.divide(s_goal, dg, out=np.zeros_like(dg), where=dg > 0)
+        vg = np.empty_like(p)
+        vg[:, 0], vg[:, 1] = ex * k, ey * k
+        self._watch_progress(p, d)
+
+        vd = vg.copy()
+        geo = self._geometry(p) if self._trees else None
+        if geo is not None:
+            self._budget = np.minimum(np.minimum(geo[4].min(axis=1), self._A_reach), self._box_gap(p))
+        else:
+            self._budget = self._box_gap(p)
+        near = None
+        if geo is not None and self._A > 0:
+            near = self._tree_push(geo, vg, d, goal, vd, s_goal)
+        if self._Ar > 0 and self.n > 1:
+            self._robot_push(p, vd.copy(), vd)
+        if near is not None:
+            self._brake(vd, near)
+        # The same braking limit toward the box edges.
+        sq = np.sqrt(a * np.maximum(p - self._lo, 0.0))
+        np.maximum(vd, -sq, out=vd)
+        sq = np.sqrt(a * np.maximum(self._hi - p, 0.0))
+        np.minimum(vd, sq, out=vd)
+        _scale_to(vd, s_goal)
+        self._vd = vd
+
+    def _box_gap(self, p: np.ndarray) -> np.ndarray:
+        return np.minimum((p - self._lo).min(axis=1), (self._hi - p).min(axis=1))
+
+    def _brake(self, vd: np.ndarray, near: tuple) -> None:
+        """Braking feasibility: approach every near tree no faster than ``sqrt(a_max * gap)``,
+        so that the acceleration-limited command can still stop before touching it.
+
+        A robot with one binding tree gets the excess approach speed removed along that
+        tree's normal. A robot with several (heading into the throat between two trees)
+        gets three Gauss-Seidel sweeps over them; what is left over is a contact that the
+        projection of :meth:`_settle` resolves.
+        """
+        rows, nx, ny, gap = near
+        lim = np.sqrt(self._amax * np.maximum(gap, 0.0))
+        vn = vd[rows, 0] * nx + vd[rows, 1] * ny
+        x = -vn - lim
+        act = np.flatnonzero(x > 0)
+        if act.size == 0:
+            return
+        r = rows[act]
+        many = np.bincount(r, minlength=self.n)
+        single = many[r] == 1
+        rs, xs = r[single], x[act[single]]
+        vd[rs, 0] += xs * nx[act[single]]
+        vd[rs, 1] += xs * ny[act[single]]
+        for i in np.unique(r[~single]).tolist():
+            e = np.flatnonzero(rows == i)
+            ex, ey, el = nx[e].tolist(), ny[e].tolist(), lim[e].tolist()
+            v0, v1 = float(vd[i, 0]), float(vd[i, 1])
+            for _ in range(3):
+                for k in range(len(ex)):
+                    xk = -(v0 * ex[k] + v1 * ey[k]) - el[k]
+                    if xk > 0:
+                        v0 += xk * ex[k]
+                        v1 += xk * ey[k]
+            vd[i, 0], vd[i, 1] = v0, v1
+
+    def _settle(self) -> np.ndarray:
+        """After the pymunk step: read positions, resolve contacts with trees and box edges.
+
+        Each robot carries a clearance budget: its smallest gap to a tree or box edge at
+        the last check, less the distance it has moved since. Only robots whose budget is
+        used up can overlap anything; they are checked, and one that overlaps a tree or left
+        the box is moved to the nearest free point (:meth:`_project_out`). The contact is
+        perfectly inelastic: the component of the robot's velocity into the obstacle (along
+        the correction) is removed.
+
+        Returns:
+            ``(n,)`` bool: which robots were corrected (had a contact) this step.
+        """
+        raw = np.array(self._pull_positions())
+        prev = self._p
+        self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
+        check = np.flatnonzero(self._budget <= 0)
+        moved = np.zeros(self.n, bool)
+        p = raw
+        if check.size:
+            q, mv, bad, gmin = self._project_out(raw[check])
+            if bad.any():
+                q[bad] = prev[check[bad]]
+                self.reverts_total += int(bad.sum())
+                gmin[bad] = 0.0
+            p[check] = q
+            self._budget[check] = np.minimum(gmin, self._box_gap(q))
+            idx = check[mv | bad]
+            if idx.size:
+                moved[idx] = True
+                c = p[idx] - raw[idx]
+                u = c / np.maximum(np.hypot(c[:, 0], c[:, 1]), 1e-300)[:, None]
+                vn = np.minimum((self._v[idx] * u).sum(axis=1), 0.0)
+                self._v[idx] -= vn[:, None] * u
+                self._vd[idx] -= np.minimum((self._vd[idx] * u).sum(axis=1), 0.0)[:, None] * u
+                for i in idx.tolist():
+                    self.bodies[i].position = (float(p[i, 0]), float(p[i, 1]))
+                    self.bodies[i].velocity = (float(self._v[i, 0]), float(self._v[i, 1]))
+        self._p = p
+        self._steps += 1
+        if self._steps % self._hist_every == 0:
+            self._hist[self._hist_count % HISTORY_LENGTH] = p
+            self._hist_count += 1
+        self.corrections_total += int(moved.sum())
+        return moved
+
+    # --- geometry ------------------------------------------------------------------------
+    def _geometry(self, p: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Candidate trees of discs at ``p``: ``(cand, dx, dy, dist, gap)``, each ``(k, K)``.
+
+        ``(dx, dy)`` points from the tree centre to the disc; ``gap`` is the surface gap
+        between disc and tree (negative = overlap).
+        """
+        cand = self.grid.candidates(p)
+        dx = p[:, 0, None] - self._cx[cand]
+        dy = p[:, 1, None] - self._cy[cand]
+        dist = np.hypot(dx, dy)
+        return cand, dx, dy, dist, dist - self._rr[cand]
+
+    def _project_out(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Move discs at ``p`` into the box and out of trees, to the nearest free point.
+
+        A first pass moves every overlapping disc out of its deepest tree along the normal,
+        to ``rho + r_b +`` :data:`PROJECTION_MARGIN` from its centre; a second puts a disc
+        that still overlaps (wedged between two trees) at the nearer intersection of the
+        two trees' touching circles; what still overlaps (three trees, a tree and the box
+        edge) goes to the exact nearest free point (:meth:`_nearest_free_point`).
+
+        Returns:
+            ``(q, moved, bad, gmin)``: new positions, which moved, which still overlap a
+            tree (no free point within ``r_b``), and each disc's smallest gap to a tree
+            (capped at the avoidance reach).
+        """
+        q = np.minimum(np.maximum(p, self._lo), self._hi)
+        moved = (q[:, 0] != p[:, 0]) | (q[:, 1] != p[:, 1])
+        bad = np.zeros(len(q), bool)
+        if not self._trees:
+            return q, moved, bad, np.full(len(q), self._A_reach)
+        gmin = np.minimum(self._geometry(q)[4].min(axis=1), self._A_reach)
+        rows = np.flatnonzero(gmin < 0)
+        for attempt in range(2):
+            if rows.size == 0:
+                return q, moved, bad, gmin
+            moved[rows] = True
+            cand, dx, dy, dist, gap = self._geometry(q[rows])
+            r = np.arange(rows.size)
+            order = np.argsort(gap, axis=1)
+            k = order[:, 0]
+            t = cand[r, k]
+            scale = (self._rr[t] + PROJECTION_MARGIN) / np.maximum(dist[r, k], 1e-12)
+            qq = np.empty((rows.size, 2))
+            qq[:, 0] = self._cx[t] + dx[r, k] * scale
+            qq[:, 1] = self._cy[t] + dy[r, k] * scale
+            if attempt == 1 and cand.shape[1] > 1:
+                # Still overlapping after one projection: wedged between two trees. Their
+                # touching circles' intersection nearest to the disc is the free corner.
+                t2 = cand[r, order[:, 1]]
+                c1 = np.stack([self._cx[t], self._cy[t]], axis=1)
+                c2 = np.stack([self._cx[t2], self._cy[t2]], axis=1)
+                R1, R2 = self._rr[t] + PROJECTION_MARGIN, self._rr[t2] + PROJECTION_MARGIN
+                e = c2 - c1
+                L = np.maximum(np.hypot(e[:, 0], e[:, 1]), 1e-12)
+                ok = (L < R1 + R2) & (L > np.abs(R1 - R2))
+                aa = (R1 ** 2 - R2 ** 2 + L ** 2) / (2 * L)
+                hh = np.sqrt(np.maximum(R1 ** 2 - aa ** 2, 0.0))
+                u = e / L[:, None]
+                base = c1 + u * aa[:, None]
+                perp = np.stack([-u[:, 1], u[:, 0]], axis=1) * hh[:, None]
+                x0 = q[rows]
+                ca, cb = base + perp, base - perp
+                pick = np.where((np.hypot(*(ca - x0).T) <= np.hypot(*(cb - x0).T))[:, None], ca, cb)
+                qq = np.where(ok[:, None], pick, qq)
+            q[rows] = np.minimum(np.maximum(qq, self._lo), self._hi)
+            gmin[rows] = np.minimum(self._geometry(q[rows])[4].min(axis=1), self._A_reach)
+            rows = rows[gmin[rows] < 0]
+        for i in rows.tolist():
+            x = self._nearest_free_point(p[i])
+            # A free point much farther than a step's motion means the disc is enclosed:
+            # better to go back to the start of the step than to jump.
+            if x is None or math.hypot(*(x - p[i])) > self.radius:
+                bad[i] = True
+            else:
+                q[i] = x
+                gmin[i] = max(0.0, min(float(self._geometry(x[None])[4].min()), self._A_reach))
+        return q, moved, bad, gmin
+
+    def _nearest_free_point(self, x: np.ndarray) -> np.ndarray | None:
+        """The free point nearest to ``x`` for one disc: in the box, touching no tree.
+
+        The nearest point of the free set lies on its boundary: the projection onto one
+        tree circle or box edge, or a corner where two of them meet. All of these are
+        enumerated for the trees near ``x`` and the nearest feasible one is returned
+        (``None`` if there is none nearby).
+        """
+        cand = np.unique(self.grid.candidates(x[None])[0])
+        cand = cand[cand != self.grid.sentinel]
+        # The answer is within r_b of x (farther is refused), so only trees that reach
+        # that far matter.
+        cand = cand[np.hypot(self._cx[cand] - x[0], self._cy[cand] - x[1]) < self._rr[cand] + self.radius + 1e-9]
+        C = np.stack([self._cx[cand], self._cy[cand]], axis=1)
+        R = self._rr[cand] + PROJECTION_MARGIN
+        pts = [np.minimum(np.maximum(x, self._lo), self._hi)[None]]
+        d = x - C
+        dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+        pts.append(C + d * (R / dist)[:, None])
+        if cand.size > 1:  # circle-circle corners
+            i, j = np.triu_indices(cand.size, 1)
+            e = C[j] - C[i]
+            L = np.hypot(e[:, 0], e[:, 1])
+            ok = (L < R[i] + R[j]) & (L > np.abs(R[i] - R[j])) & (L > 0)
+            i, j, e, L = i[ok], j[ok], e[ok], L[ok]
+            a = (R[i] ** 2 - R[j] ** 2 + L ** 2) / (2 * L)
+            hgt = np.sqrt(np.maximum(R[i] ** 2 - a ** 2, 0.0))
+            u = e / L[:, None]
+            base = C[i] + u * a[:, None]
+            perp = np.stack([-u[:, 1], u[:, 0]], axis=1) * hgt[:, None]
+            pts += [base + perp, base - perp]
+        # circle-edge corners (each edge is the line x = c or y = c) and the box corners
+        for axis, c in ((0, self._lo[0]), (0, self._hi[0]), (1, self._lo[1]), (1, self._hi[1])):
+            off = c - C[:, axis]
+            ok = np.abs(off) < R
+            hgt = np.sqrt(np.maximum(R[ok] ** 2 - off[ok] ** 2, 0.0))
+            for sgn in (1.0, -1.0):
+                q = np.empty((int(ok.sum()), 2))
+                q[:, axis] = c
+                q[:, 1 - axis] = C[ok, 1 - axis] + sgn * hgt
+                pts.append(q)
+        pts.append(np.array([[self._lo[0], self._lo[1]], [self._lo[0], self._hi[1]],
+                             [self._hi[0], self._lo[1]], [self._hi[0], self._hi[1]]]))
+        P = np.vstack(pts)
+        inside = np.all((P >= self._lo) & (P <= self._hi), axis=1)
+        if cand.size:
+            gap = np.hypot(P[:, None, 0] - C[None, :, 0], P[:, None, 1] - C[None, :, 1]) - self._rr[cand]
+            inside &= gap.min(axis=1) >= 0
+        if not inside.any():
+            return None
+        P = P[inside]
+        k = int(np.argmin(np.hypot(P[:, 0] - x[0], P[:, 1] - x[1])))
+        return P[k].copy()
+
+    # --- avoidance -----------------------------------------------------------------------
+    def _tree_push(self, geo, vg: np.ndarray, d: np.ndarray, goal: np.ndarray, out: np.ndarray,
+                   cap: np.ndarray):
+        """Add the tree avoidance term for the goal velocities ``vg`` to ``out``, and lower
+        the speed ``cap`` of robots that slide closely around a tree.
+
+        For every tree within ``avoidance_range`` (surface gap), the approaching normal
+        component of ``vg`` is removed and the same amount added along the tangent, weighted
+        by ``w = (1 - gap / avoidance_range)^2``. The trees of one cluster are passed on one
+        side: the side on which the cluster, seen from the robot, ends closer to the goal
+        direction, or the side the robot committed to for that cluster.
+
+        Returns:
+            The near-tree entries ``(rows, nx, ny, gap)`` (for the braking limit), or
+            ``None`` when no robot is near a tree.
+        """
+        cand, dx, dy, dist, gap = geo
+        rows, cols = np.nonzero(gap < self._A)
+        if rows.size == 0:
+            return None
+        tree = cand[rows, cols]
+        dist = np.maximum(dist[rows, cols], 1e-12)
+        gap = gap[rows, cols]
+        nx, ny = dx[rows, cols] / dist, dy[rows, cols] / dist
+        near = (rows, nx, ny, gap)
+        vx, vy = vg[rows, 0], vg[rows, 1]
+        vn = vx * nx + vy * ny
+        app = np.flatnonzero(vn < 0)  # only approaching entries are bent
+        if app.size == 0:
+            return near
+        rows, tree, dist, gap, nx, ny, vx, vy, vn = (x[app] for x in (rows, tree, dist, gap, nx, ny, vx, vy, vn))
+        w = 1.0 - np.maximum(gap, 0.0) / self._A
+        w *= w
+
+        # Angular extent of each tree (grown by r_b) around the goal direction: phi is the
+        # angle of the tree centre left of the goal direction, alpha its half-width.
+        phi = np.arctan2(vy * nx - vx * ny, -vn)
+        alpha = np.arcsin(np.minimum(self._rr[tree] / dist, 1.0))
+        key = rows * self._n_labels + self._labels[tree]
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        head = np.empty(ks.size, bool)
+        head[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=head[1:])
+        starts = np.flatnonzero(head)
+        lo = np.minimum.reduceat((phi - alpha)[order], starts)
+        hi = np.maximum.reduceat((phi + alpha)[order], starts)
+        inv = np.empty(ks.size, np.int64)
+        inv[order] = np.cumsum(head) - 1
+        g_robot, g_label = np.divmod(ks[starts], self._n_labels)
+        # side +1 slides along (-ny, nx), counter-clockwise around the tree: the robot turns
+        # right. Turning left (toward the upper end ``hi`` of the extent) is side -1.
+        side = np.where(hi < -lo, -1.0, 1.0)
+        committed = self._commit_label[g_robot] == g_label
+        blocked = (lo < 0.0) & (hi > 0.0) & ~committed
+        if blocked.any():
+            # A robot whose committed cluster is out of view commits to its nearest blocking one.
+            seen = np.zeros(self.n, bool)
+            seen[g_robot[committed]] = True
+            b = np.flatnonzero(blocked & ~seen[g_robot])
+            if b.size:
+                gmin = np.minimum.reduceat(gap[order], starts)
+                b = b[np.lexsort((gmin[b], g_robot[b]))]
+                first = b[np.unique(g_robot[b], return_index=True)[1]]
+                self._commit_label[g_robot[first]] = g_label[first]
+                self._commit_side[g_robot[first]] = side[first]
+                committed = self._commit_label[g_robot] == g_label
+        side = np.where(committed, self._commit_side[g_robot], side)[inv]
+
+        # Near its goal (and on a path, whose waypoints already choose the way around) a
+        # robot that has not stalled slides to whichever side its goal velocity points to.
+        local = (d < LOCAL_RANGE) & (self._stalls == 0)
+        if self._paths:
+            local[list(self._paths)] = True
+        if local.any():
+            vt = vy * nx - vx * ny
+            side = np.where(local[rows], np.where(vt >= 0, 1.0, -1.0), side)
+        # Within avoidance_range of its goal with a clear straight line to it, a robot just
+        # goes there (the braking limit still applies): the field would otherwise hold it
+        # off a goal in a notch between trees.
+        close = d <= self._A
+        if close.any():
+            m = close[rows]
+            if m.any():
+                r_m = rows[m]
+                ex, ey = goal[r_m, 0] - self._p[r_m, 0], goal[r_m, 1] - self._p[r_m, 1]
+                cxr, cyr = -nx[m] * dist[m], -ny[m] * dist[m]  # tree centre relative to the robot
+                tt = np.clip((cxr * ex + cyr * ey) / np.maximum(ex * ex + ey * ey, 1e-300), 0.0, 1.0)
+                hit = np.hypot(cxr - tt * ex, cyr - tt * ey) < self._rr[tree[m]]
+                direct = close.copy()
+                direct[r_m[hit]] = False
+                w = np.where(direct[rows], 0.0, w)
+        push = -w * vn
+        out[:, 0] += np.bincount(rows, push * (nx - side * ny), minlength=self.n)
+        out[:, 1] += np.bincount(rows, push * (ny + side * nx), minlength=self.n)
+        # Sliding around a tree of grown radius rho + r_b at speed s takes a centripetal
+        # acceleration s^2 / (rho + r_b): keep it within a_max where the robot is close.
+        tight = gap < 0.5 * self._A
+        if tight.any():
+            np.minimum.at(cap, rows[tight], np.sqrt(self._amax * self._rr[tree[tight]]))
+        return near
+
+    def _robot_push(self, p: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+        """Add the robot-robot avoidance term for velocities ``v`` to ``out``."""
+        reach = 2.0 * self.radius + self._Ar
+        if self.n <= BRUTE_FORCE_ROBOTS:
+            i, j = np.triu_indices(self.n, 1)
+            dd = np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
+            keep = dd < reach
+            i, j = i[keep], j[keep]
+        else:
+            pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
+            i, j = pairs[:, 0], pairs[:, 1]
+        if i.size == 0:
+            return
+        i, j = np.concatenate([i, j]), np.concatenate([j, i])
+        dx, dy = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-12)
+        nx, ny = dx / dist, dy / dist
+        w = np.minimum(1.0, 1.0 - (dist - 2.0 * self.radius) / self._Ar)
+        w *= w
+        # Everyone turns the same way around another robot (counter-clockwise), so two
+        # robots meeting head on pass each other instead of dodging into each other.
+        push = w * np.maximum(-(v[i, 0] * nx + v[i, 1] * ny), 0.0)
+        out[:, 0] += np.bincount(i, push * (nx - ny), minlength=self.n)
+        out[:, 1] += np.bincount(i, push * (ny + nx), minlength=self.n)
+
+    # --- getting unstuck -----------------------------------------------------------------
+    def _path_goals(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Current goal of every robot (its next waypoint, or its target) and the path
+        length beyond it, so that robots brake only for the end of a path."""
+        goal = self._targets.copy()
+        beyond = np.zeros(self.n)
+        for i in sorted(self._paths):
+            pts, rest, k = self._paths[i]
+            while k < len(pts) - 1 and math.hypot(*(p[i] - pts[k])) < PATH_LOOKAHEAD:
+                k += 1
+            if k == len(pts) - 1 and math.hypot(*(p[i] - pts[k])) < PATH_LOOKAHEAD:
+                del self._paths[i]  # the end is in reach: back to the target itself
+                continue
+            self._paths[i] = (pts, rest, k)
+            goal[i] = pts[k]
+            beyond[i] = rest[k] + math.hypot(*(pts[-1] - self._targets[i]))
+        return goal, beyond
+
+    def _watch_progress(self, p: np.ndarray, d: np.ndarray) -> None:
+        """React to robots that gain no :data:`PROGRESS_STEP` on their distance to go.
+
+        First stall: plan a grid path (coarse grid, then fine grid, then retracing the
+        robot's own recent track and planning from there). A stall on a path drops the
+        path and turns the robot to the other side of its committed cluster; so does a
+        stall when no path exists.
+        """
+        better = d < self._best - PROGRESS_STEP
+        self._best = np.where(better, d, self._best)
+        self._stuck_for = np.where(better, 0.0, self._stuck_for + self._T)
+        self._stalls[better] = 0
+        patience = NO_PROGRESS_TIME * np.exp2(np.minimum(self._stalls, 3))
+        stuck = np.flatnonzero((self._stuck_for > patience) & (d > PROGRESS_STEP))
+        if stuck.size == 0:
+            return
+        self._stuck_for[stuck] = 0.0
+        self._stalls[stuck] += 1
+        if self._A <= 0 or not self._trees:
+            return
+        for i in stuck.tolist():
+            if i in self._paths:
+                del self._paths[i]
+                self._commit_side[i] *= -1.0
+                continue
+            self.replans_total += 1
+            path = self._planner_grid().plan(p[i], self._targets[i])
+            if path is None:
+                path = self._planner_grid(fine=True).plan(p[i], self._targets[i])
+            if path is None:
+                path = self._backtrack_plan(i, self._planner_grid(fine=True))
+            if path is None or len(path) < 2:
+                self._commit_side[i] *= -1.0
+                continue
+            seg = np.hypot(*np.diff(path, axis=0).T)
+            rest = np.concatenate([np.cumsum(seg[::-1])[::-1], [0.0]])
+            self._paths[i] = (path, rest, 0)
+            self._best[i] = np.inf
+
+    def _planner_grid(self, fine: bool = False) -> GridPlanner:
+        """The coarse planning grid, or (``fine``) the one that resolves narrow passages."""
+        if fine:
+            if self._fine_planner is None:
+                self._fine_planner = GridPlanner(self.forest, self.radius, margin=0.2 * PASS_MARGIN,
+                                                 cell=FINE_PLAN_CELL)
+            return self._fine_planner
+        if self._planner is None:
+            self._planner = GridPlanner(self.forest, self.radius, margin=PASS_MARGIN, cell=PLAN_CELL)
+        return self._planner
+
+    def _backtrack_plan(self, i: int, planner: GridPlanner) -> np.ndarray | None:
+        """Robot ``i``'s recent track back to a point the planner can start from, then a path."""
+        k = min(self._hist_count, HISTORY_LENGTH)
+        track = self._hist[(self._hist_count - 1 - np.arange(k)) % HISTORY_LENGTH, i]  # newest first
+        for back in (k // 2, k - 1):
+            if back < 1:
+                continue
+            path = planner.plan(track[back], self._targets[i])
+            if path is not None:
+                return np.vstack([track[:back + 1], path])
+        return None

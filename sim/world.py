@@ -1,0 +1,287 @@
+"""The simulated world: a Poisson forest, a robot team and a radio channel, stepped at ``h``.
+
+A Gymnasium-style contract (see ``docs/world.md``)::
+
+    world = World(WorldConfig.from_toml("scenario.toml"))
+    info = world.reset(seed=7)          # builds forest, robots, streams from config + seed
+    world.set_targets(points)           # (n, 2) motion targets, any time
+    while info.t < 60.0:
+        info = world.step()             # one physics step of h = 1 / physics_hz seconds
+
+Randomness: ``reset(seed=s)`` makes ``np.random.SeedSequence(s)`` and derives one child
+per concern, in the fixed order of :data:`STREAMS` (``SeedSequence(s, spawn_key=(k,))``
+for concern ``k``), so changing the number of robots does not change the forest, and
+adding a concern at the end never changes the others. Nothing but :meth:`World.reset`
+reseeds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pymunk
+
+from rhcast import records
+from rhcast.errors import InputError, RhcastError
+from rhcast.sim.config import WorldConfig
+from rhcast.sim.forest import Forest, generate_forest
+from rhcast.sim.placement import place_robots
+from rhcast.sim.robots import RobotTeam
+
+__all__ = ["STREAMS", "StepInfo", "World", "ResetNeeded"]
+
+#: The random streams of a world, in spawn order (index = spawn key).
+STREAMS: tuple[str, ...] = ("forest", "placement", "channel", "policy", "mapping")
+
+
+class ResetNeeded(RhcastError, RuntimeError):
+    """The world was used before :meth:`World.reset`."""
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class StepInfo:
+    """What a :meth:`World.reset` or :meth:`World.step` produced (arrays are read-only copies).
+
+    Attributes:
+        t: simulated time at the end of the step (s; 0 after reset).
+        step: number of physics steps taken since reset.
+        positions: ``(n, 2)`` robot centres (m).
+        velocities: ``(n, 2)`` robot velocities (m/s) at the end of the step.
+        contacts: ``(n,)`` robots whose position was corrected this step (pushed out of a
+            tree or back into the box: a contact).
+        informed: ``(n,)`` who holds the message at ``t``.
+        links: channel state of the candidate pairs at ``t`` (``None`` while the world has
+            no channel wired in).
+        transmissions: the transmissions of this step, in time order.
+    """
+
+    t: float
+    step: int
+    positions: np.ndarray
+    velocities: np.ndarray
+    contacts: np.ndarray
+    informed: np.ndarray
+    links: records.Links | None = None
+    transmissions: tuple[records.Transmission, ...] = ()
+
+
+def _seed_sequence(seed: Any) -> np.random.SeedSequence:
+    if seed is None:
+        return np.random.SeedSequence()
+    if isinstance(seed, np.random.SeedSequence):
+        return seed
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
+        return np.random.SeedSequence(int(seed))
+    raise InputError(f"seed must be a non-negative int, a numpy SeedSequence or None; got {seed!r}")
+
+
+class World:
+    """A forest, a robot team and (once wired in) the channel, behind reset/step.
+
+    Args:
+        config: the world's configuration (validated; see :class:`WorldConfig`).
+
+    Raises:
+        InputError: ``config`` is not a :class:`WorldConfig`.
+    """
+
+    def __init__(self, config: WorldConfig) -> None:
+        if not isinstance(config, WorldConfig):
+            raise InputError(f"config must be a WorldConfig; got {type(config).__name__}")
+        self._config = config
+        self._ss: np.random.SeedSequence | None = None
+        self._team: RobotTeam | None = None
+
+    # --- the contract ------------------------------------------------------------------
+    def reset(self, *, seed: int | np.random.SeedSequence | None = None) -> StepInfo:
+        """Build everything from the configuration and ``seed``.
+
+        Args:
+            seed: a non-negative int, a SeedSequence, or ``None`` for fresh OS entropy
+                (then :attr:`seed` tells the entropy to reproduce the run).
+
+        Returns:
+            The state at ``t = 0``.
+
+        Raises:
+            ConfigError: the robots cannot be placed in this forest.
+        """
+        cfg = self._config
+        self._ss = _seed_sequence(seed)
+        forest = generate_forest(cfg.forest, rng=self.seed_sequence("forest"))
+        positions = place_robots(forest, cfg.robots, rng=self.seed_sequence("placement"))
+        space = pymunk.Space()
+        space.iterations = 10
+        forest.add_to_space(space)
+        self._forest = forest
+        self._space = space
+        self._team = RobotTeam(space, forest, cfg.robots, positions, h=cfg.h, substeps=cfg.substeps)
+        self._channel_rng = np.random.default_rng(self.seed_sequence("channel"))
+        n = cfg.robots.count
+        self._informed = np.zeros(n, dtype=bool)
+        self._informed[cfg.source] = True
+        self._informed_time = np.full(n, np.inf)
+        self._informed_time[cfg.source] = 0.0
+        self._step = 0
+        self._t = 0.0
+        return self._info(np.zeros(n, dtype=bool), None, ())
+
+    def step(self) -> StepInfo:
+        """Advance one physics step of ``h = 1 / physics_hz`` seconds.
+
+        Returns:
+            The state at the end of the step and what happened during it.
+
+        Raises:
+            ResetNeeded: before the first :meth:`reset`.
+        """
+        team = self._require()
+        contacts = team.step()
+        self._step += 1
+        # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
+        self._t = self._step * self._config.h
+        return self._info(contacts, None, ())
+
+    def set_targets(self, points) -> None:
+        """Set the motion target of every robot (see :meth:`RobotTeam.set_targets`).
+
+        Args:
+            points: ``(n, 2)`` target points (m).
+
+        Raises:
+            InputError: wrong shape or non-finite values.
+            ResetNeeded: before the first :meth:`reset`.
+        """
+        self._require().set_targets(points)
+
+    # --- state -------------------------------------------------------------------------
+    @property
+    def config(self) -> WorldConfig:
+        """The configuration."""
+        return self._config
+
+    @property
+    def h(self) -> float:
+        """Physics step (s)."""
+        return self._config.h
+
+    @property
+    def n(self) -> int:
+        """Number of robots."""
+        return self._config.robots.count
+
+    @property
+    def t(self) -> float:
+        """Simulated time (s)."""
+        self._require()
+        return self._t
+
+    @property
+    def step_count(self) -> int:
+        """Physics steps since reset."""
+        self._require()
+        return self._step
+
+    @property
+    def positions(self) -> np.ndarray:
+        """``(n, 2)`` robot centres (m), a copy."""
+        return self._require().positions
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """``(n, 2)`` robot velocities (m/s), a copy."""
+        return self._require().velocities
+
+    @property
+    def targets(self) -> np.ndarray:
+        """``(n, 2)`` motion targets (m, after blocked ones were moved), a copy."""
+        return self._require().targets
+
+    @property
+    def forest(self) -> Forest:
+        """The trees."""
+        self._require()
+        return self._forest
+
+    @property
+    def space(self) -> pymunk.Space:
+        """The pymunk space (trees on its static body, robots as dynamic circles)."""
+        self._require()
+        return self._space
+
+    @property
+    def team(self) -> RobotTeam:
+        """The robots and their motion controller (counters: contacts, paths planned)."""
+        return self._require()
+
+    @property
+    def informed(self) -> np.ndarray:
+        """``(n,)`` who holds the message, a copy."""
+        self._require()
+        return self._informed.copy()
+
+    @property
+    def informed_times(self) -> np.ndarray:
+        """``(n,)`` when each robot was informed (s; ``inf`` if not yet), a copy."""
+        self._require()
+        return self._informed_time.copy()
+
+    @property
+    def source(self) -> int:
+        """The robot that holds the message at ``t = 0``."""
+        return self._config.source
+
+    @property
+    def seed(self) -> int | np.random.SeedSequence:
+        """The seed of the last reset: the int entropy (pass it to :meth:`reset` to
+        reproduce a run seeded with ``None``), or the SeedSequence given."""
+        ss = self._require_ss()
+        return int(ss.entropy) if not ss.spawn_key else ss
+
+    def seed_sequence(self, stream: str) -> np.random.SeedSequence:
+        """The SeedSequence of one concern (``"forest"``, ``"placement"``, ``"channel"``,
+        ``"policy"``, ``"mapping"``); the same for the same seed, whatever else changes.
+
+        Raises:
+            InputError: unknown stream name (the valid ones are listed).
+            ResetNeeded: before the first :meth:`reset`.
+        """
+        if stream not in STREAMS:
+            raise InputError(f"unknown stream {stream!r}; valid streams: {', '.join(STREAMS)}")
+        ss = self._require_ss()
+        return np.random.SeedSequence(ss.entropy, spawn_key=tuple(ss.spawn_key) + (STREAMS.index(stream),))
+
+    def forest_record(self) -> records.Forest:
+        """The forest as a :class:`rhcast.records.Forest`."""
+        return self.forest.to_record()
+
+    def poses_record(self) -> records.Poses:
+        """The current poses as a :class:`rhcast.records.Poses`."""
+        team = self._require()
+        return records.Poses(t=self._t, positions=team.positions, velocities=team.velocities)
+
+    # --- internals ---------------------------------------------------------------------
+    def _require(self) -> RobotTeam:
+        if self._team is None:
+            raise ResetNeeded("call World.reset(seed=...) before using the world")
+        return self._team
+
+    def _require_ss(self) -> np.random.SeedSequence:
+        if self._ss is None:
+            raise ResetNeeded("call World.reset(seed=...) before using the world")
+        return self._ss
+
+    def _info(self, contacts: np.ndarray, links: records.Links | None,
+              transmissions: tuple[records.Transmission, ...]) -> StepInfo:
+        team = self._team
+        return StepInfo(t=self._t, step=self._step, positions=_frozen(team._p), velocities=_frozen(team._v),
+                        contacts=_frozen(contacts), informed=_frozen(self._informed), links=links,
+                        transmissions=transmissions)
