@@ -171,7 +171,8 @@ def _toml_table(d: Mapping[str, Any], prefix: str, out: list[str]) -> None:
 def _deep_merge(base: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for k, v in changes.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+        # A distribution table (with ``dist``) is a value, not a section: replace it whole.
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) and "dist" not in v:
             out[k] = _deep_merge(out[k], v)
         else:
             out[k] = v
@@ -245,6 +246,9 @@ class ConfigModel(BaseModel):
 
     def updated(self, changes: Mapping[str, Any]) -> Self:
         """A validated copy with ``changes`` deep-merged in, e.g. ``{"robots": {"count": 100}}``.
+
+        Tables merge key by key; a value that is a distribution table (it has ``dist``)
+        replaces the old value whole.
 
         Raises:
             ConfigError: the changed configuration is invalid.

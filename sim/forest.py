@@ -8,6 +8,7 @@ each other and the box edge. See ``docs/world.md``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -163,10 +164,13 @@ class Forest:
         d0, _ = self.kdtree.query(p)
         # The tree with the smallest gap lies within d0 + (rho_max - rho_min) of p.
         reach = d0 + (self.max_radius - float(self.radii.min())) + 1e-12
-        out = np.empty(p.shape[0])
-        for k, idx in enumerate(self.kdtree.query_ball_point(p, reach)):
-            idx = np.asarray(idx, dtype=np.int64)
-            out[k] = np.min(np.hypot(*(p[k] - self.centers[idx]).T) - self.radii[idx])
+        lists = self.kdtree.query_ball_point(p, reach)
+        lens = np.fromiter(map(len, lists), dtype=np.int64, count=len(lists))
+        idx = np.fromiter(itertools.chain.from_iterable(lists), dtype=np.int64, count=int(lens.sum()))
+        rows = np.repeat(np.arange(p.shape[0]), lens)
+        gap = np.hypot(p[rows, 0] - self.centers[idx, 0], p[rows, 1] - self.centers[idx, 1]) - self.radii[idx]
+        starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+        out = np.minimum.reduceat(gap, starts)  # every list holds at least the nearest tree
         return out - radius
 
 

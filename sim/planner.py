@@ -162,7 +162,10 @@ class GridPlanner:
         pad = max(5.0, 0.5 * L)
         for whole in (False, True):
             w = self._window(s, g, max(f.width, f.height) if whole else pad)
-            a, b = self._snap(w, s, visible=True), self._snap(w, g, visible=False)
+            a = self._snap(w, s, visible=True)
+            b = self._snap(w, g, visible=True)
+            if b is None:
+                b = self._snap(w, g, visible=False)
             if a is None or b is None:
                 return None
             dist, pred = dijkstra(w.graph, directed=False, indices=a, return_predecessors=True)

@@ -53,8 +53,11 @@ __all__ = ["RobotTeam", "arrival_time"]
 #: Distance (m) a projected robot is put beyond the touching distance, so that the
 #: non-overlap check holds despite rounding.
 PROJECTION_MARGIN = 1e-7
-#: Progress (m) on the distance to go that resets the no-progress clock.
+#: Progress (m) on the distance to go that resets the no-progress clock (or half the
+#: distance still to go, when that is less).
 PROGRESS_STEP = 0.5
+#: A robot this close (m) to its goal has arrived: the watchdog leaves it alone.
+ARRIVED = 0.01
 #: Seconds without progress before a robot first reacts (plans a path, or turns back);
 #: the patience doubles with every further stall in a row, up to 8 times.
 NO_PROGRESS_TIME = 4.0
@@ -123,6 +126,7 @@ class RobotTeam:
             tree or back into the box).
         reverts_total: corrections that could not project clear and put the robot back
             at its start-of-step position.
+        bumps_total: robot-robot contacts that changed a robot's velocity so far.
         replans_total: grid paths planned so far.
     """
 
@@ -154,6 +158,7 @@ class RobotTeam:
         self._hi = np.array([forest.width - self.radius, forest.height - self.radius])
         self.corrections_total = 0
         self.reverts_total = 0
+        self.bumps_total = 0
         self.replans_total = 0
         # Cluster side memory: the cluster a robot committed to and the side (+1 = turn right).
         self._commit_label = np.full(n, -1, dtype=np.int64)
@@ -226,12 +231,16 @@ class RobotTeam:
             for b, (vx, vy) in zip(self.bodies, v.tolist()):
                 b.velocity = (vx, vy)
 
-    def _pull_positions(self) -> np.ndarray:
+    def _pull_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities of the robots after a pymunk step (copies)."""
         if self._batch:
             self._pos_buf.clear()
-            _batch.get_space_bodies(self.space, _batch.BodyFields.POSITION, self._pos_buf)
-            return np.frombuffer(self._pos_buf.float_buf(), dtype=np.float64).reshape(-1, 2)[self._rows]
-        return np.array([tuple(b.position) for b in self.bodies])  # pragma: no cover
+            _batch.get_space_bodies(self.space, _batch.BodyFields.POSITION | _batch.BodyFields.VELOCITY,
+                                    self._pos_buf)
+            rec = np.frombuffer(self._pos_buf.float_buf(), dtype=np.float64).reshape(-1, 4)[self._rows]
+            return rec[:, :2].copy(), rec[:, 2:].copy()
+        return (np.array([tuple(b.position) for b in self.bodies]),  # pragma: no cover
+                np.array([tuple(b.velocity) for b in self.bodies]))
 
     # --- public state ------------------------------------------------------------------
     @property
@@ -299,7 +308,14 @@ class RobotTeam:
         """
         if self._steps % self._every == 0:
             self._control()
-        dv = self._vd - self._v
+        # The arrival profile at every step: never faster than what can still stop at the
+        # goal braking at a_max in steps of h (the held command would overshoot).
+        p, a, h = self._p, self._amax, self.h
+        d = np.hypot(self._goal[:, 0] - p[:, 0], self._goal[:, 1] - p[:, 1]) + self._beyond
+        ah2 = 0.5 * a * h
+        vd = self._vd.copy()
+        _scale_to(vd, np.minimum(np.sqrt(ah2 * ah2 + 2.0 * a * d) - ah2, d / h))
+        dv = vd - self._v
         _scale_to(dv, self._dv_max)
         self._v = self._v + dv
         self._push_velocities(self._v)
@@ -312,6 +328,8 @@ class RobotTeam:
         """The controller: the desired velocity ``vd`` held until the next control step."""
         p = self._p
         goal, beyond = self._path_goals(p) if self._paths else (self._targets, None)
+        self._goal = goal
+        self._beyond = np.zeros(self.n) if beyond is None else beyond
         ex, ey = goal[:, 0] - p[:, 0], goal[:, 1] - p[:, 1]
         dg = np.hypot(ex, ey)
         d = dg if beyond is None else dg + beyond
@@ -386,7 +404,8 @@ class RobotTeam:
     def _settle(self) -> np.ndarray:
         """After the pymunk step: read positions, resolve contacts with trees and box edges.
 
-        Each robot carries a clearance budget: its smallest gap to a tree or box edge at
+        Robot-robot contacts are pymunk's; their effect on the velocities is kept. Each
+        robot carries a clearance budget: its smallest gap to a tree or box edge at
         the last check, less the distance it has moved since. Only robots whose budget is
         used up can overlap anything; they are checked, and one that overlaps a tree or left
         the box is moved to the nearest free point (:meth:`_project_out`). The contact is
@@ -394,9 +413,17 @@ class RobotTeam:
         the correction) is removed.
 
         Returns:
-            ``(n,)`` bool: which robots were corrected (had a contact) this step.
+            ``(n,)`` bool: which robots had a contact this step (with a tree, a box edge or
+            another robot).
         """
-        raw = np.array(self._pull_positions())
+        raw, vel = self._pull_state()
+        # pymunk's robot-robot contacts act on the velocities (inelastic: the approach
+        # component is removed); those velocities are the robots' state from here on.
+        bumped = (vel[:, 0] != self._v[:, 0]) | (vel[:, 1] != self._v[:, 1])
+        if bumped.any():
+            # A push from behind can hand a robot more than v_max; its drive holds it to v_max.
+            _scale_to(vel, np.full(self.n, self._vmax))
+            self._v = vel
         prev = self._p
         self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
         check = np.flatnonzero(self._budget <= 0)
@@ -427,7 +454,8 @@ class RobotTeam:
             self._hist[self._hist_count % HISTORY_LENGTH] = p
             self._hist_count += 1
         self.corrections_total += int(moved.sum())
-        return moved
+        self.bumps_total += int(bumped.sum())
+        return moved | bumped
 
     # --- geometry ------------------------------------------------------------------------
     def _geometry(self, p: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -709,19 +737,20 @@ class RobotTeam:
         return goal, beyond
 
     def _watch_progress(self, p: np.ndarray, d: np.ndarray) -> None:
-        """React to robots that gain no :data:`PROGRESS_STEP` on their distance to go.
+        """React to robots that make no progress on their distance to go for a while.
 
         First stall: plan a grid path (coarse grid, then fine grid, then retracing the
         robot's own recent track and planning from there). A stall on a path drops the
         path and turns the robot to the other side of its committed cluster; so does a
         stall when no path exists.
         """
-        better = d < self._best - PROGRESS_STEP
+        # Progress is PROGRESS_STEP, or half the distance still to go when that is less.
+        better = d < self._best - np.minimum(PROGRESS_STEP, 0.5 * self._best)
         self._best = np.where(better, d, self._best)
         self._stuck_for = np.where(better, 0.0, self._stuck_for + self._T)
         self._stalls[better] = 0
         patience = NO_PROGRESS_TIME * np.exp2(np.minimum(self._stalls, 3))
-        stuck = np.flatnonzero((self._stuck_for > patience) & (d > PROGRESS_STEP))
+        stuck = np.flatnonzero((self._stuck_for > patience) & (d > ARRIVED))
         if stuck.size == 0:
             return
         self._stuck_for[stuck] = 0.0
