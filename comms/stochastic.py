@@ -4,7 +4,7 @@ With constant rates, the informed times of SI broadcast are first-passage times:
 ``j`` is informed at ``T_j``, the transmission ``j -> i`` completes after an independent
 ``Exp(W[i, j])`` delay (memorylessness), so ``T_i = min_j (T_j + E_ji)``, i.e. shortest-path
 distances from the informed set with exponential edge weights. One sample therefore costs
-one Dijkstra run (scipy's compiled csgraph), O(|E| log n).
+one Dijkstra run (scipy's compiled csgraph), O(|E| log n): :func:`first_passage`.
 
 With rates that change at sample times ``t_k = k dt`` the same holds inside every interval:
 memorylessness lets each interval start with fresh exponential clocks, and a Dijkstra run
@@ -21,23 +21,85 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from rhcast.comms._validate import as_rng, check_rates, check_x0
+from rhcast.comms._validate import as_rng, check_index, check_rates, check_x0
 from rhcast.errors import InputError
 
-__all__ = ["broadcast_times", "sample_broadcast_times", "simulate_sampled", "SampledRun", "informed_counts"]
+__all__ = ["first_passage", "FirstPassage", "broadcast_times", "sample_broadcast_times", "simulate_sampled", "SampledRun", "informed_counts"]
 
 
-def _first_passage(WT: sp.csr_matrix, sources: np.ndarray, rng: np.random.Generator,
-                   limit: float = np.inf) -> np.ndarray:
-    """Shortest-path times from ``sources`` on ``WT`` (csgraph orientation: ``WT[j, i]`` = rate j -> i)
-    with independent ``Exp(rate)`` edge weights; ``inf`` beyond ``limit`` or unreachable."""
+@dataclass(frozen=True)
+class FirstPassage:
+    """Result of :func:`first_passage`.
+
+    Attributes:
+        times: ``(n,)`` first-passage time of every node from the sources: 0 at a source,
+            ``inf`` when unreachable or later than ``limit``.
+        predecessors: ``(n,)`` the node whose transmission reached each node first (the
+            previous node on its shortest path); ``-1`` at sources and unreached nodes.
+    """
+
+    times: np.ndarray
+    predecessors: np.ndarray
+
+
+def first_passage(WT: sp.csr_matrix, sources, *, rng, limit: float = np.inf) -> FirstPassage:
+    """One exact sample of SI informed times from ``sources`` under constant rates.
+
+    Every stored entry ``WT[j, i] = w > 0`` is a transmission ``j -> i`` that completes after
+    an independent ``Exp(w)`` delay once ``j`` is informed, so the informed times are the
+    shortest-path distances from ``sources`` with these delays as edge weights (one Dijkstra
+    run). By memorylessness the same holds on any interval over which the rates are held,
+    starting from fresh clocks: that is how :func:`simulate_sampled` and the co-simulation's
+    channel step through time.
+
+    Random draws: exactly one standard exponential per stored entry of ``WT``, in storage
+    order (``WT.data``), whatever the sources and the limit, so the number of draws is a
+    function of the graph alone.
+
+    Args:
+        WT: ``(n, n)`` CSR matrix in csgraph orientation, ``WT[j, i]`` = rate of ``j -> i``
+            (the transpose of the rate matrix ``W``); stored entries must be finite and > 0.
+        sources: 1-D integer indices of the nodes informed at time 0 (may be empty).
+        rng: numpy Generator, int seed or SeedSequence (keyword-only).
+        limit: stop the search at this time (> 0, ``inf`` allowed); later nodes get ``inf``.
+
+    Returns:
+        A :class:`FirstPassage` with the times and the predecessor (sender) of every node.
+
+    Raises:
+        InputError: ``WT`` not a square sparse matrix with finite positive entries, sources
+            out of range, or ``limit`` not > 0.
+
+    Example:
+        >>> import numpy as np, scipy.sparse as sp
+        >>> fp = first_passage(sp.csr_matrix(np.array([[0, 2.0], [0, 0]])), [0], rng=0)
+        >>> bool(fp.times[0] == 0 and fp.times[1] > 0), int(fp.predecessors[1])
+        (True, 0)
+    """
+    if not sp.issparse(WT) or WT.ndim != 2 or WT.shape[0] != WT.shape[1]:
+        raise InputError(f"WT must be a square scipy.sparse matrix (WT[j, i] = rate j -> i); "
+                         f"got {type(WT).__name__} of shape {getattr(WT, 'shape', None)}")
+    if WT.format != "csr":
+        WT = WT.tocsr()
+    n = WT.shape[0]
+    if WT.data.size and not (np.all(np.isfinite(WT.data)) and WT.data.min() > 0):
+        raise InputError(f"WT must store only finite rates > 0 (drop zero entries); "
+                         f"found values in [{WT.data.min():g}, {WT.data.max():g}]")
+    src = check_index(sources, "sources", n)
+    if not (limit > 0):
+        raise InputError(f"limit must be > 0 (inf for no limit); got {limit!r}")
+    gen = as_rng(rng)
     G = WT.copy()
     # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
     # (csgraph would read a weight of exactly 0 as a missing edge).
-    G.data = np.maximum(rng.standard_exponential(G.data.size) / G.data, np.finfo(float).tiny)
-    if sources.size == 0:
-        return np.full(WT.shape[0], np.inf)
-    return dijkstra(G, directed=True, indices=sources, min_only=True, limit=limit)
+    G.data = np.maximum(gen.standard_exponential(G.data.size) / G.data, np.finfo(float).tiny)
+    if src.size == 0:
+        return FirstPassage(np.full(n, np.inf), np.full(n, -1, dtype=np.int64))
+    dist, pred, _ = dijkstra(G, directed=True, indices=src, min_only=True, limit=limit,
+                             return_predecessors=True)
+    pred = pred.astype(np.int64)
+    pred[pred < 0] = -1
+    return FirstPassage(dist, pred)
 
 
 def broadcast_times(W, x0, *, rng) -> np.ndarray:
@@ -61,7 +123,7 @@ def broadcast_times(W, x0, *, rng) -> np.ndarray:
     Ws, n = check_rates(W, sparse=True)
     x = check_x0(x0, n)
     gen = as_rng(rng)
-    return _first_passage(Ws.T.tocsr(), np.flatnonzero(x), gen)
+    return first_passage(Ws.T.tocsr(), np.flatnonzero(x), rng=gen).times
 
 
 def sample_broadcast_times(W, x0, size: int, *, rng) -> np.ndarray:
@@ -73,7 +135,7 @@ def sample_broadcast_times(W, x0, size: int, *, rng) -> np.ndarray:
     gen = as_rng(rng)
     WT = Ws.T.tocsr()
     src = np.flatnonzero(x)
-    return np.array([_first_passage(WT, src, gen) for _ in range(int(size))])
+    return np.array([first_passage(WT, src, rng=gen).times for _ in range(int(size))])
 
 
 def informed_counts(times: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -175,7 +237,7 @@ def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng) -> Sam
         states.append(informed)
         stimes.append(tk)
         horizon = min(dt, t_max - tk)
-        d = _first_passage(Wk.T.tocsr(), np.flatnonzero(informed), gen, limit=horizon)
+        d = first_passage(Wk.T.tocsr(), np.flatnonzero(informed), rng=gen, limit=horizon).times
         new = ~informed & (d < horizon)
         T[new] = tk + d[new]
         n_events += int(new.sum())
