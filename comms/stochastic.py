@@ -89,12 +89,21 @@ def first_passage(WT: sp.csr_matrix, sources, *, rng, limit: float = np.inf) -> 
     if not (limit > 0):
         raise InputError(f"limit must be > 0 (inf for no limit); got {limit!r}")
     gen = as_rng(rng)
-    G = WT.copy()
     # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
     # (csgraph would read a weight of exactly 0 as a missing edge).
-    G.data = np.maximum(gen.standard_exponential(G.data.size) / G.data, np.finfo(float).tiny)
+    delay = np.maximum(gen.standard_exponential(WT.data.size) / WT.data, np.finfo(float).tiny)
     if src.size == 0:
         return FirstPassage(np.full(n, np.inf), np.full(n, -1, dtype=np.int64))
+    if np.isfinite(limit):
+        # every path leaves a source first: when no edge out of a source fires within the
+        # limit nothing does, and the search is not needed (the common case for short steps)
+        is_src = np.zeros(n, dtype=bool)
+        is_src[src] = True
+        if not np.any(delay[np.repeat(is_src, np.diff(WT.indptr))] <= limit):
+            times = np.full(n, np.inf)
+            times[src] = 0.0
+            return FirstPassage(times, np.full(n, -1, dtype=np.int64))
+    G = sp.csr_matrix((delay, WT.indices, WT.indptr), shape=WT.shape)
     dist, pred, _ = dijkstra(G, directed=True, indices=src, min_only=True, limit=limit,
                              return_predecessors=True)
     pred = pred.astype(np.int64)
