@@ -654,7 +654,8 @@ class LinkLayer:
       anchors no other tree can reach the segment: the line of sight is decided exactly,
       at every update, from the candidates alone (a few per pair). A pair is re-gathered
       (kd-tree over the tree centres) when it comes into range without candidates or a
-      robot has drifted ``margin`` from its anchor.
+      robot has drifted ``margin`` from its anchor; pairs that have drifted half the margin
+      are re-gathered with it (one batched query rather than a small one at most updates).
 
     Larger margins mean rarer refreshes but more pairs and candidates to test; 1 m suits
     robots moving a few cm per physics step among trees of about 0.5 m. The trees are
@@ -793,6 +794,8 @@ class LinkLayer:
         drift2 = np.maximum((ax - anc[:, 0]) ** 2 + (ay - anc[:, 1]) ** 2,
                             (bx - anc[:, 2]) ** 2 + (by - anc[:, 3]) ** 2)
         need = in_range & (~self._has | (drift2 >= m2))
+        if need.any():  # batch: one kd query now instead of a small one at almost every update
+            need |= in_range & (drift2 >= 0.25 * m2)
         fresh = np.flatnonzero(need)
         if fresh.size:
             keep = ~need[self._cand_row]

@@ -116,3 +116,43 @@ def test_informed_counts():
     np.testing.assert_array_equal(stochastic.informed_counts(T, [0.0, 1.0, 3.0]), [[1, 2, 2], [1, 2, 3]])
     with pytest.raises(ValueError, match="size"):
         stochastic.sample_broadcast_times(np.zeros((2, 2)), [1, 0], 0, rng=0)
+
+
+def test_first_passage_is_dijkstra_on_one_exponential_per_stored_rate():
+    # the documented draw: standard exponentials in storage order, divided by the rates;
+    # checked against scipy's Dijkstra run here on the same draws, with and without a limit
+    # (a short limit exercises the no-search shortcut)
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        n = int(rng.integers(2, 25))
+        WT = sp.csr_matrix(random_rates(rng, n, 0.3))
+        src = np.flatnonzero(rng.random(n) < 0.2)
+        limit = [np.inf, 0.05, 0.5][trial % 3]
+        fp = stochastic.first_passage(WT, src, rng=np.random.default_rng(trial), limit=limit)
+        G = WT.copy()
+        G.data = np.random.default_rng(trial).standard_exponential(G.data.size) / G.data
+        if src.size:
+            want = dijkstra(G, indices=src, min_only=True, limit=limit)
+        else:
+            want = np.full(n, np.inf)
+        np.testing.assert_array_equal(fp.times, want)
+        for i in np.flatnonzero(np.isfinite(fp.times) & (fp.times > 0)):
+            j = fp.predecessors[i]  # the last hop of i's shortest path
+            assert fp.times[j] + G[j, i] == pytest.approx(fp.times[i], rel=1e-12)
+        assert np.all(fp.predecessors[~np.isfinite(fp.times) | (fp.times == 0)] == -1)
+
+
+def test_first_passage_input_errors():
+    import scipy.sparse as sp
+
+    with pytest.raises(ValueError, match="square scipy.sparse"):
+        stochastic.first_passage(np.zeros((2, 2)), [0], rng=0)
+    with pytest.raises(ValueError, match="finite rates > 0"):
+        stochastic.first_passage(sp.csr_matrix(np.array([[0, -1.0], [0, 0]])), [0], rng=0)
+    with pytest.raises(ValueError, match="sources"):
+        stochastic.first_passage(sp.csr_matrix((2, 2)), [2], rng=0)
+    with pytest.raises(ValueError, match="limit must be > 0"):
+        stochastic.first_passage(sp.csr_matrix((2, 2)), [0], rng=0, limit=0.0)
