@@ -281,7 +281,8 @@ def los_probability(d, *, density: float, radius: float, robot_radius: float = 0
         robot_radius: robot radius ``r_b`` >= 0, m.
 
     Returns:
-        Probabilities in ``(0, 1]``, same shape as ``d`` (numpy scalar for a number).
+        Probabilities in ``[0, 1]`` (0 only by underflow, for ``lambda * A`` beyond ~745),
+        same shape as ``d`` (numpy scalar for a number).
 
     Raises:
         InputError: a negative, NaN or infinite argument.
@@ -846,8 +847,8 @@ class Transmissions:
                 for t, i, j in zip(self.time, self.receiver, self.sender)]
 
 
-_NO_TRANSMISSIONS = Transmissions(time=np.zeros(0), receiver=np.zeros(0, dtype=np.int64),
-                                  sender=np.zeros(0, dtype=np.int64))
+def _no_transmissions() -> Transmissions:
+    return Transmissions(time=np.zeros(0), receiver=np.zeros(0, dtype=np.int64), sender=np.zeros(0, dtype=np.int64))
 
 
 def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
@@ -916,7 +917,7 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
         raise InputError("pairs must not pair a node with itself")
     xi, xj = x[i], x[j]
     if not np.any(xi != xj):
-        return _NO_TRANSMISSIONS
+        return _no_transmissions()
     # only edges into uninformed nodes can change anything: the others are not drawn
     to_i, to_j = ~xi, ~xj
     snd = np.concatenate([j[to_i], i[to_j]])

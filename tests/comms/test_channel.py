@@ -218,7 +218,7 @@ def test_beta_models_values_registry_and_round_trip():
 def test_expected_rate_is_non_increasing_and_los_in_unit_interval(lam, rho, rb, R, k):
     d = np.linspace(0, 1.3 * R, 3001)
     p = los_probability(d, density=lam, radius=rho, robot_radius=rb)
-    assert np.all((p > 0) & (p <= 1))
+    assert np.all((p >= 0) & (p <= 1))
     assert np.all(np.diff(p) <= 1e-15)
     r = expected_rate(d, beta=BETAS[k], density=lam, radius=rho, robot_radius=rb, R=R)
     assert np.all(np.diff(r) <= 1e-14 * BETAS[k].beta0)
@@ -428,6 +428,7 @@ def test_simulated_line_of_sight_fraction_matches_the_closed_form():
     P = np.empty((2 * free.sum(), 2))
     P[0::2], P[1::2] = A[free], B[free]
     state = LinkLayer.from_space(space, R=d * 1.001, beta=1.0).update(P)
+    np.testing.assert_array_equal(state.los, link_state(space, P, R=d * 1.001, beta=1.0).los)
     own = state.pairs[:, 1] == state.pairs[:, 0] + 1
     own &= state.pairs[:, 0] % 2 == 0
     assert own.sum() == free.sum()
