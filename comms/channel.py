@@ -23,7 +23,8 @@ Model (derivations in ``docs/channel.md``; units metres and seconds):
   :func:`link_state` evaluates every in-range pair with
   ``Space.segment_query_first(p_i, p_j, 0, LOS_FILTER)`` (the reference);
   :class:`LinkLayer` computes the same predicate exactly and much faster for robots that
-  move a little per physics step (a per-pair candidate-tree cache, see its docstring).
+  move a little per physics step (a pair list and per-pair candidate trees, both exact
+  while robots stay within a margin of where they were cached; see its docstring).
   Both return a :class:`LinkState`, which converts to a :class:`rhcast.records.Links`.
 - **Transmissions.** Over a physics step of length ``h`` with the rates held,
   :func:`transmit` draws the exact informed times, relays inside the step included, with
@@ -42,7 +43,7 @@ import pymunk
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from rhcast.comms._validate import as_rng, check_index
+from rhcast.comms._validate import as_rng
 from rhcast.comms.stochastic import first_passage
 from rhcast.errors import InputError
 from rhcast.records import Links, Transmission
@@ -69,12 +70,12 @@ LOS_FILTER = pymunk.ShapeFilter(mask=TREE_CATEGORY)
 
 # --------------------------------------------------------------------------- validation
 
-def _real(name: str, value, *, positive: bool = False, allow_inf: bool = False) -> float:
-    """A finite real ``>= 0`` (``> 0`` with ``positive``; ``inf`` allowed with ``allow_inf``)."""
+def _real(name: str, value, *, positive: bool = False) -> float:
+    """A finite real ``>= 0`` (``> 0`` with ``positive``), else an InputError naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (Real, np.floating, np.integer)):
         raise InputError(f"{name} must be a real number; got {value!r}")
     v = float(value)
-    if math.isnan(v) or (math.isinf(v) and not (allow_inf and v > 0)):
+    if not math.isfinite(v):
         raise InputError(f"{name} must be a finite number; got {v!r}")
     if positive and not v > 0:
         raise InputError(f"{name} must be > 0; got {v!r}")
@@ -865,12 +866,12 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     uninformed node (nothing can happen, and the step is free); otherwise one standard
     exponential per directed edge into an uninformed node, in the order of (sender,
     receiver). So the draws are a function of the state alone, and the result does not
-    depend on the order of ``pairs``. (Duplicate pairs are rejected only among up links
-    that can carry a transmission, where they would matter.)
+    depend on the order of ``pairs``. Pairs with rate 0 are ignored.
 
     Args:
         informed: ``(n,)`` boolean (or 0/1) state at the start of the step.
-        pairs: ``(L, 2)`` node pairs (unordered, no self-pairs, no duplicates).
+        pairs: ``(L, 2)`` node pairs, unordered; among those with ``rate > 0`` no self-pairs
+            and no pair twice (in either order).
         rate: ``(L,)`` rates >= 0 (1/s), e.g. :attr:`LinkState.rate`.
         h: step length > 0, s.
         rng: numpy Generator, int seed or SeedSequence (keyword-only).
@@ -915,6 +916,9 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     i, j, r = pa[up, 0].astype(np.int64), pa[up, 1].astype(np.int64), r[up]
     if np.any(i == j):
         raise InputError("pairs must not pair a node with itself")
+    key = np.sort(np.minimum(i, j) * n + np.maximum(i, j))
+    if np.any(key[1:] == key[:-1]):
+        raise InputError("pairs must not repeat a pair (in either order)")
     xi, xj = x[i], x[j]
     if not np.any(xi != xj):
         return _no_transmissions()
@@ -923,11 +927,7 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     snd = np.concatenate([j[to_i], i[to_j]])
     rcv = np.concatenate([i[to_i], j[to_j]])
     w = np.concatenate([r[to_i], r[to_j]])
-    code = snd * n + rcv
-    order = np.argsort(code)
-    code = code[order]
-    if np.any(code[1:] == code[:-1]):
-        raise InputError("pairs must not repeat a pair (in either order)")
+    order = np.argsort(snd * n + rcv)
     indptr = np.zeros(n + 1, dtype=np.int32)  # int32 indices: scipy takes them without a copy
     np.cumsum(np.bincount(snd, minlength=n), out=indptr[1:])
     WT = sp.csr_matrix((w[order], rcv[order].astype(np.int32), indptr), shape=(n, n))

@@ -12,10 +12,10 @@ import dataclasses
 import numpy as np
 import pymunk
 import pytest
-import scipy.sparse as sp
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy import stats
+from scipy.spatial import cKDTree
 
 from rhcast.comms import channel as ch
 from rhcast.comms.channel import (
@@ -422,7 +422,6 @@ def test_simulated_line_of_sight_fraction_matches_the_closed_form():
     th = rng.uniform(0, np.pi, len(mids))
     u = 0.5 * d * np.c_[np.cos(th), np.sin(th)]
     A, B = mids - u, mids + u
-    from scipy.spatial import cKDTree
     kd = cKDTree(C)
     free = (kd.query(A)[0] > rho + rb) & (kd.query(B)[0] > rho + rb)
     P = np.empty((2 * free.sum(), 2))
