@@ -149,7 +149,8 @@ class Links(Record):
         pairs: ``(L, 2)`` unordered pairs ``i < j`` (within the planning range).
         distance: ``(L,)`` centre distance, m.
         in_range: ``(L,)`` ``distance <= R``.
-        los: ``(L,)`` clear line of sight (no tree between the centres).
+        los: ``(L,)`` clear line of sight (no tree between the centres); evaluated only for
+            in-range pairs, ``False`` beyond ``R``.
         rate: ``(L,)`` instantaneous transmission rate ``beta(d) * los * in_range``, 1/s,
             the same in both directions.
     """
