@@ -16,7 +16,6 @@ Speed targets are reported (``met``), never asserted: benchmarks are not tests.
 
 from __future__ import annotations
 
-import json
 import platform
 import statistics
 import time
@@ -31,6 +30,7 @@ import scipy
 from rhcast import __version__
 from rhcast.comms import exact, moment_closure, stochastic
 from rhcast.errors import ConfigError
+from rhcast.tools import io
 from rhcast.tools.graphs import connected_gnp, mean_degree_gnp, receiver_split_rates, unit_rates
 
 __all__ = [
@@ -387,8 +387,6 @@ def run_models(config: BenchConfig | None = None, *, ticks: dict[str, Tick] | No
 
 
 def write_report(report: BenchReport, path: Path) -> Path:
-    """Write ``report.to_json()`` to ``path`` (parents created); returns ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(report.to_json(), indent=2) + "\n")
-    return path
+    """Write ``report.to_json()`` to ``path`` with :func:`rhcast.tools.io.write_json`; returns ``path``."""
+    return io.write_json(report.to_json(), path)
 

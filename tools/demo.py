@@ -9,7 +9,6 @@ exact ``E[t_b]`` against the sample mean. :func:`run_demo` returns the numbers,
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 from rhcast import __version__
 from rhcast.comms import exact, moment_closure, stochastic
 from rhcast.errors import ConfigError
+from rhcast.tools import io
 from rhcast.tools.graphs import connected_gnp, unit_rates
 
 __all__ = [
@@ -235,7 +235,5 @@ def to_json(result: DemoResult) -> dict[str, Any]:
 
 
 def write_json(result: DemoResult, path: Path) -> Path:
-    """Write :func:`to_json` of ``result`` to ``path`` (parents created); returns ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(to_json(result), indent=2) + "\n")
-    return path
+    """Write :func:`to_json` of ``result`` to ``path`` with :func:`rhcast.tools.io.write_json`; returns ``path``."""
+    return io.write_json(to_json(result), path)
