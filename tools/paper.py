@@ -39,6 +39,8 @@ import json
 import math
 import multiprocessing
 import os
+import signal
+import threading
 import time
 import warnings
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -56,12 +58,15 @@ from rhcast.comms.stochastic import informed_counts
 from rhcast.control import OpenLoop, RecedingHorizonController, expected_broadcast_time_bound, run_network
 from rhcast.control import STATUSES, share_optimal
 from rhcast.errors import ConfigError
+from rhcast.tools import io
 from rhcast.tools.graphs import connected_gnp
+from rhcast.tools.io import Journal
 
 __all__ = [
     "FRACTIONS", "METHODS", "METHOD_LABELS", "CellSpec", "CELLS", "PAPER_TABLE1", "PAPER_GAINS", "SEMANTICS",
     "TrialTask", "MethodRecord", "TrialRecord", "PaperConfig", "PaperResult", "SweepConfig", "SweepResult",
-    "CONTROLLER", "controller_settings", "trial_tasks", "run_trial", "run_tasks", "run_paper", "stage_times",
+    "CONTROLLER", "controller_settings", "trial_tasks", "paper_tasks", "sweep_tasks", "trial_key", "trial_journal",
+    "run_trial", "run_tasks", "run_paper", "stage_times",
     "summarize", "timing", "informed_curves", "bar_grid", "table1_markdown", "write_outputs", "load_result",
     "run_sweep", "sweep_summary", "write_sweep",
 ]
@@ -255,6 +260,19 @@ class MethodRecord:
             "all_optimal": self.all_optimal,
         }
 
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> "MethodRecord":
+        """Inverse of :meth:`to_json` (``None`` times back to ``inf``); exact for every number."""
+        return cls(
+            method=d["method"], graph_seed=int(d["graph_seed"]), source=int(d["source"]),
+            sim_seed=int(d["sim_seed"]), edges_digest=d["edges_digest"], n_edges=int(d["n_edges"]),
+            informed_times=_array(d["informed_times"]), stage_times=_array(d["stage_times"]),
+            broadcast_time=math.inf if d["broadcast_time"] is None else float(d["broadcast_time"]),
+            complete=bool(d["complete"]), n_decisions=int(d["n_decisions"]), statuses=tuple(d["statuses"]),
+            costs=_array(d["costs"], missing=math.nan), slacks=_array(d["slacks"], missing=math.nan),
+            solve_times=_array(d["solve_times"], missing=math.nan), all_optimal=bool(d["all_optimal"]),
+        )
+
 
 @dataclass(frozen=True)
 class TrialRecord:
@@ -288,6 +306,15 @@ class TrialRecord:
                 "sim_seed": self.sim_seed, "r": self.r, "seconds": self.seconds, "cpu_seconds": self.cpu_seconds,
                 "methods": {m: rec.to_json() for m, rec in self.methods.items()}}
 
+    @classmethod
+    def from_json(cls, t: Mapping[str, Any]) -> "TrialRecord":
+        """Inverse of :meth:`to_json`."""
+        cpu = t.get("cpu_seconds")
+        return cls(cell=t["cell"], index=int(t["index"]), graph_seed=int(t["graph_seed"]), source=int(t["source"]),
+                   sim_seed=int(t["sim_seed"]), r=float(t["r"]),
+                   methods={m: MethodRecord.from_json(d) for m, d in t["methods"].items()},
+                   seconds=float(t["seconds"]), cpu_seconds=math.nan if cpu is None else float(cpu))
+
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
@@ -295,6 +322,11 @@ def _finite(x: float) -> float | None:
 
 def _finite_list(a: np.ndarray) -> list[float | None]:
     return [_finite(float(v)) for v in np.asarray(a, dtype=np.float64).ravel()]
+
+
+def _array(values: Sequence[float | None], missing: float = math.inf) -> np.ndarray:
+    """Floats back from JSON, ``None`` as ``missing`` (``inf`` for times never reached)."""
+    return np.array([missing if v is None else v for v in values], dtype=np.float64)
 
 
 # ---------------------------------------------------------------------- one trial
@@ -433,11 +465,52 @@ PREDICTOR_MODULES = ("rhcast.comms.sensitivity", "rhcast.comms.closure_sensitivi
 
 
 def _init_worker() -> None:
+    # Ctrl-C reaches every process of the terminal's process group: the parent alone handles
+    # it (it terminates the workers), so workers ignore it instead of printing tracebacks
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     for k in THREAD_ENV:
         os.environ.setdefault(k, "1")
     for name in PREDICTOR_MODULES:
         with contextlib.suppress(ImportError):  # reported by the trial that needs it
             importlib.import_module(name)
+
+
+@contextlib.contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT in this process for the block (main thread only; elsewhere a no-op).
+
+    Processes spawned inside the block inherit the ignored disposition, and a Python started
+    with SIGINT ignored keeps it ignored, so a worker can never raise KeyboardInterrupt, not
+    even while it is still importing (before :func:`_init_worker` runs).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and terminate the workers now (running trials are lost).
+
+    ``shutdown(cancel_futures=True)`` alone would wait for the running trials (tens of seconds
+    on the 100-node cell); the executor has no public way to terminate its workers before
+    Python 3.14, hence ``_processes``.
+    """
+    with _sigint_ignored():  # a second Ctrl-C must not interrupt the clean-up
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():  # pragma: no cover (SIGTERM is not blocked by the workers)
+                p.kill()
+                p.join()
 
 
 Tick = Callable[[str], None]
@@ -447,7 +520,42 @@ def _noop(_: str) -> None:
     return None
 
 
-def run_tasks(tasks: Sequence[TrialTask], *, workers: int = 2, tick: Tick = _noop) -> list[TrialRecord]:
+def trial_key(task: TrialTask) -> str:
+    """Journal key of a trial: digest of everything that determines its record (cell, seeds, source)."""
+    return io.digest(asdict(task))
+
+
+def _code_digest() -> str:
+    """SHA-1 of the source files a trial's result depends on (models, controller, this module)."""
+    files: list[Path] = []
+    for name in ("rhcast.comms", "rhcast.control"):
+        files += sorted(Path(importlib.import_module(name).__file__).parent.glob("*.py"))
+    files += [Path(__file__), Path(importlib.import_module("rhcast.tools.graphs").__file__)]
+    h = hashlib.sha1()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
+def trial_journal(path: Path) -> Journal:
+    """The journal of finished trials at ``path`` (``OUT/trials.partial.jsonl`` for ``rhcast paper``).
+
+    Its header pins what a trial's result depends on besides its task: the rhcast version, a
+    digest of the model and controller source, the controller settings and the numerical
+    libraries' versions; a journal written under another header is started afresh by
+    :meth:`~rhcast.tools.io.Journal.open`. Pass it to :func:`run_paper` or :func:`run_sweep`.
+    """
+    import cvxpy
+    import scipy
+
+    header = {"kind": "rhcast paper trials", "rhcast": __version__, "code": _code_digest(),
+              "controller": controller_settings(),
+              "libraries": {"numpy": np.__version__, "scipy": scipy.__version__, "cvxpy": cvxpy.__version__}}
+    return Journal(path, header)
+
+
+def run_tasks(tasks: Sequence[TrialTask], *, workers: int = 2, tick: Tick = _noop,
+              journal: Journal | None = None) -> list[TrialRecord]:
     """Run :func:`run_trial` on every task in ``workers`` spawned processes.
 
     Larger cells are submitted first (better load balance); the result is in task order, so
@@ -456,35 +564,61 @@ def run_tasks(tasks: Sequence[TrialTask], *, workers: int = 2, tick: Tick = _noo
     Workers are *spawned* (no fork of a threaded parent), so a script that calls this must
     keep its top level under ``if __name__ == "__main__":``, as multiprocessing requires.
 
+    With a ``journal`` (opened), trials found in it are read back instead of run, and every
+    trial is added to it as soon as it finishes. On Ctrl-C (``KeyboardInterrupt``) or a failed
+    trial the workers are terminated at once and the exception propagates; the journal then
+    holds every trial that finished, and a call with the same journal resumes from there.
+
     Args:
         tasks: trials to run.
         workers: processes (>= 1).
-        tick: called with the cell name after every finished trial (progress display).
+        tick: called with the cell name after every finished (or resumed) trial.
+        journal: finished trials, read and appended (:func:`trial_journal`), or ``None``.
 
     Raises:
         ConfigError: ``workers < 1``.
     """
     if not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ConfigError(f"workers must be an integer >= 1; got {workers!r}")
-    if not tasks:
-        return []
     results: list[TrialRecord | None] = [None] * len(tasks)
-    order = sorted(range(len(tasks)), key=lambda i: (-tasks[i].cell.n * len(tasks[i].cell.methods), i))
+    keys = [trial_key(t) for t in tasks] if journal is not None else []
+    if journal is not None:
+        for i, key in enumerate(keys):
+            if key in journal:
+                results[i] = TrialRecord.from_json(journal[key])
+                tick(tasks[i].cell.name)
+    todo = sorted((i for i in range(len(tasks)) if results[i] is None),
+                  key=lambda i: (-tasks[i].cell.n * len(tasks[i].cell.methods), i))
+    if not todo:
+        return results  # type: ignore[return-value]
     ctx = multiprocessing.get_context("spawn")
-    with _single_thread_env(), ProcessPoolExecutor(max_workers=min(int(workers), len(tasks)), mp_context=ctx,
-                                                   initializer=_init_worker) as pool:
-        futures = {pool.submit(run_trial, tasks[i]): i for i in order}
+    # workers are spawned inside submit(): start them with one BLAS thread and SIGINT ignored
+    with _single_thread_env(), _sigint_ignored():
+        pool = ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx,
+                                   initializer=_init_worker)
+        futures = {pool.submit(run_trial, tasks[i]): i for i in todo}
+    try:
         pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = futures[fut]
-                    results[i] = fut.result()  # re-raises a worker's exception
-                    tick(tasks[i].cell.name)
-        except BaseException:
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            failed: BaseException | None = None
+            for fut in sorted(done, key=futures.__getitem__):
+                i = futures[fut]
+                try:
+                    rec = fut.result()
+                except Exception as exc:  # keep the other finished trials of this batch
+                    failed = failed or exc
+                    continue
+                results[i] = rec
+                if journal is not None:
+                    journal.add(keys[i], rec.to_json())
+                tick(tasks[i].cell.name)
+            if failed is not None:
+                raise failed  # a worker's exception, re-raised here
+    except BaseException:
+        _stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
     return results  # type: ignore[return-value]
 
 
@@ -533,13 +667,22 @@ class PaperResult:
     workers: int
 
 
-def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick = _noop) -> PaperResult:
+def paper_tasks(config: PaperConfig) -> list[TrialTask]:
+    """Every trial of :func:`run_paper` for ``config``, cell by cell, in trial order."""
+    return [t for cell in config.cells for t in trial_tasks(cell, config.trials, config.seed)]
+
+
+def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick = _noop,
+              journal: Journal | None = None) -> PaperResult:
     """Run every trial of every cell of ``config``.
 
     Args:
         config: trials, seed and cells (default :class:`PaperConfig()`: 200 trials, both cells).
         workers: processes (>= 1); the records do not depend on it.
-        tick: called with the cell name after every finished trial.
+        tick: called with the cell name after every finished (or resumed) trial.
+        journal: an opened :func:`trial_journal`: its trials are reused and every finished
+            trial is added as it completes, so an interrupted run resumes (see :func:`run_tasks`).
+            The records, hence :func:`summarize`, are the same as without a journal.
 
     Example:
         >>> res = run_paper(PaperConfig(trials=2, cells=(CELLS["15"],)), workers=1)  # doctest: +SKIP
@@ -547,8 +690,7 @@ def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick
     """
     config = config or PaperConfig()
     start = time.perf_counter()
-    tasks = [t for cell in config.cells for t in trial_tasks(cell, config.trials, config.seed)]
-    records = run_tasks(tasks, workers=workers, tick=tick)
+    records = run_tasks(paper_tasks(config), workers=workers, tick=tick, journal=journal)
     by_cell: dict[str, list[TrialRecord]] = {c.name: [] for c in config.cells}
     for rec in records:
         by_cell[rec.cell].append(rec)
@@ -804,12 +946,6 @@ def table1_markdown(doc: Mapping[str, Any], times: Mapping[str, Any] | None = No
 # ---------------------------------------------------------------------- outputs
 
 
-def _write_json(obj: Any, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=2, allow_nan=False) + "\n")
-    return path
-
-
 def write_outputs(result: PaperResult, out: Path, *, figures: bool = True) -> dict[str, Path]:
     """Write ``table1.json``, ``table1.md``, ``timing.json``, ``trials.json`` and the figures.
 
@@ -823,14 +959,12 @@ def write_outputs(result: PaperResult, out: Path, *, figures: bool = True) -> di
     doc = summarize(result)
     times = timing(result)
     paths = {
-        "table1.json": _write_json(doc, out / "table1.json"),
-        "timing.json": _write_json(times, out / "timing.json"),
-        "trials.json": _write_json({c: [r.to_json() for r in recs] for c, recs in result.trials.items()},
-                                   out / "trials.json"),
+        "table1.json": io.write_json(doc, out / "table1.json"),
+        "timing.json": io.write_json(times, out / "timing.json"),
+        "trials.json": io.write_json({c: [r.to_json() for r in recs] for c, recs in result.trials.items()},
+                                     out / "trials.json"),
     }
-    md = out / "table1.md"
-    md.write_text(table1_markdown(doc, times))
-    paths["table1.md"] = md
+    paths["table1.md"] = io.write_text(table1_markdown(doc, times), out / "table1.md")
     if figures:
         from rhcast.tools.paper_plots import plot_bars, plot_diff  # matplotlib only when drawing
 
@@ -841,22 +975,6 @@ def write_outputs(result: PaperResult, out: Path, *, figures: bool = True) -> di
             paths[bar] = plot_bars(cell, recs, out / bar)
             paths[diff] = plot_diff(cell, recs, out / diff)
     return paths
-
-
-def _array(values: Sequence[float | None]) -> np.ndarray:
-    return np.array([np.inf if v is None else v for v in values], dtype=np.float64)
-
-
-def _method_from_json(d: Mapping[str, Any]) -> MethodRecord:
-    return MethodRecord(
-        method=d["method"], graph_seed=int(d["graph_seed"]), source=int(d["source"]), sim_seed=int(d["sim_seed"]),
-        edges_digest=d["edges_digest"], n_edges=int(d["n_edges"]), informed_times=_array(d["informed_times"]),
-        stage_times=_array(d["stage_times"]),
-        broadcast_time=math.inf if d["broadcast_time"] is None else float(d["broadcast_time"]),
-        complete=bool(d["complete"]), n_decisions=int(d["n_decisions"]), statuses=tuple(d["statuses"]),
-        costs=np.array(d["costs"], dtype=np.float64), slacks=np.array(d["slacks"], dtype=np.float64),
-        solve_times=np.array(d["solve_times"], dtype=np.float64), all_optimal=bool(d["all_optimal"]),
-    )
 
 
 def load_result(out: Path) -> PaperResult:
@@ -873,12 +991,7 @@ def load_result(out: Path) -> PaperResult:
         cfg = doc["config"]
         cells = tuple(CellSpec(**{**c, "methods": tuple(c["methods"])}) for c in cfg["cells"])
         config = PaperConfig(trials=int(cfg["trials"]), seed=int(cfg["seed"]), cells=cells)
-        trials = {c.name: [TrialRecord(
-            cell=t["cell"], index=int(t["index"]), graph_seed=int(t["graph_seed"]), source=int(t["source"]),
-            sim_seed=int(t["sim_seed"]), r=float(t["r"]),
-            methods={m: _method_from_json(d) for m, d in t["methods"].items()},
-            seconds=float(t["seconds"]), cpu_seconds=float(t.get("cpu_seconds", math.nan)),
-        ) for t in raw[c.name]] for c in cells}
+        trials = {c.name: [TrialRecord.from_json(t) for t in raw[c.name]] for c in cells}
     except (OSError, KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"{out} does not hold a readable rhcast paper run (table1.json + trials.json): "
                           f"{exc!r}") from exc
@@ -936,18 +1049,24 @@ class SweepResult:
     wall_seconds: float
 
 
-def run_sweep(config: SweepConfig | None = None, *, workers: int = 2, tick: Tick = _noop) -> SweepResult:
-    """Run the controlled methods at every ``r`` and the open loop once, on the same paired trials.
-
-    Tasks are one trial at one ``r`` (all controlled methods inside); ``tick`` gets ``"sweep"``.
-    """
-    config = config or SweepConfig()
-    start = time.perf_counter()
+def sweep_tasks(config: SweepConfig) -> list[TrialTask]:
+    """Every task of :func:`run_sweep`: the trials at each ``r`` in order, then the open loop."""
     base = trial_tasks(config.cell, config.trials, config.seed)
     tasks = [replace(t, cell=replace(config.cell, name="sweep", r=r, methods=config.methods))
              for r in config.r_values for t in base]
-    tasks += [replace(t, cell=replace(config.cell, name="sweep", methods=("open_loop",))) for t in base]
-    recs = run_tasks(tasks, workers=workers, tick=tick)
+    return tasks + [replace(t, cell=replace(config.cell, name="sweep", methods=("open_loop",))) for t in base]
+
+
+def run_sweep(config: SweepConfig | None = None, *, workers: int = 2, tick: Tick = _noop,
+              journal: Journal | None = None) -> SweepResult:
+    """Run the controlled methods at every ``r`` and the open loop once, on the same paired trials.
+
+    Tasks are one trial at one ``r`` (all controlled methods inside); ``tick`` gets ``"sweep"``;
+    ``journal`` as in :func:`run_paper`.
+    """
+    config = config or SweepConfig()
+    start = time.perf_counter()
+    recs = run_tasks(sweep_tasks(config), workers=workers, tick=tick, journal=journal)
     k = config.trials
     by_r = [recs[i * k:(i + 1) * k] for i in range(len(config.r_values))]
     return SweepResult(config=config, by_r=by_r, open_loop=recs[-k:], wall_seconds=time.perf_counter() - start)
@@ -992,5 +1111,5 @@ def write_sweep(result: SweepResult, out: Path) -> dict[str, Path]:
 
     out = Path(out)
     doc = sweep_summary(result)
-    return {"cost_speed.json": _write_json(doc, out / "cost_speed.json"),
+    return {"cost_speed.json": io.write_json(doc, out / "cost_speed.json"),
             "cost_speed.png": plot_cost_speed(doc, out / "cost_speed.png")}

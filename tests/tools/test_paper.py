@@ -218,3 +218,55 @@ def test_cli_paper_rejects_unknown_cell(tmp_path):
     assert result.exit_code != 0
     assert "'--cells'" in result.output
     assert not (tmp_path / "table1.json").exists()
+
+
+#: A 6-node cell: trials take a tenth of a second, so interruption and resumption are cheap to test.
+TINY = replace(CELLS["15"], name="tiny", n=6, p=0.6)
+
+
+def test_interrupted_run_resumes_to_the_same_outputs(tmp_path):
+    config = PaperConfig(trials=5, seed=3, cells=(TINY,))
+    whole = write_outputs(run_paper(config, workers=1), tmp_path / "whole", figures=False)
+
+    path = tmp_path / "resumed" / "trials.partial.jsonl"
+    seen = []
+
+    def interrupt_after_two(cell):
+        seen.append(cell)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with paper.trial_journal(path) as journal, pytest.raises(KeyboardInterrupt):
+        run_paper(config, workers=1, tick=interrupt_after_two, journal=journal)
+    with paper.trial_journal(path) as journal:
+        kept = {k: journal[k] for k in map(paper.trial_key, paper.paper_tasks(config)) if k in journal}
+        assert len(kept) == 2
+        result = run_paper(config, workers=1, journal=journal)
+        assert len(journal) == 5
+    resumed = write_outputs(result, tmp_path / "resumed", figures=False)
+
+    assert resumed["table1.json"].read_text() == whole["table1.json"].read_text()
+    fresh = {t["index"]: t for t in json.loads(whole["trials.json"].read_text())["tiny"]}
+    again = {t["index"]: t for t in json.loads(resumed["trials.json"].read_text())["tiny"]}
+    wall = ("seconds", "cpu_seconds", "solve_times")  # wall-clock fields differ between any two runs
+
+    def reproducible(t):
+        return {k: ({m: {f: v for f, v in r.items() if f not in wall} for m, r in v.items()} if k == "methods" else v)
+                for k, v in t.items() if k not in wall}
+
+    assert sorted(again) == list(range(5))
+    for k in range(5):
+        assert reproducible(again[k]) == reproducible(fresh[k])
+    # the two kept trials were read back, not run again (their wall-clock seconds are the saved ones)
+    for rec in kept.values():
+        assert again[rec["index"]] == rec
+
+
+def test_journal_of_another_code_version_is_not_reused(tmp_path, monkeypatch):
+    config = PaperConfig(trials=1, seed=0, cells=(TINY,))
+    path = tmp_path / "trials.partial.jsonl"
+    with paper.trial_journal(path) as journal:
+        run_paper(config, workers=1, journal=journal)
+    monkeypatch.setattr(paper, "_code_digest", lambda: "edited")
+    with paper.trial_journal(path) as journal:
+        assert len(journal) == 0 and journal.discarded == 1
