@@ -1,34 +1,33 @@
 """The ``rhcast`` command line (console script ``rhcast = rhcast.tools.cli:main``).
 
-Commands are thin: they validate options, call a library function of :mod:`rhcast.tools`,
-and print rich tables (stdout) and progress (stderr). Heavy modules (matplotlib, the
-benchmarks) are imported inside the command that needs them, to keep ``--help`` quick. New commands are added with
-``@app.command()`` or, for a group, ``app.add_typer(sub_app, name=...)``.
+Commands are thin: they validate options, check output paths, call a library function of
+:mod:`rhcast.tools`, and print rich tables (stdout) and progress (stderr). Every command
+follows the contract of :mod:`rhcast.tools.clikit` (docs/cli.md): exit codes 0/1/2/130,
+``error: ...`` on stderr, output paths checked before computing, Ctrl-C stops promptly and
+says what was kept. Heavy modules (matplotlib, the benchmarks, the controller) are imported
+inside the command that needs them, to keep ``--help`` quick. New commands are added with
+``@app.command()`` or, for a group, ``app.add_typer(clikit.App(...), name=...)``.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
-from typing import Annotated, Any, Callable, Optional
+from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from rhcast import __version__
 from rhcast.errors import ConfigError
+from rhcast.tools.clikit import (App, check_out_dir, check_out_file, in_range, interruptible, print_table, progress,
+                                 rule, say, subset_of)
 from rhcast.tools.demo import check_option
 
 __all__ = ["app", "bench_app", "main"]
 
-app = typer.Typer(
-    name="rhcast",
-    help="Receding-horizon control of information broadcast in stochastic robot networks.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_show_locals=False,
-)
-bench_app = typer.Typer(help="Speed benchmarks (median wall-clock time over repeats).", no_args_is_help=True)
+app = App(name="rhcast", help="Receding-horizon control of information broadcast in stochastic robot networks.")
+bench_app = App(help="Speed benchmarks (median wall-clock time over repeats).")
 app.add_typer(bench_app, name="bench")
 
 
@@ -47,26 +46,19 @@ def _root(
     """Receding-horizon control of information broadcast in stochastic robot networks."""
 
 
-def _rule(name: str) -> Callable[[Any], Any]:
-    """Typer callback that checks option ``name`` against :data:`rhcast.tools.demo.OPTION_RULES`."""
-
-    def check(value: Any) -> Any:
-        msg = check_option(name, value)
-        if msg is not None:
-            raise typer.BadParameter(msg)
-        return value
-
-    return check
+def _demo_rule(name: str):
+    """Typer callback checking demo option ``name`` against :data:`rhcast.tools.demo.OPTION_RULES`."""
+    return rule(partial(check_option, name))
 
 
 @app.command(help="Compare exact, moment-closure and Monte Carlo broadcast on a small random graph.")
 def demo(
-    n: Annotated[int, typer.Option(callback=_rule("n"), help="Nodes, 2..20 (exact chain).")] = 10,
-    p: Annotated[float, typer.Option(callback=_rule("p"), help="Erdős–Rényi edge probability, 0 < p <= 1.")]
+    n: Annotated[int, typer.Option(callback=_demo_rule("n"), help="Nodes, 2..20 (exact chain).")] = 10,
+    p: Annotated[float, typer.Option(callback=_demo_rule("p"), help="Erdős–Rényi edge probability, 0 < p <= 1.")]
     = 0.35,
-    seed: Annotated[int, typer.Option(callback=_rule("seed"), help="Graph and Monte Carlo seed.")] = 0,
-    samples: Annotated[int, typer.Option(callback=_rule("samples"), help="Monte Carlo runs, >= 100.")] = 5000,
-    t_max: Annotated[float, typer.Option(callback=_rule("t_max"), help="End of the time grid.")] = 6.0,
+    seed: Annotated[int, typer.Option(callback=_demo_rule("seed"), help="Graph and Monte Carlo seed, >= 0.")] = 0,
+    samples: Annotated[int, typer.Option(callback=_demo_rule("samples"), help="Monte Carlo runs, >= 100.")] = 5000,
+    t_max: Annotated[float, typer.Option(callback=_demo_rule("t_max"), help="End of the time grid, > 0.")] = 6.0,
     out: Annotated[Path, typer.Option(help="Output folder for demo.png and demo.json.")] = Path("out/demo"),
 ) -> None:
     """Run the demo and write ``OUT/demo.png`` and ``OUT/demo.json``; print a summary table.
@@ -83,31 +75,26 @@ def demo(
     from rhcast.tools.demo_plot import plot_demo
     from rhcast.tools.tables import demo_table
 
+    check_out_dir(out, option="--out")
     config = DemoConfig(n=n, p=p, seed=seed, samples=samples, t_max=t_max)
-    err = Console(stderr=True)
-    with err.status("exact chain, moment closure and Monte Carlo ..."):
+    with interruptible("nothing was written"), Console(stderr=True).status(
+            "exact chain, moment closure and Monte Carlo ..."):
         try:
             result = run_demo(config)
         except ConfigError as exc:  # no connected graph for this (n, p)
             raise typer.BadParameter(str(exc), param_hint="'--p'") from exc
     png = plot_demo(result, out / "demo.png")
     js = write_json(result, out / "demo.json")
-    console = Console()
-    console.print(demo_table(result))
-    console.print(f"wrote {png} and {js}")
-
-
-def _progress() -> Progress:
-    return Progress(TextColumn("{task.description:<11}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[label]}"), TimeElapsedColumn(),
-                    console=Console(stderr=True), transient=True)
+    print_table(demo_table(result))
+    say(f"wrote {png} and {js}")
 
 
 @bench_app.command(help="Time the exact chain, moment closure and stochastic simulation (vs EoN).")
 def models(
-    repeat: Annotated[Optional[int], typer.Option(min=1, help="Timed calls per row (5; 2 with --quick).")] = None,
+    repeat: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                  help="Timed calls per row, >= 1 (5; 2 with --quick).")] = None,
     quick: Annotated[bool, typer.Option("--quick", help="Small sizes for a smoke run (< 20 s).")] = False,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the graphs and samples.")] = 0,
+    seed: Annotated[int, typer.Option(callback=in_range(ge=0), help="Seed of the graphs and samples, >= 0.")] = 0,
     out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
 ) -> None:
     """Run :func:`rhcast.tools.bench.run_models` and print one table per part.
@@ -121,32 +108,32 @@ def models(
     from rhcast.tools.bench import BenchConfig, eon_available, planned_calls, run_models, write_report
     from rhcast.tools.tables import bench_tables
 
+    if out is not None:
+        check_out_file(out, option="--out")
     if quick:
         config = BenchConfig.quick(repeat=repeat or 2, seed=seed)
     else:
         config = BenchConfig(repeat=repeat or 5, seed=seed)
-    console = Console()
     eon = eon_available()
     if not eon:
-        console.print("[yellow]note:[/] EoN is not installed (pip install 'rhcast[bench]'); "
-                      "part c shows rhcast only.")
-    with _progress() as progress:
+        say("note: EoN is not installed (pip install 'rhcast[bench]'); part c shows rhcast only.", style="yellow")
+    with interruptible("nothing was written (the rows are written when every part is done)"), progress() as bars:
         ticks = {}
         for part, total in planned_calls(config, eon=eon).items():
-            task = progress.add_task(part, total=total, label="")
-            ticks[part] = lambda label, task=task: progress.update(task, advance=1, label=label)
+            task = bars.add_task(part, total=total, label="")
+            ticks[part] = lambda label, task=task: bars.update(task, advance=1, label=label)
         report = run_models(config, ticks=ticks, use_eon=eon)
     for table in bench_tables(report):
-        console.print(table)
+        print_table(table)
     if out is not None:
-        console.print(f"wrote {write_report(report, out)}")
+        say(f"wrote {write_report(report, out)}")
 
 
 @bench_app.command(help="Time the controller's steps in closed loop (exact n=15, rmc n=100, onehop).")
 def controller(
-    runs: Annotated[int, typer.Option(min=1, help="Closed-loop runs per case.")] = 5,
+    runs: Annotated[int, typer.Option(callback=in_range(ge=1), help="Closed-loop runs per case, >= 1.")] = 5,
     quick: Annotated[bool, typer.Option("--quick", help="Only the first step of one run per case.")] = False,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the graphs and simulator.")] = 0,
+    seed: Annotated[int, typer.Option(callback=in_range(ge=0), help="Seed of the graphs and simulator, >= 0.")] = 0,
     out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
 ) -> None:
     """Run :func:`rhcast.tools.bench_controller.bench_controller` and print its table.
@@ -157,41 +144,47 @@ def controller(
         seed: graph and simulator seed.
         out: JSON file for the rows.
     """
-    import json
-
     from rhcast.tools.bench_controller import CASES, bench_controller, controller_table
+    from rhcast.tools.io import write_json
 
-    with _progress() as progress:
-        task = progress.add_task("controller", total=len(CASES) * (1 if quick else runs), label="")
-        rows = bench_controller(runs, seed=seed, quick=quick,
-                                tick=lambda label: progress.update(task, advance=1, label=label))
-    Console(width=max(140, Console().width)).print(controller_table(rows))
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps([r.as_dict() for r in rows], indent=2))
-        Console().print(f"wrote {out}")
+        check_out_file(out, option="--out")
+    with interruptible("nothing was written (the rows are written when every case is done)"), progress() as bars:
+        task = bars.add_task("controller", total=len(CASES) * (1 if quick else runs), label="")
+        rows = bench_controller(runs, seed=seed, quick=quick,
+                                tick=lambda label: bars.update(task, advance=1, label=label))
+    print_table(controller_table(rows))
+    if out is not None:
+        say(f"wrote {write_json([r.as_dict() for r in rows], out)}")
 
 
 def _cells(value: str) -> str:
     """Typer callback: ``--cells`` is a comma-separated subset of the paper's cells."""
-    from rhcast.tools.paper import CELLS
+    from rhcast.tools.paper import CELLS  # the controller stack, imported only when the command runs
 
-    names = [c.strip() for c in value.split(",") if c.strip()]
-    bad = [c for c in names if c not in CELLS]
-    if not names or bad or len(set(names)) != len(names):
-        raise typer.BadParameter(f"must be a comma-separated subset of {','.join(CELLS)} without repeats; "
-                                 f"got {value!r}")
-    return value
+    return subset_of(CELLS)(value)
+
+
+def _resume_note(journal, done: int, total: int, what: str) -> None:
+    if journal.discarded:
+        say(f"note: {journal.path} was written by other code or settings; its {journal.discarded} {what} "
+            "are not reused", err=True)
+    if done:
+        say(f"resuming: {done} of {total} {what} already finished in {journal.path}", err=True)
 
 
 @app.command(help="Reproduce the paper's Table 1 and Figures 2-3 with many paired trials "
-                  "(--sweep: the cost-versus-speed sweep over r instead).")
+                  "(--sweep: the cost-versus-speed sweep over r instead). An interrupted run "
+                  "resumes: finished trials are kept in OUT/trials.partial.jsonl.")
 def paper(
-    trials: Annotated[Optional[int], typer.Option(min=1, help="Paired trials per cell (200; 20 with --quick; "
-                                                              "sweep: 30, 8 with --quick).")] = None,
+    trials: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                  help="Paired trials per cell, >= 1 (200; 20 with --quick; "
+                                                       "sweep: 30, 8 with --quick).")] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/paper"),
-    seed: Annotated[int, typer.Option(min=0, help="Root seed of every graph, source and simulation.")] = 0,
-    workers: Annotated[int, typer.Option(min=1, help="Worker processes (results do not depend on it).")] = 2,
+    seed: Annotated[int, typer.Option(callback=in_range(ge=0),
+                                      help="Root seed of every graph, source and simulation, >= 0.")] = 0,
+    workers: Annotated[int, typer.Option(callback=in_range(ge=1),
+                                         help="Worker processes, >= 1 (results do not depend on it).")] = 2,
     quick: Annotated[bool, typer.Option("--quick", help="Fewer trials for a smoke run (< 3 min on 2 cores).")]
     = False,
     cells: Annotated[str, typer.Option(callback=_cells, help="Cells to run, comma-separated: 15, 100.")]
@@ -202,6 +195,10 @@ def paper(
     """Run :func:`rhcast.tools.paper.run_paper` (or :func:`~rhcast.tools.paper.run_sweep`) and write
     ``OUT/table1.json``, ``table1.md``, ``timing.json``, ``trials.json`` and the four figures.
 
+    Finished trials are appended to ``OUT/trials.partial.jsonl`` (``cost_speed.partial.jsonl``
+    for the sweep) as they complete; a re-run with the same options reads them back and runs
+    only the rest, with the same final outputs; the file is deleted once the outputs are written.
+
     Args:
         trials: paired trials per cell.
         out: output folder.
@@ -211,35 +208,55 @@ def paper(
         cells: comma-separated cell names.
         sweep: run the cost-versus-speed sweep instead of Table 1.
     """
-    from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize,
-                                    sweep_summary, write_outputs, write_sweep)
+    from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, paper_tasks, run_paper, run_sweep, summarize,
+                                    sweep_summary, sweep_tasks, trial_journal, trial_key, write_outputs, write_sweep)
     from rhcast.tools.paper_tables import gains_table, sweep_table, table1_table
 
-    console = Console()
+    check_out_dir(out, option="--out")
     if sweep:
         config = SweepConfig(trials=trials or (8 if quick else 30), seed=seed)
-        total = config.trials * (len(config.r_values) + 1)
-        with _progress() as progress:
-            task = progress.add_task("sweep", total=total, label=f"r in {list(config.r_values)}")
-            result = run_sweep(config, workers=workers, tick=lambda _: progress.update(task, advance=1))
-        paths = write_sweep(result, out)
-        console.print(sweep_table(sweep_summary(result)))
-        console.print(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
+        tasks = sweep_tasks(config)
+        journal = trial_journal(out / "cost_speed.partial.jsonl")
     else:
         names = [c.strip() for c in cells.split(",") if c.strip()]
         config = PaperConfig(trials=trials or (20 if quick else 200), seed=seed,
                              cells=tuple(CELLS[c] for c in names))
-        with _progress() as progress:
-            bars = {c: progress.add_task(f"{c} nodes", total=config.trials, label="") for c in names}
-            result = run_paper(config, workers=workers, tick=lambda c: progress.update(bars[c], advance=1))
+        tasks = paper_tasks(config)
+        journal = trial_journal(out / "trials.partial.jsonl")
+    keys = [trial_key(t) for t in tasks]
+    journal.open()
+    _resume_note(journal, sum(k in journal for k in keys), len(tasks), "trials")
+
+    def kept() -> str:
+        done = sum(k in journal for k in keys)
+        return (f"{done} of {len(tasks)} trials finished and are saved in {journal.path}; "
+                "run the same command again to resume")
+
+    with journal, interruptible(kept):
+        if sweep:
+            with progress() as bars:
+                task = bars.add_task("sweep", total=len(tasks), label=f"r in {list(config.r_values)}")
+                result = run_sweep(config, workers=workers, tick=lambda _: bars.update(task, advance=1),
+                                   journal=journal)
+        else:
+            with progress() as bars:
+                ids = {c: bars.add_task(f"{c} nodes", total=config.trials, label="") for c in names}
+                result = run_paper(config, workers=workers, tick=lambda c: bars.update(ids[c], advance=1),
+                                   journal=journal)
+    if sweep:
+        paths = write_sweep(result, out)
+        print_table(sweep_table(sweep_summary(result)))
+        say(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
+    else:
         paths = write_outputs(result, out)
         doc = summarize(result)
-        console.print(table1_table(doc))
+        print_table(table1_table(doc))
         if doc["gains"]:
-            console.print(gains_table(doc))
-        console.print(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
-                      f"full report in {paths['table1.md']}")
-    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+            print_table(gains_table(doc))
+        say(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
+            f"full report in {paths['table1.md']}")
+    journal.remove()  # every trial is in trials.json now
+    say("wrote " + ", ".join(str(p) for p in paths.values()))
 
 
 def main() -> None:
