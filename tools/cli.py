@@ -174,8 +174,10 @@ def _resume_note(journal, done: int, total: int, what: str) -> None:
 
 
 @app.command(help="Reproduce the paper's Table 1 and Figures 2-3 with many paired trials "
-                  "(--sweep: the cost-versus-speed sweep over r instead). An interrupted run "
-                  "resumes: finished trials are kept in OUT/trials.partial.jsonl.")
+                  "(--sweep: the cost-versus-speed sweep over r instead). Resumable: finished trials "
+                  "are kept in OUT/trials.partial.jsonl until the outputs are written, and a re-run "
+                  "with the same options runs only the rest.",
+             short_help="Reproduce the paper's Table 1 and Figures 2-3 (--sweep: cost versus speed).")
 def paper(
     trials: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
                                                   help="Paired trials per cell, >= 1 (200; 20 with --quick; "
@@ -229,6 +231,8 @@ def paper(
 
     def kept() -> str:
         done = sum(k in journal for k in keys)
+        if not done:
+            return f"no trial had finished yet (nothing to resume; {journal.path} holds none)"
         return (f"{done} of {len(tasks)} trials finished and are saved in {journal.path}; "
                 "run the same command again to resume")
 

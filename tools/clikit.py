@@ -54,7 +54,7 @@ from rich.table import Table
 from rich.text import Text
 from typer.core import TyperCommand, TyperGroup
 
-from rhcast.errors import RhcastError
+from rhcast.errors import InputError, RhcastError
 
 __all__ = [
     "EXIT_OK", "EXIT_FAILURE", "EXIT_USAGE", "EXIT_INTERRUPTED", "App", "Command", "Group",
@@ -272,7 +272,8 @@ def in_range(*, ge: float | None = None, gt: float | None = None, le: float | No
         finite: floats must also be finite (``nan`` and ``inf`` are refused).
     """
     if ge is not None and gt is not None or le is not None and lt is not None:
-        raise ValueError("in_range: give at most one lower (ge/gt) and one upper (le/lt) bound")
+        raise InputError(f"in_range: give at most one lower (ge, gt) and one upper (le, lt) bound; "
+                         f"got ge={ge!r}, gt={gt!r}, le={le!r}, lt={lt!r}")
     text = _range_text(ge, gt, le, lt)
 
     def check(value: Any) -> Any:

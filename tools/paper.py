@@ -593,6 +593,7 @@ def run_tasks(tasks: Sequence[TrialTask], *, workers: int = 2, tick: Tick = _noo
         return results  # type: ignore[return-value]
     ctx = multiprocessing.get_context("spawn")
     # workers are spawned inside submit(): start them with one BLAS thread and SIGINT ignored
+    # (a Ctrl-C during these few milliseconds of spawning is ignored too)
     with _single_thread_env(), _sigint_ignored():
         pool = ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx,
                                    initializer=_init_worker)

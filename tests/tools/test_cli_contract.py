@@ -143,6 +143,37 @@ def test_unknown_option_is_a_usage_error(no_compute):
     assert res.exit_code == 2 and res.stderr.splitlines()[-1].startswith("error: No such option: --nodes")
 
 
+@pytest.mark.parametrize(("bounds", "value", "message"), [
+    ({"ge": 1}, 0, "must be >= 1; got 0"),
+    ({"gt": 0.0}, 0.0, "must be a finite number > 0; got 0.0"),
+    ({"gt": 0.0}, float("nan"), "must be a finite number > 0; got nan"),
+    ({"le": 5}, 6, "must be <= 5; got 6"),
+    ({"ge": 2, "le": 20}, 21, "must be between 2 and 20; got 21"),
+    ({"gt": 0, "le": 1}, 2.0, "must be in (0, 1]; got 2.0"),
+    ({"ge": 0, "lt": 1}, 1.0, "must be in [0, 1); got 1.0"),
+    ({"ge": 0}, float("inf"), "must be a finite number >= 0; got inf"),
+])
+def test_in_range_messages(bounds, value, message):
+    check = clikit.in_range(**bounds)
+    with pytest.raises(typer.BadParameter) as info:
+        check(value)
+    assert info.value.message == message
+    assert check(None) is None
+
+
+def test_in_range_accepts_the_bounds_and_refuses_two_lower_bounds():
+    assert clikit.in_range(ge=2, le=20)(2) == 2 and clikit.in_range(ge=2, le=20)(20) == 20
+    assert clikit.in_range(ge=0, finite=False)(float("inf")) == float("inf")
+    with pytest.raises(InputError, match="at most one lower"):
+        clikit.in_range(ge=0, gt=0)
+
+
+def test_one_of_names_the_choices():
+    with pytest.raises(typer.BadParameter, match=r"^must be one of exact, rmc, onehop; got 'mpc'$"):
+        clikit.one_of(("exact", "rmc", "onehop"))("mpc")
+    assert clikit.one_of(("exact",))("exact") == "exact"
+
+
 # ---------------------------------------------------------------------- output paths
 
 
