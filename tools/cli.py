@@ -236,30 +236,29 @@ def paper(
         return (f"{done} of {len(tasks)} trials finished and are saved in {journal.path}; "
                 "run the same command again to resume")
 
+    # the outputs are written inside the block too: a Ctrl-C while writing keeps the journal
     with journal, interruptible(kept):
         if sweep:
             with progress() as bars:
                 task = bars.add_task("sweep", total=len(tasks), label=f"r in {list(config.r_values)}")
                 result = run_sweep(config, workers=workers, tick=lambda _: bars.update(task, advance=1),
                                    journal=journal)
+            paths = write_sweep(result, out)
+            print_table(sweep_table(sweep_summary(result)))
+            say(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
         else:
             with progress() as bars:
                 ids = {c: bars.add_task(f"{c} nodes", total=config.trials, label="") for c in names}
                 result = run_paper(config, workers=workers, tick=lambda c: bars.update(ids[c], advance=1),
                                    journal=journal)
-    if sweep:
-        paths = write_sweep(result, out)
-        print_table(sweep_table(sweep_summary(result)))
-        say(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
-    else:
-        paths = write_outputs(result, out)
-        doc = summarize(result)
-        print_table(table1_table(doc))
-        if doc["gains"]:
-            print_table(gains_table(doc))
-        say(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
-            f"full report in {paths['table1.md']}")
-    journal.remove()  # every trial is in trials.json now
+            paths = write_outputs(result, out)
+            doc = summarize(result)
+            print_table(table1_table(doc))
+            if doc["gains"]:
+                print_table(gains_table(doc))
+            say(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
+                f"full report in {paths['table1.md']}")
+    journal.remove()  # every trial is in trials.json (cost_speed.json) now
     say("wrote " + ", ".join(str(p) for p in paths.values()))
 
 

@@ -111,9 +111,8 @@ def progress() -> Progress:
     """The progress display of every long command: description, bar, ``k/N``, label, elapsed.
 
     On stderr and transient (gone when done), so stdout holds only results; nothing at all
-    when stderr is not a terminal. Use it as a
-    context manager; ``add_task(description, total=N, label="")`` and
-    ``update(task, advance=1, label=...)``.
+    when stderr is not a terminal. Use it as a context manager, with
+    ``add_task(description, total=N, label="")`` and ``update(task, advance=1, label=...)``.
     """
     console = Console(stderr=True)
     # off when stderr is not a terminal: rich draws nothing there but a stray blank line
@@ -180,7 +179,10 @@ class _Contract:
         try:
             rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)  # type: ignore[misc]
         except typer.TyperException as exc:  # usage errors (2) and typer's other errors
-            if type(exc).__name__ == "NoArgsIsHelpError":  # help was printed already
+            if type(exc).__name__ == "NoArgsIsHelpError":  # a group without a command: its help
+                text = exc.format_message()  # empty when typer printed the rich help already
+                if text.strip():
+                    typer.echo(text)
                 sys.exit(exc.exit_code)
             _report_usage_error(exc)
             sys.exit(exc.exit_code)
