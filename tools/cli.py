@@ -242,6 +242,12 @@ def paper(
     console.print("wrote " + ", ".join(str(p) for p in paths.values()))
 
 
+from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, inspect_cmd, replay_cmd  # noqa: E402
+
+app.command("inspect", help=INSPECT_HELP)(inspect_cmd)
+app.command("replay", help=REPLAY_HELP)(replay_cmd)
+
+
 def main() -> None:
     """Console-script entry point: run :data:`app`."""
     app()

@@ -1,0 +1,204 @@
+"""Command-line commands for run logs: ``rhcast inspect`` and ``rhcast replay``.
+
+Each command is a plain function with typer-annotated options, registered in
+:mod:`rhcast.tools.cli` with one line. They follow the command-line contract: a bad or
+missing file (any :class:`rhcast.RhcastError` for bad input) prints one line on stderr and
+exits with code 2, Ctrl-C exits with 130, never a traceback. Heavy modules (rerun) are
+imported inside the command that needs them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any, Iterator, Optional
+
+import typer
+
+from rhcast.errors import ConfigError, InputError
+
+__all__ = ["inspect_cmd", "replay_cmd", "inspect_report", "INSPECT_HELP", "REPLAY_HELP"]
+
+INSPECT_HELP = "Summarise a run log (.mcap): topics, counts, duration, config, seed, outcome, recovery."
+REPLAY_HELP = ("Replay a run log in rerun: --save OUT.rrd (headless), --spawn (desktop viewer) or "
+               "--serve (web viewer, prints its URL).")
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+@contextlib.contextmanager
+def _contract() -> Iterator[None]:
+    """Bad input -> one line on stderr and exit 2; Ctrl-C -> exit 130."""
+    try:
+        yield
+    except (InputError, ConfigError) as exc:
+        raise _fail(str(exc)) from None
+    except FileNotFoundError as exc:
+        raise _fail(f"{exc.filename or exc}: no such file") from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130) from None
+
+
+def inspect_report(path: Path) -> dict[str, Any]:
+    """Everything ``rhcast inspect`` shows, as a JSON-ready dict.
+
+    Raises:
+        LogError: the file is missing, empty, not MCAP, or from a newer schema version.
+    """
+    from rhcast.logs import read_log
+
+    log = read_log(path)
+    rec = log.recovery
+    run = log.run
+    summary = log.summary
+    if summary is not None:
+        outcome = {"finished": True, "status": log.end_status or "complete", "t": summary.t,
+                   "metrics": summary.metrics, "text": "finished"}
+    else:
+        status = log.end_status or ("unfinished" if rec.status != "complete" else "no summary")
+        outcome = {"finished": False, "status": status, "t": log.end_time, "metrics": None,
+                   "text": f"{status}: {rec.describe()}" if rec.status != "complete" else
+                   f"{status}: the run ended without a summary"}
+    return {
+        "path": str(log.path),
+        "file_bytes": rec.file_bytes,
+        "schema_version": log.schema_version,
+        "run": None if run is None else {"kind": run.kind, "scenario": run.scenario, "n": run.n,
+                                          "policy": run.policy},
+        "seed": None if run is None else run.seed,
+        "config": None if run is None else run.config,
+        "environment": dict(log.environment),
+        "start_time": log.start_time,
+        "end_time": log.end_time,
+        "duration": log.duration,
+        "topics": {t: {"schema": log.schemas.get(t, ""), "messages": c} for t, c in sorted(log.counts.items())},
+        "outcome": outcome,
+        "recovery": {**dataclasses.asdict(rec), "complete": rec.complete, "bytes_lost": rec.bytes_lost,
+                     "seconds_lost": rec.seconds_lost, "text": rec.describe()},
+    }
+
+
+def _print_report(report: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    size = report["file_bytes"]
+    console.print(f"[bold]{report['path']}[/]  ({size / 1e6:.2f} MB, schema version {report['schema_version']})")
+    run = report["run"]
+    if run is not None:
+        console.print(f"run       {run['kind']} {run['scenario']!r}, seed {report['seed']}, {run['n']} robots, "
+                      f"policy {run['policy']}")
+    env = report["environment"]
+    if env:
+        console.print(f"written   rhcast {env.get('rhcast_version', '?')}, git {env.get('git_describe') or '-'}, "
+                      f"{env.get('created_utc', '?')}", highlight=False)
+        if env.get("command_line"):
+            console.print(f"command   {env['command_line']}", highlight=False, markup=False)
+    if report["start_time"] is not None:
+        console.print(f"duration  {report['duration']:.3f} s simulated (t = {report['start_time']:.3f} .. "
+                      f"{report['end_time']:.3f} s)")
+    out = report["outcome"]
+    if out["finished"]:
+        metrics = ", ".join(f"{k}={v}" for k, v in out["metrics"].items())
+        console.print(f"outcome   finished at t = {out['t']:.3f} s: {metrics}", highlight=False, markup=False)
+    else:
+        console.print(f"outcome   {out['text']}", highlight=False, markup=False)
+    console.print(f"recovery  {report['recovery']['text']}", highlight=False, markup=False)
+    table = Table("topic", "schema", "messages", title="topics")
+    for topic, info in report["topics"].items():
+        table.add_row(topic, info["schema"], str(info["messages"]))
+    console.print(table)
+    if report["config"] is not None:
+        console.print("config", json.dumps(report["config"], indent=2, sort_keys=True), highlight=False,
+                      markup=False)
+
+
+def inspect_cmd(
+    log: Annotated[Path, typer.Argument(metavar="RUN.mcap", help="The run log to inspect.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead.")] = False,
+) -> None:
+    """Print a run log's topics, counts, duration, config, seed, outcome and recovery report.
+
+    Args:
+        log: the ``.mcap`` file.
+        as_json: print one JSON object (non-finite floats as the strings NaN/Infinity).
+    """
+    with _contract():
+        report = inspect_report(log)
+        if as_json:
+            from rhcast.logs.codec import encode_json
+
+            sys.stdout.write(encode_json(report, what="report").decode() + "\n")
+        else:
+            _print_report(report)
+
+
+def replay_cmd(
+    log: Annotated[Path, typer.Argument(metavar="RUN.mcap", help="The run log to replay.")],
+    save: Annotated[Optional[Path], typer.Option("--save", metavar="OUT.rrd",
+                                                 help="Write a rerun recording (headless).")] = None,
+    spawn: Annotated[bool, typer.Option("--spawn", help="Open the desktop rerun viewer.")] = False,
+    serve: Annotated[bool, typer.Option("--serve", help="Serve the web viewer; print its URL and serve "
+                                                        "until Ctrl-C.")] = False,
+    grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the data server (--spawn, --serve).")]
+    = 9876,
+    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the web viewer page (--serve).")] = 9090,
+    robot_radius: Annotated[Optional[float], typer.Option(
+                                                          help="Drawn robot radius, m (default: from the "
+                                                               "run's config, else 0.3).")] = None,
+) -> None:
+    """Turn a run log into a rerun recording, a desktop viewer or a served web viewer.
+
+    Args:
+        log: the ``.mcap`` file.
+        save: ``.rrd`` output.
+        spawn: open the desktop viewer.
+        serve: serve the web viewer until Ctrl-C.
+        grpc_port: port of the gRPC data server.
+        web_port: port of the web page.
+        robot_radius: drawn robot radius.
+    """
+    if not (save or spawn or serve):
+        raise _fail("choose at least one of --save OUT.rrd, --spawn or --serve")
+    if spawn and serve:
+        raise _fail("--spawn and --serve cannot be combined: choose one viewer")
+    if save is not None and save.suffix != ".rrd":
+        raise _fail(f"--save must name a .rrd file; got {str(save)!r}")
+    with _contract():
+        from rhcast.logs import read_log
+        from rhcast.logs import replay as rp
+
+        start = time.perf_counter()
+        contents = read_log(log)
+        if not contents.recovery.complete:
+            typer.echo(f"note: {contents.recovery.describe()}", err=True)
+        if serve:
+            rec, url, stats = rp.serve_web(contents, grpc_port=grpc_port, web_port=web_port, save=save,
+                                           robot_radius=robot_radius)
+            typer.echo(url)
+            sys.stdout.flush()
+            typer.echo(f"serving {log} ({len(stats.rows)} entities); press Ctrl-C to stop", err=True)
+            try:
+                while True:
+                    time.sleep(0.2)
+            except KeyboardInterrupt:
+                rec.disconnect()
+                typer.echo("stopped serving", err=True)
+                raise typer.Exit(130) from None
+        if spawn:
+            stats = rp.spawn_viewer(contents, port=grpc_port, save=save, robot_radius=robot_radius)
+            typer.echo(f"sent {log} to the rerun viewer ({len(stats.rows)} entities)")
+        else:
+            stats = rp.save_rrd(contents, save, robot_radius=robot_radius)  # type: ignore[arg-type]
+        if save is not None:
+            typer.echo(f"wrote {save} ({len(stats.rows)} entities) in {time.perf_counter() - start:.1f} s; "
+                       f"open it with: rerun {save}")
