@@ -221,11 +221,11 @@ def send_log(log: LogContents | str | PathLike[str], recording: Any, *,
 
     # informed count: a step each time a robot becomes informed
     if n:
-        events = np.sort(first[np.isfinite(first)])
-        t0 = float(min(events[0] if events.size else 0.0, log.start_time or 0.0))
-        times = np.concatenate([[t0], events])
-        counts = np.concatenate([[np.sum(first <= t0)], np.arange(1, events.size + 1)])
-        counts = np.maximum(counts, np.sum(first <= t0)).astype(float)
+        finite = np.sort(first[np.isfinite(first)])
+        t0 = float(min(finite[0] if finite.size else 0.0, log.start_time or 0.0))
+        later = finite[finite > t0]
+        times = np.concatenate([[t0], later])
+        counts = (np.sum(first <= t0) + np.arange(later.size + 1)).astype(float)
         recording.log("plots/informed/count", rr.SeriesLines(names="informed (exact)", colors=_INFORMED,
                                                             interpolation_mode="StepAfter"), static=True)
         columns("plots/informed/count", times, rr.Scalars.columns(scalars=counts))

@@ -322,9 +322,9 @@ class McapLogger:
         with self._shield:
             extra = {ENVIRONMENT_KEY: self.environment} if isinstance(record, RunInfo) else None
             self._write(topic, float(t), encode_record(record, extra))
+            self._after(record, float(t))
             if self._foxglove:
                 self._derive(record, float(t))
-            self._after(record, float(t))
             self._last_t = max(self._last_t, float(t))
             self._seconds[topic] = self._seconds.get(topic, 0.0) + time.perf_counter() - start
             if self._last_t - self._last_flush_t >= self._flush_every or isinstance(record, (RunInfo, Forest)):
@@ -393,6 +393,11 @@ class McapLogger:
                                                            record.radii))
         elif isinstance(record, Poses):
             self._json("/scene/robots", t, fx.robots_scene(t, record.positions, self._informed, self._robot_radius))
+        elif isinstance(record, Informed):
+            # the sample usually follows the poses of the same instant: recolour them now
+            if self._positions is not None and len(self._positions) == len(self._informed):
+                self._json("/scene/robots", t, fx.robots_scene(t, self._positions, self._informed,
+                                                               self._robot_radius))
         elif isinstance(record, Links):
             if self._positions is not None:
                 self._json("/scene/links", t, fx.links_scene(t, self._positions, record.pairs, record.in_range,
