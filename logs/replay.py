@@ -5,13 +5,14 @@ bulk with ``send_columns`` (one call per entity for the whole run), so a 100-rob
 replays in about a second. Entities:
 
 ==============================  ============================================================
+``world/forest``                 the forest frame: a y flip, so that y points up (static)
 ``world/forest/trees``           trees as filled discs of their radius (static)
 ``world/forest/bounds``          the forest box (static)
-``world/trajectories``           each robot's whole path, one faint line per robot (static)
-``world/robots``                 robots at every ``Poses``: orange informed, blue uninformed
-``world/links``                  links in range at every ``Links``: green in line of sight,
+``world/forest/trajectories``           each robot's whole path, one faint line per robot (static)
+``world/forest/robots``                 robots at every ``Poses``: orange informed, blue uninformed
+``world/forest/links``                  links in range at every ``Links``: green in line of sight,
                                  red blocked; width grows with the rate
-``world/targets``                motion targets at every ``Targets``
+``world/forest/targets``                motion targets at every ``Targets``
 ``plots/informed/count``         robots informed (exact: from the transmissions), a step line
 ``plots/informed/sampled``       informed count the policy saw at each sample
 ``plots/informed/predicted``     ``n - sum(q)``: the decision's prediction for ``t + dt``
@@ -24,8 +25,9 @@ replays in about a second. Entities:
 ``log/run``                      run start and the summary metrics
 ==============================  ============================================================
 
-Predictions and bounds are plotted at the time they are about, ``t + dt``. The 2D view uses
-the forest frame with its y axis pointing up (as in the log), in metres.
+Predictions and bounds are plotted at the time they are about, ``t + dt``. rerun's 2D views
+draw y downwards (image convention); the ``world/forest`` transform flips it, so the forest
+appears as in a y-up plot while the entities keep the log's coordinates (metres).
 """
 
 from __future__ import annotations
@@ -165,6 +167,7 @@ def send_log(log: LogContents | str | PathLike[str], recording: Any, *,
     if run is not None:
         static("log/run", rr.TextLog(f"{run.kind} run {run.scenario!r}: seed {run.seed}, {run.n} robots, policy "
                                      f"{run.policy}; log {log.path.name}: {log.recovery.describe()}", level="INFO"))
+    recording.log("world/forest", rr.Transform3D(mat3x3=[[1, 0, 0], [0, -1, 0], [0, 0, 1]]), static=True)
     forest = log.forest
     if forest is not None:
         static("world/forest/trees", rr.Points2D(np.asarray(forest.centers).reshape(-1, 2),
@@ -180,10 +183,10 @@ def send_log(log: LogContents | str | PathLike[str], recording: Any, *,
         informed = first[None, :] <= tp[:, None]
         colors = np.where(informed.reshape(-1, 1), np.array(_INFORMED, dtype=np.uint8),
                           np.array(_UNINFORMED, dtype=np.uint8))
-        columns("world/robots", tp, rr.Points2D.columns(
+        columns("world/forest/robots", tp, rr.Points2D.columns(
             positions=P.reshape(-1, 2), colors=colors, radii=np.full(P.shape[0] * n, radius, dtype=np.float32),
         ).partition(np.full(len(poses), n)))
-        static("world/trajectories", rr.LineStrips2D([P[:, i, :] for i in range(n)], colors=_TRAIL,
+        static("world/forest/trajectories", rr.LineStrips2D([P[:, i, :] for i in range(n)], colors=_TRAIL,
                                                      radii=np.float32(radius / 4)))
 
     # links, drawn between the robots' positions at the link time
@@ -207,7 +210,7 @@ def send_log(log: LogContents | str | PathLike[str], recording: Any, *,
             cols.append(np.where(c[:, None], np.array(_LOS, dtype=np.uint8), np.array(_BLOCKED, dtype=np.uint8)))
             widths.append(np.where(c, radius * (0.1 + 0.4 * np.nan_to_num(rate / top)), radius * 0.08))
             lengths.append(len(sel))
-        columns("world/links", tl, rr.LineStrips2D.columns(
+        columns("world/forest/links", tl, rr.LineStrips2D.columns(
             strips=np.concatenate(strips) if strips else np.zeros((0, 2, 2)),
             colors=np.concatenate(cols), radii=np.concatenate(widths).astype(np.float32),
         ).partition(np.array(lengths)))
@@ -215,7 +218,7 @@ def send_log(log: LogContents | str | PathLike[str], recording: Any, *,
     targets = [rec for rec in log[Targets] if isinstance(rec, Targets) and len(rec.targets) == n]
     if targets:
         T = np.stack([np.asarray(rec.targets, dtype=float).reshape(-1, 2) for rec in targets])
-        columns("world/targets", np.array([rec.t for rec in targets]), rr.Points2D.columns(
+        columns("world/forest/targets", np.array([rec.t for rec in targets]), rr.Points2D.columns(
             positions=T.reshape(-1, 2), colors=np.tile(np.array(_TARGET, dtype=np.uint8), (T.shape[0] * n, 1)),
             radii=np.full(T.shape[0] * n, radius / 2, dtype=np.float32)).partition(np.full(len(targets), n)))
 
@@ -296,7 +299,8 @@ def default_blueprint(log: LogContents | None = None) -> Any:
     bounds = None
     if forest is not None:
         pad = 0.03 * max(forest.width, forest.height)
-        bounds = rrb.VisualBounds2D(x_range=[-pad, forest.width + pad], y_range=[-pad, forest.height + pad])
+        # in the view's frame, after the y flip of world/forest
+        bounds = rrb.VisualBounds2D(x_range=[-pad, forest.width + pad], y_range=[-forest.height - pad, pad])
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(origin="world", name="forest", visual_bounds=bounds),

@@ -41,9 +41,9 @@ def test_entities_and_row_counts(small_run, rrd):
     decisions = by[DecisionRecord.TOPIC]
     first = _first_informed(small_run)
     expected = {
-        "/world/robots": len(by[Poses.TOPIC]),
-        "/world/links": len(by[Links.TOPIC]),
-        "/world/targets": len(by[Targets.TOPIC]),
+        "/world/forest/robots": len(by[Poses.TOPIC]),
+        "/world/forest/links": len(by[Links.TOPIC]),
+        "/world/forest/targets": len(by[Targets.TOPIC]),
         "/plots/informed/count": 1 + int(np.sum(first > 0) - np.sum(np.isinf(first))),
         "/plots/informed/sampled": len(by[Informed.TOPIC]),
         "/plots/informed/predicted": len(decisions),
@@ -56,7 +56,8 @@ def test_entities_and_row_counts(small_run, rrd):
         "/log/run": 1,
     }
     assert dict(temporal) == expected
-    assert static >= {"/world/forest/trees", "/world/forest/bounds", "/world/trajectories", "/log/run"}
+    assert static >= {"/world/forest", "/world/forest/trees", "/world/forest/bounds", "/world/forest/trajectories",
+                      "/log/run"}
 
 
 def _first_informed(run) -> np.ndarray:
@@ -78,8 +79,8 @@ def _column(batches, name):
 
 def test_robot_positions_and_colours(small_run, rrd):
     _, _, batches = rrd
-    rows = _column(batches["/world/robots"], "Points2D:positions")
-    colours = _column(batches["/world/robots"], "Points2D:colors")
+    rows = _column(batches["/world/forest/robots"], "Points2D:positions")
+    colours = _column(batches["/world/forest/robots"], "Points2D:colors")
     poses = small_run.by_topic[Poses.TOPIC]
     first = _first_informed(small_run)
     assert [t for t, _ in rows] == [round(p.t * 1e9) for p in poses]
@@ -91,7 +92,7 @@ def test_robot_positions_and_colours(small_run, rrd):
 
 def test_links_and_omega_rows(small_run, rrd):
     _, _, batches = rrd
-    strips = _column(batches["/world/links"], "LineStrips2D:strips")
+    strips = _column(batches["/world/forest/links"], "LineStrips2D:strips")
     links = small_run.by_topic[Links.TOPIC]
     assert [len(s) for _, s in strips] == [int(np.sum(rec.in_range)) for rec in links]
     omega = _column(batches["/plots/omega"], "Scalars:scalars")
