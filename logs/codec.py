@@ -57,7 +57,13 @@ def _sanitize(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_sanitize(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _sanitize(value.tolist()) if value.dtype.kind in "fc" else value
+        if value.dtype.kind != "f" or np.isfinite(value).all():
+            return value
+        out = value.astype(object)
+        out[np.isnan(value)] = "NaN"
+        out[value == np.inf] = "Infinity"
+        out[value == -np.inf] = "-Infinity"
+        return out.tolist()
     return value
 
 

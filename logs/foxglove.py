@@ -21,6 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import orjson
 
 __all__ = ["TOPICS", "stamp", "frame_transform", "forest_scene", "robots_scene", "links_scene",
            "targets_scene", "log_message", "LEVELS", "FRAME", "WORLD_FRAME"]
@@ -68,13 +69,62 @@ def _entity(t: float, entity_id: str, **primitives: list) -> dict[str, Any]:
     return ent
 
 
-def _line(points: list, *, kind: int, thickness: float, color: dict, colors: list | None = None) -> dict:
+def _line(points: Any, *, kind: int, thickness: float, color: dict, colors: Any = None) -> dict:
     return {"type": kind, "pose": _ORIGIN, "thickness": thickness, "scale_invariant": False,
             "points": points, "color": color, "colors": colors or [], "indices": []}
 
 
-def _xyz(p: np.ndarray, z: float = 0.0) -> list[dict[str, float]]:
-    return [{"x": x, "y": y, "z": z} for x, y in p.tolist()]
+def _objects(p: np.ndarray, head: bytes, mid: bytes, tail: bytes) -> bytes:
+    """JSON list ``[head x mid y tail, ...]`` for the rows ``(x, y)`` of ``p``, built in C.
+
+    orjson writes ``p`` as ``[[x,y],[x,y],...]``; three byte replacements turn that into the
+    list of objects. This is ~10x faster than building one dict per point, which matters at
+    pose rate with hundreds of links.
+    """
+    p = np.ascontiguousarray(np.asarray(p, dtype=float).reshape(-1, 2))
+    if len(p) == 0:
+        return b"[]"
+    s = orjson.dumps(p, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2]  # x,y],[x,y
+    s = s.replace(b"],[", b"\x00").replace(b",", mid).replace(b"\x00", tail + b"," + head)
+    return b"[" + head + s + tail + b"]"
+
+
+def _values(v: np.ndarray, head: bytes, tail: bytes) -> bytes:
+    """JSON list ``[head v tail, ...]`` for the values of a 1-D array (see :func:`_objects`)."""
+    v = np.ascontiguousarray(np.asarray(v, dtype=float).reshape(-1))
+    if len(v) == 0:
+        return b"[]"
+    s = orjson.dumps(v, option=orjson.OPT_SERIALIZE_NUMPY)[1:-1].replace(b",", tail + b"," + head)
+    return b"[" + head + s + tail + b"]"
+
+
+def _xyz(p: np.ndarray, z: float = 0.0) -> orjson.Fragment:
+    return orjson.Fragment(_objects(p, b'{"x":', b',"y":', b',"z":' + orjson.dumps(float(z)) + b"}"))
+
+
+def _boxes(p: np.ndarray, z: float, size: dict, color: dict, flags: np.ndarray | None = None,
+           flagged: dict | None = None) -> bytes:
+    """Spheres or cubes (same layout) at the rows of ``p``, in order, all of one size.
+
+    Each gets ``color``, or ``flagged`` where ``flags`` is true. Built like :func:`_objects`
+    from orjson's output of the rows ``[x, y, flag]``; the flag (written ``0.0``/``1.0``
+    right before a row end) picks the closing bytes with the colour.
+    """
+    p = np.asarray(p, dtype=float).reshape(-1, 2)
+    if len(p) == 0:
+        return b"[]"
+    f = np.zeros(len(p)) if flags is None else np.asarray(flags, dtype=float)
+    rows = np.ascontiguousarray(np.column_stack([p, f]))
+    head = b'{"pose":{"position":{"x":'
+    close = b',"z":' + orjson.dumps(float(z)) + b'},"orientation":' + orjson.dumps(_IDENTITY) + b'},"size":' \
+        + orjson.dumps(size) + b',"color":'
+    s = orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2] + b"\x00"
+    s = s.replace(b"],[", b"\x00").replace(b",1.0\x00", b"\x01").replace(b",0.0\x00", b"\x02")
+    s = s.replace(b",", b',"y":')
+    s = s.replace(b"\x01", close + orjson.dumps(flagged or color) + b"}\x00")
+    s = s.replace(b"\x02", close + orjson.dumps(color) + b"}\x00")
+    s = s[:-1].replace(b"\x00", b"," + head)
+    return b"[" + head + s + b"]"
 
 
 def frame_transform(width: float, height: float) -> dict[str, Any]:
@@ -102,12 +152,11 @@ def robots_scene(t: float, positions: np.ndarray, informed: np.ndarray | None, r
     """One sphere per robot, coloured by informed state (``None``: all uninformed)."""
     d = 2 * radius
     size = {"x": d, "y": d, "z": d}
-    flags = [False] * len(positions) if informed is None else np.asarray(informed, dtype=bool).tolist()
-    spheres = [
-        {"pose": {"position": {"x": x, "y": y, "z": radius}, "orientation": _IDENTITY}, "size": size,
-         "color": INFORMED if f else UNINFORMED}
-        for (x, y), f in zip(np.asarray(positions).tolist(), flags)
-    ]
+    pos = np.asarray(positions, dtype=float).reshape(-1, 2)
+    flags = np.zeros(len(pos), dtype=bool) if informed is None else np.asarray(informed, dtype=bool)
+    if len(flags) != len(pos):
+        flags = np.zeros(len(pos), dtype=bool)
+    spheres = orjson.Fragment(_boxes(pos, radius, size, UNINFORMED, flags, INFORMED))
     return {"deletions": [], "entities": [_entity(t, "robots", spheres=spheres)]}
 
 
@@ -125,7 +174,7 @@ def links_scene(t: float, positions: np.ndarray, pairs: np.ndarray, in_range: np
         seg = pos[pairs[clear]].reshape(-1, 2)
         top = float(np.max(rate[clear])) if np.isfinite(rate[clear]).all() else 0.0
         alpha = np.repeat(0.25 + 0.75 * (rate[clear] / top if top > 0 else np.ones(clear.sum())), 2)
-        colors = [{"r": 0.2, "g": 0.8, "b": 0.3, "a": a} for a in alpha.tolist()]
+        colors = orjson.Fragment(_values(alpha, b'{"r":0.2,"g":0.8,"b":0.3,"a":', b"}"))
         lines.append(_line(_xyz(seg, z), kind=2, thickness=0.12, color={"r": 0.2, "g": 0.8, "b": 0.3, "a": 1.0},
                            colors=colors))
     if blocked.any():
@@ -137,9 +186,7 @@ def links_scene(t: float, positions: np.ndarray, pairs: np.ndarray, in_range: np
 def targets_scene(t: float, targets: np.ndarray, positions: np.ndarray | None, size: float) -> dict[str, Any]:
     """Targets as cubes, and a line from each robot's last position to its target."""
     tg = np.asarray(targets, dtype=float).reshape(-1, 2)
-    cube = {"x": size, "y": size, "z": size}
-    cubes = [{"pose": {"position": {"x": x, "y": y, "z": size / 2}, "orientation": _IDENTITY}, "size": cube,
-              "color": TARGET} for x, y in tg.tolist()]
+    cubes = orjson.Fragment(_boxes(tg, size / 2, {"x": size, "y": size, "z": size}, TARGET))
     lines = []
     if positions is not None and len(positions) == len(tg):
         seg = np.stack([np.asarray(positions, dtype=float), tg], axis=1).reshape(-1, 2)

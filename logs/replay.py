@@ -43,12 +43,15 @@ import numpy as np
 
 from rhcast.errors import InputError
 from rhcast.logs.reader import LogContents, read_log
-from rhcast.records import DecisionRecord, Informed, Links, Poses, Summary, Targets, Transmission
+from rhcast.records import DecisionRecord, Forest, Informed, Links, Poses, RunInfo, Summary, Targets, Transmission
 
-__all__ = ["send_log", "default_blueprint", "save_rrd", "spawn_viewer", "serve_web", "ReplayStats",
+__all__ = ["REPLAY_TOPICS", "send_log", "default_blueprint", "save_rrd", "spawn_viewer", "serve_web", "ReplayStats",
            "web_viewer_url", "STATUS_CODES", "TIMELINE"]
 
 TIMELINE = "sim_time"
+#: Record topics a replay draws (``read_log(path, topics=REPLAY_TOPICS)`` skips the others).
+REPLAY_TOPICS = tuple(c.TOPIC for c in (RunInfo, Forest, Poses, Links, Transmission, Informed, DecisionRecord,
+                                        Targets, Summary))
 #: Plot value of each controller status; unknown statuses get the next integers.
 STATUS_CODES = {"optimal": 0, "relaxed": 1, "fallback": 2}
 
@@ -82,7 +85,7 @@ def _rr() -> Any:
 
 
 def _load(log: LogContents | str | PathLike[str]) -> LogContents:
-    return log if isinstance(log, LogContents) else read_log(log)
+    return log if isinstance(log, LogContents) else read_log(log, topics=REPLAY_TOPICS)
 
 
 def _robot_radius(log: LogContents, override: float | None) -> float:

@@ -178,7 +178,7 @@ def replay_cmd(
         from rhcast.logs import replay as rp
 
         start = time.perf_counter()
-        contents = read_log(log)
+        contents = read_log(log, topics=rp.REPLAY_TOPICS)
         if not contents.recovery.complete:
             typer.echo(f"note: {contents.recovery.describe()}", err=True)
         if serve:
