@@ -40,11 +40,13 @@ def _assert_prefix(got, full) -> None:
         assert len(a) <= len(b) and all(x == y for x, y in zip(a, b)), topic
 
 
-def test_sigkill_loses_at_most_the_last_simulated_second(tmp_path):
+@pytest.mark.parametrize("pace", [0.25, 0.0], ids=["paced", "full-speed"])
+def test_sigkill_loses_at_most_the_last_simulated_second(tmp_path, pace):
+    """Paced: the kill lands while the writer sleeps between records; full speed: anywhere in the loop."""
     out = tmp_path / "killed.mcap"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "tests.logs.synthetic", str(out), "--n", "10",
-                             "--duration", "300", "--seed", "11", "--pace", "0.25"],
+                             "--duration", "300", "--seed", "11", "--pace", str(pace)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     reported = 0.0
     deadline = time.monotonic() + 120
