@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from importlib import metadata as _metadata
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
@@ -499,6 +499,3 @@ class McapLogger:
         state = "closed" if self._closed else f"open, t={self._last_t:g} s"
         return f"McapLogger({str(self.path)!r}, {state})"
 
-
-#: Type of an observer (what a run accepts).
-Observer = Callable[[Record], None]

@@ -5,7 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
+import signal
+import time
 from collections import Counter
 
 import numpy as np
@@ -213,3 +216,24 @@ def test_topic_filter_and_writer_stats(small_run, tmp_path):
     lean = write_run(tmp_path / "lean.mcap", foxglove=False)
     assert "/scene/robots" not in read_log(lean.path).counts
     assert lean.path.stat().st_size < small_run.path.stat().st_size
+
+
+def test_ctrl_c_inside_a_write_is_delivered_after_the_record(tmp_path):
+    """A SIGINT that arrives mid-write is held back: the record is complete, then KeyboardInterrupt."""
+    log = McapLogger(tmp_path / "sigint.mcap")
+    original = log._mcap.add_message
+
+    def interrupted_add_message(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)  # Python would raise at the next bytecode, i.e. right here
+        time.sleep(0.05)
+        return original(*args, **kwargs)
+
+    log._mcap.add_message = interrupted_add_message
+    with pytest.raises(KeyboardInterrupt):
+        log(Transmission(t=0.25, receiver=1, sender=0))
+    log._mcap.add_message = original
+    log.close(status="interrupted")
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored on close
+    got = read_log(tmp_path / "sigint.mcap")
+    assert got.recovery.complete and got.end_status == "interrupted"
+    assert got[Transmission] == (Transmission(t=0.25, receiver=1, sender=0),)
