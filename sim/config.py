@@ -449,6 +449,14 @@ class ChannelConfig(ConfigModel):
     decay_length: PositiveFloat = 10.0
     planning_range: PositiveFloat | None = None
 
+    def make_beta(self):
+        """The rate model as a :class:`rhcast.comms.channel.BetaModel`."""
+        from rhcast.comms.channel import make_beta
+
+        if self.beta_model == "constant":
+            return make_beta("constant", beta0=self.beta)
+        return make_beta(self.beta_model, beta0=self.beta, length=self.decay_length)
+
     @model_validator(mode="after")
     def _check_planning(self) -> Self:
         if self.planning_range is not None and self.planning_range < self.range:
@@ -515,3 +523,19 @@ class WorldConfig(ConfigModel):
     def h(self) -> float:
         """Physics step ``1 / physics_hz`` (s)."""
         return 1.0 / self.physics_hz
+
+    def channel_model(self):
+        """The channel's closed forms for this world (:class:`rhcast.comms.channel.ChannelModel`:
+        expected rate and its inverse, line-of-sight probability).
+
+        Raises:
+            ConfigError: the tree radius is a distribution (the closed forms take one radius).
+        """
+        from rhcast.comms.channel import ChannelModel
+
+        if self.forest.radius.dist != "fixed":
+            raise ConfigError(f"forest.radius: the channel's closed forms need a fixed tree radius "
+                              f"(got dist = {self.forest.radius.dist!r})")
+        return ChannelModel(beta=self.channel.make_beta(), density=self.forest.density,
+                            radius=self.forest.radius.value, robot_radius=self.robots.radius,
+                            R=self.channel.range)

@@ -20,17 +20,14 @@ from scipy.spatial import cKDTree
 
 from rhcast import records
 from rhcast.comms._validate import as_rng
+from rhcast.comms.channel import ROBOT_CATEGORY, TREE_CATEGORY, TREE_FILTER
 from rhcast.errors import InputError
 from rhcast.sim.config import ForestConfig
 
 __all__ = ["TREE_CATEGORY", "ROBOT_CATEGORY", "Forest", "generate_forest", "NeighbourGrid"]
 
-# The channel module (rhcast.comms.channel) will own these two constants, since its
-# line-of-sight queries filter on them; they live here until it does.
-#: pymunk collision category bit of trees.
-TREE_CATEGORY = 0b01
-#: pymunk collision category bit of robots.
-ROBOT_CATEGORY = 0b10
+# TREE_CATEGORY and ROBOT_CATEGORY belong to the channel, whose line-of-sight queries
+# filter on them; they are re-exported here for the world's users.
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -126,14 +123,14 @@ class Forest:
     def add_to_space(self, space: pymunk.Space) -> list[pymunk.Circle]:
         """Add every tree to ``space`` as a static circle on ``space.static_body``.
 
-        The circles carry ``ShapeFilter(categories=TREE_CATEGORY)``, no friction and no
-        elasticity (robots slide along trees instead of bouncing off).
+        The circles carry the channel's ``TREE_FILTER`` (``categories=TREE_CATEGORY``, which
+        its line-of-sight queries see), no friction and no elasticity.
 
         Returns:
             The shapes, in tree order.
         """
         body = space.static_body
-        flt = pymunk.ShapeFilter(categories=TREE_CATEGORY)
+        flt = TREE_FILTER
         shapes = []
         for (x, y), r in zip(self.centers.tolist(), self.radii.tolist()):
             s = pymunk.Circle(body, r, (x, y))

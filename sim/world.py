@@ -24,6 +24,7 @@ import numpy as np
 import pymunk
 
 from rhcast import records
+from rhcast.comms.channel import LinkLayer, LinkState, transmit
 from rhcast.errors import InputError, RhcastError
 from rhcast.sim.config import WorldConfig
 from rhcast.sim.forest import Forest, generate_forest
@@ -31,6 +32,9 @@ from rhcast.sim.placement import place_robots
 from rhcast.sim.robots import RobotTeam
 
 __all__ = ["STREAMS", "StepInfo", "World", "ResetNeeded"]
+
+#: Cache margin (m) of the link layer: robots move a few cm per step, trees are ~0.5 m.
+LINK_CACHE_MARGIN = 1.0
 
 #: The random streams of a world, in spawn order (index = spawn key).
 STREAMS: tuple[str, ...] = ("forest", "placement", "channel", "policy", "mapping")
@@ -58,9 +62,10 @@ class StepInfo:
         contacts: ``(n,)`` robots whose position was corrected this step (pushed out of a
             tree or back into the box: a contact).
         informed: ``(n,)`` who holds the message at ``t``.
-        links: channel state of the candidate pairs at ``t`` (``None`` while the world has
-            no channel wired in).
-        transmissions: the transmissions of this step, in time order.
+        links: channel state of the candidate pairs at ``t`` (the positions above); these
+            rates are held during the next step.
+        transmissions: the transmissions of this step (over ``[t - h, t)``, with the links
+            of ``t - h``), in time order.
     """
 
     t: float
@@ -69,7 +74,7 @@ class StepInfo:
     velocities: np.ndarray
     contacts: np.ndarray
     informed: np.ndarray
-    links: records.Links | None = None
+    links: records.Links
     transmissions: tuple[records.Transmission, ...] = ()
 
 
@@ -84,7 +89,12 @@ def _seed_sequence(seed: Any) -> np.random.SeedSequence:
 
 
 class World:
-    """A forest, a robot team and (once wired in) the channel, behind reset/step.
+    """A forest, a robot team and the radio channel, behind reset/step.
+
+    One :meth:`step` of ``h``: the transmissions over ``[t, t + h)`` are drawn exactly (relays
+    within the step included) with the link rates of ``t`` held, from the ``"channel"``
+    stream; then the robots move (controller, pymunk, contacts); then the link state at the
+    new positions is computed (it holds during the next step).
 
     Args:
         config: the world's configuration (validated; see :class:`WorldConfig`).
@@ -124,6 +134,9 @@ class World:
         self._forest = forest
         self._space = space
         self._team = RobotTeam(space, forest, cfg.robots, positions, h=cfg.h, substeps=cfg.substeps)
+        ch = cfg.channel
+        self._links = LinkLayer(forest.centers, forest.radii, R=ch.range, beta=ch.make_beta(),
+                                planning_range=ch.planning_range, margin=LINK_CACHE_MARGIN)
         self._channel_rng = np.random.default_rng(self.seed_sequence("channel"))
         n = cfg.robots.count
         self._informed = np.zeros(n, dtype=bool)
@@ -132,7 +145,8 @@ class World:
         self._informed_time[cfg.source] = 0.0
         self._step = 0
         self._t = 0.0
-        return self._info(np.zeros(n, dtype=bool), None, ())
+        self._state = self._links.update(self._team._p)
+        return self._info(np.zeros(n, dtype=bool), ())
 
     def step(self) -> StepInfo:
         """Advance one physics step of ``h = 1 / physics_hz`` seconds.
@@ -144,11 +158,26 @@ class World:
             ResetNeeded: before the first :meth:`reset`.
         """
         team = self._require()
+        t0, h = self._t, self._config.h
+        # Transmissions over [t0, t0 + h) with the links of t0 held (rates fixed on the step).
+        # transmit() draws nothing when no up link joins an informed and an uninformed robot,
+        # so skipping it then changes no draw.
+        records_ = ()
+        st, x = self._state, self._informed
+        if st.pairs.size:
+            pi, pj = st.pairs[:, 0], st.pairs[:, 1]
+            if np.any((st.rate > 0) & (x[pi] != x[pj])):
+                tx = transmit(x, st.pairs, st.rate, h, rng=self._channel_rng)
+                if len(tx):
+                    x[tx.receiver] = True
+                    self._informed_time[tx.receiver] = t0 + tx.time
+                    records_ = tuple(tx.records(t0))
         contacts = team.step()
         self._step += 1
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
-        self._t = self._step * self._config.h
-        return self._info(contacts, None, ())
+        self._t = self._step * h
+        self._state = self._links.update(team._p)
+        return self._info(contacts, records_)
 
     def set_targets(self, points) -> None:
         """Set the motion target of every robot (see :meth:`RobotTeam.set_targets`).
@@ -235,6 +264,18 @@ class World:
         return self._informed_time.copy()
 
     @property
+    def link_state(self) -> LinkState:
+        """The channel state at :attr:`t` (candidate pairs, distances, LOS, rates)."""
+        self._require()
+        return self._state
+
+    @property
+    def links(self) -> LinkLayer:
+        """The link layer (its cache counters tell how often it refreshed)."""
+        self._require()
+        return self._links
+
+    @property
     def source(self) -> int:
         """The robot that holds the message at ``t = 0``."""
         return self._config.source
@@ -279,9 +320,8 @@ class World:
             raise ResetNeeded("call World.reset(seed=...) before using the world")
         return self._ss
 
-    def _info(self, contacts: np.ndarray, links: records.Links | None,
-              transmissions: tuple[records.Transmission, ...]) -> StepInfo:
+    def _info(self, contacts: np.ndarray, transmissions: tuple[records.Transmission, ...]) -> StepInfo:
         team = self._team
         return StepInfo(t=self._t, step=self._step, positions=_frozen(team._p), velocities=_frozen(team._v),
-                        contacts=_frozen(contacts), informed=_frozen(self._informed), links=links,
-                        transmissions=transmissions)
+                        contacts=_frozen(contacts), informed=_frozen(self._informed),
+                        links=self._state.to_record(self._t), transmissions=transmissions)

@@ -70,9 +70,11 @@ def test_an_empty_world_moves_robots_by_exactly_v_h_and_never_too_fast():
         prev = info
 
 
+# The channel is not under test here: a short range keeps its per-step cost negligible.
 DENSE = {"forest": {"width": 40.0, "height": 40.0, "density": 0.35,
                     "radius": {"dist": "uniform", "low": 0.15, "high": 0.6}},
-         "robots": {"count": 20, "placement": "uniform", "max_speed": 1.2, "max_accel": 1.0}}
+         "robots": {"count": 20, "placement": "uniform", "max_speed": 1.2, "max_accel": 1.0},
+         "channel": {"range": 1.0}}
 
 
 def _exact_tree_gap(forest, p, rb):
@@ -210,17 +212,20 @@ def test_robots_get_around_trees_in_a_dense_forest():
         cfg = WorldConfig.from_dict({
             "forest": {"width": 60.0, "height": 40.0, "density": 0.5, "radius": 0.3},
             "robots": {"count": 20, "placement": "cluster", "center": [14.0, 20.0], "spread": 10.0},
+            "channel": {"range": 1.0},
         })
         w = World(cfg)
         w.reset(seed=seed)
         start = w.positions
         w.set_targets(start + [30.0, 0.0])
         goals = w.targets
-        for _ in range(int(4 * arrival_time(30.0, 1.0, 1.0) / H)):
-            info = w.step()
         D = np.hypot(*(goals[:, None, :] - goals[None, :, :]).transpose(2, 0, 1))
         np.fill_diagonal(D, np.inf)
         ok = _reachable(w.forest, 0.25, start, goals) & (D.min(axis=1) > 0.5)
+        for k in range(int(4 * arrival_time(30.0, 1.0, 1.0) / H)):
+            info = w.step()
+            if k % 50 == 0 and np.all(np.hypot(*(info.positions - goals).T)[ok] < 0.05):
+                break
         d = np.hypot(*(info.positions - goals).T)
         reached += int(((d < 0.05) & ok).sum())
         total += int(ok.sum())
