@@ -399,7 +399,8 @@ class RobotConfig(ConfigModel):
             other (0 disables).
         control_hz: rate (Hz) of the motion controller (goal, avoidance, braking limits);
             between its updates the velocity tracks the held command at every physics step
-            with bounded acceleration. ``physics_hz`` must be a whole multiple of it.
+            with bounded acceleration. ``physics_hz`` must be a whole multiple of it. Default:
+            the fastest rate of at most 10 Hz that divides ``physics_hz`` (10 Hz at 50 Hz).
     """
 
     count: Annotated[int, Strict(), Field(ge=1, le=MAX_ROBOTS)] = 15
@@ -413,7 +414,7 @@ class RobotConfig(ConfigModel):
     clearance: NonNegativeFloat = 0.05
     avoidance_range: NonNegativeFloat = 1.0
     robot_avoidance_range: NonNegativeFloat = 0.5
-    control_hz: PositiveFloat = 10.0
+    control_hz: PositiveFloat | None = None
 
     @model_validator(mode="after")
     def _check_points(self) -> Self:
@@ -499,7 +500,7 @@ class WorldConfig(ConfigModel):
                 f"more than robots.radius / 2 = {0.5 * r.radius:.4g} m, so it could tunnel; use "
                 f"max_speed <= {0.5 * r.radius * self.physics_hz:.4g} or a larger physics_hz "
                 f"(got max_speed = {r.max_speed}, physics_hz = {self.physics_hz})")
-        ratio = self.physics_hz / r.control_hz
+        ratio = self.physics_hz / r.control_hz if r.control_hz is not None else 1.0
         if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6:
             problems.append(f"robots.control_hz: physics_hz = {self.physics_hz} must be a whole multiple of "
                             f"control_hz (e.g. {self.physics_hz / max(1, round(ratio))}) (got control_hz = "
@@ -523,6 +524,14 @@ class WorldConfig(ConfigModel):
     def h(self) -> float:
         """Physics step ``1 / physics_hz`` (s)."""
         return 1.0 / self.physics_hz
+
+    @property
+    def control_hz(self) -> float:
+        """The motion controller's rate: ``robots.control_hz``, or by default the fastest
+        rate of at most 10 Hz that divides ``physics_hz``."""
+        if self.robots.control_hz is not None:
+            return self.robots.control_hz
+        return self.physics_hz / math.ceil(self.physics_hz / 10.0 - 1e-9)
 
     def channel_model(self):
         """The channel's closed forms for this world (:class:`rhcast.comms.channel.ChannelModel`:

@@ -115,8 +115,9 @@ class RobotTeam:
             :func:`rhcast.sim.placement.place_robots`).
         h: physics step (s).
         substeps: pymunk steps per physics step.
-        control_hz: rate of the controller (default ``config.control_hz``); ``1 / h`` must be
-            a whole multiple of it.
+        control_hz: rate of the controller (default ``config.control_hz``, or the fastest
+            rate of at most 10 Hz that divides ``1 / h``); ``1 / h`` must be a whole
+            multiple of it.
 
     Attributes:
         n: number of robots.
@@ -143,6 +144,8 @@ class RobotTeam:
         self.h = float(h)
         if control_hz is None:
             control_hz = config.control_hz
+        if control_hz is None:
+            control_hz = (1.0 / self.h) / math.ceil((1.0 / self.h) / 10.0 - 1e-9)
         ratio = 1.0 / (self.h * control_hz)
         if not (ratio >= 1 - 1e-9 and abs(ratio - round(ratio)) < 1e-6):
             raise InputError(f"control_hz must divide the physics rate 1 / h = {1 / self.h:g} Hz; got {control_hz}")
@@ -199,6 +202,7 @@ class RobotTeam:
         labels = forest.clusters(self.radius, PASS_MARGIN)
         self._n_labels = int(labels.max()) + 2 if labels.size else 1
         self._labels = np.append(labels, self._n_labels - 1)  # the sentinel is its own cluster
+        self._pairs = np.triu_indices(n, 1) if n <= BRUTE_FORCE_ROBOTS else None
         self._A_reach = self.grid.reach - self.radius - forest.max_radius  # gap covered by the grid
         self._every = int(round(1.0 / (self.h * control_hz)))
         self._T = self._every * self.h
@@ -294,7 +298,7 @@ class RobotTeam:
             self._stalls[moved] = 0
             self._best[moved] = np.inf
             self._stuck_for[moved] = 0.0
-            for i in np.flatnonzero(moved).tolist():
+            for i in np.nonzero(moved)[0].tolist():
                 self._paths.pop(i, None)
         self._targets = t
 
@@ -380,7 +384,7 @@ class RobotTeam:
         lim = np.sqrt(self._amax * np.maximum(gap, 0.0))
         vn = vd[rows, 0] * nx + vd[rows, 1] * ny
         x = -vn - lim
-        act = np.flatnonzero(x > 0)
+        act = np.nonzero(x > 0)[0]
         if act.size == 0:
             return
         r = rows[act]
@@ -390,7 +394,7 @@ class RobotTeam:
         vd[rs, 0] += xs * nx[act[single]]
         vd[rs, 1] += xs * ny[act[single]]
         for i in np.unique(r[~single]).tolist():
-            e = np.flatnonzero(rows == i)
+            e = np.nonzero(rows == i)[0]
             ex, ey, el = nx[e].tolist(), ny[e].tolist(), lim[e].tolist()
             v0, v1 = float(vd[i, 0]), float(vd[i, 1])
             for _ in range(3):
@@ -426,7 +430,7 @@ class RobotTeam:
             self._v = vel
         prev = self._p
         self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
-        check = np.flatnonzero(self._budget <= 0)
+        check = np.nonzero(self._budget <= 0)[0]
         moved = np.zeros(self.n, bool)
         p = raw
         if check.size:
@@ -490,7 +494,7 @@ class RobotTeam:
         if not self._trees:
             return q, moved, bad, np.full(len(q), self._A_reach)
         gmin = np.minimum(self._geometry(q)[4].min(axis=1), self._A_reach)
-        rows = np.flatnonzero(gmin < 0)
+        rows = np.nonzero(gmin < 0)[0]
         for attempt in range(2):
             if rows.size == 0:
                 return q, moved, bad, gmin
@@ -618,7 +622,7 @@ class RobotTeam:
         near = (rows, nx, ny, gap)
         vx, vy = vg[rows, 0], vg[rows, 1]
         vn = vx * nx + vy * ny
-        app = np.flatnonzero(vn < 0)  # only approaching entries are bent
+        app = np.nonzero(vn < 0)[0]  # only approaching entries are bent
         if app.size == 0:
             return near
         rows, tree, dist, gap, nx, ny, vx, vy, vn = (x[app] for x in (rows, tree, dist, gap, nx, ny, vx, vy, vn))
@@ -635,7 +639,7 @@ class RobotTeam:
         head = np.empty(ks.size, bool)
         head[0] = True
         np.not_equal(ks[1:], ks[:-1], out=head[1:])
-        starts = np.flatnonzero(head)
+        starts = np.nonzero(head)[0]
         lo = np.minimum.reduceat((phi - alpha)[order], starts)
         hi = np.maximum.reduceat((phi + alpha)[order], starts)
         inv = np.empty(ks.size, np.int64)
@@ -650,7 +654,7 @@ class RobotTeam:
             # A robot whose committed cluster is out of view commits to its nearest blocking one.
             seen = np.zeros(self.n, bool)
             seen[g_robot[committed]] = True
-            b = np.flatnonzero(blocked & ~seen[g_robot])
+            b = np.nonzero(blocked & ~seen[g_robot])[0]
             if b.size:
                 gmin = np.minimum.reduceat(gap[order], starts)
                 b = b[np.lexsort((gmin[b], g_robot[b]))]
@@ -697,9 +701,11 @@ class RobotTeam:
         """Add the robot-robot avoidance term for velocities ``v`` to ``out``."""
         reach = 2.0 * self.radius + self._Ar
         if self.n <= BRUTE_FORCE_ROBOTS:
-            i, j = np.triu_indices(self.n, 1)
-            dd = np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])
-            keep = dd < reach
+            i, j = self._pairs
+            dx, dy = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1]
+            keep = np.nonzero(dx * dx + dy * dy < reach * reach)[0]
+            if keep.size == 0:
+                return
             i, j = i[keep], j[keep]
         else:
             pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
@@ -750,7 +756,7 @@ class RobotTeam:
         self._stuck_for = np.where(better, 0.0, self._stuck_for + self._T)
         self._stalls[better] = 0
         patience = NO_PROGRESS_TIME * np.exp2(np.minimum(self._stalls, 3))
-        stuck = np.flatnonzero((self._stuck_for > patience) & (d > ARRIVED))
+        stuck = np.nonzero((self._stuck_for > patience) & (d > ARRIVED))[0]
         if stuck.size == 0:
             return
         self._stuck_for[stuck] = 0.0

@@ -133,7 +133,8 @@ class World:
         forest.add_to_space(space)
         self._forest = forest
         self._space = space
-        self._team = RobotTeam(space, forest, cfg.robots, positions, h=cfg.h, substeps=cfg.substeps)
+        self._team = RobotTeam(space, forest, cfg.robots, positions, h=cfg.h, substeps=cfg.substeps,
+                               control_hz=cfg.control_hz)
         ch = cfg.channel
         self._links = LinkLayer(forest.centers, forest.radii, R=ch.range, beta=ch.make_beta(),
                                 planning_range=ch.planning_range, margin=LINK_CACHE_MARGIN)

@@ -211,3 +211,10 @@ def test_section_models_validate_on_their_own():
     assert RobotConfig(count=3).count == 3
     with pytest.raises(Exception):
         ChannelConfig(range=-1.0)
+
+
+@pytest.mark.parametrize("physics_hz, expect", [(50.0, 10.0), (25.0, 25.0 / 3), (100.0, 10.0), (7.0, 7.0)])
+def test_default_control_rate_divides_the_physics_rate(physics_hz, expect):
+    cfg = WorldConfig.from_dict({"physics_hz": physics_hz, "robots": {"max_speed": 0.4}})
+    assert cfg.control_hz == pytest.approx(expect)
+    assert WorldConfig.from_dict({"robots": {"control_hz": 25.0}}).control_hz == 25.0
