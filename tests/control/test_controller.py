@@ -11,6 +11,7 @@ import pytest
 from rhcast.comms import exact
 from rhcast.control import OpenLoop, RecedingHorizonController, run_network, share_optimal
 from rhcast.errors import ConfigError, InputError
+from tests.control import oracle
 
 
 def _graph(n=8, p=0.4, seed=3):
@@ -56,12 +57,14 @@ def test_closed_loop_budgets_hold_and_optimal_steps_hold_under_exact_chain(predi
     assert run.status == "complete"
     for d, x in zip(run.decisions, run.states):
         _assert_decision_sane(ctrl, d)
+        b = oracle.targets(x, 0.22, 1.0, constraint)  # independent of the controller's d.target
+        np.testing.assert_allclose(d.target, b, rtol=1e-12)
         if d.status == "optimal":
             q = _exact_q(d.W, x, 1.0)
             if constraint == "per-node":
-                assert np.all(q <= d.target + 1e-6)
+                assert np.all(q <= b + 1e-6)
             else:
-                assert q.sum() <= d.target[0] + 1e-6
+                assert q.sum() <= b[0] + 1e-6
         if predictor != "exact":
             # rmc and onehop are upper bounds of the exact q
             assert np.all(_exact_q(d.W, x, 1.0) <= d.q + 1e-6)
