@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from rhcast.control._validate import adjacency_pattern, entries
 from rhcast.errors import ConfigError
 
 __all__ = ["BUDGETS", "Budget"]
@@ -57,7 +58,9 @@ class Budget:
 
         Args:
             adjacency: ``(n, n)`` 0/1 array or sparse matrix, ``adjacency[i, j] = 1`` when j
-                can send to i. The diagonal is ignored.
+                can send to i. It is a pattern: any non-zero entry is a link (weights are
+                dropped with a :class:`~rhcast.errors.PatternWarning`) and the diagonal
+                (self-loops) is ignored.
             mu: budget per node (scalar or length ``n``), > 0.
             kind: ``"receiver"``, ``"sender"`` or ``"link"``.
             omega_min: lower bound on every edge rate (>= 0).
@@ -67,21 +70,21 @@ class Budget:
         """
         if kind not in BUDGETS:
             raise ConfigError(f"budget must be one of {', '.join(BUDGETS)}; got {kind!r}")
-        A = sp.csr_matrix(adjacency) if sp.issparse(adjacency) else np.asarray(adjacency)
-        if A.ndim != 2 or A.shape[0] != A.shape[1]:
-            raise ConfigError(f"adjacency must be a square n x n matrix; got shape {A.shape}")
-        n = A.shape[0]
-        Ad = (A.toarray() if sp.issparse(A) else A).astype(np.float64)
-        if not np.all(np.isfinite(Ad)) or np.any(Ad < 0):
-            raise ConfigError("adjacency must hold 0/1 (or non-negative) entries")
-        Ad = Ad != 0
-        np.fill_diagonal(Ad, False)
+        Ad = adjacency_pattern(adjacency)
+        n = Ad.shape[0]
         rows, cols = np.nonzero(Ad)
-        mu_arr = np.broadcast_to(np.asarray(mu, dtype=np.float64), (n,)).copy() if np.ndim(mu) == 0 else np.asarray(mu, dtype=np.float64)
+        if np.ndim(mu) == 0:
+            try:
+                mu_arr = np.full(n, float(mu))
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"mu must be a number > 0 or a length-n vector of them; got {mu!r}") from exc
+        else:
+            mu_arr = np.asarray(mu, dtype=np.float64)
         if mu_arr.shape != (n,):
             raise ConfigError(f"mu must be a scalar or have length n = {n}; got shape {mu_arr.shape}")
-        if not np.all(np.isfinite(mu_arr)) or np.any(mu_arr <= 0):
-            raise ConfigError("mu must be finite and > 0 for every node")
+        bad = ~np.isfinite(mu_arr) | (mu_arr <= 0)
+        if bad.any():
+            raise ConfigError(f"mu must be finite and > 0 for every node; got {entries('mu', mu_arr, bad)}")
         if not (np.isfinite(omega_min) and omega_min >= 0):
             raise ConfigError(f"omega_min must be a finite number >= 0; got {omega_min!r}")
         pair = np.full(rows.size, -1, dtype=np.int64)

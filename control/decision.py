@@ -30,6 +30,10 @@ class Decision:
         iterations: convex solves used.
         solve_time: wall-clock seconds spent in the step.
         message: short human-readable note (solver failures, stopping reason).
+        unreachable: uninformed nodes with no path from the informed set along the policy's
+            links (any rate, even 0): no choice of rates can inform them, so a step with such
+            nodes cannot be ``optimal`` under the per-node constraint. Empty when every node
+            can still be reached (the paper's Assumption 1 holds from this state).
     """
 
     t: float
@@ -43,6 +47,7 @@ class Decision:
     iterations: int
     solve_time: float
     message: str = ""
+    unreachable: tuple[int, ...] = ()
 
     @property
     def optimal(self) -> bool:

@@ -18,8 +18,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from rhcast.control._validate import adjacency_pattern, entries
 from rhcast.control.decision import Decision
-from rhcast.errors import InputError
+from rhcast.errors import ConfigError, InputError
 
 __all__ = ["Policy", "Topology"]
 
@@ -52,10 +53,14 @@ class Topology:
         if rows.size and (min(rows.min(), cols.min()) < 0 or max(rows.max(), cols.max()) >= self.n):
             raise InputError(f"Topology.rows and cols must be node indices in [0, {self.n}); got values in "
                              f"[{min(rows.min(), cols.min())}, {max(rows.max(), cols.max())}]")
-        if np.any(rows == cols):
-            raise InputError("Topology must not hold self-loops (rows[e] == cols[e])")
-        if not np.all(np.isfinite(ub)) or np.any(ub < 0):
-            raise InputError("Topology.omega_max must be finite and >= 0 on every edge")
+        loops = rows == cols
+        if np.any(loops):
+            raise InputError(f"Topology must not hold self-loops (rows[e] == cols[e]); got "
+                             f"{entries('rows', rows, loops)}")
+        bad = ~np.isfinite(ub) | (ub < 0)
+        if np.any(bad):
+            raise InputError(f"Topology.omega_max must be finite and >= 0 on every edge; got "
+                             f"{entries('omega_max', ub, bad)}")
         object.__setattr__(self, "n", int(self.n))
         object.__setattr__(self, "rows", rows)
         object.__setattr__(self, "cols", cols)
@@ -65,14 +70,16 @@ class Topology:
     def from_adjacency(cls, adjacency, omega_max=np.inf) -> "Topology":
         """Topology of the non-zero off-diagonal pattern of ``adjacency`` (``[i, j]`` = j -> i).
 
+        ``adjacency`` is read as a pattern (see :func:`~rhcast.control.Budget.build`: weights
+        dropped with a :class:`~rhcast.errors.PatternWarning`, diagonal ignored).
         ``omega_max`` is a scalar or an ``(n, n)`` matrix read on the pattern; ``inf`` is
         replaced by a large finite bound (1e300) so the field stays finite.
         """
-        A = np.asarray(adjacency)
-        if A.ndim != 2 or A.shape[0] != A.shape[1]:
-            raise InputError(f"adjacency must be a square n x n matrix; got shape {A.shape}")
-        mask = A != 0
-        np.fill_diagonal(mask, False)
+        try:
+            mask = adjacency_pattern(adjacency)
+        except ConfigError as exc:
+            raise InputError(str(exc)) from None
+        A = mask
         rows, cols = np.nonzero(mask)
         ub = np.broadcast_to(np.asarray(omega_max, dtype=np.float64), A.shape)[rows, cols]
         return cls(n=A.shape[0], rows=rows, cols=cols, omega_max=np.minimum(ub, 1e300))

@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
+from rhcast.control._validate import check_state, check_time, unreachable
 from rhcast.control.budget import Budget
 from rhcast.control.decision import Decision
 from rhcast.control.predictors import PREDICTORS, onehop_q
@@ -59,8 +60,27 @@ def _positive(name: str, value) -> float:
 class RecedingHorizonController:
     """Receding-horizon broadcast controller on a fixed topology.
 
+    **Assumption 1** (the paper's): the graph has a directed spanning tree rooted at the
+    source whose edges keep a positive baseline rate (here: every node reachable from the
+    informed set along the adjacency, and ``omega_min > 0``). Then every node is informed
+    with probability 1 whatever the controller chooses, and the controller only shapes how
+    fast. The controller does not require it:
+
+    - a node with no path from the informed set (a disconnected adjacency) can never be
+      informed; every decision lists such nodes in :attr:`Decision.unreachable`, per-node
+      steps are ``relaxed`` for as long as they remain (their ``q_i = 1`` exceeds any
+      target), the rates for the reachable nodes are still optimised, and
+      :func:`~rhcast.control.run_network` stops at ``t_max`` with the nodes named in
+      :attr:`~rhcast.control.NetworkRun.unreachable`;
+    - with ``omega_min = 0`` the controller may switch links off; the broadcast then relies
+      on each step's constraint, and the expected-time bound of
+      :func:`~rhcast.control.expected_broadcast_time_bound` holds only if every step was
+      ``optimal``.
+
     Args:
-        adjacency: ``(n, n)`` 0/1 matrix, ``adjacency[i, j] = 1`` when j can send to i.
+        adjacency: ``(n, n)`` 0/1 matrix or sparse matrix, ``adjacency[i, j] = 1`` when j can
+            send to i. A pattern: any non-zero entry is a link (other weights are dropped
+            with a :class:`~rhcast.errors.PatternWarning`), the diagonal is ignored.
         mu: transmission budget per node (scalar or length n), > 0.
         r: desired exponential decay rate of the expected number of uninformed nodes, > 0.
         dt: sample period and prediction horizon, > 0.
@@ -275,17 +295,19 @@ class RecedingHorizonController:
         """Choose the rates for ``[t, t + dt)`` given the informed state ``x``.
 
         Args:
-            t: sample time (recorded in the decision).
-            x: 0/1 (or boolean) vector of length n, 1 = informed.
+            t: sample time (finite, >= 0; recorded in the decision).
+            x: 0/1 (or boolean) vector of length n, 1 = informed, at least one 1.
 
         Returns:
-            A :class:`~rhcast.control.decision.Decision`; never raises for a valid ``x``.
+            A :class:`~rhcast.control.decision.Decision`; never raises for valid input.
 
         Raises:
-            InputError: ``x`` is not a 0/1 vector of length n.
+            InputError: ``t`` is NaN, infinite or negative; ``x`` is not a 0/1 vector of
+                length n (the offending entries are listed) or has no informed node.
         """
         start = time.perf_counter()
-        x = self._check_state(x)
+        t = check_time(t)
+        x = check_state(x, self.n)
         b = self._targets(x)
         omega = self._last_omega if self._last_omega is not None else self.budget.even_split()
         if x.all() or self.budget.n_edges == 0:
@@ -302,12 +324,6 @@ class RecedingHorizonController:
     def reset(self) -> None:
         """Forget the warm start (call between independent runs)."""
         self._last_omega = None
-
-    def _check_state(self, x) -> np.ndarray:
-        xa = np.asarray(x)
-        if xa.shape != (self.n,) or not np.all((xa == 0) | (xa == 1)):
-            raise InputError(f"x must be a 0/1 vector of length n = {self.n}; got shape {xa.shape}")
-        return xa.astype(bool)
 
     def _decide_onehop(self, t, x, b, start) -> Decision:
         bud = self.budget
@@ -408,7 +424,8 @@ class RecedingHorizonController:
             status = "optimal" if slack <= self.feas_tol else "relaxed"
         return Decision(t=float(t), W=self.budget.to_matrix(omega), omega=omega.copy(), status=status,
                         slack=slack, q=q, target=b, cost=self._cost(omega), iterations=iterations,
-                        solve_time=time.perf_counter() - start, message=message)
+                        solve_time=time.perf_counter() - start, message=message,
+                        unreachable=unreachable(self.budget.rows, self.budget.cols, x))
 
     def _fallback(self, t, x, b, start, message, iterations=0) -> Decision:
         omega = self.budget.auxiliary(x)

@@ -1,7 +1,8 @@
-"""The one exception hierarchy of rhcast.
+"""The one exception hierarchy of rhcast, and its warnings.
 
 Every error that library code raises for bad input derives from :class:`RhcastError`
-and from the matching builtin, so ``except ValueError`` keeps working.
+and from the matching builtin, so ``except ValueError`` keeps working. Warnings derive
+from the matching builtin warning class, so the usual filters apply.
 """
 
 from __future__ import annotations
@@ -21,3 +22,7 @@ class ConfigError(RhcastError, ValueError):
 
 class ExactLimitError(InputError):
     """The exact 2^n-state chain would exceed the configured size limit."""
+
+
+class PatternWarning(UserWarning):
+    """An adjacency held weights other than 0/1; only its pattern of links was used."""
