@@ -11,10 +11,27 @@ communication graph, listed once per topology as ``rows[e] = i`` (receiver) and
   adjacency must then be symmetric.
 
 Plus ``omega_min <= omega_e <= mu_max`` on every edge (``mu_max`` = the largest budget).
+
+**Per-edge caps** (a moving team, see docs/controller-topology.md): :meth:`Budget.capped`
+returns the same model on the same edge list with an upper bound ``c_e`` per edge (0 for
+an edge that is not a candidate now). Then
+
+- ``omega_e <= ub_e = min(c_e, mu_max)``; for ``link`` the symmetric cap
+  ``ub_ij = ub_ji = min(c_ij, c_ji, mu_max)`` (a direction that is not listed caps both at 0);
+- ``receiver`` / ``sender``: the equality becomes ``sum = T_v = min(mu_v, sum of the caps of
+  v's edges)``: a node whose links cannot carry its budget spends what they can carry;
+- ``link``: ``sum_j omega_ij <= mu_i`` as before;
+- ``omega_e >= lb_e = min(omega_min, ub_e, T_v / d_v)`` with ``d_v`` the number of v's
+  edges with a positive cap (for ``link``, the tighter of both endpoints with ``T = mu``),
+  so the lower bounds never make U empty when many links appear at once.
+
+Every point this module produces (:meth:`even_split`, :meth:`auxiliary`, :meth:`repair`)
+lies in the capped set, and is exactly 0 on edges with cap 0.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +58,10 @@ class Budget:
         omega_min: lower bound on every edge rate.
         omega_max: upper bound on every edge rate.
         pair: for ``link``, ``pair[e]`` is the index of the reverse edge (else ``-1``).
+        lower, upper: ``(E,)`` per-edge bounds of a :meth:`capped` budget (``None``: the
+            scalars ``omega_min`` and ``omega_max`` apply).
+        total: ``(n,)`` right-hand side of each budget row of a :meth:`capped` budget
+            (``None``: ``mu``).
     """
 
     kind: str
@@ -51,6 +72,9 @@ class Budget:
     omega_min: float
     omega_max: float
     pair: np.ndarray
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+    total: np.ndarray | None = None
 
     @classmethod
     def build(cls, adjacency, *, mu, kind: str = "receiver", omega_min: float = 0.0) -> "Budget":
@@ -98,6 +122,60 @@ class Budget:
         budget._check_omega_min()
         return budget
 
+    @classmethod
+    def on_edges(cls, n: int, rows, cols, *, mu, kind: str = "receiver") -> "Budget":
+        """The budget on the edge list ``cols[e] -> rows[e]`` (``link`` adds the reverse edges).
+
+        Built with ``omega_min = 0``: per-edge lower bounds come with :meth:`capped`.
+        """
+        P = np.zeros((n, n), dtype=bool)
+        P[np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)] = True
+        if kind == "link":
+            P |= P.T
+        np.fill_diagonal(P, False)
+        return cls.build(P, mu=mu, kind=kind)
+
+    def capped(self, caps: np.ndarray, omega_min: float = 0.0) -> "Budget":
+        """This budget with per-edge upper bounds ``caps`` (``(E,)``, >= 0; 0 = not a candidate).
+
+        See the module docstring for the capped set. ``omega_min`` is the lower bound
+        wished on every candidate edge; it is reduced where a cap or a node's degree
+        requires.
+
+        Raises:
+            ConfigError: ``caps`` of the wrong length, negative or NaN.
+        """
+        c = np.asarray(caps, dtype=np.float64)
+        if c.shape != (self.n_edges,) or np.any(np.isnan(c)) or np.any(c < 0):
+            raise ConfigError(f"caps must be {self.n_edges} non-negative numbers, one per edge; got shape {c.shape}")
+        ub = np.minimum(c, self.omega_max)
+        if self.kind == "link" and ub.size:
+            ub = np.minimum(ub, ub[self.pair])
+        on = ub > 0
+        g = self._groups()
+        deg = np.bincount(g, weights=on, minlength=self.n)
+        if self.kind == "link":
+            total = self.mu.copy()
+            share = self.mu / np.maximum(deg, 1)
+            room = np.minimum(share[self.rows], share[self.cols])
+        else:
+            total = np.minimum(self.mu, np.bincount(g, weights=ub, minlength=self.n))
+            room = (total / np.maximum(deg, 1))[g]
+        lb = np.where(on, np.minimum(np.minimum(float(omega_min), ub), room), 0.0)
+        return dataclasses.replace(self, lower=lb, upper=ub, total=total)
+
+    @property
+    def is_capped(self) -> bool:
+        """True for a budget made by :meth:`capped` (per-edge bounds)."""
+        return self.upper is not None
+
+    @property
+    def active(self) -> np.ndarray:
+        """``(E,)`` edges that may carry a positive rate (upper bound > 0)."""
+        if self.upper is None:
+            return np.full(self.n_edges, self.omega_max > 0)
+        return self.upper > 0
+
     # ------------------------------------------------------------------ structure
     @property
     def n_edges(self) -> int:
@@ -131,17 +209,22 @@ class Budget:
         """Nodes whose budget row is a constraint (those with at least one edge)."""
         return np.flatnonzero(self._degree() > 0)
 
-    def cvxpy_constraints(self, omega) -> list:
-        """The constraints of U on a cvxpy variable ``omega`` of length ``E``."""
-        import cvxpy as cp
+    def cvxpy_constraints(self, omega, *, lower=None, upper=None, total=None) -> list:
+        """The constraints of U on a cvxpy variable ``omega`` of length ``E``.
 
-        cons = [omega >= self.omega_min, omega <= self.omega_max]
+        ``lower``, ``upper`` (length E) and ``total`` (one entry per
+        :meth:`constrained_nodes`) replace ``omega_min``, ``omega_max`` and the equality
+        right-hand side ``mu`` (``receiver`` / ``sender``); pass cvxpy Parameters to get a
+        problem whose caps change without recompiling (see :meth:`capped`).
+        """
+        cons = [omega >= (self.omega_min if lower is None else lower),
+                omega <= (self.omega_max if upper is None else upper)]
         if self.n_edges == 0:
             return cons
         nodes = self.constrained_nodes()
         B = self.incidence()[nodes]
         if self.kind in ("receiver", "sender"):
-            cons.append(B @ omega == self.mu[nodes])
+            cons.append(B @ omega == (self.mu[nodes] if total is None else total))
         else:
             cons.append(B @ omega <= self.mu[nodes])
             fwd = np.flatnonzero(np.arange(self.n_edges) < self.pair)
@@ -157,7 +240,16 @@ class Budget:
         return W
 
     def even_split(self) -> np.ndarray:
-        """The open-loop law: every budget split evenly over its edges (a point of U)."""
+        """The open-loop law: every budget split evenly over its edges (a point of U).
+
+        Capped (:meth:`capped`): each budget row is water-filled over its candidate edges,
+        ``omega_e = min(ub_e, lam_v)`` with ``lam_v`` such that the row spends ``T_v``: a
+        cap below the even share frees budget for the row's other edges. For ``link`` each
+        node's level ``lam_i`` is water-filled the same way and an edge takes
+        ``min(lam_i, lam_j, ub_e)``. Without binding caps this is the uncapped even split.
+        """
+        if self.is_capped:
+            return self._even_split_capped()
         deg = self._degree()
         if self.n_edges == 0:
             return np.zeros(0)
@@ -171,9 +263,12 @@ class Budget:
         """The auxiliary (fallback) law: budgets go to links from informed to uninformed nodes.
 
         Edges that carry no such link get ``omega_min``; a budget with no such link is split
-        evenly. The result is a point of U.
+        evenly. The result is a point of U. Capped: the useful edges are water-filled up to
+        their caps first, and what they cannot carry goes to the row's other edges.
         """
         x = np.asarray(informed, dtype=bool)
+        if self.is_capped:
+            return self._auxiliary_capped(x)
         if self.n_edges == 0:
             return np.zeros(0)
         useful = x[self.cols] & ~x[self.rows]
@@ -192,8 +287,13 @@ class Budget:
         """Map a solver's near-feasible point onto U (removes ~1e-9 solver residuals).
 
         Clips to the bounds, then rescales each budget row to its equality (``receiver``,
-        ``sender``) or symmetrises and scales down rows over budget (``link``).
+        ``sender``) or symmetrises and scales down rows over budget (``link``). Capped: a
+        row short of ``T_v`` is raised in proportion to each edge's room below its cap, a
+        row over it lowered in proportion to the room above its lower bound, so the result
+        is in U exactly (up to rounding) whenever U is not empty.
         """
+        if self.is_capped:
+            return self._repair_capped(np.asarray(omega, dtype=np.float64))
         w = np.clip(np.asarray(omega, dtype=np.float64), self.omega_min, self.omega_max)
         if self.n_edges == 0:
             return w
@@ -217,6 +317,8 @@ class Budget:
         w = np.asarray(omega, dtype=np.float64)
         if self.n_edges == 0:
             return 0.0
+        if self.is_capped:
+            return self._violation_capped(w)
         v = max(0.0, float(np.max(self.omega_min - w)), float(np.max(w - self.omega_max)))
         nodes = self.constrained_nodes()
         tot = np.bincount(self._groups(), weights=w, minlength=self.n)[nodes]
@@ -225,3 +327,96 @@ class Budget:
         else:
             v = max(v, float(np.max(np.abs(tot - self.mu[nodes]))))
         return v
+
+    # ------------------------------------------------------------------ capped budgets
+    def _even_split_capped(self) -> np.ndarray:
+        ub, g = self.upper, self._groups()
+        if self.n_edges == 0:
+            return np.zeros(0)
+        if self.kind == "link":
+            lam = _levels(g, ub, np.minimum(self.mu, np.bincount(g, weights=ub, minlength=self.n)), self.n)
+            return np.maximum(np.minimum(np.minimum(lam[self.rows], lam[self.cols]), ub), self.lower)
+        lam = _levels(g, ub, self.total, self.n)
+        return np.clip(lam[g], self.lower, ub)
+
+    def _auxiliary_capped(self, x: np.ndarray) -> np.ndarray:
+        if self.n_edges == 0:
+            return np.zeros(0)
+        lb, ub = self.lower, self.upper
+        useful = x[self.cols] & ~x[self.rows] & (ub > 0)
+        if self.kind == "link":
+            useful = useful | useful[self.pair]
+            return self._repair_capped(np.where(useful, ub, lb))
+        g = self._groups()
+        if not useful.any():
+            return self._even_split_capped()
+        # each row: lower bounds first, then its remaining budget water-filled over the
+        # useful edges' room, then whatever they cannot carry over the other edges' room
+        rest = self.total - np.bincount(g, weights=lb, minlength=self.n)
+        room = ub - lb
+        room_u = np.where(useful, room, 0.0)
+        first = np.bincount(g, weights=room_u, minlength=self.n)
+        put_u = _levels(g, room_u, np.minimum(rest, first), self.n)
+        w = lb + np.minimum(room_u, put_u[g])
+        left = np.maximum(rest - np.bincount(g, weights=w - lb, minlength=self.n), 0.0)
+        room_o = np.where(useful, 0.0, room)
+        put_o = _levels(g, room_o, np.minimum(left, np.bincount(g, weights=room_o, minlength=self.n)), self.n)
+        w = w + np.minimum(room_o, put_o[g])
+        # rows without a useful edge keep the even split, as uncapped
+        cnt = np.bincount(g, weights=useful, minlength=self.n)
+        return self._repair_capped(np.where(cnt[g] > 0, w, self._even_split_capped()))
+
+    def _repair_capped(self, w: np.ndarray) -> np.ndarray:
+        lb, ub = self.lower, self.upper
+        w = np.clip(w, lb, ub)
+        if self.n_edges == 0:
+            return w
+        if self.kind == "link":
+            w = 0.5 * (w + w[self.pair])  # the bounds are symmetric, so this stays inside them
+            excess = w - lb
+            tot = np.bincount(self.rows, weights=excess, minlength=self.n)
+            room = self.mu - np.bincount(self.rows, weights=lb, minlength=self.n)
+            f = np.where(tot > room, np.maximum(room, 0.0) / np.maximum(tot, 1e-300), 1.0)
+            return np.clip(lb + excess * np.minimum(f[self.rows], f[self.cols]), lb, ub)
+        g = self._groups()
+        gap = self.total - np.bincount(g, weights=w, minlength=self.n)
+        up = ub - w
+        down = w - lb
+        up_tot = np.bincount(g, weights=up, minlength=self.n)
+        down_tot = np.bincount(g, weights=down, minlength=self.n)
+        raise_by = np.where(gap > 0, np.minimum(gap / np.maximum(up_tot, 1e-300), 1.0), 0.0)
+        lower_by = np.where(gap < 0, np.minimum(-gap / np.maximum(down_tot, 1e-300), 1.0), 0.0)
+        return np.clip(w + raise_by[g] * up - lower_by[g] * down, lb, ub)
+
+    def _violation_capped(self, w: np.ndarray) -> float:
+        v = max(0.0, float(np.max(self.lower - w)), float(np.max(w - self.upper)))
+        nodes = self.constrained_nodes()
+        tot = np.bincount(self._groups(), weights=w, minlength=self.n)[nodes]
+        if self.kind == "link":
+            return max(v, float(np.max(tot - self.mu[nodes], initial=0.0)), float(np.max(np.abs(w - w[self.pair]))))
+        return max(v, float(np.max(np.abs(tot - self.total[nodes]))))
+
+
+def _levels(groups: np.ndarray, caps: np.ndarray, totals: np.ndarray, n: int) -> np.ndarray:
+    """Water levels: ``lam_v`` with ``sum_{e in v} min(caps_e, lam_v) = totals_v`` for every group.
+
+    ``totals_v`` must not exceed the sum of the group's caps; a group with no edge (or a
+    total of 0) gets level 0. Caps may be ``inf``.
+    """
+    lam = np.zeros(n)
+    order = np.lexsort((caps, groups))
+    g_sorted, c_sorted = groups[order], caps[order]
+    starts = np.searchsorted(g_sorted, np.arange(n))
+    ends = np.searchsorted(g_sorted, np.arange(n), side="right")
+    for v in np.flatnonzero((ends > starts) & (totals > 0)):
+        c = c_sorted[starts[v]:ends[v]]
+        k = c.size
+        below = 0.0  # sum of the caps already under the level
+        lam[v] = c[-1]  # the total equals the sum of the caps: every edge at its cap
+        for m in range(k):
+            level = (totals[v] - below) / (k - m)
+            if level <= c[m]:
+                lam[v] = level
+                break
+            below += c[m]
+    return lam

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rhcast.records import DecisionRecord
+
 __all__ = ["Decision", "STATUSES"]
 
 #: ``optimal``: the prediction constraint holds at the returned rates (no slack);
@@ -21,7 +23,11 @@ class Decision:
     Attributes:
         t: sample time.
         W: ``(n, n)`` rate matrix to hold on ``[t, t + dt)`` (``W[i, j]`` = rate j -> i).
-        omega: ``(E,)`` the same rates on the controller's edge list.
+        omega: ``(E,)`` the same rates on the policy's edge list :attr:`edges`.
+        edges: ``(E, 2)`` int64, the ``(i, j)`` of each entry of ``omega`` (rate ``j -> i``):
+            the fixed graph's edges, or, for a decision on a
+            :class:`~rhcast.control.Topology`, the controller's superset (rates exactly 0
+            off the candidate links).
         status: one of :data:`STATUSES`.
         slack: total constraint violation of the predictor at ``omega`` (0 when optimal).
         q: ``(n,)`` predicted ``Pr(X_i(t + dt) = 0 | X(t))`` at ``omega`` (the predictor's value).
@@ -39,6 +45,7 @@ class Decision:
     t: float
     W: np.ndarray = field(repr=False)
     omega: np.ndarray = field(repr=False)
+    edges: np.ndarray = field(repr=False)
     status: str
     slack: float
     q: np.ndarray = field(repr=False)
@@ -48,6 +55,17 @@ class Decision:
     solve_time: float
     message: str = ""
     unreachable: tuple[int, ...] = ()
+
+    def to_record(self) -> DecisionRecord:
+        """The decision as a :class:`~rhcast.records.DecisionRecord` (what logs store).
+
+        ``W`` is not stored (it is ``omega`` on ``edges``), nor is :attr:`unreachable`.
+        """
+        return DecisionRecord(t=float(self.t), edges=np.asarray(self.edges, dtype=np.int64).reshape(-1, 2),
+                              omega=np.asarray(self.omega, dtype=np.float64), status=self.status,
+                              slack=float(self.slack), cost=float(self.cost), iterations=int(self.iterations),
+                              solve_time=float(self.solve_time), q=np.asarray(self.q, dtype=np.float64),
+                              target=np.asarray(self.target, dtype=np.float64), message=self.message)
 
     @property
     def optimal(self) -> bool:

@@ -22,7 +22,7 @@ from rhcast.control._validate import adjacency_pattern, entries
 from rhcast.control.decision import Decision
 from rhcast.errors import ConfigError, InputError
 
-__all__ = ["Policy", "Topology"]
+__all__ = ["Policy", "Topology", "topology_caps"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -88,6 +88,18 @@ class Topology:
     def n_edges(self) -> int:
         """Number of candidate edges."""
         return int(self.rows.size)
+
+
+def topology_caps(budget, topology: Topology) -> np.ndarray:
+    """Per-edge caps of ``topology`` on ``budget``'s edge list (``(E,)``; 0 off the candidates).
+
+    An edge listed more than once takes its smallest bound. Candidate edges that are not on
+    the budget's list are ignored (the caller makes sure the list covers them).
+    """
+    C = np.full((topology.n, topology.n), np.inf)
+    np.minimum.at(C, (topology.rows, topology.cols), topology.omega_max)
+    caps = C[budget.rows, budget.cols]
+    return np.where(np.isinf(caps), 0.0, caps)
 
 
 @runtime_checkable

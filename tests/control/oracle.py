@@ -9,9 +9,11 @@ adjacency, ``mu`` and the per-edge caps, written out as the docs state them.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from rhcast.comms import exact, moment_closure
 from rhcast.comms.closure_sensitivity import default_steps
+from rhcast.control import STATUSES
 
 #: Numerical slack for recomputed probabilities: the exact chain's uniformisation error
 #: (1e-13), float sums over <= 2^6 states and the predictor's own tolerance.
@@ -98,6 +100,20 @@ def assert_in_budget(W: np.ndarray, pattern: np.ndarray, *, kind: str, mu, omega
     assert np.all(W >= 0.0)
     if omega_min > 0 and caps is None:
         assert np.all(W[P] >= omega_min - BUDGET_TOL), "rate below omega_min"
+    if omega_min > 0 and caps is not None:
+        # documented lower bound: min(omega_min, ub_e, the node's budget over its degree)
+        ub = np.minimum(C, mu.max())
+        deg = budget_rows(P.astype(float), kind)
+        if kind == "link":
+            share = mu / np.maximum(deg, 1)
+            room = np.minimum(share[:, None], share[None, :])
+        else:
+            total = np.minimum(mu, budget_rows(ub * P, kind))
+            per = total / np.maximum(deg, 1)
+            room = per[None, :] if kind == "sender" else per[:, None]
+            room = np.broadcast_to(room, W.shape)
+        lb = np.minimum(np.minimum(omega_min, ub), room)
+        assert np.all(W[P] >= lb[P] - BUDGET_TOL), "rate below its lower bound"
     if kind == "link":
         np.testing.assert_allclose(W, W.T, atol=1e-12, err_msg="link rates not symmetric")
         assert np.all(W.sum(axis=1) <= mu + BUDGET_TOL), "link budget exceeded"
@@ -107,3 +123,43 @@ def assert_in_budget(W: np.ndarray, pattern: np.ndarray, *, kind: str, mu, omega
         total = np.minimum(mu, budget_rows(np.minimum(C, mu.max()) * P, kind))
         has = deg > 0
         np.testing.assert_allclose(use[has], total[has], atol=BUDGET_TOL, err_msg=f"{kind} budget rows")
+
+
+def check_decision(d, x, *, A, mu, r, dt, omega_min, predictor, kind, constraint, feas_tol, caps=None) -> None:
+    """Assert every property of one decision taken at state ``x`` (independent of the controller).
+
+    ``A`` is the graph planned on (for a topology: its candidate pattern) and ``caps`` the
+    ``(n, n)`` per-edge upper bounds of a topology decision (``None`` on a fixed graph).
+    """
+    assert d.status in STATUSES
+    for arr in (d.W, d.omega, d.q, d.target):
+        assert np.all(np.isfinite(arr))
+    b = targets(x, r, dt, constraint)
+    np.testing.assert_allclose(d.target, b, rtol=1e-12, atol=0.0, err_msg="target is not (1 - x) e^{-r dt}")
+    assert_in_budget(d.W, A, kind=kind, mu=mu, omega_min=omega_min, caps=caps)
+    # omega is W on the decision's own edge list
+    np.testing.assert_array_equal(d.omega, d.W[d.edges[:, 0], d.edges[:, 1]])
+    off = np.ones_like(d.W, dtype=bool)
+    off[d.edges[:, 0], d.edges[:, 1]] = False
+    assert np.all(d.W[off] == 0.0)
+    if x.all():
+        assert d.status == "optimal" and d.slack == 0.0
+        return
+    q_exact = exact_q(d.W, x, dt)
+    q_pred = predictor_q(predictor, d.W, x, dt)
+    viol_exact = violation(q_exact, b, constraint)
+    viol_pred = violation(q_pred, b, constraint)
+    np.testing.assert_allclose(d.q, q_pred, atol=Q_TOL, err_msg="reported q is not the predictor's q")
+    # rmc and onehop bound the exact q from above (rmc up to its RK4 error)
+    bound_tol = {"exact": 0.0, "rmc": RMC_TOL, "onehop": Q_TOL}[predictor]
+    if predictor != "exact":
+        assert np.all(q_exact <= q_pred + bound_tol)
+        assert np.all(q_exact <= d.q + bound_tol)
+    if d.status == "optimal":
+        assert viol_pred <= feas_tol + Q_TOL, f"optimal with predictor violation {viol_pred:.3g}"
+        # each node's exact q may exceed the predictor's by bound_tol
+        exact_tol = Q_TOL + x.size * bound_tol
+        assert viol_exact <= feas_tol + exact_tol, f"optimal with exact-chain violation {viol_exact:.3g}"
+    if d.status == "relaxed":
+        assert viol_pred > feas_tol - Q_TOL, f"relaxed without violation ({viol_pred:.3g})"
+    assert d.slack == pytest.approx(viol_pred, abs=Q_TOL)

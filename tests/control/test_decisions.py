@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from rhcast.control import STATUSES, RecedingHorizonController
+from rhcast.control import RecedingHorizonController
 from tests.control import oracle
 
 COMBOS = list(itertools.product(("exact", "rmc", "onehop"), ("receiver", "sender", "link"),
@@ -55,37 +55,6 @@ def problems(draw, kind: str):
     return A.astype(float), mu, r, dt, omega_min, states
 
 
-def check_decision(d, x, *, A, mu, r, dt, omega_min, predictor, kind, constraint, feas_tol) -> None:
-    """Assert every property of one decision taken at state ``x`` (independent of the controller)."""
-    assert d.status in STATUSES
-    for arr in (d.W, d.omega, d.q, d.target):
-        assert np.all(np.isfinite(arr))
-    b = oracle.targets(x, r, dt, constraint)
-    np.testing.assert_allclose(d.target, b, rtol=1e-12, atol=0.0, err_msg="target is not (1 - x) e^{-r dt}")
-    oracle.assert_in_budget(d.W, A, kind=kind, mu=mu, omega_min=omega_min)
-    if x.all():
-        assert d.status == "optimal" and d.slack == 0.0
-        return
-    q_exact = oracle.exact_q(d.W, x, dt)
-    q_pred = oracle.predictor_q(predictor, d.W, x, dt)
-    viol_exact = oracle.violation(q_exact, b, constraint)
-    viol_pred = oracle.violation(q_pred, b, constraint)
-    np.testing.assert_allclose(d.q, q_pred, atol=oracle.Q_TOL, err_msg="reported q is not the predictor's q")
-    # rmc and onehop bound the exact q from above (rmc up to its RK4 error)
-    bound_tol = {"exact": 0.0, "rmc": oracle.RMC_TOL, "onehop": oracle.Q_TOL}[predictor]
-    if predictor != "exact":
-        assert np.all(q_exact <= q_pred + bound_tol)
-        assert np.all(q_exact <= d.q + bound_tol)
-    if d.status == "optimal":
-        assert viol_pred <= feas_tol + oracle.Q_TOL, f"optimal with predictor violation {viol_pred:.3g}"
-        # each node's exact q may exceed the predictor's by bound_tol
-        exact_tol = oracle.Q_TOL + x.size * bound_tol
-        assert viol_exact <= feas_tol + exact_tol, f"optimal with exact-chain violation {viol_exact:.3g}"
-    if d.status == "relaxed":
-        assert viol_pred > feas_tol - oracle.Q_TOL, f"relaxed without violation ({viol_pred:.3g})"
-    assert d.slack == pytest.approx(viol_pred, abs=oracle.Q_TOL)
-
-
 @pytest.mark.parametrize("predictor, kind, constraint", COMBOS)
 def test_every_decision_meets_independent_targets_budgets_and_statuses(predictor, kind, constraint):
     # no shrink phase: every example builds and solves a controller, and shrinking a failure
@@ -100,7 +69,7 @@ def test_every_decision_meets_independent_targets_budgets_and_statuses(predictor
                                          constraint=constraint, omega_min=omega_min)
         for k, x in enumerate(states):  # warm starts carry over, as in a run
             d = ctrl.decide(float(k) * dt, x.astype(int))
-            check_decision(d, x, A=A, mu=mu, r=r, dt=dt, omega_min=omega_min, predictor=predictor, kind=kind,
+            oracle.check_decision(d, x, A=A, mu=mu, r=r, dt=dt, omega_min=omega_min, predictor=predictor, kind=kind,
                            constraint=constraint, feas_tol=ctrl.feas_tol)
 
     run()
@@ -139,7 +108,7 @@ def reachable_problems(draw, kind: str):
 def test_decisions_at_the_edge_of_feasibility(predictor, kind, constraint):
     # Bisect (in log r) for the decay rate where the step turns from optimal to relaxed: just
     # past it the slack is tiny, the case where a loose optimality test would pass. Every
-    # decision met on the way is judged by check_decision.
+    # decision met on the way is judged by oracle.check_decision.
     @settings(derandomize=True, max_examples=1 if predictor == "rmc" else 2, deadline=None, database=None,
               phases=(Phase.explicit, Phase.generate),
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -154,7 +123,7 @@ def test_decisions_at_the_edge_of_feasibility(predictor, kind, constraint):
             ctrl = RecedingHorizonController(A, mu=mu, r=r, dt=dt, budget=kind, predictor=predictor,
                                              constraint=constraint, omega_min=omega_min)
             d = ctrl.decide(0.0, x.astype(int))
-            check_decision(d, x, A=A, mu=mu, r=r, dt=dt, omega_min=omega_min, predictor=predictor, kind=kind,
+            oracle.check_decision(d, x, A=A, mu=mu, r=r, dt=dt, omega_min=omega_min, predictor=predictor, kind=kind,
                            constraint=constraint, feas_tol=ctrl.feas_tol)
             if d.status == "optimal":
                 lo = np.log(r)
