@@ -50,6 +50,7 @@ class OpenLoop:
         self._omega = self.budget.even_split()
         self._W = self.budget.to_matrix(self._omega)
         self._edges = np.column_stack([self.budget.rows, self.budget.cols]).astype(np.int64)
+        self._edges.setflags(write=False)
 
     @property
     def n(self) -> int:
