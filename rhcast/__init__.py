@@ -9,8 +9,8 @@ Subpackages (each a top-level folder of the repository, mapped into this namespa
 - :mod:`rhcast.tools`   command line, paper reproduction, benchmarks
 """
 
-from rhcast.errors import ConfigError, ExactLimitError, InputError, RhcastError
+from rhcast.errors import ConfigError, ExactLimitError, InputError, PatternWarning, RhcastError
 
 __version__ = "0.1.0"
 
-__all__ = ["RhcastError", "InputError", "ConfigError", "ExactLimitError", "__version__"]
+__all__ = ["RhcastError", "InputError", "ConfigError", "ExactLimitError", "PatternWarning", "__version__"]
