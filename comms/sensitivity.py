@@ -74,7 +74,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import gammaln, pdtrc
 
-from rhcast.comms._validate import check_edges
+from rhcast.comms._validate import check_edges, check_index
 from rhcast.comms.exact import ReachableChain
 from rhcast.errors import InputError
 
@@ -336,6 +336,7 @@ def uninformed_jacobian(
     cols: ArrayLike,
     *,
     tol: float = 1e-12,
+    nodes: ArrayLike | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact ``q_i = Pr(X_i(dt) = 0 | X(0) = x0)`` and ``dq_i / dW[rows[e], cols[e]]``.
 
@@ -354,15 +355,21 @@ def uninformed_jacobian(
             get their (exact) derivative.
         cols: integer array ``(E,)``, same length as ``rows``.
         tol: bound on the Poisson tail mass dropped by every truncated series.
+        nodes: optional node indices whose rows of ``J`` are wanted (e.g. the constraints that
+            may bind); ``J`` then has one row per entry of ``nodes``, in that order. The
+            backward pass carries one adjoint per wanted uninformed node, so its cost is
+            proportional to their number; an empty list skips it (``q`` only). Default: every
+            node.
 
     Returns:
         ``(q, J)``: ``q`` of shape ``(n,)`` (0 for informed nodes) and ``J`` of shape
-        ``(n, E)`` with ``J[i, e] = d q_i / d W[rows[e], cols[e]]``. Rows of informed nodes and
-        columns of edges into informed nodes are 0.
+        ``(n, E)`` (``(len(nodes), E)`` with ``nodes``) with
+        ``J[i, e] = d q_i / d W[rows[e], cols[e]]``. Rows of informed nodes and columns of
+        edges into informed nodes are 0. ``q`` does not depend on ``nodes``.
 
     Raises:
-        InputError: bad ``W``, ``x0``, ``dt``, ``tol``, ``rows`` or ``cols`` (wrong length, out
-            of range, non-integer, self-loop); the message names the argument.
+        InputError: bad ``W``, ``x0``, ``dt``, ``tol``, ``rows``, ``cols`` or ``nodes`` (wrong
+            length, out of range, non-integer, self-loop); the message names the argument.
         ExactLimitError: more uninformed nodes than the exact chain accepts.
 
     Example:
@@ -377,10 +384,11 @@ def uninformed_jacobian(
     T = _check_dt(dt)
     tol = _check_tol(tol)
     r, c = check_edges(rows, cols, n)
+    out_nodes = np.arange(n) if nodes is None else check_index(nodes, "nodes", n)
     E = r.size
     free, m, N = chain.free, chain.m, chain.n_states
     q = np.zeros(n)
-    J = np.zeros((n, E))
+    J = np.zeros((out_nodes.size, E))
     if m == 0:
         return q, J
     if T == 0.0:
@@ -429,21 +437,27 @@ def uninformed_jacobian(
     loc[free] = np.arange(m)
     tgt = loc[r]
     src = loc[c]  # -1: source informed at 0 (its indicator is 1 in every state)
-    if not (tgt >= 0).any():
+    out_loc = loc[out_nodes]
+    want = np.flatnonzero(out_loc >= 0)  # rows of J that can be nonzero
+    if not (tgt >= 0).any() or want.size == 0:
         return q, J
-    zbytes = N * m * 8
+    # one adjoint column per wanted uninformed node (duplicates share a column)
+    cons, col_of = np.unique(out_loc[want], return_inverse=True)
+    k = cons.size
+    zbytes = N * k * 8
     chunk = _chunk_size(K, zbytes)
     targets = []
     for t in np.unique(tgt[tgt >= 0]):
         idx = np.flatnonzero(tgt == t)
-        targets.append(_Target(int(t), m, idx, src[idx], m, chunk))
+        targets.append(_Target(int(t), m, idx, src[idx], k, chunk))
 
     # ---- backward pass, pieces from last to first
     # lam starts as C: C[s, i] = 1[bit i of s clear], one column per constraint
-    lam = (_reward_matrix_cached if m <= _CACHE_MAX_M else _reward_matrix)(m)
-    H0 = np.zeros((N, m))  # sum over pieces and a of u_a(s) z_a(s, :) (the -1 diagonal of A_e)
-    Zb = np.empty((chunk + 1, N, m))  # z_a for a in [lo, hi) at Zb[off + a - lo]
-    tmp = np.empty((N, m))
+    C = (_reward_matrix_cached if m <= _CACHE_MAX_M else _reward_matrix)(m)
+    lam = C if k == m else np.ascontiguousarray(C[:, cons])
+    H0 = np.zeros((N, k))  # sum over pieces and a of u_a(s) z_a(s, :) (the -1 diagonal of A_e)
+    Zb = np.empty((chunk + 1, N, k))  # z_a for a in [lo, hi) at Zb[off + a - lo]
+    tmp = np.empty((N, k))
     for p in range(steps - 1, -1, -1):
         if p != steps - 1:
             U = forward(starts[p])
@@ -476,7 +490,9 @@ def uninformed_jacobian(
             lam_next *= L
             lam = lam_next
 
+    Jc = np.zeros((k, E))  # one row per adjoint column
     for tg in targets:
         diag = tg.contract(None, H0[None], 0)
-        J[np.ix_(free, tg.edges)] = (tg.acc - diag).T
+        Jc[:, tg.edges] = (tg.acc - diag).T
+    J[want] = Jc[col_of]
     return q, J

@@ -12,11 +12,17 @@ Two kinds (see docs/controller-topology.md):
 - *parametric*: U on a superset edge list with per-edge lower / upper bounds and the
   budget rows' right-hand sides as Parameters, so the candidate links and their caps
   (:class:`~rhcast.control.Topology`) can change at every step without recompiling.
+
+With the default cost ``sum omega^2`` the SCP subproblem is a QP that
+:class:`DirectProgram` assembles and solves without cvxpy (:mod:`rhcast.control._qp`);
+:class:`Program` remains for user costs and for ``onehop``. Both pose the same linearised
+rows (:class:`Linearization`, on the pattern of :meth:`_Base.pattern_mask`).
 """
 
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from typing import Callable
 
 import cvxpy as cp
@@ -24,11 +30,12 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
+from rhcast.control._qp import solve_qp
 from rhcast.control.budget import Budget
-from rhcast.control.predictors import PREDICTORS, onehop_q
+from rhcast.control.predictors import PREDICTORS, onehop_q, predict_q
 from rhcast.errors import ConfigError
 
-__all__ = ["Program"]
+__all__ = ["Program", "DirectProgram", "Linearization", "resolve_hops"]
 
 #: Entries per block of the linearised constraint (see :meth:`Program._linear_part`).
 _BLOCK = 256
@@ -36,7 +43,141 @@ _BLOCK = 256
 _FIXED_SINGLE = 8192
 
 
-class Program:
+def resolve_hops(jacobian_hops, n: int, n_edges: int) -> int | None:
+    """The hop count of the Jacobian pattern (``None``: dense) for ``jacobian_hops``.
+
+    ``"auto"`` is dense for small problems (``n * E <= 4000``) and 2 hops otherwise:
+    measured on the 100-node paper cell, 2 hops give the dense model's cost and slack to
+    0.05 % at 2/3 of its solve time; 1 hop leaves 5 % more slack.
+    """
+    if jacobian_hops == "auto":
+        return None if n * n_edges <= 4000 else 2
+    return jacobian_hops
+
+
+def hop_mask(n: int, rows: np.ndarray, cols: np.ndarray, hops: int | None, on: np.ndarray | None = None) -> np.ndarray:
+    """``(n, E)`` entries ``(i, e)`` whose edge's receiver is within ``hops - 1`` hops upstream of ``i``.
+
+    Hops are counted along the edges ``on`` (default all); ``hops = None`` keeps every entry.
+    """
+    E = rows.size
+    if hops is None:
+        return np.ones((n, E), dtype=bool)
+    on = np.ones(E, dtype=bool) if on is None else on
+    G = sp.csr_matrix((np.ones(int(on.sum())), (cols[on], rows[on])), shape=(n, n))  # j -> i
+    dist = shortest_path(G, directed=True, unweighted=True)  # dist[a, b]: hops a -> b
+    return (dist[rows, :] <= hops - 1).T
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """The linearised constraint rows of one SCP subproblem: ``jac @ w + offset <= s``.
+
+    Attributes:
+        center: ``(E,)`` the iterate the rows are linearised at (trust-region centre).
+        rows: ``(k,)`` constraint row of each linearised row (a node for ``per-node``, 0 for
+            ``network``); rows not listed are not in the model.
+        jac: ``(k, E)`` the Jacobian rows, zero off the pattern.
+        offset: ``(k,)`` ``q_r - b_r - jac[r] @ center``.
+    """
+
+    center: np.ndarray
+    rows: np.ndarray
+    jac: np.ndarray
+    offset: np.ndarray
+
+    def value(self, w: np.ndarray) -> np.ndarray:
+        """The rows' values ``jac @ w + offset`` (positive: slack needed)."""
+        return self.jac @ w + self.offset
+
+
+class _Base:
+    """What both subproblem kinds share: the edge list, the warm start, the Jacobian pattern."""
+
+    direct = False
+
+    def _setup(self, budget: Budget, predictor: str, constraint: str, dt: float, jacobian_hops) -> None:
+        self.budget = budget
+        self.predictor = predictor
+        self.constraint = constraint
+        self.dt = dt
+        self.n = budget.n
+        self.hops = resolve_hops(jacobian_hops, budget.n, budget.n_edges)
+        self.last_omega: np.ndarray | None = None
+        self.edges = np.column_stack([budget.rows, budget.cols]).astype(np.int64)
+        self.edges.setflags(write=False)
+        self._mask_key: bytes | None = None
+        self._mask: np.ndarray | None = None
+
+    def pattern_mask(self, bud: Budget) -> np.ndarray:
+        """``(n, E)`` Jacobian entries kept in the per-node subproblem for ``bud``'s active edges.
+
+        ``q_i`` depends on every edge upstream of ``i``, but over one horizon the influence
+        of an edge falls off like ``(omega dt)^h / h!`` with its hop distance ``h``. A dense
+        ``n x E`` block makes the interior-point KKT systems dense, so for large problems
+        only edges whose receiver is within ``jacobian_hops - 1`` hops upstream of ``i`` are
+        kept, the hops counted along the edges that may carry a rate. The truncation only
+        changes the local model: every iterate is judged with the full predictor, and the
+        trust region and the acceptance test absorb the difference.
+        """
+        act = bud.active
+        key = act.tobytes()
+        if key != self._mask_key:
+            m = hop_mask(self.n, bud.rows, bud.cols, self.hops, act)
+            m[:, ~act] = False
+            self._mask, self._mask_key = m, key
+        return self._mask
+
+    def predict(self, bud: Budget, omega: np.ndarray, x: np.ndarray, *, jacobian: bool = True):
+        """``(q, J)`` of the predictor at ``omega`` (``J`` is None for ``onehop`` or ``jacobian=False``).
+
+        On a capped budget the predictor only sees the edges that may carry a rate; the
+        Jacobian columns of the others are 0 (their rates are pinned to 0).
+        """
+        W = bud.to_matrix(omega)
+        if self.predictor == "onehop":
+            return onehop_q(W, x, self.dt), None
+        if not jacobian:
+            return predict_q(self.predictor, W, x, self.dt), None
+        if not bud.is_capped:
+            return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
+        act = np.flatnonzero(bud.active)
+        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[act], bud.cols[act])
+        J = np.zeros((Ja.shape[0], bud.n_edges))
+        J[:, act] = Ja
+        return q, J
+
+
+class DirectProgram(_Base):
+    """The SCP subproblem with the cost ``sum omega^2``, built and solved per call (no compile).
+
+    Args:
+        budget: the (uncapped) budget on the edge list.
+        predictor, constraint, dt, slack_weight, jacobian_hops: the controller's settings.
+    """
+
+    direct = True
+    problem = None
+    compiled = False
+
+    def __init__(self, budget: Budget, *, predictor: str, constraint: str, dt: float, slack_weight: float,
+                 jacobian_hops):
+        self._setup(budget, predictor, constraint, dt, jacobian_hops)
+        self.slack_weight = slack_weight
+
+    def set_bounds(self, capped: Budget) -> None:
+        """Nothing to load: the capped budget is passed to every solve."""
+
+    def cost(self, omega: np.ndarray) -> float:
+        """Control cost ``sum omega^2`` at ``omega``."""
+        return float(np.dot(omega, omega))
+
+    def solve_linearized(self, bud: Budget, lin: Linearization, radius: float) -> tuple[np.ndarray | None, str]:
+        """Solve the subproblem of ``lin`` inside the trust radius; the solution on U, or ``None`` and why."""
+        return solve_qp(bud, lin.center, radius, lin.jac, lin.offset, self.slack_weight)
+
+
+class Program(_Base):
     """The compiled subproblem of one edge list.
 
     Args:
@@ -51,18 +192,11 @@ class Program:
 
     def __init__(self, budget: Budget, *, parametric: bool, predictor: str, constraint: str, dt: float,
                  cost_fn: Callable, slack_weight: float, solver: str, jacobian_hops, trust_radius: float):
-        self.budget = budget
+        self._setup(budget, predictor, constraint, dt, jacobian_hops)
         self.parametric = parametric
-        self.predictor = predictor
-        self.constraint = constraint
-        self.dt = dt
-        self.n = budget.n
         self.solver = solver
         self.jacobian_hops = jacobian_hops
         self.trust_radius = trust_radius
-        self.last_omega: np.ndarray | None = None
-        self.edges = np.column_stack([budget.rows, budget.cols]).astype(np.int64)
-        self.edges.setflags(write=False)
         self._build(cost_fn, slack_weight)
 
     # ------------------------------------------------------------------ set-up
@@ -107,6 +241,8 @@ class Program:
             # linearised constraint J omega + offset <= slack, with J on a fixed sparsity
             # pattern (see jacobian_pattern) held as a parameter vector
             self.pat_rows, self.pat_edges = self.jacobian_pattern(K)
+            self._pos = -np.ones((K, E), dtype=np.int64)  # (row, edge) -> position in the pattern
+            self._pos[self.pat_rows, self.pat_edges] = np.arange(self.pat_rows.size)
             P = self.pat_rows.size
             S = sp.csr_matrix((np.ones(P), (self.pat_rows, np.arange(P))), shape=(K, P))
             self.jac = cp.Parameter(P, name="jacobian")
@@ -170,34 +306,18 @@ class Program:
                 raise ConfigError(f"solver {self.solver!r} is not available: {exc}") from exc
 
     def jacobian_pattern(self, K: int) -> tuple[np.ndarray, np.ndarray]:
-        """Entries ``(constraint row, edge)`` of the Jacobian kept in the convex subproblem.
+        """Entries ``(constraint row, edge)`` of the Jacobian compiled into the subproblem.
 
-        ``q_i`` depends on every edge upstream of ``i``, but over one horizon the influence
-        of an edge falls off like ``(omega dt)^h / h!`` with its hop distance ``h``. A dense
-        ``n x E`` block makes the interior-point KKT systems dense, so for large problems
-        only edges whose receiver is within ``jacobian_hops - 1`` hops upstream of ``i`` are
-        kept. The truncation only changes the local model: every iterate is judged with the
-        full predictor, and the trust region and the acceptance test absorb the difference.
-        (On a superset edge list the hops are counted on the superset graph, a superset of
-        the pattern any candidate subgraph needs.)
+        The pattern of :meth:`pattern_mask` with every edge counted (on a superset edge list
+        the hops are counted on the superset graph, which contains the pattern of any of its
+        candidate subgraphs); the network form has one dense row.
         """
         bud = self.budget
         E = bud.n_edges
         if K == 1:
             return np.zeros(E, dtype=np.int64), np.arange(E)
-        hops = self.jacobian_hops
-        if hops == "auto":
-            # measured on the 100-node paper cell: 2 hops give the dense model's cost and
-            # slack to 0.05 % at 2/3 of its solve time; 1 hop leaves 5 % more slack
-            hops = None if self.n * E <= 4000 else 2
-        if hops is None:
-            return np.repeat(np.arange(self.n), E), np.tile(np.arange(E), self.n)
-        G = sp.csr_matrix((np.ones(E), (bud.cols, bud.rows)), shape=(self.n, self.n))  # j -> i
-        dist = shortest_path(G, directed=True, unweighted=True)  # dist[a, b]: hops a -> b
-        near = dist[bud.rows, :] <= hops - 1  # (E, n): edge e's receiver reaches node i
-        e_idx, i_idx = np.nonzero(near)
-        order = np.lexsort((e_idx, i_idx))
-        return i_idx[order].astype(np.int64), e_idx[order].astype(np.int64)
+        i_idx, e_idx = np.nonzero(hop_mask(self.n, bud.rows, bud.cols, self.hops))
+        return i_idx.astype(np.int64), e_idx.astype(np.int64)
 
     # ------------------------------------------------------------------ per step
     def set_bounds(self, capped: Budget) -> None:
@@ -216,22 +336,24 @@ class Program:
         self.eval_param.value = omega
         return float(self.cost_eval.value)
 
-    def predict(self, bud: Budget, omega: np.ndarray, x: np.ndarray):
-        """``(q, J)`` of the predictor at ``omega`` (``J`` is None for ``onehop``).
+    def solve_linearized(self, bud: Budget, lin: Linearization, radius: float) -> tuple[np.ndarray | None, str]:
+        """Load ``lin`` and the radius into the Parameters and solve (see :meth:`solve`).
 
-        On a capped budget the predictor only sees the edges that may carry a rate; the
-        Jacobian columns of the others are 0 (their rates are pinned to 0).
+        Rows of the compiled pattern that ``lin`` does not list get offset -1 (never binding).
         """
-        W = bud.to_matrix(omega)
-        if self.predictor == "onehop":
-            return onehop_q(W, x, self.dt), None
-        if not bud.is_capped:
-            return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
-        act = np.flatnonzero(bud.active)
-        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[act], bud.cols[act])
-        J = np.zeros((Ja.shape[0], bud.n_edges))
-        J[:, act] = Ja
-        return q, J
+        K = self.offset.size
+        jv = np.zeros(self.pat_rows.size)
+        rr, ee = np.nonzero(lin.jac)
+        at = self._pos[lin.rows[rr], ee]
+        ok = at >= 0  # always: the compiled pattern contains every step's pattern
+        jv[at[ok]] = lin.jac[rr[ok], ee[ok]]
+        offset = np.full(K, -1.0)
+        offset[lin.rows] = lin.offset
+        self.jac.value = jv
+        self.offset.value = offset
+        self.center.value = lin.center
+        self.radius.value = radius
+        return self.solve(bud)
 
     def solve(self, bud: Budget) -> tuple[np.ndarray | None, str]:
         """Solve the loaded subproblem; the solution repaired onto ``bud``'s U, or ``None`` and why."""

@@ -40,6 +40,11 @@ class Decision:
             links (any rate, even 0): no choice of rates can inform them, so a step with such
             nodes cannot be ``optimal`` under the per-node constraint. Empty when every node
             can still be reached (the paper's Assumption 1 holds from this state).
+        timings: wall-clock seconds of the step by phase: ``predict`` (``q`` alone),
+            ``jacobian`` (``q`` and its gradient), ``solve`` (convex subproblems, assembly
+            included), ``compile`` (cvxpy compilations); the rest of :attr:`solve_time` is
+            overhead. Like ``solve_time`` it is not reproducible: it is left out of equality
+            and of :meth:`to_record`.
     """
 
     t: float
@@ -55,6 +60,7 @@ class Decision:
     solve_time: float
     message: str = ""
     unreachable: tuple[int, ...] = ()
+    timings: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_record(self) -> DecisionRecord:
         """The decision as a :class:`~rhcast.records.DecisionRecord` (what logs store).

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor", "onehop_q"]
+__all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor", "onehop_q", "predict_q"]
 
 
 def exact_predictor(W, x, dt, rows, cols):
@@ -33,6 +33,24 @@ def rmc_predictor(W, x, dt, rows, cols):
     from rhcast.comms.closure_sensitivity import q_upper_jacobian
 
     return q_upper_jacobian(W, x, dt, rows, cols)
+
+
+def predict_q(name: str, W, x, dt) -> np.ndarray:
+    """The predictor's ``q`` alone, by the same computation as with the Jacobian (equal bit for bit).
+
+    ``exact`` runs the forward series only (no adjoint pass); ``rmc`` the RK4 steps without
+    the tangent: a fraction of the cost of ``(q, J)``.
+    """
+    none = np.zeros(0, dtype=np.int64)
+    if name == "exact":
+        from rhcast.comms.sensitivity import uninformed_jacobian
+
+        return uninformed_jacobian(W, x, dt, none, none, nodes=none)[0]
+    if name == "rmc":
+        from rhcast.comms.closure_sensitivity import q_upper_jacobian
+
+        return q_upper_jacobian(W, x, dt, none, none)[0]
+    return onehop_q(W, x, dt)
 
 
 def onehop_q(W, x, dt) -> np.ndarray:

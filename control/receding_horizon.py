@@ -36,7 +36,7 @@ import cvxpy as cp
 import numpy as np
 
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
-from rhcast.control._program import Program
+from rhcast.control._program import DirectProgram, Linearization, Program
 from rhcast.control._validate import adjacency_pattern, check_state, check_time, unreachable
 from rhcast.control.budget import Budget
 from rhcast.control.decision import Decision
@@ -44,10 +44,13 @@ from rhcast.control.policy import Topology, topology_caps
 from rhcast.control.predictors import PREDICTORS
 from rhcast.errors import ConfigError, InputError
 
-__all__ = ["RecedingHorizonController", "CONSTRAINTS"]
+__all__ = ["RecedingHorizonController", "CONSTRAINTS", "JACOBIAN_UPDATES"]
 
 #: Constraint forms accepted by ``constraint``.
 CONSTRAINTS = ("per-node", "network")
+
+#: How SCP updates the Jacobian between iterates (``jacobian_updates``).
+JACOBIAN_UPDATES = ("broyden", "exact")
 
 CostFn = Callable[[cp.Expression], cp.Expression]
 
@@ -135,7 +138,8 @@ class RecedingHorizonController:
                  predictor: str = "exact", constraint: str = "per-node", omega_min: float = 0.0,
                  cost: CostFn | None = None, slack_weight: float = 1e3, max_iter: int = 15,
                  tol: float = 1e-7, rel_stop: float = 1e-4, feas_tol: float = 1e-7, trust_radius: float | None = None,
-                 solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto", superset=None):
+                 solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto", superset=None,
+                 jacobian_updates: str = "broyden"):
         self.r = _positive("r", r)
         self.dt = _positive("dt", dt)
         self.slack_weight = _positive("slack_weight", slack_weight)
@@ -164,7 +168,14 @@ class RecedingHorizonController:
         if not (jacobian_hops in (None, "auto") or (isinstance(jacobian_hops, (int, np.integer)) and jacobian_hops >= 1)):
             raise ConfigError(f"jacobian_hops must be None (dense), 'auto' or an integer >= 1; got {jacobian_hops!r}")
         self.jacobian_hops = jacobian_hops
+        if jacobian_updates not in JACOBIAN_UPDATES:
+            raise ConfigError(f"jacobian_updates must be one of {', '.join(JACOBIAN_UPDATES)}; got {jacobian_updates!r}")
+        self.jacobian_updates = jacobian_updates
         self._cost_fn = cost if cost is not None else cp.sum_squares
+        # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
+        self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
+        self._clock: dict[str, float] = {}
+        self._soc = True
         self.compiles = 0
         self._fixed = self._program(self.budget, parametric=False)
         # the superset for topologies: adjacency and superset, symmetric (links come in pairs)
@@ -203,20 +214,28 @@ class RecedingHorizonController:
 
     @property
     def _pat_rows(self) -> np.ndarray:
-        return self._fixed.pat_rows
+        return np.nonzero(self._fixed.pattern_mask(self.budget))[0]
 
     @property
     def _pat_edges(self) -> np.ndarray:
-        return self._fixed.pat_edges
+        return np.nonzero(self._fixed.pattern_mask(self.budget))[1]
 
-    def _program(self, budget: Budget, *, parametric: bool) -> Program:
+    def _program(self, budget: Budget, *, parametric: bool) -> Program | DirectProgram:
+        if self._direct:
+            return DirectProgram(budget, predictor=self.predictor, constraint=self.constraint, dt=self.dt,
+                                 slack_weight=self.slack_weight, jacobian_hops=self.jacobian_hops)
+        start = time.perf_counter()
         prog = Program(budget, parametric=parametric, predictor=self.predictor, constraint=self.constraint,
                        dt=self.dt, cost_fn=self._cost_fn, slack_weight=self.slack_weight, solver=self.solver,
                        jacobian_hops=self.jacobian_hops, trust_radius=self.trust_radius)
         if prog.problem is not None:
             prog.compile()
             self.compiles += 1
+        self._tick("compile", start)
         return prog
+
+    def _tick(self, phase: str, start: float) -> None:
+        self._clock[phase] = self._clock.get(phase, 0.0) + time.perf_counter() - start
 
     def _topology_program(self, topology) -> tuple[Program, Budget]:
         """The superset program with ``topology``'s caps loaded, recompiled if a live link is new.
@@ -284,6 +303,7 @@ class RecedingHorizonController:
                 ``topology`` is not a :class:`~rhcast.control.Topology` on n nodes.
         """
         start = time.perf_counter()
+        self._clock = {}
         t = check_time(t)
         x = check_state(x, self.n)
         if topology is None:
@@ -303,6 +323,24 @@ class RecedingHorizonController:
             return self._decide_scp(prog, bud, t, x, b, omega, start)
         except (InputError, FloatingPointError, np.linalg.LinAlgError) as exc:  # pragma: no cover
             return self._fallback(prog, bud, t, x, b, start, f"predictor failed: {exc}")
+
+    def _q(self, prog, bud, omega, x) -> np.ndarray:
+        start = time.perf_counter()
+        q = prog.predict(bud, omega, x, jacobian=False)[0]
+        self._tick("predict", start)
+        return q
+
+    def _qJ(self, prog, bud, omega, x):
+        start = time.perf_counter()
+        q, J = prog.predict(bud, omega, x)
+        self._tick("jacobian", start)
+        return q, J
+
+    def _solve(self, prog, bud, lin: Linearization, radius: float):
+        start = time.perf_counter()
+        out = prog.solve_linearized(bud, lin, radius)
+        self._tick("solve", start)
+        return out
 
     __call__ = decide
 
@@ -324,7 +362,9 @@ class RecedingHorizonController:
         prog.mask.value = useful
         # informed rows of the mask are zero, so their exp term is exactly 1
         prog.rhs.value = np.where(x, 1.0, b) if self.constraint == "per-node" else b + x.sum()
+        t0 = time.perf_counter()
         omega, msg = prog.solve(bud)
+        self._tick("solve", t0)
         if omega is None:
             return self._fallback(prog, bud, t, x, b, start, msg)
         prog.last_omega = omega
@@ -332,7 +372,7 @@ class RecedingHorizonController:
 
     def _decide_scp(self, prog, bud, t, x, b, omega, start) -> Decision:
         rho = self.slack_weight
-        q, J = prog.predict(bud, omega, x)
+        q, J = self._qJ(prog, bud, omega, x)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
             return self._fallback(prog, bud, t, x, b, start, "predictor returned non-finite values")
         cost = prog.cost(omega)
@@ -342,10 +382,12 @@ class RecedingHorizonController:
         best = (cost, omega, q) if self._violation(q, b) <= self.feas_tol else None
         radius = self.trust_radius
         iterations, message, solved_once = 0, "max_iter reached", False
-        self._linearize(prog, omega, q, J, x, b)
+        broyden = self.jacobian_updates == "broyden"
+        mask, rows = self._model_rows(prog, bud, x)
+        Jm = self._model_jacobian(J, x, mask, rows)
+        lin = self._linearization(omega, q, Jm, x, b, rows)
         while iterations < self.max_iter:
-            prog.radius.value = radius
-            cand, msg = prog.solve(bud)
+            cand, msg = self._solve(prog, bud, lin, radius)
             iterations += 1
             if cand is None:
                 if not solved_once:
@@ -353,12 +395,13 @@ class RecedingHorizonController:
                 message = f"stopped: {msg}"
                 break
             solved_once = True
-            predicted = merit - float(prog.problem.value)
+            model = prog.cost(cand) + rho * self._model_violation(lin, cand)
+            predicted = merit - model
             if predicted <= self.tol * (1.0 + abs(merit)):
                 message = "converged"
                 break
-            q_new, J_new = prog.predict(bud, cand, x)
-            if not (np.all(np.isfinite(q_new)) and np.all(np.isfinite(J_new))):
+            q_new = self._q(prog, bud, cand, x)
+            if not np.all(np.isfinite(q_new)):
                 radius *= 0.25
                 continue
             cost_new = prog.cost(cand)
@@ -366,51 +409,104 @@ class RecedingHorizonController:
             merit_new = cost_new + rho * viol_new
             if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
                 best = (cost_new, cand, q_new)
+            if broyden:  # the model now reproduces q along the trial step
+                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x)
+            if (self._soc and viol_new > self.feas_tol and iterations < self.max_iter
+                    and merit - merit_new < 0.5 * predicted):
+                # second-order correction: shift the rows by the model's error at the
+                # candidate and re-solve around the same centre (one QP and one q)
+                err = self._row_values(q_new, b, x, rows) - lin.value(cand)
+                if np.any(err > 0):
+                    lin2 = Linearization(center=omega, rows=rows, jac=lin.jac, offset=lin.offset + err)
+                    cand2, _ = self._solve(prog, bud, lin2, radius)
+                    iterations += 1
+                    if cand2 is not None:
+                        q2 = self._q(prog, bud, cand2, x)
+                        if np.all(np.isfinite(q2)):
+                            cost2 = prog.cost(cand2)
+                            viol2 = self._violation(q2, b)
+                            if viol2 <= self.feas_tol and (best is None or cost2 < best[0]):
+                                best = (cost2, cand2, q2)
+                            if broyden:
+                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x)
+                            if cost2 + rho * viol2 < merit_new:
+                                cand, q_new, cost_new, viol_new = cand2, q2, cost2, viol2
+                                merit_new = cost2 + rho * viol2
             ratio = (merit - merit_new) / predicted
             if ratio > 1e-4:
                 step = float(np.max(np.abs(cand - omega)))
                 decrease = merit - merit_new
-                omega, q, J, merit = cand, q_new, J_new, merit_new
-                self._linearize(prog, omega, q, J, x, b)
+                omega, q, merit = cand, q_new, merit_new
                 if ratio > 0.75 and step > 0.99 * radius:
                     radius = min(2.0 * radius, bud.omega_max)
                 if step <= 1e-9 * (1.0 + bud.omega_max):
                     message = "converged"
                     break
-                if viol_new <= self.feas_tol and decrease <= self.rel_stop * (1.0 + abs(merit)):
+                if decrease <= self.rel_stop * (1.0 + abs(merit)):
                     message = "converged (relative decrease)"
                     break
+                if not broyden:
+                    q, J = self._qJ(prog, bud, omega, x)
+                    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
+                        message = "stopped: predictor returned non-finite values"
+                        break
+                    Jm = self._model_jacobian(J, x, mask, rows)
             else:
                 radius *= 0.25
                 if radius < 1e-9 * bud.omega_max:
                     message = "trust region collapsed"
                     break
+            # only accepted steps move the centre; a rejected one changes the radius (and
+            # with Broyden updates the slopes)
+            lin = self._linearization(omega, q, Jm, x, b, rows)
         if self._violation(q, b) > self.feas_tol and best is not None:
             _, omega, q = best
             message += "; returned the cheapest iterate that meets the constraint"
         prog.last_omega = omega
         return self._finish(prog, bud, t, omega, x, b, iterations, start, message, q=q)
 
-    def _linearize(self, prog, omega, q, J, x, b) -> None:
-        """Set the subproblem's linearised constraint and trust-region centre at ``omega``.
-
-        Only accepted steps move the linearisation; a rejected step changes the radius alone.
-        """
-        rows, edges = prog.pat_rows, prog.pat_edges
+    def _model_rows(self, prog, bud, x) -> tuple[np.ndarray, np.ndarray]:
+        """The Jacobian pattern of the model rows and the rows: uninformed nodes, or the sum."""
         if self.constraint == "per-node":
-            jv = np.where(x[rows], 0.0, J[rows, edges])
-            qk = np.where(x, 0.0, q)
-        else:
-            jv = J.sum(axis=0)[edges]
-            qk = np.array([q.sum()])
-        prog.jac.value = jv
-        lin0 = np.bincount(rows, weights=jv * omega[edges], minlength=qk.size)
-        prog.offset.value = qk - lin0 - b
-        prog.center.value = omega
+            rows = np.flatnonzero(~x)
+            return prog.pattern_mask(bud)[rows], rows
+        return bud.active[None, :].copy(), np.zeros(1, dtype=np.int64)
+
+    def _model_jacobian(self, J, x, mask, rows) -> np.ndarray:
+        Jm = J[rows] if self.constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
+        return np.where(mask, Jm, 0.0)
+
+    def _linearization(self, omega, q, Jm, x, b, rows) -> Linearization:
+        qr = q[rows] if self.constraint == "per-node" else np.array([q[~x].sum()])
+        return Linearization(center=omega, rows=rows, jac=Jm, offset=qr - b[rows] - Jm @ omega)
+
+    def _row_values(self, q, b, x, rows) -> np.ndarray:
+        """``q_r - b_r`` of the model rows (the sum for ``network``)."""
+        if self.constraint == "per-node":
+            return q[rows] - b[rows]
+        return np.array([q[~x].sum() - b[0]])
+
+    def _model_violation(self, lin: Linearization, w: np.ndarray) -> float:
+        return float(np.maximum(lin.value(w), 0.0).sum())
+
+    def _broyden(self, Jm, mask, rows, s, dq, x) -> np.ndarray:
+        """Broyden's update of the model rows on their pattern: ``Jm s`` becomes ``dq`` exactly.
+
+        Row by row (Schubert's sparse form): the residual ``dq_r - Jm_r s`` is spread over the
+        pattern entries of the row in proportion to ``s``, the least change that makes the
+        row reproduce the observed change.
+        """
+        dqr = dq[rows] if self.constraint == "per-node" else np.array([dq[~x].sum()])
+        S = np.where(mask, s[None, :], 0.0)
+        norm2 = np.einsum("ij,ij->i", S, S)
+        resid = dqr - Jm @ s
+        ok = norm2 > 0
+        scale = np.where(ok, resid / np.where(ok, norm2, 1.0), 0.0)
+        return Jm + scale[:, None] * S
 
     def _finish(self, prog, bud, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
         if q is None:
-            q = prog.predict(bud, omega, x)[0] if not x.all() else np.zeros(self.n)
+            q = self._q(prog, bud, omega, x) if not x.all() else np.zeros(self.n)
         q = np.where(x, 0.0, q)
         slack = self._violation(q, b)
         if status is None:
@@ -419,13 +515,13 @@ class RecedingHorizonController:
         return Decision(t=float(t), W=bud.to_matrix(omega), omega=omega.copy(), edges=prog.edges, status=status,
                         slack=slack, q=q, target=b, cost=prog.cost(omega), iterations=iterations,
                         solve_time=time.perf_counter() - start, message=message,
-                        unreachable=unreachable(bud.rows[act], bud.cols[act], x))
+                        unreachable=unreachable(bud.rows[act], bud.cols[act], x), timings=dict(self._clock))
 
     def _fallback(self, prog, bud, t, x, b, start, message, iterations=0) -> Decision:
         omega = bud.auxiliary(x)
         prog.last_omega = None
         try:
-            q = prog.predict(bud, omega, x)[0]
+            q = self._q(prog, bud, omega, x)
             if not np.all(np.isfinite(q)):
                 raise FloatingPointError
         except Exception:  # noqa: BLE001 - the fallback must never raise

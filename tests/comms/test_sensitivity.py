@@ -258,6 +258,28 @@ def test_degenerate_inputs():
     np.testing.assert_allclose(q, q_exact(W, x0, 1.0), atol=1e-12)
 
 
+@pytest.mark.parametrize("seed, n, n_inf", [(61, 7, 1), (62, 9, 3)])
+def test_row_subset_carries_only_the_wanted_adjoints(seed, n, n_inf):
+    # rows asked for with nodes= (any order, repeated, informed ones included) are the rows of
+    # the finite-difference Jacobian; q does not depend on them, and nodes=[] is q alone
+    W, x0 = random_case(seed, n, 0.5, n_inf)
+    rows, cols = all_pairs(n)
+    q_full, J_full = uninformed_jacobian(W, x0, 0.8, rows, cols)
+    informed = int(np.flatnonzero(x0)[0])
+    nodes = [n - 1, informed, 2, n - 1]
+    q, J = uninformed_jacobian(W, x0, 0.8, rows, cols, nodes=nodes)
+    np.testing.assert_array_equal(q, q_full)
+    assert J.shape == (4, rows.size)
+    np.testing.assert_allclose(J, fd_jacobian(W, x0, 0.8, rows, cols)[nodes], atol=ATOL, rtol=RTOL)
+    np.testing.assert_allclose(J, J_full[nodes], atol=1e-14)
+    assert np.all(J[1] == 0.0)  # an informed node's row
+    q0, J0 = uninformed_jacobian(W, x0, 0.8, rows, cols, nodes=[])
+    np.testing.assert_array_equal(q0, q_full)
+    assert J0.shape == (0, rows.size)
+    with pytest.raises(InputError, match="nodes must hold node indices"):
+        uninformed_jacobian(W, x0, 0.8, rows, cols, nodes=[n])
+
+
 # ------------------------------------------------------------------------ (5) bad input
 GOOD = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 

@@ -119,14 +119,22 @@ def test_degenerate_inputs_give_a_status(predictor):
     assert one.decide(0.0, [1]).status == "optimal"
 
 
-def test_solver_failure_returns_auxiliary_law_and_fallback(monkeypatch):
+@pytest.mark.parametrize("path", ["direct", "cvxpy"])
+def test_solver_failure_returns_auxiliary_law_and_fallback(monkeypatch, path):
+    # the default cost solves its QPs with Clarabel directly; a cost callable goes through cvxpy
     A = _graph()
-    ctrl = RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc")
+    ctrl = RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc",
+                                     cost=None if path == "direct" else cp.sum_squares)
 
     def boom(*args, **kwargs):
         raise cp.SolverError("injected failure")
 
-    monkeypatch.setattr(ctrl._problem, "solve", boom)
+    if path == "direct":
+        import rhcast.control._qp as qp
+
+        monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
+    else:
+        monkeypatch.setattr(ctrl._problem, "solve", boom)
     x = np.eye(8, dtype=bool)[0]
     d = ctrl.decide(0.0, x)
     assert d.status == "fallback" and "injected failure" in d.message

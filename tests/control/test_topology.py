@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 
+import cvxpy as cp
 import networkx as nx
 import numpy as np
 import pytest
@@ -124,9 +125,10 @@ def test_random_topologies_respect_caps_budgets_and_statuses(predictor, kind, co
 
 
 def test_no_recompile_inside_the_superset_and_one_per_growth():
+    # a cost callable: the cvxpy programs (the default cost compiles nothing, see below)
     n = 6
     ctrl = RecedingHorizonController(np.zeros((n, n)), mu=2.0, r=0.3, dt=1.0, predictor="rmc", budget="link",
-                                     superset=np.ones((n, n)))
+                                     superset=np.ones((n, n)), cost=cp.sum_squares)
     assert ctrl.compiles == 0  # no fixed edges, the superset compiles on first use
     rng = np.random.default_rng(0)
     x = np.eye(n, dtype=bool)[0]
@@ -139,7 +141,7 @@ def test_no_recompile_inside_the_superset_and_one_per_growth():
     path = np.zeros((n, n))
     for i in range(n - 1):
         path[i, i + 1] = path[i + 1, i] = 1
-    ctrl = RecedingHorizonController(path, mu=2.0, r=0.3, dt=1.0, predictor="exact")
+    ctrl = RecedingHorizonController(path, mu=2.0, r=0.3, dt=1.0, predictor="exact", cost=cp.sum_squares)
     assert ctrl.compiles == 1  # the fixed graph
     ctrl.decide(0.0, x, topology=Topology.from_adjacency(path, 1.0))
     assert ctrl.compiles == 2  # the superset (the path), compiled on first use
@@ -164,6 +166,25 @@ def test_no_recompile_inside_the_superset_and_one_per_growth():
     ctrl.reset()
     ctrl.decide(0.0, x, topology=Topology.from_adjacency(grown, 1.0))
     assert ctrl.compiles == 4
+
+
+def test_default_cost_compiles_nothing_and_expresses_rates_on_the_grown_superset():
+    n = 6
+    path = np.zeros((n, n))
+    for i in range(n - 1):
+        path[i, i + 1] = path[i + 1, i] = 1
+    x = np.eye(n, dtype=bool)[0]
+    ctrl = RecedingHorizonController(path, mu=2.0, r=0.3, dt=1.0, predictor="exact")
+    ref = RecedingHorizonController(path, mu=2.0, r=0.3, dt=1.0, predictor="exact", cost=cp.sum_squares)
+    grown = path.copy()
+    grown[0, 3] = 1
+    for k, T in enumerate([Topology.from_adjacency(path, 1.0), Topology.from_adjacency(grown, 1.0)]):
+        d, d_ref = ctrl.decide(float(k), x, topology=T), ref.decide(float(k), x, topology=T)
+        np.testing.assert_array_equal(d.edges, d_ref.edges)
+        assert d.status == d_ref.status
+        np.testing.assert_allclose(d.omega, d_ref.omega, atol=1e-5)
+    assert ctrl.compiles == 0 and ref.compiles == 3
+    assert {(0, 3), (3, 0)} <= set(map(tuple, d.edges.tolist()))
 
 
 def test_reused_controller_replays_a_moving_run_bit_for_bit():

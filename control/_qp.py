@@ -1,0 +1,136 @@
+"""The SCP subproblem for the default cost ``sum omega^2``, assembled directly and solved by Clarabel.
+
+With the quadratic cost every SCP subproblem (docs/controller.md, section 5) is a convex QP
+with linear constraints::
+
+    minimise    sum_e w_e^2 + rho * sum_r s_r
+    subject to  w in U (capped), s >= 0,
+                max(lb, c - radius) <= w <= min(ub, c + radius)      (bounds and trust region)
+                J_r w + o_r <= s_r                                   (linearised rows)
+
+so it is assembled here in ``scipy.sparse`` form and handed to Clarabel without cvxpy: no
+compile, whatever the edge list, in about a millisecond. It is the same problem the cvxpy
+program of :mod:`rhcast.control._program` poses (the tests check that both give the same
+solutions to solver tolerance); the assembly uses only exact reformulations:
+
+- the trust region and the bounds are one box;
+- edges that cannot carry a rate (upper bound 0: links that are not candidates now) are
+  not variables (their rate is 0);
+- ``link``: the two directions of a pair are one variable (``omega_ij = omega_ji``), which
+  then counts twice in the cost and in the linearised rows;
+- a linearised row whose value is ``<= 0`` everywhere in the box never needs slack and is
+  dropped; a row whose value is ``>= 0`` everywhere in the box always needs exactly that
+  much slack, so it becomes the linear cost term ``rho * (J_r w + o_r)`` and is dropped.
+
+At the heavily infeasible steps of large networks most rows are of the last kind, which
+leaves a QP of the budget rows and the box alone.
+"""
+
+from __future__ import annotations
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from rhcast.control.budget import Budget
+
+__all__ = ["solve_qp"]
+
+#: Clarabel statuses whose solution is accepted (``AlmostSolved`` is cvxpy's OPTIMAL_INACCURATE).
+_ACCEPT = ("Solved", "AlmostSolved")
+
+
+def _settings() -> clarabel.DefaultSettings:
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    return s
+
+
+def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, offset: np.ndarray,
+             slack_weight: float) -> tuple[np.ndarray | None, str]:
+    """Solve one SCP subproblem with the cost ``sum omega^2``.
+
+    Args:
+        bud: the (possibly capped) budget on the decision edge list.
+        center: ``(E,)`` trust-region centre, a point of ``bud``'s U.
+        radius: infinity-norm trust radius.
+        jac: ``(k, E)`` linearised rows (zeros off the Jacobian pattern).
+        offset: ``(k,)`` their offsets: row ``r`` reads ``jac[r] @ w + offset[r] <= s_r``.
+        slack_weight: price ``rho`` of one unit of slack.
+
+    Returns:
+        ``(w, status)``: the solution mapped onto U (:meth:`Budget.repair`), or ``None`` and
+        the reason.
+    """
+    E = bud.n_edges
+    act = np.flatnonzero(bud.active)
+    lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
+    ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
+    lo = np.maximum(lb, center - radius)
+    hi = np.minimum(ub, center + radius)
+    # variables: one per active edge, or one per active pair for ``link``
+    if bud.kind == "link":
+        lead = act[act < bud.pair[act]]  # the first edge of each active pair
+        var_of = -np.ones(E, dtype=np.int64)
+        var_of[lead] = np.arange(lead.size)
+        var_of[bud.pair[lead]] = np.arange(lead.size)
+        V = lead.size
+        mult = 2.0
+        lo_v = np.maximum(lo[lead], lo[bud.pair[lead]])
+        hi_v = np.minimum(hi[lead], hi[bud.pair[lead]])
+        Jv = jac[:, lead] + jac[:, bud.pair[lead]]
+    else:
+        var_of = -np.ones(E, dtype=np.int64)
+        var_of[act] = np.arange(act.size)
+        V = act.size
+        mult = 1.0
+        lo_v, hi_v = lo[act], hi[act]
+        Jv = jac[:, act]
+    off = np.asarray(offset, dtype=np.float64)
+    # classify the rows by the range of their value over the box
+    pos = Jv > 0
+    up = np.where(pos, Jv * hi_v, Jv * lo_v).sum(axis=1)
+    down = np.where(pos, Jv * lo_v, Jv * hi_v).sum(axis=1)
+    always = off + down >= 0.0
+    keep = np.flatnonzero(~always & (off + up > 0.0))
+    c = slack_weight * Jv[always].sum(axis=0)
+    ks = keep.size
+    kr, kc = np.nonzero(Jv[keep])
+    # A x + s = b with s in the cones; x = [y (V), slack (ks)]; rows: budget equalities
+    # (receiver/sender), then y <= hi, -y <= -lo, J y - slack <= -off, -slack <= 0, and
+    # the link budget rows
+    g = bud.cols if bud.kind == "sender" else bud.rows
+    nodes, grp = np.unique(g[act], return_inverse=True)
+    nb = nodes.size
+    vact = var_of[act]
+    n_eq = 0 if bud.kind == "link" else nb
+    r_box = n_eq
+    r_lin = r_box + 2 * V
+    r_pos = r_lin + ks
+    r_link = r_pos + ks
+    n_rows = r_link + (nb if bud.kind == "link" else 0)
+    vr = np.arange(V)
+    sr = np.arange(ks)
+    budget_rows = grp if bud.kind != "link" else r_link + grp
+    rows = np.concatenate([budget_rows, r_box + vr, r_box + V + vr, r_lin + kr, r_lin + sr, r_pos + sr])
+    cols = np.concatenate([vact, vr, vr, kc, V + sr, V + sr])
+    vals = np.concatenate([np.ones(act.size), np.ones(V), -np.ones(V), Jv[keep][kr, kc], -np.ones(ks), -np.ones(ks)])
+    A = sp.csc_matrix((vals, (rows, cols)), shape=(n_rows, V + ks))
+    b_budget = bud.mu[nodes] if (bud.kind == "link" or bud.total is None) else bud.total[nodes]
+    rhs = np.concatenate([b_budget if bud.kind != "link" else np.zeros(0), hi_v, -lo_v, -off[keep], np.zeros(ks),
+                          b_budget if bud.kind == "link" else np.zeros(0)])
+    cones = ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(n_rows - n_eq)]
+    P = sp.csc_matrix((np.full(V, 2.0 * mult), (vr, vr)), shape=(V + ks, V + ks))
+    qv = np.concatenate([c, np.full(ks, slack_weight)])
+    try:
+        solver = clarabel.DefaultSolver(P, qv, A, rhs, cones, _settings())
+        sol = solver.solve()
+    except Exception as exc:  # noqa: BLE001 - a solver failure is a status
+        return None, f"solver error: {exc}"
+    status = str(sol.status)
+    y = np.asarray(sol.x[:V], dtype=np.float64)
+    if status not in _ACCEPT or not np.all(np.isfinite(y)):
+        return None, f"solver status {status}"
+    w = np.zeros(E)
+    w[act] = y[vact]
+    return bud.repair(w), "optimal" if status == "Solved" else "optimal_inaccurate"
