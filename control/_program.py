@@ -69,6 +69,23 @@ def hop_mask(n: int, rows: np.ndarray, cols: np.ndarray, hops: int | None, on: n
     return (dist[rows, :] <= hops - 1).T
 
 
+def _reached(x: np.ndarray, rows: np.ndarray, cols: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """Nodes reachable from the informed ones along edges of positive rate (informed included).
+
+    The predictors' state of any other node stays at its initial value over the horizon, so
+    the derivative of every ``q`` with respect to an edge leaving such a node is 0 (exactly:
+    the chain never enters a state in which it is informed; the closure's terms of that
+    edge stay 0).
+    """
+    reach = x.copy()
+    on = omega > 0
+    while True:
+        new = on & reach[cols] & ~reach[rows]
+        if not new.any():
+            return reach
+        reach[rows[new]] = True
+
+
 @dataclass(frozen=True)
 class Linearization:
     """The linearised constraint rows of one SCP subproblem: ``jac @ w + offset <= s``.
@@ -139,12 +156,15 @@ class _Base:
             return onehop_q(W, x, self.dt), None
         if not jacobian:
             return predict_q(self.predictor, W, x, self.dt), None
-        if not bud.is_capped:
+        # only edges whose sender can be informed within the horizon (along positive rates)
+        # and whose receiver is uninformed have a nonzero column: the others are exactly 0
+        reach = _reached(x, bud.rows, bud.cols, omega)
+        cols = np.flatnonzero(bud.active & reach[bud.cols] & ~x[bud.rows])
+        if cols.size == bud.n_edges:
             return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
-        act = np.flatnonzero(bud.active)
-        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[act], bud.cols[act])
+        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols])
         J = np.zeros((Ja.shape[0], bud.n_edges))
-        J[:, act] = Ja
+        J[:, cols] = Ja
         return q, J
 
 

@@ -21,11 +21,16 @@ import numpy as np
 __all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor", "onehop_q", "predict_q"]
 
 
+#: Tail bound of the exact Jacobian's series: ``dt * 1e-9`` per entry is far below what a
+#: linearised step resolves; ``q`` itself is always summed to 1e-14.
+EXACT_JACOBIAN_TOL = 1e-9
+
+
 def exact_predictor(W, x, dt, rows, cols):
     """Exact ``q`` and Jacobian from the 2^n-state chain (:mod:`rhcast.comms.sensitivity`)."""
     from rhcast.comms.sensitivity import uninformed_jacobian
 
-    return uninformed_jacobian(W, x, dt, rows, cols)
+    return uninformed_jacobian(W, x, dt, rows, cols, tol=EXACT_JACOBIAN_TOL)
 
 
 def rmc_predictor(W, x, dt, rows, cols):
@@ -45,7 +50,7 @@ def predict_q(name: str, W, x, dt) -> np.ndarray:
     if name == "exact":
         from rhcast.comms.sensitivity import uninformed_jacobian
 
-        return uninformed_jacobian(W, x, dt, none, none, nodes=none)[0]
+        return uninformed_jacobian(W, x, dt, none, none, tol=EXACT_JACOBIAN_TOL, nodes=none)[0]
     if name == "rmc":
         from rhcast.comms.closure_sensitivity import q_upper_jacobian
 

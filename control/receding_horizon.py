@@ -10,16 +10,24 @@ edge rates ``omega`` in the budget set U, held on ``[t_k, t_k + dt)``, solving::
 
 with ``q_i = Pr(X_i(t_k + dt) = 0 | X(t_k))`` from a predictor (``exact``, ``rmc`` or
 ``onehop``). ``onehop`` is convex and solved once; ``exact`` and ``rmc`` are non-convex and
-solved by sequential convex programming: the constraint is linearised with exact gradients
-at the current iterate, the convex subproblem (cvxpy, compiled once per edge list with
-Parameters/DPP, :mod:`rhcast.control._program`) is solved inside an infinity-norm trust
-region, and the step is accepted on the actual decrease of the merit
-``C + slack_weight * violation``.
+solved by sequential convex programming: the constraint is linearised with the exact
+Jacobian at the step's first iterate (Broyden updates from the predictor's ``q`` at every
+trial point after that, or the exact Jacobian at every accepted iterate with
+``jacobian_updates="exact"``), the convex subproblem is solved inside an infinity-norm
+trust region (with a second-order correction when the model called a candidate feasible
+and the predictor did not), and the step is accepted on the actual decrease of the merit
+``C + slack_weight * violation`` (docs/controller.md, section 5).
+
+The subproblem of the default cost ``sum omega^2`` is a QP assembled in scipy.sparse and
+solved by Clarabel directly (:mod:`rhcast.control._qp`): nothing is compiled, whatever the
+edge list. A user ``cost`` (and ``onehop``) goes through cvxpy, compiled once per edge list
+with Parameters/DPP (:mod:`rhcast.control._program`).
 
 On a moving team ``decide(t, x, topology=...)`` takes the candidate links of the moment and
 per-edge upper bounds (:class:`~rhcast.control.Topology`): the controller keeps a superset
-edge list whose per-edge bounds and budget rows are Parameters, and recompiles only when a
-candidate link outside the superset appears (docs/controller-topology.md).
+edge list on which decisions are expressed; with cvxpy its per-edge bounds and budget rows
+are Parameters, and it recompiles only when a candidate link outside the superset appears
+(docs/controller-topology.md).
 
 Slack makes every step solvable: the status says ``optimal`` (no slack at the returned
 rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) or
@@ -102,19 +110,23 @@ class RecedingHorizonController:
             bound, any n) or ``"onehop"`` (informed in-neighbours only; convex).
         constraint: ``"per-node"`` (paper eq. 5) or ``"network"`` (summed over nodes).
         omega_min: lower bound on every edge rate (a positive value keeps Assumption 1).
-        cost: ``None`` for ``sum omega^2``, or a callable ``cost(omega) -> cvxpy expression``
-            that is convex in the cvxpy variable ``omega``. It is called once per compiled
-            edge list: with ``omega`` ordered as :attr:`edges` for the fixed graph, and as the
-            superset (:attr:`superset_edges`) for topologies, so it must not assume a length.
+        cost: ``None`` for ``sum omega^2`` (QPs solved by Clarabel without cvxpy), or a
+            callable ``cost(omega) -> cvxpy expression`` that is convex in the cvxpy variable
+            ``omega``. It is called once per compiled edge list: with ``omega`` ordered as
+            :attr:`edges` for the fixed graph, and as the superset (:attr:`superset_edges`)
+            for topologies, so it must not assume a length.
         slack_weight: penalty per unit of constraint violation; large values make the
             controller spend its budget on infeasible steps to shrink the violation.
         max_iter: cap on convex solves per step (SCP predictors).
         tol: SCP stops when the predicted merit decrease falls below ``tol`` (relative).
-        rel_stop: SCP also stops at a feasible iterate whose actual merit decrease was below
-            ``rel_stop`` (relative): the remaining gains are below the noise of the run.
+        rel_stop: SCP also stops at an accepted iterate whose actual merit decrease was below
+            ``rel_stop`` (relative) if it meets the constraint, or if even the linearised
+            model needed slack there (an infeasible step): the remaining gains are below the
+            noise of the run.
         feas_tol: a step is ``optimal`` when the predictor's violation is at most this.
         trust_radius: initial infinity-norm trust radius (default ``mu_max / 2``).
-        solver: cvxpy solver name (default Clarabel).
+        solver: cvxpy solver name (default Clarabel, which the default cost calls directly;
+            another solver sends the default cost through cvxpy too).
         jacobian_hops: sparsity of the linearised constraint in the SCP subproblem: ``None``
             keeps the dense Jacobian, an integer ``h`` keeps the edges whose receiver is
             within ``h - 1`` hops upstream of the constrained node, ``"auto"`` is dense for
@@ -125,19 +137,25 @@ class RecedingHorizonController:
             one recompile, after which the superset is this initial one plus every link the
             topology lists (list near-future links with ``omega_max = 0`` to make
             recompiles rare). For small teams the complete graph avoids every recompile.
+            (With the default cost nothing is compiled; the superset only fixes the edge
+            list of the decisions.)
+        jacobian_updates: ``"broyden"`` (default): the exact Jacobian once per step, at the
+            warm start, then Broyden's update on the Jacobian pattern from the predictor's
+            ``q`` at every trial point (a ``q`` costs a fraction of a Jacobian);
+            ``"exact"``: the exact Jacobian at every accepted iterate.
 
     Attributes:
         budget: the :class:`~rhcast.control.budget.Budget` of the fixed graph (edge list, U).
         edges: ``(E, 2)`` array of ``(i, j)`` pairs of the fixed graph: edge ``e`` is the
             rate ``j -> i``.
         compiles: cvxpy compilations so far (the fixed graph's at construction, then one per
-            superset the topologies needed).
+            superset the topologies needed); always 0 with the default cost.
     """
 
     def __init__(self, adjacency, *, mu, r: float, dt: float, budget: str = "receiver",
                  predictor: str = "exact", constraint: str = "per-node", omega_min: float = 0.0,
                  cost: CostFn | None = None, slack_weight: float = 1e3, max_iter: int = 15,
-                 tol: float = 1e-7, rel_stop: float = 1e-4, feas_tol: float = 1e-7, trust_radius: float | None = None,
+                 tol: float = 1e-7, rel_stop: float = 1e-3, feas_tol: float = 1e-7, trust_radius: float | None = None,
                  solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto", superset=None,
                  jacobian_updates: str = "broyden"):
         self.r = _positive("r", r)
@@ -175,7 +193,6 @@ class RecedingHorizonController:
         # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
         self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
         self._clock: dict[str, float] = {}
-        self._soc = True
         self.compiles = 0
         self._fixed = self._program(self.budget, parametric=False)
         # the superset for topologies: adjacency and superset, symmetric (links come in pairs)
@@ -395,7 +412,8 @@ class RecedingHorizonController:
                 message = f"stopped: {msg}"
                 break
             solved_once = True
-            model = prog.cost(cand) + rho * self._model_violation(lin, cand)
+            model_viol = self._model_violation(lin, cand)
+            model = prog.cost(cand) + rho * model_viol
             predicted = merit - model
             if predicted <= self.tol * (1.0 + abs(merit)):
                 message = "converged"
@@ -411,7 +429,7 @@ class RecedingHorizonController:
                 best = (cost_new, cand, q_new)
             if broyden:  # the model now reproduces q along the trial step
                 Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x)
-            if (self._soc and viol_new > self.feas_tol and iterations < self.max_iter
+            if (viol_new > self.feas_tol >= model_viol and iterations < self.max_iter
                     and merit - merit_new < 0.5 * predicted):
                 # second-order correction: shift the rows by the model's error at the
                 # candidate and re-solve around the same centre (one QP and one q)
@@ -442,7 +460,11 @@ class RecedingHorizonController:
                 if step <= 1e-9 * (1.0 + bud.omega_max):
                     message = "converged"
                     break
-                if decrease <= self.rel_stop * (1.0 + abs(merit)):
+                # a small decrease ends SCP at a feasible iterate, or at one the model itself
+                # cannot make feasible (an infeasible step); an iterate that the model calls
+                # feasible but the predictor does not is still approaching the constraint
+                if decrease <= self.rel_stop * (1.0 + abs(merit)) and (
+                        viol_new <= self.feas_tol or model_viol > self.feas_tol):
                     message = "converged (relative decrease)"
                     break
                 if not broyden:

@@ -17,6 +17,7 @@ import pytest
 
 from rhcast.control import Budget, RecedingHorizonController, Topology
 from rhcast.control._program import DirectProgram, Linearization, Program
+from rhcast.errors import ConfigError
 from tests.control import oracle
 
 
@@ -138,3 +139,44 @@ def test_default_cost_on_a_topology_never_compiles():
         assert set(d.timings) <= {"predict", "jacobian", "solve", "compile"} and "compile" not in d.timings
         x = x | (rng.random(n) < 0.3)
     assert ctrl.compiles == 0
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_jacobian_columns_skipped_for_unreached_senders_are_zero(predictor):
+    # edges whose sender cannot be informed within the horizon (no path of positive rates
+    # from the informed set) are left out of the predictor call: their columns are exactly 0
+    from rhcast.control.predictors import PREDICTORS
+
+    n = 7
+    A = np.zeros((n, n))
+    for i, j in [(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (3, 4)]:
+        A[i, j] = A[j, i] = 1.0
+    bud = Budget.build(A, mu=2.0)
+    prog = DirectProgram(bud, predictor=predictor, constraint="per-node", dt=1.0, slack_weight=1e3,
+                         jacobian_hops=None)
+    omega = bud.even_split()
+    omega[(bud.rows == 4) & (bud.cols == 3)] = 0.0  # 3 -> 4 off: nodes 4, 5, 6 cannot be reached
+    x = np.eye(n, dtype=bool)[0]
+    q, J = prog.predict(bud, omega, x)
+    q_ref, J_ref = PREDICTORS[predictor](bud.to_matrix(omega), x, 1.0, bud.rows, bud.cols)
+    np.testing.assert_array_equal(q, q_ref)
+    np.testing.assert_allclose(J, J_ref, atol=1e-15)
+    assert np.any(J_ref[:, (bud.rows == 4) & (bud.cols == 3)] != 0.0)  # the off link itself counts
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_exact_jacobian_updates_meet_the_oracle(predictor):
+    rng = np.random.default_rng(9)
+    A = _pattern(rng, 6, "receiver", p=0.5)
+    ring = np.roll(np.eye(6, dtype=bool), 1, axis=0)
+    A = (A | ring).astype(float)
+    np.fill_diagonal(A, 0.0)
+    ctrl = RecedingHorizonController(A, mu=2.0, r=0.4, dt=1.0, predictor=predictor, jacobian_updates="exact")
+    x = np.eye(6, dtype=bool)[0]
+    for k in range(3):
+        d = ctrl.decide(float(k), x)
+        oracle.check_decision(d, x, A=A, mu=2.0, r=0.4, dt=1.0, omega_min=0.0, predictor=predictor,
+                              kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+        x = x | (A[:, x].any(axis=1) & (rng.random(6) < 0.6))
+    with pytest.raises(ConfigError, match="jacobian_updates must be one of broyden, exact; got 'newton'"):
+        RecedingHorizonController(A, mu=2.0, r=0.4, dt=1.0, jacobian_updates="newton")
