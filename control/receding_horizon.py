@@ -37,6 +37,7 @@ rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable
 
@@ -193,6 +194,7 @@ class RecedingHorizonController:
         # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
         self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
         self._clock: dict[str, float] = {}
+        self._memo: tuple | None = None  # (program, step key, decision) of a step that converged at once
         self.compiles = 0
         self._fixed = self._program(self.budget, parametric=False)
         # the superset for topologies: adjacency and superset, symmetric (links come in pairs)
@@ -337,9 +339,25 @@ class RecedingHorizonController:
         try:
             if self.predictor == "onehop":
                 return self._decide_onehop(prog, bud, t, x, b, start)
-            return self._decide_scp(prog, bud, t, x, b, omega, start)
+            key = self._step_key(bud, x, omega)
+            if self._memo is not None and self._memo[0] is prog and self._memo[1] == key:
+                # the same problem from the same warm start, which SCP left at its first
+                # solve last time: it would do exactly that again
+                d = self._memo[2]
+                return dataclasses.replace(d, t=float(t), W=d.W.copy(), omega=d.omega.copy(), q=d.q.copy(),
+                                           target=d.target.copy(), solve_time=time.perf_counter() - start,
+                                           timings=dict(self._clock))
+            d = self._decide_scp(prog, bud, t, x, b, omega, start)
+            self._memo = (prog, key, d) if d.iterations == 1 and d.message == "converged" else None
+            return d
         except (InputError, FloatingPointError, np.linalg.LinAlgError) as exc:  # pragma: no cover
             return self._fallback(prog, bud, t, x, b, start, f"predictor failed: {exc}")
+
+    @staticmethod
+    def _step_key(bud, x, omega) -> tuple:
+        """What a step's result depends on besides its program: the caps, the state, the warm start."""
+        caps = (b"" if bud.upper is None else bud.lower.tobytes() + bud.upper.tobytes() + bud.total.tobytes())
+        return (caps, x.tobytes(), omega.tobytes())
 
     def _q(self, prog, bud, omega, x) -> np.ndarray:
         start = time.perf_counter()
@@ -368,6 +386,7 @@ class RecedingHorizonController:
         controller (the next run recompiles the same supersets in the same order).
         """
         self._fixed.last_omega = None
+        self._memo = None
         if self._topo is not None and not np.array_equal(self._superset, self._initial_superset):
             self._topo = None
         self._superset = self._initial_superset

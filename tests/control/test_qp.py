@@ -180,3 +180,27 @@ def test_exact_jacobian_updates_meet_the_oracle(predictor):
         x = x | (A[:, x].any(axis=1) & (rng.random(6) < 0.6))
     with pytest.raises(ConfigError, match="jacobian_updates must be one of broyden, exact; got 'newton'"):
         RecedingHorizonController(A, mu=2.0, r=0.4, dt=1.0, jacobian_updates="newton")
+
+
+def test_a_step_repeated_from_its_converged_point_is_what_scp_would_return():
+    # a step that SCP ended at its first solve ("converged") is remembered; the same state
+    # from the same warm start returns it again, equal to a recomputation from scratch
+    rng = np.random.default_rng(2)
+    A = _pattern(rng, 7, "receiver", p=0.5)
+    ring = np.roll(np.eye(7, dtype=bool), 1, axis=0)
+    A = (A | ring).astype(float)
+    np.fill_diagonal(A, 0.0)
+    ctrl = RecedingHorizonController(A, mu=2.0, r=0.2, dt=1.0, predictor="rmc")
+    x = np.eye(7, dtype=bool)[0]
+    first = ctrl.decide(0.0, x)
+    second = ctrl.decide(1.0, x)  # warm start = first.omega
+    third = ctrl.decide(2.0, x)
+    assert third.message == "converged" and third.iterations == 1
+    fresh = RecedingHorizonController(A, mu=2.0, r=0.2, dt=1.0, predictor="rmc")
+    fresh._fixed.last_omega = second.omega.copy()
+    again = fresh.decide(2.0, x)
+    np.testing.assert_array_equal(third.omega, again.omega)
+    np.testing.assert_array_equal(third.q, again.q)
+    assert (third.status, third.iterations, third.message, third.t) == (again.status, again.iterations,
+                                                                        again.message, 2.0)
+    assert third.omega is not second.omega and first.t == 0.0
