@@ -107,6 +107,10 @@ class Linearization:
         """The rows' values ``jac @ w + offset`` (positive: slack needed)."""
         return self.jac @ w + self.offset
 
+    def shifted(self, d) -> "Linearization":
+        """The same rows with ``d`` added to the offsets (a margin, or a correction)."""
+        return Linearization(center=self.center, rows=self.rows, jac=self.jac, offset=self.offset + d)
+
 
 class _Base:
     """What both subproblem kinds share: the edge list, the warm start, the Jacobian pattern."""

@@ -13,7 +13,8 @@ compile, whatever the edge list, in about a millisecond. It is the same problem 
 program of :mod:`rhcast.control._program` poses (the tests check that both give the same
 solutions to solver tolerance); the assembly uses only exact reformulations:
 
-- the trust region and the bounds are one box;
+- the trust region and the bounds are one box, and an upper bound that a budget row and the
+  other edges' lower bounds already imply is not a row;
 - edges that cannot carry a rate (upper bound 0: links that are not candidates now) are
   not variables (their rate is 0);
 - ``link``: the two directions of a pair are one variable (``omega_ij = omega_ji``), which
@@ -103,22 +104,31 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     nodes, grp = np.unique(g[act], return_inverse=True)
     nb = nodes.size
     vact = var_of[act]
+    b_budget = bud.mu[nodes] if (bud.kind == "link" or bud.total is None) else bud.total[nodes]
+    # an upper bound that the budget rows and the other lower bounds imply is dropped (with
+    # the full trust radius that is every one): y_e <= T_v - (lower bounds of v's other edges)
+    lo_e = lo_v[vact]
+    room = b_budget - np.bincount(grp, weights=lo_e, minlength=nb)
+    implied = np.full(V, np.inf)
+    np.minimum.at(implied, vact, room[grp] + lo_e)
+    upper = np.flatnonzero(hi_v < implied)
+    nu = upper.size
     n_eq = 0 if bud.kind == "link" else nb
-    r_box = n_eq
-    r_lin = r_box + 2 * V
+    r_up = n_eq
+    r_lo = r_up + nu
+    r_lin = r_lo + V
     r_pos = r_lin + ks
     r_link = r_pos + ks
     n_rows = r_link + (nb if bud.kind == "link" else 0)
     vr = np.arange(V)
     sr = np.arange(ks)
     budget_rows = grp if bud.kind != "link" else r_link + grp
-    rows = np.concatenate([budget_rows, r_box + vr, r_box + V + vr, r_lin + kr, r_lin + sr, r_pos + sr])
-    cols = np.concatenate([vact, vr, vr, kc, V + sr, V + sr])
-    vals = np.concatenate([np.ones(act.size), np.ones(V), -np.ones(V), Jv[keep][kr, kc], -np.ones(ks), -np.ones(ks)])
+    rows = np.concatenate([budget_rows, r_up + np.arange(nu), r_lo + vr, r_lin + kr, r_lin + sr, r_pos + sr])
+    cols = np.concatenate([vact, upper, vr, kc, V + sr, V + sr])
+    vals = np.concatenate([np.ones(act.size), np.ones(nu), -np.ones(V), Jv[keep][kr, kc], -np.ones(ks), -np.ones(ks)])
     A = sp.csc_matrix((vals, (rows, cols)), shape=(n_rows, V + ks))
-    b_budget = bud.mu[nodes] if (bud.kind == "link" or bud.total is None) else bud.total[nodes]
-    rhs = np.concatenate([b_budget if bud.kind != "link" else np.zeros(0), hi_v, -lo_v, -off[keep], np.zeros(ks),
-                          b_budget if bud.kind == "link" else np.zeros(0)])
+    rhs = np.concatenate([b_budget if bud.kind != "link" else np.zeros(0), hi_v[upper], -lo_v, -off[keep],
+                          np.zeros(ks), b_budget if bud.kind == "link" else np.zeros(0)])
     cones = ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(n_rows - n_eq)]
     P = sp.csc_matrix((np.full(V, 2.0 * mult), (vr, vr)), shape=(V + ks, V + ks))
     qv = np.concatenate([c, np.full(ks, slack_weight)])

@@ -58,6 +58,9 @@ __all__ = ["RecedingHorizonController", "CONSTRAINTS", "JACOBIAN_UPDATES"]
 #: Constraint forms accepted by ``constraint``.
 CONSTRAINTS = ("per-node", "network")
 
+#: The subproblem's rows aim this many ``feas_tol`` inside the targets.
+_MARGIN = 10.0
+
 #: How SCP updates the Jacobian between iterates (``jacobian_updates``).
 JACOBIAN_UPDATES = ("broyden", "exact")
 
@@ -373,7 +376,9 @@ class RecedingHorizonController:
 
     def _solve(self, prog, bud, lin: Linearization, radius: float):
         start = time.perf_counter()
-        out = prog.solve_linearized(bud, lin, radius)
+        # the subproblem aims a margin inside the targets: SCP iterates approach the curved
+        # constraint from outside, and would otherwise crawl to within feas_tol of it
+        out = prog.solve_linearized(bud, lin.shifted(_MARGIN * self.feas_tol), radius)
         self._tick("solve", start)
         return out
 
@@ -454,7 +459,7 @@ class RecedingHorizonController:
                 # candidate and re-solve around the same centre (one QP and one q)
                 err = self._row_values(q_new, b, x, rows) - lin.value(cand)
                 if np.any(err > 0):
-                    lin2 = Linearization(center=omega, rows=rows, jac=lin.jac, offset=lin.offset + err)
+                    lin2 = lin.shifted(err)
                     cand2, _ = self._solve(prog, bud, lin2, radius)
                     iterations += 1
                     if cand2 is not None:

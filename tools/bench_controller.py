@@ -193,7 +193,7 @@ def _moving_run(case: ControllerCase, seed: int, k: int, quick: bool) -> list:
 
 def _shares(decisions: list) -> dict:
     timings = [getattr(d, "timings", None) for d in decisions]
-    if not all(timings):
+    if any(t is None for t in timings):
         return {}
     total = float(sum(d.solve_time for d in decisions))
     acc = {p: float(sum(t.get(p, 0.0) for t in timings)) for p in PHASES[:-1]}

@@ -113,8 +113,9 @@ def test_default_cost_and_cvxpy_cost_take_the_same_decisions(kind, constraint):
             assert d.status == e.status
             merit_d, merit_e = d.cost + 1e3 * d.slack, e.cost + 1e3 * e.slack
             assert merit_d == pytest.approx(merit_e, rel=1e-3)
-            if d.message.startswith("converged") and e.message.startswith("converged"):
-                # (an infeasible step can crawl for hundreds of iterations on the flat l1 merit)
+            if d.status == "optimal" and d.message.startswith("converged") and e.message.startswith("converged"):
+                # (an infeasible step can crawl for hundreds of iterations on the flat l1 merit,
+                # whose minimisers need not be unique there)
                 np.testing.assert_allclose(d.omega, e.omega, atol=1e-3)
                 assert d.cost == pytest.approx(e.cost, rel=1e-5, abs=1e-8)
             oracle.check_decision(d, x, A=A, mu=2.0, r=r, dt=1.0, omega_min=0.0, predictor=predictor, kind=kind,
