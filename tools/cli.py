@@ -129,9 +129,10 @@ def models(
         say(f"wrote {write_report(report, out)}")
 
 
-@bench_app.command(help="Time the controller's steps in closed loop (exact n=15, rmc n=100, onehop).")
+@bench_app.command(help="Time the controller's steps in closed loop (paper cells: exact n=15, rmc n=100, onehop; "
+                        "moving teams of 15 and 100 with a new topology every step), with the time per phase.")
 def controller(
-    runs: Annotated[int, typer.Option(callback=in_range(ge=1), help="Closed-loop runs per case, >= 1.")] = 5,
+    runs: Annotated[int, typer.Option(callback=in_range(ge=1), help="Closed-loop runs per case, >= 1.")] = 20,
     quick: Annotated[bool, typer.Option("--quick", help="Only the first step of one run per case.")] = False,
     seed: Annotated[int, typer.Option(callback=in_range(ge=0), help="Seed of the graphs and simulator, >= 0.")] = 0,
     out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,

@@ -147,7 +147,11 @@ def test_bench_controller_quick_writes_rows(tmp_path):
     assert res.exit_code == 0, res.output
     assert "controller solve time per step" in res.output
     rows = json.loads(out.read_text())
-    assert [(r["n"], r["predictor"]) for r in rows] == [(15, "exact"), (15, "rmc"), (15, "onehop"),
-                                                        (100, "rmc"), (100, "onehop")]
+    assert [(r["kind"], r["n"], r["predictor"]) for r in rows] == [
+        ("fixed", 15, "exact"), ("fixed", 15, "rmc"), ("fixed", 15, "onehop"), ("fixed", 100, "rmc"),
+        ("fixed", 100, "onehop"), ("moving", 15, "exact"), ("moving", 15, "rmc"), ("moving", 100, "rmc")]
     for r in rows:
         assert r["steps"] == 1 and r["optimal_share"] + r["relaxed_share"] + r["fallback_share"] == 1.0
+        # the phase split covers the step time
+        assert set(r["phase_shares"]) == {"predict", "jacobian", "solve", "compile", "other"}
+        assert sum(r["phase_shares"].values()) == pytest.approx(1.0) or r["median_s"] == 0.0
