@@ -70,12 +70,13 @@ def hop_mask(n: int, rows: np.ndarray, cols: np.ndarray, hops: int | None, on: n
 
 
 def _reached(x: np.ndarray, rows: np.ndarray, cols: np.ndarray, omega: np.ndarray) -> np.ndarray:
-    """Nodes reachable from the informed ones along edges of positive rate (informed included).
+    """Nodes reachable from the nodes ``x`` along edges of positive rate (``x`` included).
 
-    The predictors' state of any other node stays at its initial value over the horizon, so
-    the derivative of every ``q`` with respect to an edge leaving such a node is 0 (exactly:
-    the chain never enters a state in which it is informed; the closure's terms of that
-    edge stay 0).
+    From the informed nodes: the predictors' state of any other node stays at its initial
+    value over the horizon, so the derivative of every ``q`` with respect to an edge leaving
+    such a node is 0 (exactly: the chain never enters a state in which it is informed; the
+    closure's terms of that edge stay 0). From the receivers of the other edges: no ``q``
+    outside depends on their rates.
     """
     reach = x.copy()
     on = omega > 0
@@ -161,14 +162,19 @@ class _Base:
         if not jacobian:
             return predict_q(self.predictor, W, x, self.dt), None
         # only edges whose sender can be informed within the horizon (along positive rates)
-        # and whose receiver is uninformed have a nonzero column: the others are exactly 0
+        # and whose receiver is uninformed have a nonzero column, and only their receivers
+        # and the nodes downstream of them along positive rates a nonzero row: the rest of
+        # the Jacobian is exactly 0 and is not computed
         reach = _reached(x, bud.rows, bud.cols, omega)
         cols = np.flatnonzero(bud.active & reach[bud.cols] & ~x[bud.rows])
-        if cols.size == bud.n_edges:
+        seed = np.zeros(self.n, dtype=bool)
+        seed[bud.rows[cols]] = True
+        rows = np.flatnonzero(_reached(seed, bud.rows, bud.cols, omega) & ~x)
+        if cols.size == bud.n_edges and rows.size == self.n - int(x.sum()):
             return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
-        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols])
-        J = np.zeros((Ja.shape[0], bud.n_edges))
-        J[:, cols] = Ja
+        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows)
+        J = np.zeros((self.n, bud.n_edges))
+        J[np.ix_(rows, cols)] = Ja
         return q, J
 
 

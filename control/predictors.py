@@ -26,18 +26,21 @@ __all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor",
 EXACT_JACOBIAN_TOL = 1e-9
 
 
-def exact_predictor(W, x, dt, rows, cols):
-    """Exact ``q`` and Jacobian from the 2^n-state chain (:mod:`rhcast.comms.sensitivity`)."""
+def exact_predictor(W, x, dt, rows, cols, nodes=None):
+    """Exact ``q`` and Jacobian from the 2^n-state chain (:mod:`rhcast.comms.sensitivity`).
+
+    ``nodes``: the rows of ``J`` wanted (default all), as in :func:`uninformed_jacobian`.
+    """
     from rhcast.comms.sensitivity import uninformed_jacobian
 
-    return uninformed_jacobian(W, x, dt, rows, cols, tol=EXACT_JACOBIAN_TOL)
+    return uninformed_jacobian(W, x, dt, rows, cols, tol=EXACT_JACOBIAN_TOL, nodes=nodes)
 
 
-def rmc_predictor(W, x, dt, rows, cols):
-    """Moment-closure upper bound on ``q`` and the Jacobian of its RK4 map."""
+def rmc_predictor(W, x, dt, rows, cols, nodes=None):
+    """Moment-closure upper bound on ``q`` and the Jacobian of its RK4 map (rows ``nodes``)."""
     from rhcast.comms.closure_sensitivity import q_upper_jacobian
 
-    return q_upper_jacobian(W, x, dt, rows, cols)
+    return q_upper_jacobian(W, x, dt, rows, cols, nodes=nodes)
 
 
 def predict_q(name: str, W, x, dt) -> np.ndarray:
@@ -65,15 +68,15 @@ def onehop_q(W, x, dt) -> np.ndarray:
     return np.where(x, 0.0, np.exp(-dt * s))
 
 
-def onehop_predictor(W, x, dt, rows, cols):
-    """One-hop ``q`` and its Jacobian."""
+def onehop_predictor(W, x, dt, rows, cols, nodes=None):
+    """One-hop ``q`` and its Jacobian (rows ``nodes``, default all)."""
     x = np.asarray(x, dtype=bool)
     q = onehop_q(W, x, dt)
     J = np.zeros((x.size, len(rows)))
     e = np.arange(len(rows))
     on = x[cols] & ~x[rows]
     J[rows[on], e[on]] = -dt * q[rows[on]]
-    return q, J
+    return q, (J if nodes is None else J[np.asarray(nodes, dtype=np.int64)])
 
 
 #: Predictors by name.
