@@ -42,8 +42,12 @@ _ACCEPT = ("Solved", "AlmostSolved")
 
 
 def _settings() -> clarabel.DefaultSettings:
+    """Clarabel's defaults without iterative refinement of the KKT solves: a third less time
+    per QP at n = 100, solutions within ~1e-4 of the refined ones (SCP judges every candidate
+    by the predictor, and maps it onto U, so this accuracy is ample)."""
     s = clarabel.DefaultSettings()
     s.verbose = False
+    s.iterative_refinement_enable = False
     return s
 
 
