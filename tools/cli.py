@@ -21,7 +21,7 @@ from rich.console import Console
 from rhcast import __version__
 from rhcast.errors import ConfigError
 from rhcast.tools.clikit import (App, check_out_dir, check_out_file, in_range, interruptible, print_table, progress,
-                                 rule, say, subset_of)
+                                 rule, say)
 from rhcast.tools.demo import check_option
 
 __all__ = ["app", "bench_app", "main"]
@@ -158,114 +158,15 @@ def controller(
         say(f"wrote {write_json([r.as_dict() for r in rows], out)}")
 
 
-def _cells(value: str) -> str:
-    """Typer callback: ``--cells`` is a comma-separated subset of the paper's cells."""
-    from rhcast.tools.paper import CELLS  # the controller stack, imported only when the command runs
-
-    return subset_of(CELLS)(value)
-
-
-def _resume_note(journal, done: int, total: int, what: str) -> None:
-    if journal.discarded:
-        say(f"note: {journal.path} was written by other code or settings; its {journal.discarded} {what} "
-            "are not reused", err=True)
-    if done:
-        say(f"resuming: {done} of {total} {what} already finished in {journal.path}", err=True)
-
-
-@app.command(help="Reproduce the paper's Table 1 and Figures 2-3 with many paired trials "
-                  "(--sweep: the cost-versus-speed sweep over r instead). Resumable: finished trials "
-                  "are kept in OUT/trials.partial.jsonl until the outputs are written, and a re-run "
-                  "with the same options runs only the rest.",
-             short_help="Reproduce the paper's Table 1 and Figures 2-3 (--sweep: cost versus speed).")
-def paper(
-    trials: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
-                                                  help="Paired trials per cell, >= 1 (200; 20 with --quick; "
-                                                       "sweep: 30, 8 with --quick).")] = None,
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("out/paper"),
-    seed: Annotated[int, typer.Option(callback=in_range(ge=0),
-                                      help="Root seed of every graph, source and simulation, >= 0.")] = 0,
-    workers: Annotated[int, typer.Option(callback=in_range(ge=1),
-                                         help="Worker processes, >= 1 (results do not depend on it).")] = 2,
-    quick: Annotated[bool, typer.Option("--quick", help="Fewer trials for a smoke run (< 3 min on 2 cores).")]
-    = False,
-    cells: Annotated[str, typer.Option(callback=_cells, help="Cells to run, comma-separated: 15, 100.")]
-    = "15,100",
-    sweep: Annotated[bool, typer.Option("--sweep", help="Run the cost-versus-speed sweep over r on the "
-                                                        "15-node cell (cost_speed.png/json) instead.")] = False,
-) -> None:
-    """Run :func:`rhcast.tools.paper.run_paper` (or :func:`~rhcast.tools.paper.run_sweep`) and write
-    ``OUT/table1.json``, ``table1.md``, ``timing.json``, ``trials.json`` and the four figures.
-
-    Finished trials are appended to ``OUT/trials.partial.jsonl`` (``cost_speed.partial.jsonl``
-    for the sweep) as they complete; a re-run with the same options reads them back and runs
-    only the rest, with the same final outputs; the file is deleted once the outputs are written.
-
-    Args:
-        trials: paired trials per cell.
-        out: output folder.
-        seed: root seed.
-        workers: worker processes.
-        quick: smoke-run trial counts.
-        cells: comma-separated cell names.
-        sweep: run the cost-versus-speed sweep instead of Table 1.
-    """
-    from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, paper_tasks, run_paper, run_sweep, summarize,
-                                    sweep_summary, sweep_tasks, trial_journal, trial_key, write_outputs, write_sweep)
-    from rhcast.tools.paper_tables import gains_table, sweep_table, table1_table
-
-    check_out_dir(out, option="--out")
-    if sweep:
-        config = SweepConfig(trials=trials or (8 if quick else 30), seed=seed)
-        tasks = sweep_tasks(config)
-        journal = trial_journal(out / "cost_speed.partial.jsonl")
-    else:
-        names = [c.strip() for c in cells.split(",") if c.strip()]
-        config = PaperConfig(trials=trials or (20 if quick else 200), seed=seed,
-                             cells=tuple(CELLS[c] for c in names))
-        tasks = paper_tasks(config)
-        journal = trial_journal(out / "trials.partial.jsonl")
-    keys = [trial_key(t) for t in tasks]
-    journal.open()
-    _resume_note(journal, sum(k in journal for k in keys), len(tasks), "trials")
-
-    def kept() -> str:
-        done = sum(k in journal for k in keys)
-        if not done:
-            return f"no trial had finished yet (nothing to resume; {journal.path} holds none)"
-        return (f"{done} of {len(tasks)} trials finished and are saved in {journal.path}; "
-                "run the same command again to resume")
-
-    # the outputs are written inside the block too: a Ctrl-C while writing keeps the journal
-    with journal, interruptible(kept):
-        if sweep:
-            with progress() as bars:
-                task = bars.add_task("sweep", total=len(tasks), label=f"r in {list(config.r_values)}")
-                result = run_sweep(config, workers=workers, tick=lambda _: bars.update(task, advance=1),
-                                   journal=journal)
-            paths = write_sweep(result, out)
-            print_table(sweep_table(sweep_summary(result)))
-            say(f"sweep: {config.trials} trials x {len(config.r_values)} r in {result.wall_seconds:.0f} s")
-        else:
-            with progress() as bars:
-                ids = {c: bars.add_task(f"{c} nodes", total=config.trials, label="") for c in names}
-                result = run_paper(config, workers=workers, tick=lambda c: bars.update(ids[c], advance=1),
-                                   journal=journal)
-            paths = write_outputs(result, out)
-            doc = summarize(result)
-            print_table(table1_table(doc))
-            if doc["gains"]:
-                print_table(gains_table(doc))
-            say(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({workers} workers); "
-                f"full report in {paths['table1.md']}")
-    journal.remove()  # every trial is in trials.json (cost_speed.json) now
-    say("wrote " + ", ".join(str(p) for p in paths.values()))
-
-
 from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, inspect_cmd, replay_cmd  # noqa: E402
 
 app.command("inspect", help=INSPECT_HELP)(inspect_cmd)
 app.command("replay", help=REPLAY_HELP)(replay_cmd)
+
+from rhcast.tools.cli_sweep import PAPER_HELP, PAPER_SHORT_HELP, paper_cmd, sweep_app  # noqa: E402
+
+app.add_typer(sweep_app, name="sweep")
+app.command("paper", help=PAPER_HELP, short_help=PAPER_SHORT_HELP)(paper_cmd)
 
 
 def main() -> None:

@@ -154,6 +154,10 @@ class Journal:
     def __getitem__(self, key: str) -> Any:
         return self._items[key]
 
+    def keys(self) -> list[str]:
+        """Keys of the finished items, in the order they were written."""
+        return list(self._items)
+
     def _read(self) -> tuple[Any, dict[str, Any]]:
         head, items = None, {}
         with self.path.open() as f:

@@ -2,7 +2,7 @@
 
 Draws on bare :class:`matplotlib.figure.Figure` objects with the Agg canvas, never pyplot, so
 it runs headless and leaves no global figure state behind. Informed counts on a time grid
-come from the recorded informed times (:func:`rhcast.tools.paper.informed_curves`).
+come from the recorded informed times (:func:`rhcast.tools.paper_report.informed_curves`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from rhcast.tools.paper import METHOD_LABELS, CellSpec, TrialRecord, bar_grid, informed_curves
+from rhcast.tools.paper_protocol import METHOD_LABELS, CellSpec
+from rhcast.tools.paper_report import bar_grid, informed_curves
+from rhcast.tools.paper_runner import TrialRecord
 
 __all__ = ["COLORS", "plot_bars", "plot_diff", "plot_cost_speed"]
 
@@ -119,7 +121,7 @@ def plot_cost_speed(doc: Mapping[str, Any], path: Path, *, dpi: int = 120) -> Pa
     much tighter, see ``cost_excess``).
 
     Args:
-        doc: :func:`rhcast.tools.paper.sweep_summary` output.
+        doc: :func:`rhcast.tools.paper_report.sweep_summary` output.
         path: PNG to write.
         dpi: resolution.
 

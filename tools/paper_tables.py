@@ -1,6 +1,6 @@
 """Rich tables of ``rhcast paper`` for the terminal (presentation only, no computing).
 
-The full report is ``table1.md`` (:func:`rhcast.tools.paper.table1_markdown`); these are the
+The full report is ``table1.md`` (:func:`rhcast.tools.paper_report.table1_markdown`); these are the
 compact versions printed by the command.
 """
 
@@ -11,7 +11,7 @@ from typing import Any, Mapping
 
 from rich.table import Table
 
-from rhcast.tools.paper import FRACTIONS, METHOD_LABELS
+from rhcast.tools.paper_protocol import FRACTIONS, METHOD_LABELS
 
 __all__ = ["table1_table", "gains_table", "sweep_table"]
 
@@ -26,7 +26,8 @@ def _p(x: float | None) -> str:
 
 def table1_table(doc: Mapping[str, Any]) -> Table:
     """Table 1: ours (mean ± 95 % half-width) above the paper's value, per stage."""
-    table = Table(title="Table 1: mean time to inform 20..100 % (s); ours ± 95% CI / paper",
+    convention = doc.get("time_convention", "continuous")
+    table = Table(title=f"Table 1: mean time to inform 20..100 % (s, {convention} time); ours ± 95% CI / paper",
                   caption=f"trials: {', '.join(f'{c}: {n}' for c, n in doc['n_trials'].items())}")
     table.add_column("cell")
     table.add_column("model")

@@ -20,6 +20,7 @@ from rhcast.tools.cli import app
 from rhcast.tools.paper import (CELLS, FRACTIONS, PaperConfig, SweepConfig, load_result, run_paper, run_sweep,
                                 stage_times, summarize, sweep_summary, table1_markdown, trial_tasks, write_outputs,
                                 write_sweep)
+from rhcast.tools.sweep import read_table
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -193,7 +194,7 @@ def test_cell_and_worker_validation():
     with pytest.raises(ConfigError, match="methods must be"):
         replace(CELLS["15"], methods=("mpc",))
     with pytest.raises(ConfigError, match="workers must be"):
-        paper.run_tasks(trial_tasks(CELLS["15"], 1, 0), workers=0)
+        run_paper(PaperConfig(trials=1, cells=(CELLS["15"],)), workers=0)
     with pytest.raises(ConfigError, match="r_values"):
         SweepConfig(r_values=(0.0,))
 
@@ -225,10 +226,12 @@ TINY = replace(CELLS["15"], name="tiny", n=6, p=0.6)
 
 
 def test_interrupted_run_resumes_to_the_same_outputs(tmp_path):
+    # the paper runs as a sweep: its unit of resumption is one row of the sweep table (one
+    # method of one paired trial), 5 paired trials x 3 methods = 15 rows
     config = PaperConfig(trials=5, seed=3, cells=(TINY,))
     whole = write_outputs(run_paper(config, workers=1), tmp_path / "whole", figures=False)
 
-    path = tmp_path / "resumed" / "trials.partial.jsonl"
+    path = tmp_path / "resumed" / "trials.csv"
     seen = []
 
     def interrupt_after_two(cell):
@@ -236,13 +239,14 @@ def test_interrupted_run_resumes_to_the_same_outputs(tmp_path):
         if len(seen) == 2:
             raise KeyboardInterrupt
 
-    with paper.trial_journal(path) as journal, pytest.raises(KeyboardInterrupt):
-        run_paper(config, workers=1, tick=interrupt_after_two, journal=journal)
-    with paper.trial_journal(path) as journal:
-        kept = {k: journal[k] for k in map(paper.trial_key, paper.paper_tasks(config)) if k in journal}
-        assert len(kept) == 2
-        result = run_paper(config, workers=1, journal=journal)
-        assert len(journal) == 5
+    with pytest.raises(KeyboardInterrupt):
+        run_paper(config, workers=1, tick=interrupt_after_two, table=path)
+    kept = {r["trial_key"]: r for r in read_table(path)[1]}
+    assert len(kept) == 2
+    result = run_paper(config, workers=1, table=path)
+    assert result.ran == 13
+    rows = {r["trial_key"]: r for r in read_table(path)[1]}
+    assert len(rows) == 15
     resumed = write_outputs(result, tmp_path / "resumed", figures=False)
 
     assert resumed["table1.json"].read_text() == whole["table1.json"].read_text()
@@ -257,16 +261,17 @@ def test_interrupted_run_resumes_to_the_same_outputs(tmp_path):
     assert sorted(again) == list(range(5))
     for k in range(5):
         assert reproducible(again[k]) == reproducible(fresh[k])
-    # the two kept trials were read back, not run again (their wall-clock seconds are the saved ones)
-    for rec in kept.values():
-        assert again[rec["index"]] == rec
+    # the two kept rows were read back, not run again (their wall-clock seconds are the saved ones)
+    for key, rec in kept.items():
+        assert rows[key] == rec
 
 
-def test_journal_of_another_code_version_is_not_reused(tmp_path, monkeypatch):
+def test_rows_of_another_code_version_are_run_again(tmp_path, monkeypatch):
+    from rhcast.tools.sweep import runner
+
     config = PaperConfig(trials=1, seed=0, cells=(TINY,))
-    path = tmp_path / "trials.partial.jsonl"
-    with paper.trial_journal(path) as journal:
-        run_paper(config, workers=1, journal=journal)
-    monkeypatch.setattr(paper, "_code_digest", lambda: "edited")
-    with paper.trial_journal(path) as journal:
-        assert len(journal) == 0 and journal.discarded == 1
+    path = tmp_path / "trials.csv"
+    assert run_paper(config, workers=1, table=path).ran == 3
+    assert run_paper(config, workers=1, table=path).ran == 0
+    monkeypatch.setattr(runner, "code_digest", lambda kind: "edited")
+    assert run_paper(config, workers=1, table=path).ran == 3

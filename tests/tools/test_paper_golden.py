@@ -1,0 +1,78 @@
+"""``rhcast paper`` on the sweep machinery gives the numbers of the paper code it replaced.
+
+The golden files in ``golden/`` were computed by the paper code of commit e17ead0 (its own
+worker pool and records), before ``rhcast paper`` became a sweep; ``golden/make_paper_golden.py``
+says how. Same configuration and seeds, same ``table1.json`` and ``cost_speed.json``, number
+for number: the bootstrap draws, the t quantiles and every mean are computed in the same order.
+Only the ``config`` block may gain keys, and the documents may gain the time-convention blocks.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize, sweep_summary,
+                                write_outputs)
+from rhcast.tools.sweep import LocalPool
+
+GOLDEN = Path(__file__).parent / "golden"
+
+#: The golden cells (golden/make_paper_golden.py).
+TINY = replace(CELLS["15"], name="tiny", n=6, p=0.6)
+SMALL_100 = replace(CELLS["100"], n=20, p=0.3)
+
+#: Keys the new documents add (the time conventions); everything else must be equal.
+NEW_KEYS = {"time_convention", "conventions"}
+
+
+def _plain(doc):
+    return json.loads(json.dumps(doc))
+
+
+def _same(new: dict, old: dict) -> None:
+    assert set(old) <= set(new) and set(new) - set(old) <= NEW_KEYS
+    for key in old:
+        if key == "config":
+            assert {k: v for k, v in new[key].items() if k in old[key]} == old[key]
+        elif key != "rhcast_version":
+            assert new[key] == old[key], key
+
+
+@pytest.mark.slow
+def test_table1_small_case_is_unchanged(tmp_path):
+    old = json.loads((GOLDEN / "paper_tiny_small100_trials4_seed0.json").read_text())
+    res = run_paper(PaperConfig(trials=4, seed=0, cells=(TINY, SMALL_100)), backend=LocalPool(2),
+                    table=tmp_path / "trials.csv")
+    new = _plain(summarize(res))
+    _same(new, old)
+    assert new["time_convention"] == "continuous"
+    assert new["conventions"]["continuous"]["tiny"]["rmc"]["mean"] == old["tiny"]["rmc"]
+    # the same rows give the same document once more, read back from the table (resume path)
+    again = run_paper(PaperConfig(trials=4, seed=0, cells=(TINY, SMALL_100)), backend=LocalPool(1),
+                      table=tmp_path / "trials.csv")
+    assert again.ran == 0
+    assert _plain(summarize(again)) == new
+
+
+def test_cost_speed_small_case_is_unchanged():
+    old = json.loads((GOLDEN / "cost_speed_tiny_trials3_seed1.json").read_text())
+    res = run_sweep(SweepConfig(trials=3, seed=1, r_values=(0.1, 0.4), methods=("ctmc", "rmc"), cell=TINY),
+                    backend=LocalPool(2))
+    _same(_plain(sweep_summary(res)), old)
+
+
+@pytest.mark.slow
+def test_cli_15_node_case_is_unchanged(tmp_path):
+    from typer.testing import CliRunner
+
+    from rhcast.tools.cli import app
+
+    old = json.loads((GOLDEN / "paper_15_trials2_seed0.json").read_text())
+    result = CliRunner().invoke(app, ["paper", "--trials", "2", "--cells", "15", "--seed", "0",
+                                      "--out", str(tmp_path)])
+    assert result.exit_code == 0, result.output
+    _same(json.loads((tmp_path / "table1.json").read_text()), old)
