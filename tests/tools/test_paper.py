@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -212,6 +213,16 @@ def test_cli_paper_small_run(tmp_path):
     assert (out / "fig2a_15_bar.png").read_bytes()[:8] == PNG
     assert "Table 1" in result.output
     assert not math.isnan(data["15"]["open_loop"][-1])
+    # the numbers of the paper code before it ran on sweeps (golden/make_paper_golden.py made the
+    # file with this very command): every key equal but the version, the config may gain keys,
+    # and the document gains the time-convention blocks
+    golden = json.loads((Path(__file__).parent / "golden" / "paper_15_trials2_seed0.json").read_text())
+    assert set(data) - set(golden) == {"time_convention", "conventions"}
+    for key, value in golden.items():
+        if key == "config":
+            assert {k: v for k, v in data[key].items() if k in value} == value
+        elif key != "rhcast_version":
+            assert data[key] == value, key
 
 
 def test_cli_paper_rejects_unknown_cell(tmp_path):

@@ -5,6 +5,7 @@ worker pool and records), before ``rhcast paper`` became a sweep; ``golden/make_
 says how. Same configuration and seeds, same ``table1.json`` and ``cost_speed.json``, number
 for number: the bootstrap draws, the t quantiles and every mean are computed in the same order.
 Only the ``config`` block may gain keys, and the documents may gain the time-convention blocks.
+The 15-node file is pinned by ``test_paper.py::test_cli_paper_small_run`` (the same command).
 """
 
 from __future__ import annotations
@@ -12,8 +13,6 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 from pathlib import Path
-
-import pytest
 
 from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize, sweep_summary,
                                 write_outputs)
@@ -42,7 +41,6 @@ def _same(new: dict, old: dict) -> None:
             assert new[key] == old[key], key
 
 
-@pytest.mark.slow
 def test_table1_small_case_is_unchanged(tmp_path):
     old = json.loads((GOLDEN / "paper_tiny_small100_trials4_seed0.json").read_text())
     res = run_paper(PaperConfig(trials=4, seed=0, cells=(TINY, SMALL_100)), backend=LocalPool(2),
@@ -63,16 +61,3 @@ def test_cost_speed_small_case_is_unchanged():
     res = run_sweep(SweepConfig(trials=3, seed=1, r_values=(0.1, 0.4), methods=("ctmc", "rmc"), cell=TINY),
                     backend=LocalPool(2))
     _same(_plain(sweep_summary(res)), old)
-
-
-@pytest.mark.slow
-def test_cli_15_node_case_is_unchanged(tmp_path):
-    from typer.testing import CliRunner
-
-    from rhcast.tools.cli import app
-
-    old = json.loads((GOLDEN / "paper_15_trials2_seed0.json").read_text())
-    result = CliRunner().invoke(app, ["paper", "--trials", "2", "--cells", "15", "--seed", "0",
-                                      "--out", str(tmp_path)])
-    assert result.exit_code == 0, result.output
-    _same(json.loads((tmp_path / "table1.json").read_text()), old)

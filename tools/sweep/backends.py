@@ -7,7 +7,8 @@ of its configuration and seed, the rows do not depend on the backend or the work
 - :class:`LocalPool`: ``spawn``-ed processes (no fork of a threaded parent), one BLAS thread
   each, SIGINT ignored in the workers (the parent handles Ctrl-C and terminates them at once).
   A worker that dies (killed, out of memory) breaks the pool: a new pool is started and the
-  unfinished trials are submitted again, up to :data:`MAX_ATTEMPTS` times each.
+  trials in flight are submitted again; one that was in :data:`MAX_ATTEMPTS` broken pools is
+  run alone, so only the trial that kills its worker is recorded as failed.
 - :class:`DaskBackend`: a ``distributed.Client`` on a running scheduler (``tcp://HOST:PORT``)
   or on a ``LocalCluster`` of ``n`` single-threaded worker processes. Before anything runs,
   every worker reports the code digest of the trial kind it would run, and a worker with
@@ -25,6 +26,7 @@ import os
 import signal
 import threading
 import uuid
+from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, Iterator, Protocol, Sequence
@@ -34,7 +36,7 @@ from rhcast.tools.sweep.worker import THREAD_ENV, TrialTask, execute, init_worke
 
 __all__ = ["Backend", "LocalPool", "DaskBackend", "WorkerDied", "available_cores", "make_backend", "MAX_ATTEMPTS"]
 
-#: Times a trial is started in a local pool before its worker's death is recorded as its error.
+#: Broken local pools a trial may be in before it is run alone (where a death is its own).
 MAX_ATTEMPTS = 2
 
 
@@ -113,12 +115,20 @@ def sigint_ignored() -> Iterator[None]:
 class LocalPool:
     """Trials on ``workers`` spawned local processes (default: every core this process may use).
 
+    At most two trials per worker are handed to the pool at a time (the rest wait here), so
+    when a worker dies only the few trials in flight are affected: they are run again in a
+    fresh pool, and a trial whose pool broke twice is then run alone in a pool of its own;
+    if that one dies too, the trial is the culprit and its row records :class:`WorkerDied`.
+
     Args:
         workers: processes (>= 1), or ``None`` for :func:`available_cores`.
 
     Raises:
         ConfigError: ``workers`` is not an integer >= 1.
     """
+
+    #: trials handed to the pool per worker (keeps every worker busy between two polls)
+    IN_FLIGHT = 2
 
     def __init__(self, workers: int | None = None) -> None:
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -127,43 +137,73 @@ class LocalPool:
         self.description = f"local pool, {self.workers} worker{'s' if self.workers != 1 else ''}"
         self._kind: str | None = None
         self._pool: ProcessPoolExecutor | None = None
+        self._queue: deque[TrialTask] = deque()
         self._futures: dict[Any, TrialTask] = {}
         self._attempts: dict[str, int] = {}
+        self._suspects: deque[TrialTask] = deque()
+        self._solo_pool: ProcessPoolExecutor | None = None
+        self._solo: tuple[Any, TrialTask] | None = None
 
     def _new_pool(self, size: int) -> ProcessPoolExecutor:
         ctx = multiprocessing.get_context("spawn")
         # workers are spawned inside submit(): they start with one BLAS thread and SIGINT ignored
         with single_thread_env(), sigint_ignored():
-            return ProcessPoolExecutor(max_workers=max(1, min(self.workers, size)), mp_context=ctx,
+            return ProcessPoolExecutor(max_workers=max(1, size), mp_context=ctx,
                                        initializer=init_worker, initargs=(self._kind,))
+
+    def _submit(self, pool: ProcessPoolExecutor, task: TrialTask) -> Any:
+        self._attempts[task.key] = self._attempts.get(task.key, 0) + 1
+        with single_thread_env(), sigint_ignored():
+            return pool.submit(execute, task)
+
+    def _fill(self) -> None:
+        while self._queue and len(self._futures) < self.IN_FLIGHT * self.workers:
+            if self._pool is None:
+                self._pool = self._new_pool(min(self.workers, len(self._queue)))
+            task = self._queue.popleft()
+            self._futures[self._submit(self._pool, task)] = task
+        if self._solo is None and self._suspects:
+            if self._solo_pool is None:
+                self._solo_pool = self._new_pool(1)
+            task = self._suspects.popleft()
+            self._solo = (self._submit(self._solo_pool, task), task)
 
     def start(self, kind: str) -> None:
         """Remember the kind; the processes start with the first :meth:`submit`."""
         self._kind = kind
 
     def submit(self, tasks: Sequence[TrialTask]) -> None:
-        """Queue ``tasks`` on the pool (started now, with at most one process per task)."""
-        if not tasks:
-            return
-        if self._pool is None:
-            self._pool = self._new_pool(len(tasks) + len(self._futures))
-        with single_thread_env(), sigint_ignored():
-            for t in tasks:
-                self._attempts[t.key] = self._attempts.get(t.key, 0) + 1
-                self._futures[self._pool.submit(execute, t)] = t
+        """Queue ``tasks`` (the pool starts now, with at most one process per task)."""
+        self._queue.extend(tasks)
+        self._fill()
 
     def pending(self) -> int:
         """Trials not yet returned."""
-        return len(self._futures)
+        return len(self._queue) + len(self._futures) + len(self._suspects) + (self._solo is not None)
 
     def results(self, timeout: float) -> list[tuple[TrialTask, Any]]:
-        """Finished trials (rows, or :class:`WorkerDied` for a trial whose worker died twice)."""
-        if not self._futures:
+        """Finished trials (rows, or :class:`WorkerDied` for the trial that killed its worker)."""
+        waiting = list(self._futures) + ([self._solo[0]] if self._solo is not None else [])
+        if not waiting:
             return []
-        done, _ = wait(list(self._futures), timeout=timeout, return_when=FIRST_COMPLETED)
+        done, _ = wait(waiting, timeout=timeout, return_when=FIRST_COMPLETED)
         out: list[tuple[TrialTask, Any]] = []
         broken: list[TrialTask] = []
         for fut in done:
+            if self._solo is not None and fut is self._solo[0]:
+                task = self._solo[1]
+                self._solo = None
+                try:
+                    out.append((task, fut.result()))
+                except BrokenProcessPool:  # alone in its pool: this trial killed the worker
+                    self._stop_pool(self._solo_pool)
+                    self._solo_pool = None
+                    out.append((task, WorkerDied(f"the worker process running this trial died, in a pool of its "
+                                                 f"own after {self._attempts[task.key] - 1} broken pools "
+                                                 "(killed, out of memory, or crashed)")))
+                except Exception as exc:
+                    out.append((task, exc))
+                continue
             task = self._futures.pop(fut)
             try:
                 out.append((task, fut.result()))
@@ -172,15 +212,16 @@ class LocalPool:
             except Exception as exc:  # execute() never raises; this is pickling or the like
                 out.append((task, exc))
         if broken:
-            # the pool is dead: every unfinished future fails the same way; start a new pool
+            # the pool is dead: every trial in flight fails the same way; start a new pool
             broken += [self._futures.pop(f) for f in list(self._futures)]
             self._stop_pool(self._pool)
             self._pool = None
-            again = [t for t in broken if self._attempts.get(t.key, 0) < MAX_ATTEMPTS]
-            out += [(t, WorkerDied(f"the worker process running this trial died {MAX_ATTEMPTS} times "
-                                   "(killed, out of memory, or crashed)"))
-                    for t in broken if self._attempts.get(t.key, 0) >= MAX_ATTEMPTS]
-            self.submit(again)
+            for t in broken:
+                if self._attempts[t.key] >= MAX_ATTEMPTS:
+                    self._suspects.append(t)
+                else:
+                    self._queue.appendleft(t)
+        self._fill()
         return out
 
     @staticmethod
@@ -205,15 +246,21 @@ class LocalPool:
                     p.join()
 
     def stop(self, *, now: bool = False) -> None:
-        """Shut the pool down; ``now`` terminates the workers without waiting for running trials."""
-        pool, self._pool = self._pool, None
-        if pool is None:
-            return
+        """Shut the pools down; ``now`` terminates the workers without waiting for running trials."""
+        pools = [self._pool, self._solo_pool]
+        self._pool = self._solo_pool = None
+        self._queue.clear()
         if now:
-            self._stop_pool(pool)
             self._futures.clear()
-        else:
-            pool.shutdown(wait=True)
+            self._suspects.clear()
+            self._solo = None
+        for pool in pools:
+            if pool is None:
+                continue
+            if now:
+                self._stop_pool(pool)
+            else:
+                pool.shutdown(wait=True)
 
 
 class DaskBackend:

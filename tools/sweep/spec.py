@@ -163,7 +163,9 @@ class SweepSpec:
             d["parameters"] = dict(self.parameters)
         grids = [b for b in self.blocks if b.origin.startswith("grid")]
         points = [b for b in self.blocks if b.origin.startswith("points")]
-        if grids:
+        if len(grids) == 1 and grids[0].origin == "grid":
+            d["grid"] = {a: list(v) for a, v in grids[0].axes}
+        elif grids:
             d["grid"] = [{a: list(v) for a, v in b.axes} for b in grids]
         if points:
             d["points"] = [{a: v[0] for a, v in b.axes} for b in points]
