@@ -163,10 +163,11 @@ from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, inspect_cmd, replay
 app.command("inspect", help=INSPECT_HELP)(inspect_cmd)
 app.command("replay", help=REPLAY_HELP)(replay_cmd)
 
-from rhcast.tools.cli_sweep import PAPER_HELP, PAPER_SHORT_HELP, paper_cmd, sweep_app  # noqa: E402
+from rhcast.tools.cli_sweep import BENCH_HELP, PAPER_HELP, PAPER_SHORT_HELP, bench_sweep_cmd, paper_cmd, sweep_app  # noqa: E402,E501
 
 app.add_typer(sweep_app, name="sweep")
 app.command("paper", help=PAPER_HELP, short_help=PAPER_SHORT_HELP)(paper_cmd)
+bench_app.command("sweep", help=BENCH_HELP)(bench_sweep_cmd)
 
 
 def main() -> None:

@@ -19,7 +19,7 @@ from rhcast.errors import ConfigError
 from rhcast.tools.clikit import App, Group, check_out_dir, check_out_file, in_range, interruptible, print_table, \
     progress, say
 
-__all__ = ["sweep_app", "run_cmd", "plot_cmd", "paper_cmd", "PAPER_HELP", "PAPER_SHORT_HELP", "parse_seeds", "summary_table", "format_eta", "progress_label"]
+__all__ = ["sweep_app", "run_cmd", "plot_cmd", "paper_cmd", "bench_sweep_cmd", "PAPER_HELP", "PAPER_SHORT_HELP", "BENCH_HELP", "parse_seeds", "summary_table", "format_eta", "progress_label"]
 
 
 class _DefaultRunGroup(Group):
@@ -381,3 +381,49 @@ def _one_of_conventions(value: str) -> str:
     from rhcast.tools.paper_protocol import TIME_CONVENTIONS
 
     return one_of(TIME_CONVENTIONS)(value)
+
+
+# ---------------------------------------------------------------------- rhcast bench sweep
+
+BENCH_HELP = ("Throughput of sweeps: trials per second of the paper's 100-node RMC trial and of trivial "
+              "trials (the overhead per trial) on 1 and 2 local workers and a 2-worker Dask LocalCluster.")
+
+
+def bench_sweep_cmd(
+    repeat: Annotated[int, typer.Option(callback=in_range(ge=1), help="Runs per case, >= 1 (median).")] = 3,
+    quick: Annotated[bool, typer.Option("--quick", help="Few trials per case (a smoke run).")] = False,
+    dask: Annotated[bool, typer.Option("--dask/--no-dask", help="Include the Dask LocalCluster case.")] = True,
+    out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
+) -> None:
+    """Run :func:`rhcast.tools.sweep.bench.bench_sweep` and print its table.
+
+    Args:
+        repeat: runs per case.
+        quick: small trial counts.
+        dask: include the Dask case.
+        out: JSON file for the rows.
+    """
+    from rhcast.tools.io import write_json
+    from rhcast.tools.sweep.bench import BACKENDS, WORKLOADS, bench_sweep
+
+    if out is not None:
+        check_out_file(out, option="--out")
+    backends = [b for b in BACKENDS if dask or not b.startswith("dask")]
+    trials = {"network-100-rmc": 4, "calibration": 40} if quick else dict(WORKLOADS)
+    total = repeat * len(backends) * sum(trials.values())
+    with interruptible("nothing was written (the rows are written when every case is done)"), progress() as bars:
+        task = bars.add_task("sweep", total=total, label="")
+        rows = bench_sweep(tuple(WORKLOADS), backends, trials=trials, repeat=repeat,
+                           tick=lambda: bars.update(task, advance=1))
+    table = Table(title=f"sweep throughput (median of {repeat} runs; steady state excludes start-up)")
+    for name in ("workload", "backend", "trials", "wall s", "start-up s", "trials/s", "efficiency", "overhead ms",
+                 "CPU s/trial"):
+        table.add_column(name, justify="left" if name in ("workload", "backend") else "right")
+    for r in rows:
+        table.add_row(r.workload, r.backend, str(r.trials), f"{r.wall_s:.2f}", f"{r.startup_s:.2f}", f"{r.rate:.3g}",
+                      "-" if r.efficiency is None else f"{100 * r.efficiency:.0f} %",
+                      "-" if r.overhead_ms is None else f"{r.overhead_ms:.2f}",
+                      "-" if r.cpu_s is None else f"{r.cpu_s:.3g}")
+    print_table(table)
+    if out is not None:
+        say(f"wrote {write_json([r.__dict__ for r in rows], out)}")
