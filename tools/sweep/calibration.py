@@ -44,7 +44,7 @@ KIND = TrialKind(
         Column("z", "float", "the trial's standard normal draw"),
         Column("wall_pid", "int", "process id of the worker that ran the trial"),
     ),
-    run=run_trial, logs=lambda: "calibration trials have nothing to log",
+    run=run_trial, libraries=("numpy",), logs=lambda: "calibration trials have nothing to log",
     help="A normal random number of known mean and spread per trial, after optional busy work: "
          "checks a sweep set-up and measures the machinery's overhead per trial.",
     seed_help="the normal draw",

@@ -180,7 +180,9 @@ class TrialKind:
             (e.g. the exact predictor needs few nodes); run on every configuration before
             anything runs.
         code: modules (or packages: all their ``.py`` files) whose source the outcomes depend
-            on; their digest is stored per row, and rows of other code are re-run on resume.
+            on; their digest (with ``libraries``' versions) is stored per row, and rows of other
+            code are re-run on resume.
+        libraries: distributions whose versions the outcomes depend on (``"numpy"``, ...).
         logs: ``logs() -> str | None``: why per-trial logs cannot be written (``None``: they can).
         seed_help: what the seed selects, for the docs.
         summary: outcomes the command line summarises per configuration at the end of a sweep.
@@ -194,6 +196,7 @@ class TrialKind:
     help: str
     check: Callable[[Mapping[str, Any]], None] | None = None
     code: tuple[str, ...] = ()
+    libraries: tuple[str, ...] = ()
     logs: Callable[[], str | None] | None = None
     seed_help: str = "the trial's random streams"
     summary: tuple[str, ...] = ()
@@ -290,14 +293,22 @@ def _files(name: str) -> list[Path]:
 
 @lru_cache(maxsize=None)
 def code_digest(ref: str) -> str:
-    """SHA-1 of the source files kind ``ref``'s results depend on (its :attr:`TrialKind.code`
-    and its own module), cached per process."""
+    """SHA-1 of what kind ``ref``'s results depend on besides the trial: the source files of
+    its :attr:`TrialKind.code` and of its own module, and the versions of its
+    :attr:`TrialKind.libraries` (cached per process)."""
+    from importlib.metadata import PackageNotFoundError, version
+
     kind = get_kind(ref)
     names = list(kind.code) + [kind.run.__module__]
     files: list[Path] = []
     for name in names:
         files += [f for f in _files(name) if f not in files]
     h = hashlib.sha1()
+    for lib in kind.libraries:
+        try:
+            h.update(f"{lib}=={version(lib)}\0".encode())
+        except PackageNotFoundError:
+            h.update(f"{lib} missing\0".encode())
     for f in files:
         h.update(f"{f.parent.name}/{f.name}".encode() + b"\0" + f.read_bytes())
     return h.hexdigest()

@@ -243,7 +243,8 @@ def run_trial(params: Mapping[str, Any], seed: int, *, observers: Sequence[Any] 
 
 KIND = TrialKind(
     name="network", version=1, params=PARAMS, outcomes=OUTCOMES, run=run_trial, check=_check,
-    code=("rhcast.comms", "rhcast.control", "rhcast.tools.graphs"), logs=_log_problem,
+    code=("rhcast.comms", "rhcast.control", "rhcast.tools.graphs"),
+    libraries=("numpy", "scipy", "networkx", "cvxpy", "clarabel", "osqp"), logs=_log_problem,
     help="One closed-loop broadcast on a connected Erdős–Rényi graph with the exact simulator: the "
          "paper's network runs (rhcast paper is a sweep of these).",
     seed_help="the graph, the source and the simulator seed (paired across methods and controller settings)",
