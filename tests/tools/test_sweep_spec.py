@@ -179,3 +179,16 @@ def test_the_shipped_paper_specs_are_the_paper_configurations():
             assert {k: v for k, v in t.params.items() if k != "tag"} == \
                    {k: v for k, v in t1[("open_loop", t.seed)].params.items() if k != "tag"}
     packaged_spec("calibration").trials()
+
+
+def test_docs_list_every_parameter_and_outcome_of_the_built_in_kinds():
+    from pathlib import Path
+
+    from rhcast.tools.sweep import KINDS
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "sweeps.md").read_text(encoding="utf-8")
+    for name in KINDS:
+        kind = get_kind(name)
+        assert f"`{name}`" in doc
+        for column in [p.name for p in kind.params] + [c.name for c in kind.outcomes]:
+            assert f"`{column}`" in doc, f"docs/sweeps.md does not document {name} column {column!r}"

@@ -130,12 +130,12 @@ def stage_times(informed_times: np.ndarray, fractions: Sequence[int] = FRACTIONS
 
 
 def sampled_times(times: np.ndarray, dt: float) -> np.ndarray:
-    """Times on the paper's sample grid: ``dt * (ceil(T / dt) + 1)``, the next sample after the
-    interval ``[k dt, (k + 1) dt)`` in which ``T`` happened (``inf`` stays ``inf``).
+    """Times on the paper's sample grid: ``dt * (ceil(T / dt) + 1)`` (``inf`` stays ``inf``).
 
-    A node informed during an interval is seen by the controller at the end of it, and the
-    paper counts it "after the end of each" interval; the extra ``dt`` is the sample at which
-    it is reported (docs/paper.md).
+    ``dt * ceil(T / dt)`` is the first sample at or after ``T``, the end of the interval
+    ``((k - 1) dt, k dt]`` in which the event happened, where the controller first sees it;
+    the paper reports it one sample later, counting "after the end of each" interval with the
+    intervals numbered from 1 (docs/paper.md).
     """
     t = np.asarray(times, dtype=np.float64)
     with np.errstate(invalid="ignore"):
