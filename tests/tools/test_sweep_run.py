@@ -203,6 +203,14 @@ def test_a_worker_that_dies_fails_its_trial_only(tmp_path, flaky):
     assert [by_seed[s]["status"] for s in (0, 2)] == ["error", "error"]  # the flaky ones
 
 
+def test_a_dask_worker_that_dies_fails_its_trial_only(tmp_path, flaky):
+    res = run_sweep(_flaky_spec(flaky, crash=True, seeds=4), backend=DaskBackend(local_workers=2))
+    by_seed = {r["seed"]: r for r in res.rows}
+    assert by_seed[1]["status"] == "error" and by_seed[1]["error"].startswith("KilledWorker: ")
+    assert by_seed[3]["status"] == "ok" and by_seed[3]["value"] == 30.0
+    assert by_seed[0]["error"] == "RuntimeError: flaky seed 0"
+
+
 def test_log_dir_writes_one_mcap_per_trial(tmp_path, flaky):
     from rhcast.logs import read_log
     from rhcast.records import Summary

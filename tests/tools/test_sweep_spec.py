@@ -192,3 +192,22 @@ def test_docs_list_every_parameter_and_outcome_of_the_built_in_kinds():
         assert f"`{name}`" in doc
         for column in [p.name for p in kind.params] + [c.name for c in kind.outcomes]:
             assert f"`{column}`" in doc, f"docs/sweeps.md does not document {name} column {column!r}"
+
+
+def test_with_parameters_sets_fixed_values_and_refuses_axes():
+    spec = parse_spec(GOOD)
+    wider = spec.with_parameters(mu=3, root_seed=5)
+    assert {t.params["mu"] for t in wider.trials()} == {3.0} and {t.params["root_seed"] for t in wider.trials()} == {5}
+    assert all(a.key != b.key for a, b in zip(spec.trials(), wider.trials()))
+    with pytest.raises(ConfigError, match=r"grid\.r: also set in \[parameters\]"):
+        spec.with_parameters(r=0.3)
+
+
+def test_progress_label_and_eta():
+    from rhcast.tools.cli_sweep import format_eta, parse_seeds
+
+    assert [format_eta(s) for s in (None, 4.4, 65, 3725)] == ["ETA -", "ETA 4s", "ETA 1m05s", "ETA 1h02m"]
+    assert parse_seeds("2:5") == [2, 3, 4] and parse_seeds("7, 1") == [7, 1]
+    for bad in ("5:2", "-1", "a", ""):
+        with pytest.raises(ConfigError, match="--seeds: must be START:STOP"):
+            parse_seeds(bad)

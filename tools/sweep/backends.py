@@ -25,6 +25,7 @@ import multiprocessing
 import os
 import signal
 import threading
+import time
 import uuid
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -266,6 +267,10 @@ class LocalPool:
 class DaskBackend:
     """Trials on a Dask cluster: a scheduler address, or a ``LocalCluster`` of ``local_workers``.
 
+    A worker that dies is replaced by Dask, and its trials run elsewhere; a trial on which
+    workers keep dying fails with ``KilledWorker`` (Dask's ``allowed-failures``), and a result
+    lost with a worker after it finished is computed again (up to :attr:`MAX_SUBMISSIONS`).
+
     Args:
         scheduler: ``tcp://HOST:PORT`` of a running ``dask scheduler`` (its workers must have
             rhcast, the same version and code, installed).
@@ -276,6 +281,9 @@ class DaskBackend:
     Raises:
         ConfigError: neither or both of ``scheduler`` / ``local_workers``, or dask is missing.
     """
+
+    #: submissions of one trial before a lost result is recorded as its error
+    MAX_SUBMISSIONS = 3
 
     def __init__(self, scheduler: str | None = None, *, local_workers: int | None = None,
                  connect_timeout: float = 10.0) -> None:
@@ -299,6 +307,8 @@ class DaskBackend:
         self._client: Any = None
         self._cluster: Any = None
         self._futures: dict[Any, TrialTask] = {}
+        self._done: Any = None
+        self._attempts: dict[str, int] = {}
         self._token = uuid.uuid4().hex[:8]
 
     def start(self, kind: str) -> None:
@@ -310,13 +320,17 @@ class DaskBackend:
         """
         import logging
 
+        import dask
         from distributed import Client, LocalCluster
 
         try:
             if self.local_workers is not None:
-                with single_thread_env(), sigint_ignored():
+                # one task per worker at a time: a worker's death then takes only its own trial
+                # with it (Dask counts every task on a dead worker towards KilledWorker)
+                with single_thread_env(), sigint_ignored(), dask.config.set(
+                        {"distributed.scheduler.worker-saturation": 1.0}):
                     self._cluster = LocalCluster(n_workers=self.local_workers, threads_per_worker=1, processes=True,
-                                                 dashboard_address=None, silence_logs=logging.ERROR)
+                                                 dashboard_address=None, silence_logs=logging.CRITICAL)
                 self._client = Client(self._cluster, timeout=self.connect_timeout)
             else:
                 self._client = Client(self.scheduler, timeout=self.connect_timeout)
@@ -342,10 +356,18 @@ class DaskBackend:
 
     def submit(self, tasks: Sequence[TrialTask]) -> None:
         """Queue ``tasks`` on the cluster (``pure=False``: never served from a cache)."""
+        from distributed import as_completed
+
+        if self._done is None:
+            # results come with the futures, fetched in batches (not one round trip per trial)
+            self._done = as_completed(with_results=True, raise_errors=False)
         for t in tasks:
-            # a readable key, unique to this client (another client may run the same trial)
-            key = f"rhcast-trial-seed{t.seed}-{t.key[:12]}-{self._token}"
-            self._futures[self._client.submit(execute, t, pure=False, key=key)] = t
+            self._attempts[t.key] = self._attempts.get(t.key, 0) + 1
+            # a readable key, unique to this client and attempt (another client may run the same trial)
+            key = f"rhcast-trial-seed{t.seed}-{t.key[:12]}-{self._token}-{self._attempts[t.key]}"
+            fut = self._client.submit(execute, t, pure=False, key=key)
+            self._futures[fut] = t
+            self._done.add(fut)
 
     def pending(self) -> int:
         """Trials not yet returned."""
@@ -353,22 +375,32 @@ class DaskBackend:
 
     def results(self, timeout: float) -> list[tuple[TrialTask, Any]]:
         """Finished trials (rows, or the exception, e.g. ``KilledWorker`` after repeated worker deaths)."""
-        from distributed import wait as dwait
-
-        if not self._futures:
+        if not self._futures or self._done is None:
             return []
-        try:
-            done, _ = dwait(list(self._futures), timeout=timeout, return_when="FIRST_COMPLETED")
-        except TimeoutError:
+        # as_completed keeps its own queue of finished futures: taking a batch is O(batch),
+        # where waiting on the list of every pending future would be O(pending) per call
+        deadline = time.monotonic() + timeout
+        while not self._done.has_ready() and time.monotonic() < deadline:
+            time.sleep(min(0.01, timeout))
+        if not self._done.has_ready():
             return []
         out = []
-        for fut in done:
-            task = self._futures.pop(fut)
-            try:
-                out.append((task, fut.result()))
-            except Exception as exc:
-                out.append((task, exc))
+        again = []
+        for fut, res in self._done.next_batch(block=False):
+            task = self._futures.pop(fut, None)
             fut.release()
+            if task is None:
+                continue
+            if fut.status == "error":  # raise_errors=False hands (type, exception, traceback)
+                exc = res[1] if isinstance(res, tuple) and len(res) == 3 else None
+                res = exc if isinstance(exc, BaseException) else RuntimeError("Dask task failed")
+            elif fut.status != "finished":  # "lost": its result died with a worker; run it again
+                if self._attempts[task.key] < self.MAX_SUBMISSIONS:
+                    again.append(task)
+                    continue
+                res = RuntimeError(f"the Dask task of this trial was {fut.status} {self._attempts[task.key]} times")
+            out.append((task, res))
+        self.submit(again)
         return out
 
     def stop(self, *, now: bool = False) -> None:
@@ -381,6 +413,7 @@ class DaskBackend:
                     with contextlib.suppress(Exception):
                         client.cancel(list(self._futures), force=True)
                 self._futures.clear()
+                self._done = None
                 with contextlib.suppress(Exception):
                     client.close(timeout=2 if now else 10)
             if cluster is not None:

@@ -382,8 +382,9 @@ class ResultTable:
 
     def write(self, *, order: Sequence[str] | None = None, force: bool = False) -> Path | None:
         """Rewrite the table file atomically with every row (see :meth:`ordered`), if anything
-        changed since it was read or last written (or ``force``)."""
-        if not (self._dirty or force) and self.path.exists():
+        changed since it was read or last written (or ``force``); a table that holds no row
+        and never existed is not created."""
+        if not (self._dirty or force):
             return None
         write_table(self.ordered(order), self.path, self.kind)
         self._dirty = False
