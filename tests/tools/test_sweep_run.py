@@ -159,12 +159,19 @@ FLAKY = TrialKind(
 '''
 
 
+@pytest.fixture(scope="session")
+def kinds_dir(tmp_path_factory):
+    """One folder for the test kinds' module (imported once per process, like any module)."""
+    folder = tmp_path_factory.mktemp("kinds")
+    (folder / "sweep_test_kinds.py").write_text(textwrap.dedent(KINDS))
+    return folder
+
+
 @pytest.fixture
-def flaky(tmp_path, monkeypatch):
+def flaky(tmp_path, kinds_dir, monkeypatch):
     """A trial kind of one's own (``module:attribute``), importable by the spawned workers too."""
-    (tmp_path / "sweep_test_kinds.py").write_text(textwrap.dedent(KINDS))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")]))
+    monkeypatch.syspath_prepend(str(kinds_dir))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(kinds_dir), os.environ.get("PYTHONPATH", "")]))
     marker = tmp_path / "marker"
     marker.write_text("fail")
     return marker

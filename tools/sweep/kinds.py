@@ -283,12 +283,15 @@ def _load_kind(ref: str) -> TrialKind:
     return obj
 
 
-def _files(name: str) -> list[Path]:
+def _files(name: str) -> list[tuple[str, Path]]:
+    """``(label, path)`` of module ``name``'s source, or of every module of package ``name``;
+    labels are module-qualified (``rhcast.comms/exact.py``), so the digest does not depend on
+    where the code is installed."""
     mod = importlib.import_module(name)
     path = Path(mod.__file__)
     if path.name == "__init__.py":
-        return sorted(path.parent.glob("*.py"))
-    return [path]
+        return [(f"{name}/{f.name}", f) for f in sorted(path.parent.glob("*.py"))]
+    return [(f"{name}.py", path)]
 
 
 @lru_cache(maxsize=None)
@@ -300,17 +303,18 @@ def code_digest(ref: str) -> str:
 
     kind = get_kind(ref)
     names = list(kind.code) + [kind.run.__module__]
-    files: list[Path] = []
+    files: dict[str, Path] = {}
     for name in names:
-        files += [f for f in _files(name) if f not in files]
+        for label, f in _files(name):
+            files.setdefault(label, f)
     h = hashlib.sha1()
     for lib in kind.libraries:
         try:
             h.update(f"{lib}=={version(lib)}\0".encode())
         except PackageNotFoundError:
             h.update(f"{lib} missing\0".encode())
-    for f in files:
-        h.update(f"{f.parent.name}/{f.name}".encode() + b"\0" + f.read_bytes())
+    for label, f in files.items():
+        h.update(label.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
 
 
