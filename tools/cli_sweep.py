@@ -255,15 +255,6 @@ PAPER_HELP = ("Reproduce the paper's Table 1 and Figures 2-3 with many paired tr
 PAPER_SHORT_HELP = "Reproduce the paper's Table 1 and Figures 2-3 (--sweep: cost versus speed)."
 
 
-def _paper_cells(value: str | None) -> list[str] | None:
-    if value is None:
-        return None
-    names = [c.strip() for c in value.split(",") if c.strip()]
-    if not names or len(set(names)) != len(names):
-        raise typer.BadParameter(f"must be a comma-separated list of cells without repeats; got {value!r}")
-    return names
-
-
 def paper_cmd(
     trials: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
                                                   help="Paired trials per cell, >= 1 (the spec's 200; 20 with "
@@ -306,33 +297,35 @@ def paper_cmd(
         time_convention: convention of ``table1.json``.
         spec: a user's spec file.
     """
-    from rhcast.tools.paper_protocol import packaged_spec
-    from rhcast.tools.paper_report import summarize, sweep_summary, write_outputs, write_sweep
-    from rhcast.tools.paper_runner import PaperConfig, SweepConfig, run_paper, run_sweep
+    # through the facade, so that tests can stand in for the computation (rhcast.tools.paper.run_paper)
+    from rhcast.tools.clikit import subset_of
+    from rhcast.tools.paper import (PaperConfig, SweepConfig, cells_of_spec, packaged_spec, run_paper, run_sweep,
+                                    summarize, sweep_summary, write_outputs, write_sweep)
     from rhcast.tools.paper_tables import gains_table, sweep_table, table1_table
     from rhcast.tools.sweep import default_suffix, load_spec, make_backend
 
     check_out_dir(out, option="--out")
-    names = _paper_cells(cells)
     given = [o for o, v in (("--workers", workers), ("--scheduler", scheduler), ("--dask-local", dask_local))
              if v is not None]
     if len(given) > 1:
         raise typer.BadParameter(f"give one of --workers, --scheduler, --dask-local; got {' and '.join(given)}",
                                  param_hint=f"'{given[1]}'")
     base = load_spec(spec) if spec is not None else packaged_spec("paper-sweep-r" if sweep else "paper-table1")
-    if sweep:
-        if names is not None:
+    names = None
+    if cells is not None:
+        if sweep:
             raise typer.BadParameter("the cost-versus-speed sweep runs the 15-node cell only", param_hint="'--cells'")
+        try:
+            subset_of([c.name for c in cells_of_spec(base)])(cells)
+        except typer.BadParameter as exc:
+            raise typer.BadParameter(exc.message, param_hint="'--cells'") from None
+        names = [c.strip() for c in cells.split(",") if c.strip()]
+    if sweep:
         config = SweepConfig.from_spec(base, trials=trials or (8 if quick else None), seed=seed)
         table = out / f"cost_speed{default_suffix()}"
         total = len(config.r_values) * len(config.methods) * config.trials + config.trials
     else:
-        try:
-            config = PaperConfig.from_spec(base, trials=trials or (20 if quick else None), seed=seed, cells=names)
-        except ConfigError as exc:
-            if names is not None and "no cell" in str(exc):
-                raise typer.BadParameter(str(exc), param_hint="'--cells'") from None
-            raise
+        config = PaperConfig.from_spec(base, trials=trials or (20 if quick else None), seed=seed, cells=names)
         table = out / f"trials{default_suffix()}"
         total = sum(config.trials * len(c.methods) for c in config.cells)
     backend = make_backend(workers=workers if given else 2, scheduler=scheduler, dask_local=dask_local)

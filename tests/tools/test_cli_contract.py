@@ -382,9 +382,14 @@ def _alive(pid: int) -> bool:
 @needs_script
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc to see the worker processes")
 def test_ctrl_c_on_paper_keeps_finished_trials_and_a_rerun_resumes(tmp_path):
+    # rhcast paper is a sweep: a trial is one method of one paired trial (2 x 3 = 6 here),
+    # saved in the sweep table OUT/trials.parquet (its journal while running)
+    from rhcast.tools.sweep import read_table
+
     out = tmp_path / "paper"
     cmd = [str(RHCAST), "paper", "--cells", "15", "--trials", "2", "--workers", "1", "--out", str(out)]
-    journal = out / "trials.partial.jsonl"
+    table = out / "trials.parquet"
+    journal = out / "trials.parquet.partial.jsonl"
     # a new session, so the Ctrl-C goes to the whole process group as a terminal sends it
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
@@ -403,18 +408,23 @@ def test_ctrl_c_on_paper_keeps_finished_trials_and_a_rerun_resumes(tmp_path):
             proc.communicate()
     assert proc.returncode == 130
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    assert re.search(r"interrupted: 1 of 2 trials finished and are saved in .*trials\.partial\.jsonl; "
-                     r"run the same command again to resume", err), err
+    m = re.search(r"interrupted: (\d) of 6 trials are saved in .*trials\.parquet; run the same command again to "
+                  r"resume", err)
+    assert m, err
     assert not any(_alive(k) for k in workers), "a worker outlived the command"
     assert not (out / "table1.json").exists()
-    saved = [json.loads(line) for line in journal.read_text().splitlines()[1:]]
-    assert len(saved) == 1 and saved[0]["value"]["index"] == 0
+    assert table.exists() and not journal.exists()  # the table was written with what finished
+    saved = read_table(table)[1]
+    assert len(saved) == int(m.group(1)) >= 1 and all(r["seed"] == 0 for r in saved[:1])
 
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr
-    assert "resuming: 1 of 2 trials already finished" in again.stderr
+    assert f"resumed: {len(saved)} of 6 trials were already in" in again.stderr
     assert not journal.exists()
     trials = json.loads((out / "trials.json").read_text())["15"]
     assert [t["index"] for t in trials] == [0, 1]
-    assert trials[0] == saved[0]["value"]  # read back, not recomputed (same wall-clock seconds)
+    rows = {r["trial_key"]: r for r in read_table(table)[1]}
+    assert len(rows) == 6
+    for r in saved:  # read back, not recomputed (same wall-clock seconds)
+        assert rows[r["trial_key"]] == r
     assert json.loads((out / "table1.json").read_text())["n_trials"] == {"15": 2}

@@ -14,7 +14,8 @@ counted) and times it from the tick of every finished trial:
 - ``cpu_s``: median CPU seconds of one trial in its worker (``wall_cpu_seconds``), which a
   busy shared machine disturbs much less than the wall-clock rates.
 
-The median over ``repeat`` runs is reported; wall-clock numbers, never asserted in tests.
+The median over ``repeat`` runs is reported, the backends taking turns within each repeat;
+wall-clock numbers, never asserted in tests.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from rhcast.tools.sweep.backends import DaskBackend, LocalPool
 from rhcast.tools.sweep.runner import TrialEvent, run_sweep
 from rhcast.tools.sweep.spec import SweepSpec, spec_from_dict
 
-__all__ = ["BenchRow", "bench_spec", "bench_case", "bench_sweep", "BACKENDS", "WORKLOADS"]
+__all__ = ["BenchRow", "bench_spec", "bench_sweep", "BACKENDS", "WORKLOADS"]
 
 #: Backends by name: ``(label, factory)``.
 BACKENDS: dict[str, tuple[str, Callable[[], object]]] = {
@@ -90,44 +91,49 @@ class BenchRow:
     cpu_s: float | None = None
 
 
-def bench_case(workload: str, backend: str, *, trials: int, repeat: int,
-               tick: Callable[[], None] | None = None) -> BenchRow:
-    """Run ``workload`` on ``backend`` ``repeat`` times and return the medians (no efficiency yet)."""
-    label, factory = BACKENDS[backend]
-    spec = bench_spec(workload, trials)
-    walls, startups, rates, cpus, workers = [], [], [], [], 0
-    for _ in range(repeat):
-        stamps: list[float] = []
+def _run_once(workload: str, backend: str, spec: SweepSpec, tick: Callable[[], None] | None):
+    """``(wall, startup, rate, cpu seconds of the trials, workers)`` of one fresh run."""
+    stamps: list[float] = []
 
-        def on(e: TrialEvent) -> None:
-            stamps.append(time.perf_counter())
-            if tick is not None:
-                tick()
+    def on(e: TrialEvent) -> None:
+        stamps.append(time.perf_counter())
+        if tick is not None:
+            tick()
 
-        with tempfile.TemporaryDirectory() as tmp:
-            start = time.perf_counter()
-            res = run_sweep(spec, table=Path(tmp) / "bench.csv", backend=factory(), tick=on)
-            walls.append(time.perf_counter() - start)
-        workers = res.workers
-        cpus += [r["wall_cpu_seconds"] for r in res.rows if r.get("wall_cpu_seconds") is not None]
-        startups.append(stamps[0] - start)
-        rates.append((len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else float("nan"))
-    rate = statistics.median(rates)
-    overhead = 1000.0 * workers / rate if workload == "calibration" else None
-    return BenchRow(workload, label, workers, trials, repeat, statistics.median(walls), statistics.median(startups),
-                    rate, None, overhead, statistics.median(cpus) if cpus else None)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        res = run_sweep(spec, table=Path(tmp) / "bench.csv", backend=BACKENDS[backend][1](), tick=on)
+        wall = time.perf_counter() - start
+    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) > 1 else float("nan")
+    cpus = [r["wall_cpu_seconds"] for r in res.rows if r.get("wall_cpu_seconds") is not None]
+    return wall, stamps[0] - start, rate, cpus, res.workers
 
 
 def bench_sweep(workloads: Sequence[str] = tuple(WORKLOADS), backends: Sequence[str] = tuple(BACKENDS), *,
                 trials: dict[str, int] | None = None, repeat: int = 3,
                 tick: Callable[[], None] | None = None) -> list[BenchRow]:
-    """Every workload on every backend; efficiencies against the one-worker local pool."""
+    """Every workload on every backend, ``repeat`` times, the backends taking turns within each
+    repeat (so a change of load on a shared machine hits every backend alike); medians, and
+    efficiencies against the one-worker local pool."""
     rows = []
     for w in workloads:
         n = (trials or {}).get(w, WORKLOADS[w])
-        case = [bench_case(w, b, trials=n, repeat=repeat, tick=tick) for b in backends]
-        base = next((r.rate for r, b in zip(case, backends) if b == "local-1"), None)
-        for r, b in zip(case, backends):
+        spec = bench_spec(w, n)
+        runs: dict[str, list] = {b: [] for b in backends}
+        for _ in range(repeat):
+            for b in backends:
+                runs[b].append(_run_once(w, b, spec, tick))
+        case = {}
+        for b, rs in runs.items():
+            workers = rs[-1][4]
+            rate = statistics.median(r[2] for r in rs)
+            cpus = [c for r in rs for c in r[3]]
+            case[b] = BenchRow(w, BACKENDS[b][0], workers, n, repeat, statistics.median(r[0] for r in rs),
+                               statistics.median(r[1] for r in rs), rate, None,
+                               1000.0 * workers / rate if w == "calibration" else None,
+                               statistics.median(cpus) if cpus else None)
+        base = case["local-1"].rate if "local-1" in case else None
+        for b, r in case.items():
             eff = None if base is None or b == "local-1" else r.rate / (r.workers * base)
             rows.append(BenchRow(**{**r.__dict__, "efficiency": eff}))
     return rows
