@@ -1,50 +1,31 @@
 """Command-line commands for run logs: ``rhcast inspect`` and ``rhcast replay``.
 
 Each command is a plain function with typer-annotated options, registered in
-:mod:`rhcast.tools.cli` with one line. They follow the command-line contract: a bad or
-missing file (any :class:`rhcast.RhcastError` for bad input) prints one line on stderr and
-exits with code 2, Ctrl-C exits with 130, never a traceback. Heavy modules (rerun) are
+:mod:`rhcast.tools.cli` with one line. They follow the command-line contract of
+:mod:`rhcast.tools.clikit` (docs/cli.md): a bad or missing file (a ``LogError``, an
+``InputError``) prints one line on stderr and exits with code 2, Ctrl-C exits with 130, an
+output path is checked before any work, never a traceback. Heavy modules (rerun) are
 imported inside the command that needs them.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any, Iterator, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 
-from rhcast.errors import ConfigError, InputError
+from rhcast.tools.clikit import check_out_file, in_range, usage_error
 
 __all__ = ["inspect_cmd", "replay_cmd", "inspect_report", "INSPECT_HELP", "REPLAY_HELP"]
 
 INSPECT_HELP = "Summarise a run log (.mcap): topics, counts, duration, config, seed, outcome, recovery."
 REPLAY_HELP = ("Replay a run log in rerun: --save OUT.rrd (headless), --spawn (desktop viewer) or "
                "--serve (web viewer, prints its URL).")
-
-
-def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"error: {message}", err=True)
-    return typer.Exit(code)
-
-
-@contextlib.contextmanager
-def _contract() -> Iterator[None]:
-    """Bad input -> one line on stderr and exit 2; Ctrl-C -> exit 130."""
-    try:
-        yield
-    except (InputError, ConfigError) as exc:
-        raise _fail(str(exc)) from None
-    except FileNotFoundError as exc:
-        raise _fail(f"{exc.filename or exc}: no such file") from None
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        raise typer.Exit(130) from None
 
 
 def inspect_report(path: Path) -> dict[str, Any]:
@@ -132,14 +113,13 @@ def inspect_cmd(
         log: the ``.mcap`` file.
         as_json: print one JSON object (non-finite floats as the strings NaN/Infinity).
     """
-    with _contract():
-        report = inspect_report(log)
-        if as_json:
-            from rhcast.logs.codec import encode_json
+    report = inspect_report(log)
+    if as_json:
+        from rhcast.logs.codec import encode_json
 
-            sys.stdout.write(encode_json(report, what="report").decode() + "\n")
-        else:
-            _print_report(report)
+        sys.stdout.write(encode_json(report, what="report").decode() + "\n")
+    else:
+        _print_report(report)
 
 
 def replay_cmd(
@@ -149,9 +129,9 @@ def replay_cmd(
     spawn: Annotated[bool, typer.Option("--spawn", help="Open the desktop rerun viewer.")] = False,
     serve: Annotated[bool, typer.Option("--serve", help="Serve the web viewer; print its URL and serve "
                                                         "until Ctrl-C.")] = False,
-    grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the data server (--spawn, --serve).")]
+    grpc_port: Annotated[int, typer.Option(callback=in_range(ge=1, le=65535), help="Port of the data server (--spawn, --serve).")]
     = 9876,
-    web_port: Annotated[int, typer.Option(min=1, max=65535, help="Port of the web viewer page (--serve).")] = 9090,
+    web_port: Annotated[int, typer.Option(callback=in_range(ge=1, le=65535), help="Port of the web viewer page (--serve).")] = 9090,
     robot_radius: Annotated[Optional[float], typer.Option(
                                                           help="Drawn robot radius, m (default: from the "
                                                                "run's config, else 0.3).")] = None,
@@ -168,37 +148,38 @@ def replay_cmd(
         robot_radius: drawn robot radius.
     """
     if not (save or spawn or serve):
-        raise _fail("choose at least one of --save OUT.rrd, --spawn or --serve")
+        raise usage_error("choose at least one of --save OUT.rrd, --spawn or --serve")
     if spawn and serve:
-        raise _fail("--spawn and --serve cannot be combined: choose one viewer")
-    if save is not None and save.suffix != ".rrd":
-        raise _fail(f"--save must name a .rrd file; got {str(save)!r}")
-    with _contract():
-        from rhcast.logs import read_log
-        from rhcast.logs import replay as rp
+        raise usage_error("--spawn and --serve cannot be combined: choose one viewer")
+    if save is not None:
+        if save.suffix != ".rrd":
+            raise usage_error(f"must name a .rrd file; got {str(save)!r}", "--save")
+        check_out_file(save, option="--save")
+    from rhcast.logs import read_log
+    from rhcast.logs import replay as rp
 
-        start = time.perf_counter()
-        contents = read_log(log, topics=rp.REPLAY_TOPICS)
-        if not contents.recovery.complete:
-            typer.echo(f"note: {contents.recovery.describe()}", err=True)
-        if serve:
-            rec, url, stats = rp.serve_web(contents, grpc_port=grpc_port, web_port=web_port, save=save,
-                                           robot_radius=robot_radius)
-            typer.echo(url)
-            sys.stdout.flush()
-            typer.echo(f"serving {log} ({len(stats.rows)} entities); press Ctrl-C to stop", err=True)
-            try:
-                while True:
-                    time.sleep(0.2)
-            except KeyboardInterrupt:
-                rec.disconnect()
-                typer.echo("stopped serving", err=True)
-                raise typer.Exit(130) from None
-        if spawn:
-            stats = rp.spawn_viewer(contents, port=grpc_port, save=save, robot_radius=robot_radius)
-            typer.echo(f"sent {log} to the rerun viewer ({len(stats.rows)} entities)")
-        else:
-            stats = rp.save_rrd(contents, save, robot_radius=robot_radius)  # type: ignore[arg-type]
-        if save is not None:
-            typer.echo(f"wrote {save} ({len(stats.rows)} entities) in {time.perf_counter() - start:.1f} s; "
-                       f"open it with: rerun {save}")
+    start = time.perf_counter()
+    contents = read_log(log, topics=rp.REPLAY_TOPICS)
+    if not contents.recovery.complete:
+        typer.echo(f"note: {contents.recovery.describe()}", err=True)
+    if serve:
+        rec, url, stats = rp.serve_web(contents, grpc_port=grpc_port, web_port=web_port, save=save,
+                                       robot_radius=robot_radius)
+        typer.echo(url)
+        sys.stdout.flush()
+        typer.echo(f"serving {log} ({len(stats.rows)} entities); press Ctrl-C to stop", err=True)
+        try:
+            while True:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            rec.disconnect()
+            typer.echo("stopped serving", err=True)
+            raise typer.Exit(130) from None
+    if spawn:
+        stats = rp.spawn_viewer(contents, port=grpc_port, save=save, robot_radius=robot_radius)
+        typer.echo(f"sent {log} to the rerun viewer ({len(stats.rows)} entities)")
+    else:
+        stats = rp.save_rrd(contents, save, robot_radius=robot_radius)  # type: ignore[arg-type]
+    if save is not None:
+        typer.echo(f"wrote {save} ({len(stats.rows)} entities) in {time.perf_counter() - start:.1f} s; "
+                   f"open it with: rerun {save}")

@@ -90,7 +90,7 @@ def test_bad_file_in_a_real_process_has_no_traceback(tmp_path):
 def test_replay_option_errors(small_run, tmp_path):
     cases = [([], "choose at least one of --save OUT.rrd, --spawn or --serve"),
              (["--spawn", "--serve"], "cannot be combined"),
-             (["--save", str(tmp_path / "out.txt")], "--save must name a .rrd file")]
+             (["--save", str(tmp_path / "out.txt")], "Invalid value for '--save': must name a .rrd file")]
     for extra, message in cases:
         result = runner.invoke(app, ["replay", str(small_run.path), *extra])
         assert result.exit_code == 2 and message in result.output, result.output
