@@ -219,8 +219,9 @@ def test_cli_paper_small_run(tmp_path):
     golden = json.loads((Path(__file__).parent / "golden" / "paper_15_trials2_seed0.json").read_text())
     assert set(data) - set(golden) == {"time_convention", "conventions"}
     for key, value in golden.items():
-        if key == "config":
-            assert {k: v for k, v in data[key].items() if k in value} == value
+        if key == "config":  # settings may have been added (e.g. a new controller option), none changed
+            assert all(data[key][k] == v for k, v in value.items() if k != "controller")
+            assert all(data[key]["controller"][k] == v for k, v in value["controller"].items())
         elif key != "rhcast_version":
             assert data[key] == value, key
 

@@ -32,11 +32,18 @@ def _plain(doc):
     return json.loads(json.dumps(doc))
 
 
+def _contains(new, old) -> bool:
+    """``new`` holds everything ``old`` does (dicts may have gained keys, e.g. a new controller setting)."""
+    if isinstance(old, dict):
+        return isinstance(new, dict) and all(k in new and _contains(new[k], v) for k, v in old.items())
+    return new == old
+
+
 def _same(new: dict, old: dict) -> None:
     assert set(old) <= set(new) and set(new) - set(old) <= NEW_KEYS
     for key in old:
         if key == "config":
-            assert {k: v for k, v in new[key].items() if k in old[key]} == old[key]
+            assert _contains(new[key], old[key])
         elif key != "rhcast_version":
             assert new[key] == old[key], key
 

@@ -233,25 +233,31 @@ def test_log_dir_writes_one_mcap_per_trial(tmp_path, flaky):
         assert summary.metrics == {"value": 10.0 * t.seed}
 
 
-def test_network_logs_wait_for_run_network_observers(tmp_path):
+def test_network_trials_log_to_mcap_and_rerun_from_their_log(tmp_path):
     from typer.testing import CliRunner
 
+    from rhcast.logs import read_log
+    from rhcast.records import DecisionRecord, Informed, RunInfo, Summary
     from rhcast.tools.cli import app
-    from rhcast.tools.sweep.network import _observers_supported
+    from rhcast.tools.sweep.network import run_trial
 
     spec = tmp_path / "net.toml"
-    spec.write_text(NETWORK.replace("[0, 1]", "[0]").replace('["ctmc", "open_loop"]', '["rmc"]'))
+    spec.write_text(NETWORK.replace("[0, 1]", "[4]").replace('["ctmc", "open_loop"]', '["rmc"]'))
     res = CliRunner().invoke(app, ["sweep", str(spec), "--out", str(tmp_path / "net.csv"), "--workers", "1",
                                    "--log-dir", str(tmp_path / "logs")])
-    if _observers_supported():
-        from rhcast.logs import read_log
-
-        assert res.exit_code == 0, res.output
-        (log,) = list((tmp_path / "logs").glob("*.mcap"))
-        assert read_log(log).records
-    else:
-        assert res.exit_code == 2 and "run_network takes no observers yet" in res.output
-        assert not (tmp_path / "net.csv").exists()
+    assert res.exit_code == 0, res.output
+    (row,) = read_table(tmp_path / "net.csv")[1]
+    log = read_log(tmp_path / "logs" / f"{row['trial_key']}.mcap")
+    (info,) = log.records[RunInfo.TOPIC]
+    (summary,) = log.records[Summary.TOPIC]
+    assert info.seed == 4 and info.config["params"] == {p.name: row[p.name] for p in get_kind("network").params}
+    assert len(log.records[DecisionRecord.TOPIC]) == row["n_decisions"]
+    assert log.records[Informed.TOPIC][-1].informed.all()
+    assert summary.metrics["t100"] == row["t100"] and summary.metrics["sim_seed"] == row["sim_seed"]
+    # the configuration and seed stored in the log re-run the trial to the same outcomes
+    again = run_trial(info.config["params"], info.seed)
+    assert {k: v for k, v in again.items() if not k.startswith("wall_")} == \
+           {k: row[k] for k in again if not k.startswith("wall_")}
 
 
 def test_a_table_holds_one_kind_and_one_writer(tmp_path):

@@ -24,7 +24,6 @@ slack (list columns, for figures), and the solve times (``wall_``).
 from __future__ import annotations
 
 import hashlib
-import inspect
 import warnings
 from types import MappingProxyType
 from typing import Any, Mapping, Sequence
@@ -34,6 +33,7 @@ import numpy as np
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control import BUDGETS, CONSTRAINTS, STATUSES
 from rhcast.errors import ConfigError
+from rhcast.records import RunInfo, Summary
 from rhcast.tools.sweep.kinds import Column, Param, TrialKind
 
 __all__ = ["KIND", "METHODS", "FRACTIONS", "trial_seeds", "stage_times", "sampled_times", "build_policy", "run_trial"]
@@ -169,28 +169,19 @@ def _edges_digest(policy) -> str:
     return hashlib.sha1(edges.tobytes()).hexdigest()
 
 
-def _observers_supported() -> bool:
-    from rhcast.control import run_network
-
-    return "observers" in inspect.signature(run_network).parameters
-
-
-def _log_problem() -> str | None:
-    if _observers_supported():
-        return None
-    return "network trials cannot write logs with this rhcast: run_network takes no observers yet"
-
-
 def run_trial(params: Mapping[str, Any], seed: int, *, observers: Sequence[Any] = ()) -> dict[str, Any]:
     """Run one network trial (see the module docstring); the outcomes by column name.
 
     Args:
         params: every parameter of :data:`KIND`.
         seed: the trial's seed (>= 0).
-        observers: record observers passed to :func:`~rhcast.control.run_network`.
+        observers: record observers: a :class:`~rhcast.records.RunInfo` first (the parameters
+            and the seed), then what :func:`~rhcast.control.run_network` emits (the informed
+            state and every decision), and a :class:`~rhcast.records.Summary` of the scalar
+            outcomes last.
 
     Raises:
-        ConfigError: no connected graph for ``(n, p)``, or logs requested without support.
+        ConfigError: no connected graph for ``(n, p)``.
     """
     import networkx as nx
 
@@ -204,15 +195,17 @@ def run_trial(params: Mapping[str, Any], seed: int, *, observers: Sequence[Any] 
     x0 = np.zeros(n, dtype=np.int8)
     x0[source] = 1
     policy = build_policy(params, adjacency)
-    extra: dict[str, Any] = {}
-    if observers:
-        if not _observers_supported():
-            raise ConfigError(_log_problem())
-        extra["observers"] = tuple(observers)
+    observers = tuple(observers)
+    if observers:  # a log is self-describing: what was run first (enough to re-run it), the outcome last
+        info = RunInfo(kind="network", scenario=params["tag"] or "network", seed=int(seed),
+                       config={"kind": "network", "params": dict(params), "seed": int(seed)}, n=n,
+                       policy=params["method"])
+        for obs in observers:
+            obs(info)
     with warnings.catch_warnings():
         # cvxpy warns on OPTIMAL_INACCURATE; the controller accepts it and reports the status
         warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-        run = run_network(policy, x0, rng=sim_seed, t_max=params["t_max"], **extra)
+        run = run_network(policy, x0, rng=sim_seed, t_max=params["t_max"], observers=observers)
     ds = run.decisions
     times = np.asarray(run.informed_times, dtype=np.float64)
     st = stage_times(times)
@@ -238,13 +231,20 @@ def run_trial(params: Mapping[str, Any], seed: int, *, observers: Sequence[Any] 
         "informed_times": times.tolist(), "statuses": statuses, "costs": costs.tolist(), "slacks": slacks.tolist(),
         "wall_solve_median": float(np.median(solve)) if solve.size else 0.0, "wall_solve_times": solve.tolist(),
     }
+    if observers:
+        t_end = min(params["dt"] * run.n_decisions, params["t_max"])
+        summary = Summary(t=float(t_end), metrics={k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                                                  for k, v in out.items()
+                                                  if not isinstance(v, list) and not k.startswith("wall_")})
+        for obs in observers:
+            obs(summary)
     return out
 
 
 KIND = TrialKind(
     name="network", version=1, params=PARAMS, outcomes=OUTCOMES, run=run_trial, check=_check,
     code=("rhcast.comms", "rhcast.control", "rhcast.tools.graphs"),
-    libraries=("numpy", "scipy", "networkx", "cvxpy", "clarabel", "osqp"), logs=_log_problem,
+    libraries=("numpy", "scipy", "networkx", "cvxpy", "clarabel", "osqp"), logs=lambda: None,
     help="One closed-loop broadcast on a connected Erdős–Rényi graph with the exact simulator: the "
          "paper's network runs (rhcast paper is a sweep of these).",
     seed_help="the graph, the source and the simulator seed (paired across methods and controller settings)",
