@@ -14,8 +14,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from rhcast.tools.paper import (CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize, sweep_summary,
-                                write_outputs)
+from rhcast.tools.paper import CELLS, PaperConfig, SweepConfig, run_paper, run_sweep, summarize, sweep_summary
 from rhcast.tools.sweep import LocalPool
 
 GOLDEN = Path(__file__).parent / "golden"
