@@ -14,7 +14,7 @@ Two cells (:data:`CELLS`):
   methods ``rmc`` and ``open_loop``.
 
 Every controller uses the receiver budget ``sum_{j in N_i} omega_ij = mu`` (the paper's
-equations), the per-node constraint (paper eq. 5) and the cost ``sum omega^2``; the open loop
+equations), the per-node constraint (paper eq. 4) and the cost ``sum omega^2``; the open loop
 is the receiver even split ``omega_ij = mu / |N_i|``.
 
 **Trials are paired.** Trial ``k`` of a cell is seed ``k`` of a ``network`` sweep trial: its
@@ -67,7 +67,7 @@ BOOTSTRAP_RESAMPLES = 4000
 
 SEMANTICS = (
     "Receiver budget (the paper's equations): every node i spends sum_{j in N_i} omega_ij = mu over the "
-    "rates of its in-neighbours j -> i, 0 <= omega_ij <= mu; controllers solve paper eq. 5 per node "
+    "rates of its in-neighbours j -> i, 0 <= omega_ij <= mu; controllers solve paper eq. 4 per node "
     "(q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt), with penalised slack when infeasible) at cost "
     "sum omega^2; the open loop is the even split omega_ij = mu / |N_i| held constant. Graphs are "
     "undirected (both directions are edges), Erdos-Renyi conditioned on connected; trials are paired "
@@ -99,7 +99,7 @@ class CellSpec:
         p: Erdős–Rényi edge probability (graphs are conditioned on connected).
         mu: receiver budget per node.
         dt: sample period of the controller.
-        r: required decay rate of paper eq. 5.
+        r: required decay rate of paper eq. 4.
         methods: method names (keys of :data:`METHODS`), in table order.
         t_max: simulation stop time (every run is expected to finish well before it).
         interval: bar width of the paper's bar chart (seconds).

@@ -80,7 +80,7 @@ def test_exact_predictor_reports_the_exact_q():
 
 
 def test_easy_step_is_optimal_and_cheaper_than_needed_budget_is_not_spent():
-    # complete graph, everyone adjacent to the source: the even split already meets eq. 5
+    # complete graph, everyone adjacent to the source: the even split already meets eq. 4
     n = 5
     A = np.ones((n, n)) - np.eye(n)
     ctrl = RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="exact")
