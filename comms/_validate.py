@@ -6,12 +6,17 @@ message that names the argument and says what is allowed.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 import scipy.sparse as sp
 
 from rhcast.errors import InputError
 
-__all__ = ["check_rates", "check_x0", "check_times", "check_index", "check_edges", "as_rng"]
+__all__ = [
+    "check_rates", "check_x0", "check_times", "unique_times", "check_index", "check_edges", "check_real",
+    "check_positive", "as_rng",
+]
 
 
 def check_rates(W, *, name: str = "W", sparse: bool = False):
@@ -82,7 +87,10 @@ def check_x0(x0, n: int, *, name: str = "x0") -> np.ndarray:
 
 
 def check_times(t, *, name: str = "t") -> np.ndarray:
-    """Validate output times: a 1-D, finite, non-decreasing array of times >= 0."""
+    """Validate output times: a 1-D, finite, non-decreasing array of times >= 0.
+
+    Repeated (equal) times are allowed; see :func:`unique_times`.
+    """
     try:
         tt = np.asarray(t, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -96,8 +104,79 @@ def check_times(t, *, name: str = "t") -> np.ndarray:
     if tt[0] < 0:
         raise InputError(f"{name} must be >= 0; got {tt[0]:g}")
     if np.any(np.diff(tt) < 0):
-        raise InputError(f"{name} must be non-decreasing (increasing times)")
+        k = int(np.flatnonzero(np.diff(tt) < 0)[0])
+        raise InputError(
+            f"{name} must be non-decreasing (repeated times are allowed); got {name}[{k}] = {tt[k]:g} "
+            f"> {name}[{k + 1}] = {tt[k + 1]:g}"
+        )
     return tt
+
+
+def unique_times(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct values of validated (non-decreasing) times and where each time is among them.
+
+    Models integrate once over the distinct times and scatter back, so repeated and equal
+    times cost nothing and give identical rows: ``out = per_unique[inverse]``.
+
+    Returns:
+        ``(unique, inverse)`` with ``unique[inverse] == t``.
+    """
+    first = np.concatenate(([True], np.diff(t) > 0))
+    return t[first], np.cumsum(first) - 1
+
+
+def check_real(value, name: str, *, error: type[Exception] = InputError, low: float | None = None,
+               high: float | None = None, low_open: bool = False, high_open: bool = False,
+               finite: bool = True) -> float:
+    """Validate a real number, optionally in a range, and return it as a float.
+
+    Accepts Python and numpy real scalars (not bool, not strings) and 0-d real arrays.
+
+    Args:
+        value: the argument.
+        name: its name, used in the message.
+        error: exception class raised (``InputError`` for arguments, ``ConfigError`` for
+            configuration fields).
+        low, high: bounds (None: unbounded).
+        low_open, high_open: exclude the bound itself.
+        finite: reject NaN and infinities (NaN is always rejected).
+
+    Raises:
+        error: with a message that names the argument, states the allowed values and reports
+            the value, e.g. ``dt must be a finite number >= 0; got -1.0``.
+    """
+    if low is not None and high is not None:
+        cond = f"in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    elif low is not None:
+        cond = f"{'>' if low_open else '>='} {low:g}"
+    elif high is not None:
+        cond = f"{'<' if high_open else '<='} {high:g}"
+    else:
+        cond = ""
+    what = f"{name} must be {'a finite' if finite else 'a'} number{' ' + cond if cond else ''}"
+    ok_type = (isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))) or (
+        isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf")
+    if not ok_type:
+        raise error(f"{what}; got {value!r} (a {type(value).__name__})")
+    v = float(value)
+    bad = np.isnan(v) or (finite and not np.isfinite(v))
+    if not bad and low is not None:
+        bad = v <= low if low_open else v < low
+    if not bad and high is not None:
+        bad = v >= high if high_open else v > high
+    if bad:
+        raise error(f"{what}; got {value!r}")
+    return v
+
+
+def check_positive(value, name: str, *, error: type[Exception] = InputError, allow_zero: bool = False,
+                   finite: bool = True) -> float:
+    """Validate a number ``> 0`` (``>= 0`` with ``allow_zero``) and return it as a float.
+
+    The one check for rates, horizons, steps and tolerances; see :func:`check_real` for the
+    accepted types and the message (``step must be a finite number > 0; got 0.0``).
+    """
+    return check_real(value, name, error=error, low=0.0, low_open=not allow_zero, finite=finite)
 
 
 def check_index(a, name: str, n: int) -> np.ndarray:

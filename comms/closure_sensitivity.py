@@ -70,15 +70,15 @@ against the adaptive solution ``q`` is then good to ~1e-6 absolute (for one link
 from __future__ import annotations
 
 import math
-import numbers
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 
-from rhcast.comms._validate import check_edges, check_index, check_rates, check_x0
-from rhcast.errors import InputError
+from rhcast.comms._kernels import spmm_into
+from rhcast.comms._validate import check_edges, check_index, check_positive, check_rates, check_x0
+from rhcast.comms.moment_closure import Closure, assemble_rhs, edge_terms, rk4_step
 
 __all__ = ["DEFAULT_RATE_STEP", "MIN_STEPS", "TIE_TOL", "default_steps", "q_upper_jacobian"]
 
@@ -164,22 +164,11 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
 
 
 def _check_dt(dt) -> float:
-    if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
-        raise InputError(f"dt must be a real number >= 0 (the horizon); got {dt!r}")
-    dt = float(dt)
-    if not math.isfinite(dt) or dt < 0:
-        raise InputError(f"dt must be finite and >= 0; got {dt!r}")
-    return dt
+    return check_positive(dt, "dt", allow_zero=True)
 
 
 def _check_step(step) -> float:
-    if isinstance(step, bool) or not isinstance(step, numbers.Real) or not (math.isfinite(step) and step > 0):
-        raise InputError(f"step must be a finite number > 0 (largest RK4 step) or None; got {step!r}")
-    return float(step)
-
-
-
-
+    return check_positive(step, "step")
 
 
 def _default_steps(Ws: sp.csr_matrix, x: np.ndarray, dt: float) -> int:
@@ -194,31 +183,6 @@ def _default_steps(Ws: sp.csr_matrix, x: np.ndarray, dt: float) -> int:
 # Linear-part entry groups of the stage Jacobian, one entry per edge each (see _Propagator).
 _A1, _A2, _A3, _B1, _B2, _BX, _C1, _C2, _D1, _D2 = range(10)
 _COEF = np.array([-1.0, 1.0, 1.0, -1.0, 1.0, 1.0, -1.0, -1.0, -1.0, -1.0])
-
-
-def _find_csr_matvecs():
-    """scipy's CSR x dense kernel, if it can write into a preallocated array.
-
-    ``A @ X`` allocates a fresh result each stage, and at these sizes (~1 MB) the page faults
-    of a fresh allocation cost about as much as the product itself; the kernel that ``A @ X``
-    calls (``scipy.sparse._sparsetools.csr_matvecs``, private) can accumulate into a reused
-    buffer. It is checked once on a small product; any failure falls back to ``A @ X``.
-    """
-    try:
-        from scipy.sparse._sparsetools import csr_matvecs
-        X = np.arange(6.0).reshape(3, 2)
-        out = np.zeros((2, 2))
-        indptr = np.array([0, 2, 3], dtype=np.int32)
-        indices = np.array([0, 2, 1], dtype=np.int32)
-        data = np.array([1.0, 2.0, 3.0])
-        csr_matvecs(2, 3, 2, indptr, indices, data, X.ravel(), out.ravel())
-        expected = sp.csr_matrix((data, indices, indptr), shape=(2, 3)) @ X
-        return csr_matvecs if np.array_equal(out, expected) else None
-    except Exception:  # pragma: no cover - depends on the scipy build
-        return None
-
-
-_CSR_MATVECS = _find_csr_matvecs()
 
 
 #: Largest total size (bytes) of the tangent work buffers kept between calls, per thread.
@@ -239,17 +203,6 @@ def _workspace(count: int, size: int) -> list[np.ndarray]:
         bufs = [np.empty(size) for _ in range(count)]
         _WORKSPACE.bufs = bufs
     return bufs[:count]
-
-
-def _spmm_into(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, X: np.ndarray,
-               out: np.ndarray) -> None:
-    """``out[:] = A @ X`` for the CSR matrix ``A = (data, indices, indptr)`` (C-contiguous arrays)."""
-    if _CSR_MATVECS is not None:
-        out.fill(0.0)
-        _CSR_MATVECS(out.shape[0], X.shape[0], X.shape[1], indptr, indices, data, X.reshape(-1),
-                     out.reshape(-1))
-    else:  # pragma: no cover - fallback for a scipy without the private kernel
-        out[...] = sp.csr_matrix((data, indices, indptr), shape=(out.shape[0], X.shape[0])) @ X
 
 
 @dataclass
@@ -422,27 +375,32 @@ class _Propagator:
     # ---------------------------------------------------------------- pass 1: values
 
     def _values(self, dt: float, steps: int, record: bool) -> tuple[list, np.ndarray]:
+        """The RK4 steps (:func:`~rhcast.comms.moment_closure.rk4_step`, the map of
+        ``moment_closure.solve(..., method="rk4")``), recording every stage if ``record``."""
         xf = self.x.astype(np.float64)
-        y = np.concatenate([xf, xf, 1.0 - xf, 1.0 - xf])  # Closure.initial(x)
-        nzS = np.zeros(self.D + 1, dtype=bool)
+        y = Closure.initial(xf)
         hh = dt / steps
         stages = []
         if not record:
+            f = lambda yy: self._stage(yy, None, False)[0]  # noqa: E731
             for _ in range(steps):
-                k1 = self._stage(y, nzS, False)[0]
-                k2 = self._stage(y + hh / 2 * k1, nzS, False)[0]
-                k3 = self._stage(y + hh / 2 * k2, nzS, False)[0]
-                k4 = self._stage(y + hh * k3, nzS, False)[0]
-                y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                y = rk4_step(f, y, hh)
             return stages, y
+        nzS = np.zeros(self.D + 1, dtype=bool)
         for _ in range(steps):
-            k1, s1, z1 = self._stage(y, nzS, True)
-            k2, s2, z2 = self._stage(y + hh / 2 * k1, nzS | z1, True)
-            k3, s3, z3 = self._stage(y + hh / 2 * k2, nzS | z2, True)
-            k4, s4, z4 = self._stage(y + hh * k3, nzS | z3, True)
-            y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-            nzS = nzS | z1 | z2 | z3 | z4
-            stages.append((s1, s2, s3, s4))
+            # each stage's tangent support is the step's plus that of the stage before it
+            recs, supports = [], []
+
+            def f(yy, recs=recs, supports=supports, base=nzS):
+                k, s_, z = self._stage(yy, base | supports[-1] if supports else base, True)
+                recs.append(s_)
+                supports.append(z)
+                return k
+
+            y = rk4_step(f, y, hh)
+            for z in supports:
+                nzS = nzS | z
+            stages.append(tuple(recs))
         return stages, y
 
     def _clip_rows(self, y: np.ndarray, nz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -457,32 +415,20 @@ class _Propagator:
         (conservative) support of that tangent given the support ``nz`` of the input's."""
         n, m, r, c, w, D = self.n, self.m, self.r, self.c, self.w, self.D
         yc = np.clip(y, 0.0, 1.0)
-        ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
+        un, ln = yc[2 * n : 3 * n], yc[3 * n :]
 
-        # Values, exactly as Closure.rhs computes them.
-        omu = 1.0 - ui
-        a1 = omu[r]
-        a2 = un[r]
-        a3 = ui[c]
-        a_in = np.minimum(omu, un)[r]
-        ga = np.minimum(a_in, a3)
-        oml = 1.0 - li
-        b1 = oml[r]
-        b2 = ln[r]
-        xb = np.maximum(oml, ln)[r] + li[c] - 1.0
-        gb = np.maximum(0.0, xb)
-        xc = un[r] + li[c] - 1.0
-        gc = np.maximum(0.0, xc)
-        d1 = ln[r]
-        d2 = ui[c]
-        gd = np.minimum(d1, d2)
-        f = np.empty(4 * n)
-        f[:n] = np.bincount(r, w * ga, minlength=n)
-        f[n : 2 * n] = np.bincount(r, w * gb, minlength=n)
-        f[2 * n : 3 * n] = -np.bincount(r, w * gc, minlength=n)
-        f[3 * n :] = -np.bincount(r, w * gd, minlength=n)
+        # Values: the closure's one implementation of the right-hand side.
+        T = edge_terms(yc, n, r, c)
+        f = assemble_rhs(n, r, w, T)
         if not record:
             return f, None, None
+        omu, oml, a_in, a3, ga, xb, gb, xc, gc, d1, gd = (T.omu, T.oml, T.a_in, T.a3, T.ga, T.xb, T.gb, T.xc,
+                                                          T.gc, T.d1, T.gd)
+        a1 = omu[r]
+        a2 = un[r]
+        b1 = oml[r]
+        b2 = ln[r]
+        d2 = a3
 
         clip_out, clip_lo, clip_hi = self._clip_rows(y, nz)
         if clip_out.size:
@@ -706,7 +652,7 @@ class _Propagator:
         sel = np.flatnonzero((pr != dummy) & (pc != dummy))
         indptr = np.zeros(dummy + 2, dtype=np.int32)
         np.cumsum(np.bincount(pr[sel], minlength=dummy + 1), out=indptr[1:])
-        _spmm_into(indptr, pc[sel], st.data[sel] * scale, Sc, Kt)
+        spmm_into(indptr, pc[sel], st.data[sel] * scale, Sc.shape[0], Sc, Kt)
 
         # Inner ties at a node: the linear part used 1 - ui (1 - li); the directional value is
         # min(-S_ui, S_un) = -S_ui + min(0, S_un + S_ui) (resp. -S_li + max(0, S_ln + S_li)),

@@ -12,30 +12,138 @@ and lower bound on ``p_i = Pr(X_i = 1)``) and ``un, ln`` (upper and lower bound 
 
     E[X_i(t)] in [ max(li_i, 1 - un_i), min(ui_i, 1 - ln_i) ]            (Lemma 1)
 
-Each right-hand side costs O(|E|) (edge gathers and one ``bincount`` per vector). The
-right-hand side is Lipschitz but not smooth, and is evaluated on the state clipped to
-[0, 1] (see :meth:`Closure.rhs`), so the integrators are explicit: an adaptive
-Dormand-Prince 8(5,3) by default (tight tolerances, the bounds then hold to ~1e-10; the
-kinks make it reject many steps, ~7 s at n = 10^4), or a fixed-step RK4 for speed (~0.4 s
-at n = 10^4 with ``step=0.01``). RK4's error shrinks only like ``step^2`` across the kinks:
-at ``step=0.01`` the upper bound can sit up to ~2e-5 below the accurate one, so use the
-default wherever the bounds must hold to better than that.
+Each right-hand side costs O(|E|) (edge gathers and one ``bincount`` per vector) and is
+evaluated on the state clipped to [0, 1] (see :meth:`Closure.rhs`). It is Lipschitz and
+piecewise linear: every edge term switches branch (a *kink*) at some time, a few kinks per
+node while the information spreads, and a Runge-Kutta step across a kink is only
+second-order accurate whatever its order.
+
+Integrators (``method``; docs/models-closure-integrators.md has the derivations):
+
+- ``"RK45-kinks"`` (default): adaptive DOP853 whose kinks are located and resolved on
+  the few rows around them (:mod:`rhcast.comms._closure_kinks`); step control ignores the
+  resolved rows. Default ``rtol = 1e-9``, ``atol = 1e-11``.
+- ``"DOP853"``, ``"RK45"``: scipy's adaptive methods (``solve_ivp``) stepping across the
+  kinks, which makes them reject many steps. Default ``rtol = 1e-10``, ``atol = 1e-12``.
+- ``"rk4"``: classical RK4 with a fixed largest step ``step`` (default 0.01); its error
+  shrinks only like ``step^2`` across the kinks.
+
+Accuracy contract of the default: on ``G(n, 5 / (n - 1))`` with unit rates, from node 0,
+``t`` in [0, 1], the bounds are within 1e-7 (absolute) of a DOP853 reference with
+``rtol = 1e-12`` for n = 10^3 and 10^4 (measured: see the table in
+docs/models-closure-integrators.md), and they contain the exact marginals of random small
+networks (``tests/comms/test_properties.py``). Measured on a shared 2-core machine at
+n = 10^4 (25,066 edges, ``t = [1]``): default ~0.3 s, ``"DOP853"`` 9-13 s (6,485
+evaluations, 7e-8 from the reference), ``"rk4"`` ~0.4 s (2e-5 from the reference).
+
+Output times may repeat: every method integrates over the distinct times and copies the
+rows back.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from rhcast.comms._validate import check_rates, check_times, check_x0
+from rhcast.comms import _closure_kinks as _kinks
+from rhcast.comms._validate import check_positive, check_rates, check_times, check_x0, unique_times
 from rhcast.errors import InputError
 
-__all__ = ["METHODS", "RMCSolution", "Closure", "bounds", "solve", "expected_informed_bounds"]
+__all__ = [
+    "METHODS", "DEFAULT_METHOD", "RMCSolution", "Closure", "bounds", "solve", "expected_informed_bounds",
+    "edge_terms", "assemble_rhs", "rk4_step",
+]
 
 #: Integrators accepted by ``method``.
-METHODS = ("DOP853", "RK45", "rk4")
+METHODS = ("RK45-kinks", "DOP853", "RK45", "rk4")
+
+#: The integrator used when ``method`` is not given.
+DEFAULT_METHOD = "RK45-kinks"
+
+#: Default ``(rtol, atol)`` of the adaptive methods.
+DEFAULT_TOLERANCES = {"RK45-kinks": (3e-9, 3e-11), "DOP853": (1e-10, 1e-12), "RK45": (1e-10, 1e-12)}
+
+#: Default largest step of ``"rk4"``.
+DEFAULT_RK4_STEP = 0.01
+
+
+class EdgeTerms(NamedTuple):
+    """Per-edge values of one right-hand-side evaluation (edge ``e``: ``cols[e] -> rows[e]``).
+
+    ``omu = 1 - ui`` and ``oml = 1 - li`` are per node; the rest per edge: ``a_in = min(1 - ui,
+    un)[rows]``, ``a3 = ui[cols]``, ``ga = min(a_in, a3)``, ``lic = li[cols]``, ``xb = max(1 - li,
+    ln)[rows] + lic - 1``, ``gb = max(0, xb)``, ``xc = un[rows] + li[cols] - 1``, ``gc = max(0, xc)``,
+    ``d1 = ln[rows]``, ``gd = min(d1, a3)``.
+    """
+
+    omu: np.ndarray
+    oml: np.ndarray
+    a_in: np.ndarray
+    a3: np.ndarray
+    ga: np.ndarray
+    lic: np.ndarray
+    xb: np.ndarray
+    gb: np.ndarray
+    xc: np.ndarray
+    gc: np.ndarray
+    d1: np.ndarray
+    gd: np.ndarray
+
+
+def edge_terms(yc: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray) -> EdgeTerms:
+    """The edge terms of the closure at a clipped stacked state ``yc = [ui, li, un, ln]``.
+
+    The one implementation of the right-hand side's arithmetic: :meth:`Closure.rhs` and the
+    sensitivity code (:mod:`rhcast.comms.closure_sensitivity`) both call it.
+    """
+    ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
+    omu = 1.0 - ui
+    a_in = np.minimum(omu, un)[rows]
+    a3 = ui[cols]
+    ga = np.minimum(a_in, a3)
+    oml = 1.0 - li
+    lic = li[cols]
+    xb = np.maximum(oml, ln)[rows] + lic - 1.0
+    gb = np.maximum(0.0, xb)
+    xc = un[rows] + lic - 1.0
+    gc = np.maximum(0.0, xc)
+    d1 = ln[rows]
+    gd = np.minimum(d1, a3)
+    return EdgeTerms(omu, oml, a_in, a3, ga, lic, xb, gb, xc, gc, d1, gd)
+
+
+def assemble_rhs(n: int, rows: np.ndarray, w: np.ndarray | None, T: EdgeTerms) -> np.ndarray:
+    """Sum the weighted edge terms into the right-hand side ``[ui', li', un', ln']``.
+
+    ``w=None`` stands for unit rates (the products ``1.0 * g`` are ``g`` exactly, so this is
+    the same result, one multiplication per term cheaper).
+    """
+    f = np.empty(4 * n)
+    if w is None:
+        ga, gb, gc, gd = T.ga, T.gb, T.gc, T.gd
+    else:
+        ga, gb, gc, gd = w * T.ga, w * T.gb, w * T.gc, w * T.gd
+    f[:n] = np.bincount(rows, ga, minlength=n)
+    f[n : 2 * n] = np.bincount(rows, gb, minlength=n)
+    f[2 * n : 3 * n] = -np.bincount(rows, gc, minlength=n)
+    f[3 * n :] = -np.bincount(rows, gd, minlength=n)
+    return f
+
+
+def rk4_step(f, y: np.ndarray, hh: float) -> np.ndarray:
+    """One classical RK4 step of length ``hh`` for the autonomous field ``f(y)``.
+
+    Shared by ``method="rk4"`` and the closure's sensitivity code, which differentiates
+    exactly this map.
+    """
+    k1 = f(y)
+    k2 = f(y + hh / 2 * k1)
+    k3 = f(y + hh / 2 * k2)
+    k4 = f(y + hh * k3)
+    return y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 class Closure:
@@ -52,6 +160,7 @@ class Closure:
         self.rows = coo.row.astype(np.int64)
         self.cols = coo.col.astype(np.int64)
         self.w = coo.data.astype(np.float64)
+        self._w = None if np.all(self.w == 1.0) else self.w  # unit rates: skip the products
 
     @staticmethod
     def initial(x0: np.ndarray) -> np.ndarray:
@@ -61,46 +170,77 @@ class Closure:
 
     def rhs(self, t: float, y: np.ndarray) -> np.ndarray:
         """Right-hand side of the 4n ODEs at stacked state ``y``."""
-        n, r, c, w = self.n, self.rows, self.cols, self.w
         # Every variable bounds a probability, so only its value in [0, 1] is meaningful.
         # Clipping here also removes an instability: a lower bound rounded above 1 (or an
         # upper bound below 0) would otherwise feed back on itself and grow exponentially.
-        y = np.clip(y, 0.0, 1.0)
-        ui, li, un, ln = y[:n], y[n : 2 * n], y[2 * n : 3 * n], y[3 * n :]
-        out = np.empty(4 * n)
-        out[:n] = np.bincount(r, w * np.minimum(np.minimum(1.0 - ui, un)[r], ui[c]), minlength=n)
-        out[n : 2 * n] = np.bincount(
-            r, w * np.maximum(0.0, np.maximum(1.0 - li, ln)[r] + li[c] - 1.0), minlength=n
-        )
-        out[2 * n : 3 * n] = -np.bincount(r, w * np.maximum(0.0, un[r] + li[c] - 1.0), minlength=n)
-        out[3 * n :] = -np.bincount(r, w * np.minimum(ln[r], ui[c]), minlength=n)
-        return out
+        yc = np.clip(y, 0.0, 1.0)
+        return assemble_rhs(self.n, self.rows, self._w, edge_terms(yc, self.n, self.rows, self.cols))
 
-    def integrate(self, y0: np.ndarray, t: np.ndarray, *, method: str = "DOP853", rtol: float = 1e-10,
-                  atol: float = 1e-12, step: float = 0.01) -> tuple[np.ndarray, int]:
-        """Integrate from ``y0`` at time 0 to every time in ``t``.
+    def rhs_codes(self, y: np.ndarray, codes: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """The right-hand side and, if ``codes``, the branch code of every edge term.
 
         Returns:
-            ``(Y, nfev)`` with ``Y`` of shape ``(len(t), 4n)``, clipped to ``[0, 1]``.
+            ``(f, codes)``: ``f`` as :meth:`rhs`; ``codes`` of shape ``(4, E)`` (int8), row
+            ``k`` for the ``ui, li, un, ln`` equation, the index of the optimal candidate of
+            each term (see :mod:`rhcast.comms._closure_kinks`; ties within
+            ``TIE_TOL`` go to the lower index), or None.
+        """
+        n, r, c = self.n, self.rows, self.cols
+        yc = np.clip(y, 0.0, 1.0)
+        T = edge_terms(yc, n, r, c)
+        f = assemble_rhs(n, r, self._w, T)
+        if not codes:
+            return f, None
+        tol = _kinks.TIE_TOL
+        li, un = yc[n : 2 * n], yc[2 * n : 3 * n]
+        out = np.empty((4, r.size), dtype=np.int8)
+        out[0] = np.where(T.omu[r] <= T.ga + tol, 0, np.where(un[r] <= T.ga + tol, 1, 2))
+        out[1] = np.where(T.gb <= tol, 0, np.where(T.lic - li[r] >= T.gb - tol, 1, 2))
+        out[2] = T.gc > tol
+        out[3] = T.d1 > T.gd + tol
+        return f, out
+
+    def integrate(self, y0: np.ndarray, t: np.ndarray, *, method: str = DEFAULT_METHOD,
+                  rtol: float | None = None, atol: float | None = None, step: float | None = None
+                  ) -> tuple[np.ndarray, int, int]:
+        """Integrate from ``y0`` at time 0 to every time in the non-decreasing ``t``.
+
+        Returns:
+            ``(Y, nfev, nlocal)``: ``Y`` of shape ``(len(t), 4n)``, clipped to ``[0, 1]``;
+            full right-hand-side evaluations; local-subsystem evaluations (``"RK45-kinks"``
+            only, else 0).
         """
         if method not in METHODS:
             raise InputError(f"method must be one of {', '.join(METHODS)}; got {method!r}")
         t = np.asarray(t, dtype=np.float64)
-        T = float(t[-1])
-        if T <= 0:
-            return np.repeat(y0[None, :], t.size, axis=0), 0
+        times, inverse = unique_times(t)
         if method == "rk4":
-            if not step > 0:
-                raise InputError(f"step must be > 0 for method 'rk4'; got {step!r}")
-            return _rk4(self.rhs, y0, t, step)
-        sol = solve_ivp(self.rhs, (0.0, T), y0, method=method, t_eval=t, rtol=rtol, atol=atol)
+            h = DEFAULT_RK4_STEP if step is None else check_positive(step, "step")
+            Y, nfev = _rk4(lambda y: self.rhs(0.0, y), y0, times, h)
+            return Y[inverse], nfev, 0
+        d_rtol, d_atol = DEFAULT_TOLERANCES[method]
+        rtol = d_rtol if rtol is None else check_positive(rtol, "rtol")
+        atol = d_atol if atol is None else check_positive(atol, "atol", allow_zero=True)
+        if float(times[-1]) <= 0.0:
+            return np.repeat(np.clip(y0, 0.0, 1.0)[None, :], t.size, axis=0), 0, 0
+        if method == "RK45-kinks":
+            integ = _kinks.KinkRK45(self.n, self.rows, self.cols, self.w, self.rhs_codes)
+            Y, stats = integ.integrate(y0, times, rtol=rtol, atol=atol,
+                                       max_step=MAX_STEP_RATE / integ.lam if integ.lam > 0 else np.inf)
+            return np.clip(Y[inverse], 0.0, 1.0), stats.nfev, stats.nlocal
+        sol = solve_ivp(self.rhs, (0.0, float(times[-1])), y0, method=method, t_eval=times, rtol=rtol, atol=atol)
         if not sol.success:  # pragma: no cover - explicit RK on a Lipschitz field does not fail
             raise RuntimeError(f"moment-closure integration failed: {sol.message}")
-        return np.clip(sol.y.T, 0.0, 1.0), int(sol.nfev)
+        return np.clip(sol.y.T[inverse], 0.0, 1.0), int(sol.nfev), 0
+
+
+#: ``"RK45-kinks"`` takes steps of at most ``MAX_STEP_RATE / lam`` (``lam``: the largest
+#: total in-rate of a node), which keeps the switching times per step and cluster few.
+MAX_STEP_RATE = 1.0
 
 
 def _rk4(f, y0, t, h):
-    """Classical RK4 with steps of at most ``h`` that land exactly on every output time."""
+    """Classical RK4 with steps of at most ``h`` that land exactly on every (distinct) output time."""
     Y = np.empty((t.size, y0.size))
     y, tc, nfev = y0.copy(), 0.0, 0
     for k, tk in enumerate(t):
@@ -109,11 +249,7 @@ def _rk4(f, y0, t, h):
             steps = int(np.ceil(span / h - 1e-12))
             hh = span / steps
             for _ in range(steps):
-                k1 = f(tc, y)
-                k2 = f(tc + hh / 2, y + hh / 2 * k1)
-                k3 = f(tc + hh / 2, y + hh / 2 * k2)
-                k4 = f(tc + hh, y + hh * k3)
-                y = y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                y = rk4_step(f, y, hh)
                 tc += hh
                 nfev += 4
             tc = tk
@@ -130,8 +266,10 @@ class RMCSolution:
         ui, li: upper / lower bound on ``Pr(X_i = 1)``, shape ``(T, n)``.
         un, ln: upper / lower bound on ``Pr(X_i = 0)``, shape ``(T, n)``.
         lower, upper: Lemma 1 bounds on ``E[X_i(t)]``, shape ``(T, n)``.
-        nfev: number of right-hand-side evaluations.
+        nfev: number of evaluations of the full right-hand side.
         method: integrator used.
+        nlocal: evaluations of a local subsystem's right-hand side (``"RK45-kinks"``;
+            each covers the few rows around the switching terms of one step).
     """
 
     t: np.ndarray
@@ -143,6 +281,7 @@ class RMCSolution:
     upper: np.ndarray
     nfev: int
     method: str
+    nlocal: int = 0
 
     @property
     def q_upper(self) -> np.ndarray:
@@ -150,30 +289,33 @@ class RMCSolution:
         return 1.0 - self.lower
 
 
-def solve(W, x0, t, *, method: str = "DOP853", rtol: float = 1e-10, atol: float = 1e-12,
-          step: float = 0.01) -> RMCSolution:
+def solve(W, x0, t, *, method: str = DEFAULT_METHOD, rtol: float | None = None, atol: float | None = None,
+          step: float | None = None) -> RMCSolution:
     """Integrate the robust moment closure and return all four bound vectors.
 
     Args:
         W: ``(n, n)`` rate matrix, ``W[i, j]`` = Poisson rate of j -> i (dense or sparse).
         x0: 0/1 vector of length ``n`` with at least one 1.
-        t: non-decreasing 1-D array of times >= 0.
-        method: ``"DOP853"`` (default, adaptive, accurate), ``"RK45"``, or ``"rk4"`` (fixed step).
-        rtol, atol: tolerances of the adaptive methods.
-        step: largest step of ``"rk4"``.
+        t: non-decreasing 1-D array of times >= 0 (repeats allowed).
+        method: one of :data:`METHODS`: ``"RK45-kinks"`` (default: adaptive, resolves the
+            kinks locally), ``"DOP853"`` and ``"RK45"`` (scipy, adaptive), ``"rk4"`` (fixed step).
+        rtol, atol: tolerances of the adaptive methods (None: :data:`DEFAULT_TOLERANCES`).
+        step: largest step of ``"rk4"`` (None: :data:`DEFAULT_RK4_STEP`).
 
     Raises:
-        InputError: bad ``W``, ``x0``, ``t`` or ``method``.
+        InputError: bad ``W``, ``x0``, ``t``, ``method``, ``rtol``, ``atol`` or ``step``.
     """
     closure = Closure(W)
     x = check_x0(x0, closure.n)
     times = check_times(t)
-    Y, nfev = closure.integrate(Closure.initial(x), times, method=method, rtol=rtol, atol=atol, step=step)
+    Y, nfev, nlocal = closure.integrate(Closure.initial(x), times, method=method, rtol=rtol, atol=atol,
+                                        step=step)
     n = closure.n
     ui, li, un, ln = Y[:, :n], Y[:, n : 2 * n], Y[:, 2 * n : 3 * n], Y[:, 3 * n :]
     lower = np.maximum(li, 1.0 - un)
     upper = np.minimum(ui, 1.0 - ln)
-    return RMCSolution(t=times, ui=ui, li=li, un=un, ln=ln, lower=lower, upper=upper, nfev=nfev, method=method)
+    return RMCSolution(t=times, ui=ui, li=li, un=un, ln=ln, lower=lower, upper=upper, nfev=nfev, method=method,
+                       nlocal=nlocal)
 
 
 def bounds(W, x0, t, **kwargs) -> tuple[np.ndarray, np.ndarray]:

@@ -74,21 +74,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import gammaln, pdtrc
 
-from rhcast.comms._validate import check_edges
+from rhcast.comms._kernels import spmm_add, spmv_transpose_into
+from rhcast.comms._validate import check_edges, check_positive, check_real
 from rhcast.comms.exact import ReachableChain
-from rhcast.errors import InputError
 
 if TYPE_CHECKING:
     import scipy.sparse as sp
     from numpy.typing import ArrayLike
-
-try:  # compiled kernels behind ``csr @ dense``; they accumulate into a given output
-    from scipy.sparse import _sparsetools
-
-    _CSR_MATVECS = _sparsetools.csr_matvecs
-    _CSC_MATVEC = _sparsetools.csc_matvec
-except (ImportError, AttributeError):  # pragma: no cover - depends on the scipy build
-    _CSR_MATVECS = _CSC_MATVEC = None
 
 __all__ = ["uninformed_jacobian"]
 
@@ -113,27 +105,11 @@ _CHUNK_BYTES = 1 * 2**20
 
 # ---------------------------------------------------------------------------- input checks
 def _check_dt(dt) -> float:
-    try:
-        h = float(dt)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"dt must be a finite number >= 0; got {dt!r}") from exc
-    if not math.isfinite(h) or h < 0:
-        raise InputError(f"dt must be a finite number >= 0; got {dt!r}")
-    return h
+    return check_positive(dt, "dt", allow_zero=True)
 
 
 def _check_tol(tol) -> float:
-    try:
-        t = float(tol)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"tol must be a number in (0, 1); got {tol!r}") from exc
-    if not (0.0 < t < 1.0):
-        raise InputError(f"tol must be a number in (0, 1); got {tol!r}")
-    return t
-
-
-
-
+    return check_real(tol, "tol", low=0.0, high=1.0, low_open=True, high_open=True)
 
 
 # ---------------------------------------------------------------------------- numerics helpers
@@ -160,32 +136,17 @@ def _truncation(mu: float, eps: float) -> int:
         hi *= 2
 
 
-def _kernel_ok(P, x: np.ndarray, out: np.ndarray) -> bool:
-    """Whether the compiled kernel can run in place (it writes through ``out.ravel()``)."""
-    return (
-        x.flags.c_contiguous and out.flags.c_contiguous and out.dtype == np.float64
-        and x.dtype == np.float64 and P.data.dtype == np.float64 and P.indptr.dtype == P.indices.dtype
-    )
-
-
 def _add_P_dot(P, x: np.ndarray, out: np.ndarray) -> None:
     """``out += P @ x`` for the CSR matrix ``P`` and ``x``, ``out`` of shape ``(N, m)``.
 
     ``out`` must not share memory with ``x``.
     """
-    if _CSR_MATVECS is not None and _kernel_ok(P, x, out):
-        _CSR_MATVECS(P.shape[0], P.shape[1], x.shape[1], P.indptr, P.indices, P.data, x.ravel(), out.ravel())
-    else:  # public path (also exercised by a test that disables the kernel)
-        out += P @ x
+    spmm_add(P.indptr, P.indices, P.data, P.shape[1], x, out)
 
 
 def _PT_dot(P, x: np.ndarray, out: np.ndarray) -> None:
-    """``out = P^T @ x`` for the CSR matrix ``P`` (its arrays are the CSC arrays of ``P^T``)."""
-    if _CSC_MATVEC is not None and _kernel_ok(P, x, out):
-        out.fill(0.0)
-        _CSC_MATVEC(P.shape[1], P.shape[0], P.indptr, P.indices, P.data, x, out)
-    else:  # public path (also exercised by a test that disables the kernel)
-        out[...] = P.T @ x
+    """``out = P^T @ x`` for the CSR matrix ``P``."""
+    spmv_transpose_into(P, x, out)
 
 
 # ---------------------------------------------------------------------------- edge structure

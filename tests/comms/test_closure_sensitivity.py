@@ -281,10 +281,10 @@ def test_bad_edges_name_the_argument(rows, cols, match):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(dt=-1.0), "dt must be finite and >= 0"),
-        (dict(dt=np.inf), "dt must be finite and >= 0"),
-        (dict(dt="1"), "dt must be a real number"),
-        (dict(step=0.0), "step must be a finite number > 0"),
+        (dict(dt=-1.0), r"dt must be a finite number >= 0; got -1\.0"),
+        (dict(dt=np.inf), "dt must be a finite number >= 0; got inf"),
+        (dict(dt="1"), r"dt must be a finite number >= 0; got '1' \(a str\)"),
+        (dict(step=0.0), r"step must be a finite number > 0; got 0\.0"),
         (dict(nodes=[5]), r"nodes must hold node indices in \[0, n\) with n = 3"),
         (dict(W=-GOOD), "non-negative"),
         (dict(x0=[0, 0, 0]), "x0 must have at least one informed node"),

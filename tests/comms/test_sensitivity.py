@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 import scipy.sparse as sp
 
-from rhcast.comms import exact, sensitivity
+from rhcast.comms import _kernels, exact, sensitivity
 from rhcast.comms.sensitivity import uninformed_jacobian
 from rhcast.errors import InputError, RhcastError
 from tests.conftest import random_rates
@@ -207,8 +207,8 @@ def test_chunking_and_kernels_do_not_change_the_result(monkeypatch, chunk):
     monkeypatch.setattr(sensitivity, "_chunk_size", lambda K, zbytes: size)
     q1, J1 = uninformed_jacobian(W, x0, 1.0, rows, cols)
     np.testing.assert_allclose(J1, J0, atol=1e-13)
-    monkeypatch.setattr(sensitivity, "_CSR_MATVECS", None)  # public scipy products instead
-    monkeypatch.setattr(sensitivity, "_CSC_MATVEC", None)
+    monkeypatch.setattr(_kernels, "_CSR_MATVECS", None)  # public scipy products instead
+    monkeypatch.setattr(_kernels, "_CSC_MATVEC", None)
     monkeypatch.setattr(sensitivity, "_GEMM_MNK", 64)  # many small BLAS calls, other layouts
     q2, J2 = uninformed_jacobian(W, x0, 1.0, rows, cols)
     np.testing.assert_allclose(q2, q0, atol=1e-14)
@@ -285,10 +285,10 @@ def test_bad_edges(rows, cols, match):
     [
         (np.zeros((2, 3)), [1, 0], 1.0, {}, "W must be a square"),
         (GOOD, [0, 0, 0], 1.0, {}, "x0 must have at least one informed node"),
-        (GOOD, [1, 0, 0], -1.0, {}, "dt must be a finite number >= 0"),
-        (GOOD, [1, 0, 0], np.nan, {}, "dt must be a finite number >= 0"),
-        (GOOD, [1, 0, 0], "soon", {}, "dt must be a finite number >= 0"),
-        (GOOD, [1, 0, 0], 1.0, {"tol": 0.0}, "tol must be a number in \\(0, 1\\)"),
+        (GOOD, [1, 0, 0], -1.0, {}, r"dt must be a finite number >= 0; got -1\.0"),
+        (GOOD, [1, 0, 0], np.nan, {}, "dt must be a finite number >= 0; got nan"),
+        (GOOD, [1, 0, 0], "soon", {}, r"dt must be a finite number >= 0; got 'soon' \(a str\)"),
+        (GOOD, [1, 0, 0], 1.0, {"tol": 0.0}, r"tol must be a finite number in \(0, 1\); got 0\.0"),
     ],
 )
 def test_bad_arguments(W, x0, dt, kw, match):
