@@ -1,55 +1,59 @@
-"""Adaptive DOP853 for the moment closure with its switching times resolved locally.
+"""Adaptive Dormand-Prince 5(4) for the moment closure, with its switching times resolved locally.
 
 The closure's right-hand side is a sum of edge terms ``w_e * opt_e(v_e)``: ``opt_e`` is the
 min or max of two or three affine functions ("candidates") of at most three state entries
-``v_e`` (docs/models-closure-integrators.md lists them). Along a solution every term is
-smooth except at the times where its optimal candidate changes (a *switching time*, or
-kink: the term is continuous there but its time derivative jumps). A Runge-Kutta step that
-contains a kink of slope jump ``J`` at relative position ``theta`` makes an error of about
-``psi(theta) J h^2`` however high its order (``psi`` is the Peano kernel of the method's
-quadrature rule, up to 0.08 for DOP853), so an adaptive method rejects and shrinks its steps
-at every kink; on a network the kinks of different edges fall at different times, a few
-per node over the spreading phase.
+``v_e`` (listed below and in docs/models-closure-integrators.md). Along a solution every term
+is smooth except where its optimal candidate changes: a *switching time* (kink), where the
+term stays continuous but its time derivative jumps by ``J``. A Runge-Kutta step with a kink
+at relative position ``theta`` makes an error ``~ psi(theta) J h^2`` whatever its order
+(``psi``: the Peano kernel of the pair's quadrature, :func:`_psi`), so plain adaptive methods
+shrink their steps at every kink; on a network the kinks of different edges fall at
+different times, a few per node while the information spreads.
 
-This integrator keeps large steps anyway:
+One step of :class:`KinkRK45`:
 
-1. a global DOP853 step (12 stages, order 8, embedded orders 5 and 3) over the whole state;
-2. the terms whose optimal candidate differs at the two ends of the step (a *branch code*
-   per term, ties within :data:`TIE_TOL` going to the lowest candidate) are the crossing
-   terms; for each, the root ``theta`` of its switching function (the difference of the two
-   candidates, affine in the state) on the step's cubic Hermite interpolant is found, and
-   the kink's error is estimated as ``PSI_ENVELOPE * theta (1 - theta) J h^2``; kinks whose
-   estimate exceeds :data:`KINK_FRACTION` times the local tolerance are *resolved*;
-3. the rows of the resolved kinks and everything within :data:`HOPS` dependency hops of
-   them (a small part of the network) form a local subsystem; each connected cluster of it
-   is integrated over the step with its own sub-intervals, split at its switching times,
-   with DOP853 on every sub-interval and the state outside the subsystem taken from the
-   global step's Hermite interpolant;
-4. every switching time is refined by one Newton step on that resolved trajectory (the
-   Hermite roots are off by ``O(J h^2)`` near a kink) and the clusters are integrated once
-   more on the refined sub-intervals;
-5. the same subsystem is also integrated in a single DOP853 step with the same boundary
-   data, and the difference ``resolved - single step`` is added to the global step on the
-   subsystem's rows (a defect correction: the interpolation error of the boundary data
-   enters both and cancels, the kink error of the single step is what remains);
-6. step-size control uses the embedded error estimate on the rows outside the subsystems
-   (inside, the estimate measures the kinks that step 5 removes).
+1. a global Dormand-Prince 5(4) step (scipy's ``RK45`` pair) over the whole state;
+2. branch codes (the index of the optimal candidate of every term; ties within
+   :data:`TIE_TOL` go to the lower index) at both ends of the step give the crossing terms;
+   for each, the root ``theta`` of its switching function (the difference of the two
+   candidates, affine in the state) on the step's cubic Hermite interpolant is found by a
+   safeguarded Newton iteration, and its error is estimated as
+   ``PSI_ENVELOPE theta (1 - theta) J h^2``; kinks above :data:`KINK_FRACTION` times the
+   local tolerance are resolved;
+3. the rows of the resolved kinks, grown by ``HOPS - 1`` dependency hops (rows whose terms
+   read a row already in), are split into connected *clusters*; every cluster gets a
+   subsystem of its own: its rows plus one more hop, as copies (neighbouring clusters'
+   outer shells may overlap without merging their schedules);
+4. every subsystem is integrated over the step on sub-intervals split at its cluster's
+   switching times, with the same pair on each sub-interval, the state outside taken from
+   the global step's Hermite interpolant, and an embedded error estimate;
+5. the Hermite roots are off by ``O(J h^2)``; one Newton step on the resolved trajectory
+   gives each switching time, and the pair's quadrature error for a kink at relative
+   position ``theta`` inside its sub-interval of length ``H``, ``psi(theta) H^2`` times the
+   term's rate and switching slope, is removed from the term's row;
+6. every subsystem is also integrated in a single step with the same boundary data, and
+   ``resolved - single step`` is added to the global step on its rows (a defect
+   correction: the boundary interpolation error enters both and cancels; what remains is
+   the single step's kink error, which is what the global step made);
+7. the step's error norm is the RMS of the global embedded estimate over the rows outside
+   the subsystems and the resolved passes' estimates over the copies; step-size control as
+   usual (``h ~ err^(-1/5)``).
 
-The work per step is the 13 global evaluations of the right-hand side plus, per resolved
-step, ``12 (2 P + 1)`` evaluations of the subsystem (``P - 1``: most switching times of one
-cluster in the step), which at 10^4 nodes is ~2 % of the terms.
+Work per step: 6 global evaluations (first same as last) and one more after a correction,
+plus about ``6 (P + 1) + P`` evaluations of the subsystems (``P - 1``: most switching times
+of one cluster in the step). At 10^4 nodes the subsystems hold a few percent of the rows.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["KinkRK45", "KinkStats", "TIE_TOL", "KINK_FRACTION", "HOPS"]
+__all__ = ["KinkRK45", "KinkStats", "TIE_TOL", "KINK_FRACTION", "HOPS", "MAX_EVENTS"]
 
 # ---------------------------------------------------------------- Dormand-Prince 5(4)
 # Dormand & Prince (1980), the pair of scipy's "RK45": 6 stages, order 5, embedded order 4,
@@ -93,11 +97,12 @@ PSI_ENVELOPE = 0.16
 #: A kink is resolved when its estimated error exceeds this fraction of the local tolerance.
 KINK_FRACTION = 1.0
 
-#: Dependency hops around a resolved kink's row that are re-integrated with it.
+#: Dependency hops around a resolved kink's row that are re-integrated with it (the last hop as
+#: an overlapping shell; one hop leaves errors ~5e-8 at 10^4 nodes, two ~1e-8).
 HOPS = 2
 
-#: Further hops around the subsystem left out of the step-size control (their error estimate
-#: still sees the kinks through the stages, their solution does not).
+#: Further hops around the subsystems left out of the global error estimate (0: only the
+#: subsystems, which have estimates of their own).
 ESTIMATE_HOPS = 0
 
 #: A step whose cluster would hold more switching times than this is rejected and halved.
@@ -130,7 +135,6 @@ class KinkStats:
     rejected: int = 0
     kinks: int = 0
     local_rows: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def _comb(a: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -168,7 +172,7 @@ def _dpoly(c, tau):
 
 
 class KinkRK45:
-    """The integrator for one closure (edges sorted by receiver, then sender).
+    """The integrator for one closure (edges sorted by receiver, then sender); see the module docstring.
 
     Args:
         n: nodes.
@@ -326,7 +330,7 @@ class KinkRK45:
 
 
 def _psi(theta: np.ndarray) -> np.ndarray:
-    """DOP853's quadrature error for a unit ramp ``max(0, tau - theta)`` on [0, 1] (Peano kernel)."""
+    """The pair's quadrature error for a unit ramp ``max(0, tau - theta)`` on [0, 1] (Peano kernel)."""
     return np.maximum(0.0, _C[None, :] - theta[:, None]) @ _B - 0.5 * (1.0 - theta) ** 2
 
 
@@ -349,8 +353,9 @@ def _cubic_root(coef, iters: int = 10) -> np.ndarray:
             lo = np.where(left, tau, lo)
             hi = np.where(left, hi, tau)
             nt = tau - v / _dpoly(coef, tau)
-            bad = ~((nt > lo) & (nt < hi))
-            tau = np.where(bad, 0.5 * (lo + hi), nt)
+            # Newton inside the bracket (inclusive: at convergence nt equals an end), else bisect
+            bad = ~((nt >= lo) & (nt <= hi))
+            tau = np.where(v == 0.0, tau, np.where(bad, 0.5 * (lo + hi), nt))
     return np.where(bracket, tau, np.where(np.abs(s0) <= np.abs(s1), 0.0, 1.0))
 
 
@@ -481,7 +486,7 @@ class _Plan:
         Hermite interpolant, which are off by ``O(J h^2)`` near a kink. One Newton step on the
         resolved trajectory (from the state and slope at the boundary) gives the root
         ``tau*``; the kink then lies at relative position ``theta`` inside a sub-interval of
-        length ``H``, where DOP853's quadrature is off by ``psi(theta) H^2 ds/dt`` times the
+        length ``H``, where the pair's quadrature is off by ``psi(theta) H^2 ds/dt`` times the
         term's signed rate (``psi``: :func:`_psi`, ``s``: the switching function). That error
         is removed from the term's row.
         """
@@ -537,7 +542,7 @@ def _gather_range(indptr: np.ndarray, nodes: np.ndarray) -> np.ndarray:
 
 
 class _Local:
-    """The subsystem of one step: its right-hand side and per-cluster DOP853 passes."""
+    """The subsystems of one step: their right-hand side and per-cluster passes of the pair."""
 
     def __init__(self, integ: KinkRK45, plan: _Plan, y, y1, f, f1, h):
         self.integ = integ

@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from rhcast.comms._validate import check_rates, check_times, check_x0
+from rhcast.comms._validate import check_rates, check_times, check_x0, unique_times
 from rhcast.errors import ExactLimitError
 
 __all__ = [
@@ -278,14 +278,19 @@ class ReachableChain:
 
 
 def _transients(W, x0, t, tol):
-    """The chain and its transient distribution at every time in ``t``."""
+    """The chain and its transient distribution at every time in ``t``.
+
+    Propagates over the distinct times only and repeats the result for equal ones (as every
+    model does with repeated output times).
+    """
     chain = ReachableChain.build(W, x0)
+    times, inverse = unique_times(check_times(t))
     v, prev, dists = chain.initial(), 0.0, []
-    for tk in check_times(t):
+    for tk in times:
         v = chain.propagate(v, tk - prev, tol=tol)
         prev = tk
         dists.append(v)
-    return chain, dists
+    return chain, [dists[k] for k in inverse]
 
 
 def marginals(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
@@ -294,7 +299,7 @@ def marginals(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
     Args:
         W: ``(n, n)`` rate matrix, ``W[i, j]`` = Poisson rate of j -> i (dense or sparse).
         x0: 0/1 vector of length ``n`` with at least one 1 (the informed nodes at t = 0).
-        t: non-decreasing 1-D array of times >= 0.
+        t: non-decreasing 1-D array of times >= 0 (repeats allowed: equal times give equal rows).
         tol: bound on the total-variation error of each transient distribution.
 
     Returns:

@@ -18,23 +18,22 @@ piecewise linear: every edge term switches branch (a *kink*) at some time, a few
 node while the information spreads, and a Runge-Kutta step across a kink is only
 second-order accurate whatever its order.
 
-Integrators (``method``; docs/models-closure-integrators.md has the derivations):
+Integrators (``method``; docs/models-closure-integrators.md has the derivations and numbers):
 
-- ``"RK45-kinks"`` (default): adaptive DOP853 whose kinks are located and resolved on
-  the few rows around them (:mod:`rhcast.comms._closure_kinks`); step control ignores the
-  resolved rows. Default ``rtol = 1e-9``, ``atol = 1e-11``.
-- ``"DOP853"``, ``"RK45"``: scipy's adaptive methods (``solve_ivp``) stepping across the
+- ``"RK45-kinks"`` (default): adaptive Dormand-Prince 5(4) that locates the kinks of every
+  step and re-integrates the few rows around them on sub-intervals split at the kinks
+  (:mod:`rhcast.comms._closure_kinks`). Default ``rtol = 3e-9``, ``atol = 3e-11``.
+- ``"DOP853"``, ``"RK45"``: scipy's adaptive methods (``solve_ivp``), stepping across the
   kinks, which makes them reject many steps. Default ``rtol = 1e-10``, ``atol = 1e-12``.
-- ``"rk4"``: classical RK4 with a fixed largest step ``step`` (default 0.01); its error
-  shrinks only like ``step^2`` across the kinks.
+- ``"rk4"``: classical RK4 with largest step ``step`` (default 0.01); its error shrinks only
+  like ``step^2`` across the kinks (~2e-5 at the default step).
 
-Accuracy contract of the default: on ``G(n, 5 / (n - 1))`` with unit rates, from node 0,
-``t`` in [0, 1], the bounds are within 1e-7 (absolute) of a DOP853 reference with
-``rtol = 1e-12`` for n = 10^3 and 10^4 (measured: see the table in
-docs/models-closure-integrators.md), and they contain the exact marginals of random small
-networks (``tests/comms/test_properties.py``). Measured on a shared 2-core machine at
-n = 10^4 (25,066 edges, ``t = [1]``): default ~0.3 s, ``"DOP853"`` 9-13 s (6,485
-evaluations, 7e-8 from the reference), ``"rk4"`` ~0.4 s (2e-5 from the reference).
+Accuracy contract of the default: on ``G(n, 5 / (n - 1))`` with unit rates from one
+informed node, ``t`` in [0, 1], the bounds are within 1e-7 (absolute; measured 1e-8 to
+3e-8 for n = 10^2, 10^3, 10^4) of a reference (RK4 with step 1e-4, itself within ~3e-9 of
+converged), and they contain the exact marginals of random small networks
+(``tests/comms/test_properties.py``). Measured on a shared 2-core machine at n = 10^4
+(25,066 edges, ``t = [1]``): default ~0.4 s, ``"DOP853"`` 9-13 s, ``"rk4"`` ~0.4 s.
 
 Output times may repeat: every method integrates over the distinct times and copies the
 rows back.

@@ -6,7 +6,7 @@ Three parts, each a function that returns frozen rows (median and min wall-clock
 a. :func:`bench_exact`: exact marginals over one step ``dt = 1`` from node 0, connected
    ``G(n, 0.3)``, receiver-budget even split ``W[i, j] = 2 / deg_in(i)``.
 b. :func:`bench_closure`: moment-closure bounds at ``t = 1``, ``G(n, 5 / (n - 1))``, unit rates,
-   default DOP853 against fixed-step RK4.
+   the default integrator (``RK45-kinks``) against DOP853 (rtol 1e-10) and fixed-step RK4.
 c. :func:`bench_stochastic`: one exact broadcast sample, same graphs, against
    ``EoN.fast_SIR`` (optional extra ``bench``) when it is installed.
 
@@ -199,7 +199,7 @@ class ClosureRow:
     Attributes:
         n: nodes.
         edges: undirected edges.
-        method: ``"DOP853"`` (rtol 1e-10) or ``"rk4"`` (step 0.01).
+        method: ``"RK45-kinks"`` (the default), ``"DOP853"`` (rtol 1e-10) or ``"rk4"`` (step 0.01).
         median_s, min_s: seconds.
         nfev: right-hand-side evaluations.
         max_diff: max abs difference of the bounds from the DOP853 ones (0 for DOP853).
@@ -220,7 +220,7 @@ class ClosureRow:
 
 
 def bench_closure(config: BenchConfig, tick: Tick = _noop) -> list[ClosureRow]:
-    """Time ``moment_closure.solve(W, e_0, [1.0])`` (DOP853 and RK4) on ``G(n, k / (n - 1))``.
+    """Time ``moment_closure.solve(W, e_0, [1.0])`` (default, DOP853, RK4) on ``G(n, k / (n - 1))``.
 
     Args:
         config: sizes (``closure_sizes``), ``mean_degree``, ``repeat`` and ``seed``.
@@ -231,12 +231,13 @@ def bench_closure(config: BenchConfig, tick: Tick = _noop) -> list[ClosureRow]:
         G = mean_degree_gnp(n, config.mean_degree, config.seed)
         W = unit_rates(G)
         x0 = _source(n)
-        ref = None
-        for method, kwargs in (("DOP853", {"rtol": 1e-10}), ("rk4", {"step": 0.01})):
+        runs = []
+        for method, kwargs in (("RK45-kinks", {}), ("DOP853", {"rtol": 1e-10}), ("rk4", {"step": 0.01})):
             timing, sol = time_calls(lambda: moment_closure.solve(W, x0, [1.0], method=method, **kwargs),
                                      config.repeat, tick, f"closure n={n} {method}")
-            if ref is None:
-                ref = sol
+            runs.append((method, timing, sol))
+        ref = runs[1][2]  # the differences are from the DOP853 bounds, as before
+        for method, timing, sol in runs:
             diff = float(max(np.abs(sol.lower - ref.lower).max(), np.abs(sol.upper - ref.upper).max()))
             target = CLOSURE_TARGETS.get(n)
             rows.append(ClosureRow(n=n, edges=G.number_of_edges(), method=method, median_s=timing.median,
@@ -351,7 +352,7 @@ def planned_calls(config: BenchConfig, *, eon: bool) -> dict[str, int]:
     """Number of timed calls of each part (for a progress bar)."""
     stoch = sum(config.repeat + (config.eon_repeat(n) if eon else 0) for n in config.stochastic_sizes)
     return {"exact": len(config.exact_sizes) * config.repeat,
-            "closure": 2 * len(config.closure_sizes) * config.repeat,
+            "closure": 3 * len(config.closure_sizes) * config.repeat,
             "stochastic": stoch}
 
 

@@ -48,7 +48,7 @@ def exact_table(rows: list[ExactRow]) -> Table:
 
 
 def closure_table(rows: list[ClosureRow]) -> Table:
-    """Part b: moment-closure bounds, DOP853 against RK4."""
+    """Part b: moment-closure bounds, the default integrator against DOP853 and RK4."""
     table = Table(title="b. moment-closure bounds, t = 1 (mean degree 5, unit rates)",
                   caption="diff: max |bounds - DOP853 bounds| over nodes")
     for name in ("n", "|E|", "method", "median s", "min s", "nfev", "diff", "target", "met"):

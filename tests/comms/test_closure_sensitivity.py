@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from rhcast.comms import exact, moment_closure
+from rhcast.comms import closure_sensitivity, exact, moment_closure
+from rhcast.comms._validate import check_rates
 from rhcast.comms.closure_sensitivity import default_steps, q_upper_jacobian
 from rhcast.errors import InputError
 from tests.conftest import random_rates
@@ -56,16 +57,37 @@ def test_q_agrees_with_adaptive_closure(seed, dt):
     np.testing.assert_allclose(q, ref, atol=1e-5, rtol=0)
 
 
-def test_q_is_the_closure_rk4_map():
-    # same stage formulas as moment_closure.solve(method="rk4") with the same number of steps
-    rng = np.random.default_rng(7)
-    W = random_rates(rng, 25, 0.2)
-    x0 = _random_x0(rng, 25, 2)
-    steps = default_steps(W, x0, 0.8)
-    assert steps == max(4, int(np.ceil(0.8 * W[x0 == 0].sum(axis=1).max() / 0.1)))
-    q, _ = q_upper_jacobian(W, x0, 0.8, *np.nonzero(W))
-    sol = moment_closure.solve(W, x0, [0.8], method="rk4", step=0.8 / steps)
-    np.testing.assert_allclose(q, np.minimum(sol.un[0], 1.0 - sol.li[0]), atol=1e-14, rtol=0)
+@pytest.mark.parametrize("seed", range(4))
+def test_q_is_the_closure_rk4_map_bit_for_bit(seed):
+    # the same stage arithmetic (moment_closure.edge_terms / rk4_step) as solve(method="rk4")
+    rng = np.random.default_rng(7 + seed)
+    n = int(rng.integers(8, 30))
+    W = random_rates(rng, n, 0.2)
+    x0 = _random_x0(rng, n, int(rng.integers(1, 4)))
+    dt = float(rng.uniform(0.2, 1.2))
+    steps = default_steps(W, x0, dt)
+    assert steps == max(4, int(np.ceil(dt * W[x0 == 0].sum(axis=1).max() / 0.1)))
+    W, rows, cols = _decision_edges(rng, W)  # zero-rate decision edges join the propagator's edge set
+    q, _ = q_upper_jacobian(W, x0, dt, rows, cols, step=dt / steps)
+    sol = moment_closure.solve(W, x0, [dt], method="rk4", step=dt / steps)
+    np.testing.assert_array_equal(q, np.where(x0 == 1, 0.0, np.minimum(sol.un[0], 1.0 - sol.li[0])))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sensitivity_stage_is_the_closure_field_bit_for_bit(seed):
+    rng = np.random.default_rng(50 + seed)
+    n = int(rng.integers(5, 40))
+    W = random_rates(rng, n, float(rng.uniform(0.1, 0.5)))
+    x0 = _random_x0(rng, n, int(rng.integers(1, 4)))
+    W, rows, cols = _decision_edges(rng, W)
+    Ws, _ = check_rates(W, sparse=True)
+    prop = closure_sensitivity._Propagator(Ws, x0.astype(bool), np.asarray(rows), np.asarray(cols))
+    cl = moment_closure.Closure(W)
+    inf = np.flatnonzero(x0)
+    for _ in range(4):
+        y = rng.uniform(-0.1, 1.1, 4 * n)  # outside [0, 1] too: both clip
+        y[inf], y[n + inf], y[2 * n + inf], y[3 * n + inf] = 1.0, 1.0, 0.0, 0.0  # informed: stationary
+        np.testing.assert_array_equal(prop._stage(y, None, False)[0], cl.rhs(0.0, y))
 
 
 @pytest.mark.parametrize("seed", range(8))

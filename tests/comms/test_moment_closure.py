@@ -56,7 +56,7 @@ def test_rk4_agrees_with_adaptive_default(rng):
 
 
 def test_unknown_method_names_the_choices():
-    with pytest.raises(InputError, match="method must be one of DOP853, RK45, rk4"):
+    with pytest.raises(InputError, match="method must be one of RK45-kinks, DOP853, RK45, rk4; got 'BDF'"):
         moment_closure.bounds(np.zeros((2, 2)), [1, 0], [1.0], method="BDF")
 
 
@@ -73,3 +73,64 @@ def test_saturated_network_stays_bounded_over_long_horizons():
     p = exact.marginals(W, x0, t)
     assert np.all(sol.lower <= p + 1e-8) and np.all(p <= sol.upper + 1e-8)
     np.testing.assert_allclose(sol.lower[-1], 1.0, atol=1e-8)
+
+
+# ------------------------------------------------------------------------------ output times
+
+
+def _path_marginals(a: float, b: float, t: np.ndarray) -> np.ndarray:
+    """Exact E[X] on the path 0 -> 1 -> 2 (rates a, b) from node 0: hypoexponential CDFs."""
+    p1 = 1 - np.exp(-a * t)
+    p2 = 1 - (b * np.exp(-a * t) - a * np.exp(-b * t)) / (b - a)
+    return np.column_stack([np.ones_like(t), p1, p2])
+
+
+REPEATED = np.array([0.0, 0.0, 0.4, 0.4, 0.4, 1.1, 1.1, 2.0])
+
+
+@pytest.mark.parametrize("method", moment_closure.METHODS)
+def test_bounds_accept_repeated_times(method):
+    # one link: the closure is exact, lower = upper = 1 - exp(-a t) at every (repeated) time
+    a = 1.7
+    lo, up = moment_closure.bounds(np.array([[0.0, 0.0], [a, 0.0]]), [1, 0], REPEATED, method=method)
+    exact_p = 1 - np.exp(-a * REPEATED)
+    tol = 2e-5 if method == "rk4" else 1e-8
+    np.testing.assert_allclose(lo[:, 1], exact_p, atol=tol)
+    np.testing.assert_allclose(up[:, 1], exact_p, atol=tol)
+    # equal times give identical rows, and the same values as the distinct times alone
+    lo_u, up_u = moment_closure.bounds(np.array([[0.0, 0.0], [a, 0.0]]), [1, 0], np.unique(REPEATED), method=method)
+    inv = np.searchsorted(np.unique(REPEATED), REPEATED)
+    np.testing.assert_array_equal(lo, lo_u[inv])
+    np.testing.assert_array_equal(up, up_u[inv])
+
+
+def test_exact_marginals_accept_repeated_times():
+    a, b = 1.3, 0.6
+    W = np.zeros((3, 3))
+    W[1, 0], W[2, 1] = a, b
+    p = exact.marginals(W, [1, 0, 0], REPEATED)
+    np.testing.assert_allclose(p, _path_marginals(a, b, REPEATED), atol=1e-12)
+    assert np.array_equal(p[0], p[1]) and np.array_equal(p[2], p[4])
+    cdf = exact.broadcast_cdf(W, [1, 0, 0], REPEATED)
+    np.testing.assert_allclose(cdf, _path_marginals(a, b, REPEATED)[:, 2], atol=1e-12)
+
+
+def test_path_bounds_contain_the_exact_marginals_at_repeated_times():
+    a, b = 1.3, 0.6
+    W = np.zeros((3, 3))
+    W[1, 0], W[2, 1] = a, b
+    p = _path_marginals(a, b, REPEATED)
+    lo, up = moment_closure.bounds(W, [1, 0, 0], REPEATED)
+    assert np.all(lo <= p + 1e-8) and np.all(p <= up + 1e-8)
+
+
+def test_bad_integrator_arguments_name_the_argument():
+    W = np.array([[0.0, 0.0], [1.0, 0.0]])
+    with pytest.raises(InputError, match=r"rtol must be a finite number > 0; got 0\.0"):
+        moment_closure.bounds(W, [1, 0], [1.0], rtol=0.0)
+    with pytest.raises(InputError, match=r"atol must be a finite number >= 0; got -1\.0"):
+        moment_closure.bounds(W, [1, 0], [1.0], method="DOP853", atol=-1.0)
+    with pytest.raises(InputError, match=r"step must be a finite number > 0; got nan"):
+        moment_closure.bounds(W, [1, 0], [1.0], method="rk4", step=float("nan"))
+    with pytest.raises(InputError, match=r"t must be non-decreasing \(repeated times are allowed\); got t\[1\] = 1"):
+        moment_closure.bounds(W, [1, 0], [0.5, 1.0, 0.5])

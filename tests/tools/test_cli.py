@@ -103,7 +103,7 @@ def test_bench_models_quick_prints_tables_and_json(tmp_path):
     data = json.loads(out.read_text())
     cfg = BenchConfig.quick()
     assert [r["n"] for r in data["exact"]] == list(cfg.exact_sizes)
-    assert [r["method"] for r in data["closure"]] == ["DOP853", "rk4"] * len(cfg.closure_sizes)
+    assert [r["method"] for r in data["closure"]] == ["RK45-kinks", "DOP853", "rk4"] * len(cfg.closure_sizes)
     assert [r["n"] for r in data["stochastic"]] == list(cfg.stochastic_sizes)
     for row in data["exact"] + data["closure"]:
         assert 0 < row["min_s"] <= row["median_s"]
