@@ -106,11 +106,14 @@ HOPS = 2
 ESTIMATE_HOPS = 0
 
 #: A step whose cluster would hold more switching times than this is rejected and halved.
-MAX_EVENTS = 48
+MAX_EVENTS = 64
+
+#: Norm of the step's error estimate: "rms" or "max".
+NORM = "max"
 
 #: Switching times closer than this (relative to the step) share a sub-interval boundary (the
 #: others' offsets are corrected for, see :meth:`_Plan.misplacement`).
-_MERGE = 1e-4
+_MERGE = 5e-2
 
 #: Switching times this close to an end of the step are left at the end.
 _END = 1e-12
@@ -178,11 +181,16 @@ class KinkRK45:
         n: nodes.
         rows, cols, w: edge ``e`` is the rate ``w[e]`` of ``cols[e] -> rows[e]``.
         rhs_codes: ``(y, codes=True) -> (f, codes)``: the right-hand side at ``y`` and (unless
-            ``codes`` is False, then None) the ``(4, E)`` int8 branch codes of the a, b, c, d terms (the index of the optimal candidate above).
+            ``codes`` is False, then None) the ``(4, E)`` int8 branch codes of the a, b, c, d
+            terms (the index of the optimal candidate above).
+        rhs_codes_update: optional ``(y, f, codes, changed) -> None``: bring ``f`` and
+            ``codes`` up to date in place after the entries ``changed`` of ``y`` moved (else a
+            full evaluation follows every corrected step).
     """
 
     def __init__(self, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray,
-                 rhs_codes: Callable[..., tuple[np.ndarray, np.ndarray | None]]):
+                 rhs_codes: Callable[..., tuple[np.ndarray, np.ndarray | None]],
+                 rhs_codes_update: Callable[..., None] | None = None):
         self.n = n
         E = rows.size
         self.E = E
@@ -190,6 +198,7 @@ class KinkRK45:
         self.N = N
         r, c = rows, cols
         self.rhs_codes = rhs_codes
+        self.rhs_codes_update = rhs_codes_update
         self.kink_fraction = KINK_FRACTION
         self.hops = HOPS
         self.estimate_hops = ESTIMATE_HOPS
@@ -242,12 +251,13 @@ class KinkRK45:
                     st.rejected += 1
                     h = hh / 2
                     continue
-                ssq, count = self._error_sum(K, hh, y, y1, rtol, atol, None if plan is None else plan.shadow)
+                ssq, count, emax = self._error_sum(K, hh, y, y1, rtol, atol, None if plan is None else plan.shadow)
                 if plan is not None:
-                    delta, lsq, lcount = self._resolve(plan, y, y1, f, f1, hh, rtol, atol, st)
+                    delta, lsq, lcount, lmax = self._resolve(plan, y, y1, f, f1, hh, rtol, atol, st)
                     ssq += lsq
                     count += lcount
-                err = float(np.sqrt(ssq / max(count, 1)))
+                    emax = max(emax, lmax)
+                err = emax if NORM == "max" else float(np.sqrt(ssq / max(count, 1)))
                 if err > 1.0:
                     st.rejected += 1
                     h = hh * max(0.2, 0.9 * err ** _ERR_EXPONENT)
@@ -255,8 +265,12 @@ class KinkRK45:
                 if plan is not None:
                     y1 = y1.copy()
                     np.add.at(y1, plan.copy_row, delta)
-                    f1, codes1 = self.rhs_codes(y1)
-                    st.nfev += 1
+                    if self.rhs_codes_update is not None:
+                        # f and the codes change only where the corrected rows are read
+                        self.rhs_codes_update(y1, f1, codes1, np.unique(plan.copy_row))
+                    else:
+                        f1, codes1 = self.rhs_codes(y1)
+                        st.nfev += 1
                     st.kinks += plan.q.size
                     st.local_rows += plan.copy_row.size
                 st.steps += 1
@@ -282,7 +296,7 @@ class KinkRK45:
         if exclude is not None:
             err[exclude] = 0.0
             count -= exclude.size
-        return float(np.einsum("i,i", err, err)), count
+        return float(np.einsum("i,i", err, err)), count, float(np.abs(err).max(initial=0.0))
 
     # ------------------------------------------------------------------ kinks
     def _switch(self, q, X, Y):
@@ -326,7 +340,7 @@ class KinkRK45:
         st.nlocal += loc.nevals
         scale = atol + rtol * np.maximum(np.abs(loc.y0), np.abs(z))
         e = est / scale
-        return z - zc, float(np.einsum("i,i", e, e)), e.size
+        return z - zc, float(np.einsum("i,i", e, e)), e.size, float(np.abs(e).max(initial=0.0))
 
 
 def _psi(theta: np.ndarray) -> np.ndarray:

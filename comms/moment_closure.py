@@ -42,6 +42,7 @@ rows back.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -63,7 +64,7 @@ METHODS = ("RK45-kinks", "DOP853", "RK45", "rk4")
 DEFAULT_METHOD = "RK45-kinks"
 
 #: Default ``(rtol, atol)`` of the adaptive methods.
-DEFAULT_TOLERANCES = {"RK45-kinks": (3e-9, 3e-11), "DOP853": (1e-10, 1e-12), "RK45": (1e-10, 1e-12)}
+DEFAULT_TOLERANCES = {"RK45-kinks": (3e-8, 3e-10), "DOP853": (1e-10, 1e-12), "RK45": (1e-10, 1e-12)}
 
 #: Default largest step of ``"rk4"``.
 DEFAULT_RK4_STEP = 0.01
@@ -132,6 +133,18 @@ def assemble_rhs(n: int, rows: np.ndarray, w: np.ndarray | None, T: EdgeTerms) -
     return f
 
 
+def _branch_codes(T: EdgeTerms, yc: np.ndarray, n: int, rows: np.ndarray) -> np.ndarray:
+    """Branch code of every term of the edges of ``T`` (see :meth:`Closure.rhs_codes`)."""
+    tol = _kinks.TIE_TOL
+    li, un = yc[n : 2 * n], yc[2 * n : 3 * n]
+    out = np.empty((4, rows.size), dtype=np.int8)
+    out[0] = np.where(T.omu[rows] <= T.ga + tol, 0, np.where(un[rows] <= T.ga + tol, 1, 2))
+    out[1] = np.where(T.gb <= tol, 0, np.where(T.lic - li[rows] >= T.gb - tol, 1, 2))
+    out[2] = T.gc > tol
+    out[3] = T.d1 > T.gd + tol
+    return out
+
+
 def rk4_step(f, y: np.ndarray, hh: float) -> np.ndarray:
     """One classical RK4 step of length ``hh`` for the autonomous field ``f(y)``.
 
@@ -161,6 +174,15 @@ class Closure:
         self.w = coo.data.astype(np.float64)
         self._w = None if np.all(self.w == 1.0) else self.w  # unit rates: skip the products
 
+    @cached_property
+    def _incidence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Edges by receiver (their order: ``indptr``) and by sender (``order``, ``indptr``)."""
+        n = self.n
+        in_indptr = np.concatenate(([0], np.cumsum(np.bincount(self.rows, minlength=n))))
+        out_order = np.argsort(self.cols, kind="stable")
+        out_indptr = np.concatenate(([0], np.cumsum(np.bincount(self.cols, minlength=n))))
+        return in_indptr, out_order, out_indptr
+
     @staticmethod
     def initial(x0: np.ndarray) -> np.ndarray:
         """Stacked initial state ``[ui, li, un, ln]`` for a known 0/1 state ``x0``."""
@@ -188,16 +210,29 @@ class Closure:
         yc = np.clip(y, 0.0, 1.0)
         T = edge_terms(yc, n, r, c)
         f = assemble_rhs(n, r, self._w, T)
-        if not codes:
-            return f, None
-        tol = _kinks.TIE_TOL
-        li, un = yc[n : 2 * n], yc[2 * n : 3 * n]
-        out = np.empty((4, r.size), dtype=np.int8)
-        out[0] = np.where(T.omu[r] <= T.ga + tol, 0, np.where(un[r] <= T.ga + tol, 1, 2))
-        out[1] = np.where(T.gb <= tol, 0, np.where(T.lic - li[r] >= T.gb - tol, 1, 2))
-        out[2] = T.gc > tol
-        out[3] = T.d1 > T.gd + tol
-        return f, out
+        return f, (_branch_codes(T, yc, n, r) if codes else None)
+
+    def rhs_codes_update(self, y: np.ndarray, f: np.ndarray, codes: np.ndarray, changed: np.ndarray) -> None:
+        """Update ``f`` and ``codes`` in place after the state entries ``changed`` of ``y`` moved.
+
+        Only the edges into the nodes that read a changed entry are recomputed, with the
+        arithmetic of :meth:`rhs_codes`, so the result is the full evaluation's bit for bit.
+        """
+        n, r = self.n, self.rows
+        nodes = np.unique(changed % n)
+        in_indptr, out_order, out_indptr = self._incidence
+        out_edges = out_order[_kinks._gather_range(out_indptr, nodes)]
+        readers = np.unique(np.concatenate([nodes, r[out_edges]]))
+        e = _kinks._gather_range(in_indptr, readers)  # every edge into those nodes, in order
+        if e.size == 0:
+            return
+        yc = np.clip(y, 0.0, 1.0)
+        re, ce = r[e], self.cols[e]
+        T = edge_terms(yc, n, re, ce)
+        fs = assemble_rhs(n, re, None if self._w is None else self._w[e], T)
+        for k in range(4):
+            f[k * n + readers] = fs[k * n + readers]
+        codes[:, e] = _branch_codes(T, yc, n, re)
 
     def integrate(self, y0: np.ndarray, t: np.ndarray, *, method: str = DEFAULT_METHOD,
                   rtol: float | None = None, atol: float | None = None, step: float | None = None
@@ -223,7 +258,7 @@ class Closure:
         if float(times[-1]) <= 0.0:
             return np.repeat(np.clip(y0, 0.0, 1.0)[None, :], t.size, axis=0), 0, 0
         if method == "RK45-kinks":
-            integ = _kinks.KinkRK45(self.n, self.rows, self.cols, self.w, self.rhs_codes)
+            integ = _kinks.KinkRK45(self.n, self.rows, self.cols, self.w, self.rhs_codes, self.rhs_codes_update)
             Y, stats = integ.integrate(y0, times, rtol=rtol, atol=atol,
                                        max_step=MAX_STEP_RATE / integ.lam if integ.lam > 0 else np.inf)
             return np.clip(Y[inverse], 0.0, 1.0), stats.nfev, stats.nlocal

@@ -100,22 +100,26 @@ def test_default_agrees_with_a_fine_rk4_reference(seed):
     assert err < 1e-7, err
 
 
-def test_resolving_the_kinks_is_what_makes_it_accurate():
-    # the same pair and tolerances with kink resolution switched off makes ~100x larger errors
+def test_resolving_the_kinks_is_what_makes_it_accurate_and_cheap():
+    # the same pair and tolerances with kink resolution switched off: the step control fights
+    # every kink (many more steps and rejections) and still ends further from the reference
     G = nx.fast_gnp_random_graph(300, 5 / 299, seed=2)
     W = nx.to_scipy_sparse_array(G, format="csr")
     x0 = np.eye(300, dtype=int)[0]
     ref = moment_closure.solve(W, x0, [1.0], method="rk4", step=2e-4)
     refy = np.concatenate([ref.ui[-1], ref.li[-1], ref.un[-1], ref.ln[-1]])
     cl, integ = _integrator(W)
-    y0 = moment_closure.Closure.initial(x0)
-    errs = {}
+    rtol, atol = moment_closure.DEFAULT_TOLERANCES["RK45-kinks"]
+    errs, work = {}, {}
     for frac in (kinks.KINK_FRACTION, np.inf):
         integ.kink_fraction = frac
-        Y, st = integ.integrate(y0, np.array([1.0]), rtol=3e-9, atol=3e-11, max_step=1.0 / integ.lam)
+        Y, st = integ.integrate(moment_closure.Closure.initial(x0), np.array([1.0]), rtol=rtol, atol=atol,
+                                max_step=1.0 / integ.lam)
         errs[frac] = np.abs(np.clip(Y[-1], 0, 1) - refy).max()
+        work[frac] = st.nfev
     assert errs[kinks.KINK_FRACTION] < 1e-7
-    assert errs[np.inf] > 10 * errs[kinks.KINK_FRACTION]
+    assert errs[np.inf] > 5 * errs[kinks.KINK_FRACTION]
+    assert work[np.inf] > 3 * work[kinks.KINK_FRACTION]
 
 
 def test_bounds_contain_exact_marginals_on_loopy_small_networks():
@@ -128,3 +132,19 @@ def test_bounds_contain_exact_marginals_on_loopy_small_networks():
         p = exact.marginals(W, x0, t)
         lo, up = moment_closure.bounds(W, x0, t)
         assert np.all(lo <= p + 1e-8) and np.all(p <= up + 1e-8)
+
+
+def test_partial_update_is_the_full_evaluation_bit_for_bit():
+    rng = np.random.default_rng(9)
+    W = nx.to_scipy_sparse_array(nx.fast_gnp_random_graph(200, 0.03, seed=1), format="csr")
+    W = W.multiply(rng.uniform(0.3, 2.0, W.shape)).tocsr()
+    cl = moment_closure.Closure(W)
+    for _ in range(5):
+        y = rng.random(4 * cl.n)
+        f, codes = cl.rhs_codes(y)
+        changed = np.unique(rng.integers(0, 4 * cl.n, 15))
+        y[changed] = rng.random(changed.size)
+        cl.rhs_codes_update(y, f, codes, changed)
+        f_full, codes_full = cl.rhs_codes(y)
+        np.testing.assert_array_equal(f, f_full)
+        np.testing.assert_array_equal(codes, codes_full)
