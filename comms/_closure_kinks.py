@@ -35,9 +35,11 @@ One step of :class:`KinkRK45`:
    ``resolved - single step`` is added to the global step on its rows (a defect
    correction: the boundary interpolation error enters both and cancels; what remains is
    the single step's kink error, which is what the global step made);
-7. the step's error norm is the RMS of the global embedded estimate over the rows outside
-   the subsystems and the resolved passes' estimates over the copies; step-size control as
-   usual (``h ~ err^(-1/5)``).
+7. the step's error norm is the largest ratio ``|estimate| / (atol + rtol |y|)`` of the global
+   embedded estimate over the rows outside the subsystems and of the resolved passes'
+   estimates over the copies (a maximum, not scipy's RMS: the errors near kinks are local,
+   and an RMS over 4n rows would dilute them); step-size control as usual
+   (``h ~ err^(-1/5)``).
 
 Work per step: 6 global evaluations (first same as last) and one more after a correction,
 plus about ``6 (P + 1) + P`` evaluations of the subsystems (``P - 1``: most switching times
@@ -112,7 +114,8 @@ MAX_EVENTS = 64
 NORM = "max"
 
 #: Switching times closer than this (relative to the step) share a sub-interval boundary (the
-#: others' offsets are corrected for, see :meth:`_Plan.misplacement`).
+#: others' offsets are corrected for, see :meth:`_Plan.misplacement`); this also bounds the
+#: sub-intervals per step to ``1 / _MERGE + 1``.
 _MERGE = 5e-2
 
 #: Switching times this close to an end of the step are left at the end.

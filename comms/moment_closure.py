@@ -22,18 +22,21 @@ Integrators (``method``; docs/models-closure-integrators.md has the derivations 
 
 - ``"RK45-kinks"`` (default): adaptive Dormand-Prince 5(4) that locates the kinks of every
   step and re-integrates the few rows around them on sub-intervals split at the kinks
-  (:mod:`rhcast.comms._closure_kinks`). Default ``rtol = 3e-9``, ``atol = 3e-11``.
+  (:mod:`rhcast.comms._closure_kinks`); its step control uses the largest scaled error,
+  not scipy's RMS. Default ``rtol = 3e-8``, ``atol = 3e-10``.
 - ``"DOP853"``, ``"RK45"``: scipy's adaptive methods (``solve_ivp``), stepping across the
   kinks, which makes them reject many steps. Default ``rtol = 1e-10``, ``atol = 1e-12``.
 - ``"rk4"``: classical RK4 with largest step ``step`` (default 0.01); its error shrinks only
   like ``step^2`` across the kinks (~2e-5 at the default step).
 
 Accuracy contract of the default: on ``G(n, 5 / (n - 1))`` with unit rates from one
-informed node, ``t`` in [0, 1], the bounds are within 1e-7 (absolute; measured 1e-8 to
-3e-8 for n = 10^2, 10^3, 10^4) of a reference (RK4 with step 1e-4, itself within ~3e-9 of
-converged), and they contain the exact marginals of random small networks
-(``tests/comms/test_properties.py``). Measured on a shared 2-core machine at n = 10^4
-(25,066 edges, ``t = [1]``): default ~0.4 s, ``"DOP853"`` 9-13 s, ``"rk4"`` ~0.4 s.
+informed node, ``t`` in [0, 1], the bounds are within 1e-7 (absolute) of converged values
+(measured 9e-9 to 4.4e-8 for n = 10^2, 10^3, 10^4 against RK4 with step 1e-4, itself good
+to ~3e-9; within 2e-8 of DOP853 with ``rtol = 1e-12`` at n = 10^3, 10^4), and they contain
+the exact marginals of random small networks (``tests/comms/test_properties.py``).
+Measured on a shared 2-core machine at n = 10^4 (25,066 edges, ``t = [1]``, 451
+evaluations): about the time of ``"rk4"`` with step 0.01 (0.4-0.7 s lightly loaded), 20 to
+40 times faster than ``"DOP853"`` (6,485 evaluations).
 
 Output times may repeat: every method integrates over the distinct times and copies the
 rows back.
@@ -65,6 +68,8 @@ DEFAULT_METHOD = "RK45-kinks"
 
 #: Default ``(rtol, atol)`` of the adaptive methods.
 DEFAULT_TOLERANCES = {"RK45-kinks": (3e-8, 3e-10), "DOP853": (1e-10, 1e-12), "RK45": (1e-10, 1e-12)}
+# (RK45-kinks bounds the largest scaled error per step, scipy's methods its RMS over 4n rows,
+# so the same numbers mean different accuracies.)
 
 #: Default largest step of ``"rk4"``.
 DEFAULT_RK4_STEP = 0.01
@@ -138,8 +143,11 @@ def _branch_codes(T: EdgeTerms, yc: np.ndarray, n: int, rows: np.ndarray) -> np.
     tol = _kinks.TIE_TOL
     li, un = yc[n : 2 * n], yc[2 * n : 3 * n]
     out = np.empty((4, rows.size), dtype=np.int8)
-    out[0] = np.where(T.omu[rows] <= T.ga + tol, 0, np.where(un[rows] <= T.ga + tol, 1, 2))
-    out[1] = np.where(T.gb <= tol, 0, np.where(T.lic - li[rows] >= T.gb - tol, 1, 2))
+    lim = T.ga + tol
+    # a: 0 if 1 - ui_i is optimal (within tol), else 1 if un_i is, else 2 (the sender's ui_j)
+    np.multiply(T.omu[rows] > lim, np.add(un[rows] > lim, 1, dtype=np.int8), out=out[0])
+    # b: 0 if 0 is optimal, else 1 if li_j - li_i is, else 2
+    np.multiply(T.gb > tol, np.add(T.lic - li[rows] < T.gb - tol, 1, dtype=np.int8), out=out[1])
     out[2] = T.gc > tol
     out[3] = T.d1 > T.gd + tol
     return out
