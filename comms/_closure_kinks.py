@@ -43,7 +43,7 @@ One step of :class:`KinkRK45`:
 
 Work per step: 6 global evaluations (first same as last) and one more after a correction,
 plus about ``6 (P + 1) + P`` evaluations of the subsystems (``P - 1``: most switching times
-of one cluster in the step). At 10^4 nodes the subsystems hold a few percent of the rows.
+of one cluster in the step). At 10^4 nodes the subsystems hold under 1 % of the rows.
 """
 
 from __future__ import annotations
@@ -107,10 +107,11 @@ HOPS = 2
 #: subsystems, which have estimates of their own).
 ESTIMATE_HOPS = 0
 
-#: A step whose cluster would hold more switching times than this is rejected and halved.
+#: A step whose cluster would hold more switching times than this is rejected and halved (a
+#: safeguard: merging already keeps them below ``1 / _MERGE``).
 MAX_EVENTS = 64
 
-#: Norm of the step's error estimate: "rms" or "max".
+#: Norm of the step's error estimate: "max" (the default, see step 7 above) or "rms" (scipy's).
 NORM = "max"
 
 #: Switching times closer than this (relative to the step) share a sub-interval boundary (the
@@ -261,9 +262,11 @@ class KinkRK45:
                     count += lcount
                     emax = max(emax, lmax)
                 err = emax if NORM == "max" else float(np.sqrt(ssq / max(count, 1)))
-                if err > 1.0:
+                if not err <= 1.0:  # (a NaN estimate is a rejection too)
                     st.rejected += 1
-                    h = hh * max(0.2, 0.9 * err ** _ERR_EXPONENT)
+                    if not hh > 1e-14 * max(1.0, tc):  # pragma: no cover - a bounded field never gets here
+                        raise RuntimeError(f"moment-closure step size underflow at t = {tc:g}")
+                    h = hh * (max(0.2, 0.9 * err ** _ERR_EXPONENT) if np.isfinite(err) else 0.2)
                     continue
                 if plan is not None:
                     y1 = y1.copy()
