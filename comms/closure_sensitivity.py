@@ -7,8 +7,10 @@ and sequential convex programming needs its gradient with respect to the decisio
 
 **The map that is differentiated.** ``q`` is computed with a fixed-step classical RK4 on
 :meth:`Closure.rhs <rhcast.comms.moment_closure.Closure.rhs>` (the right-hand side on the
-stacked state ``[ui, li, un, ln]`` clipped to ``[0, 1]``), with the same stage formulas as
-``moment_closure.solve(..., method="rk4")``, the final state clipped to ``[0, 1]`` and then
+stacked state ``[ui, li, un, ln]`` clipped to ``[0, 1]``), with the very code of
+``moment_closure.solve(..., method="rk4")`` (``edge_terms``, ``assemble_rhs``, ``rk4_step``
+of :mod:`rhcast.comms.moment_closure`; a test pins the two bit for bit), the final state
+clipped to ``[0, 1]`` and then
 ``q = min(un, 1 - li)``. ``J`` is the exact derivative of *that discrete map* (not of the
 ODE solution): the tangent ``S = dy / dw`` (``4n`` state rows by ``E`` decision edges) is
 propagated forward through every RK4 stage alongside the state.
