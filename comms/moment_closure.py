@@ -35,8 +35,9 @@ informed node, ``t`` in [0, 1], the bounds are within 1e-7 (absolute) of converg
 to ~3e-9; within 2e-8 of DOP853 with ``rtol = 1e-12`` at n = 10^3, 10^4), and they contain
 the exact marginals of random small networks (``tests/comms/test_properties.py``).
 Measured on a shared 2-core machine at n = 10^4 (25,066 edges, ``t = [1]``, 451
-evaluations): about the time of ``"rk4"`` with step 0.01 (0.4-0.7 s lightly loaded), 20 to
-40 times faster than ``"DOP853"`` (6,485 evaluations).
+evaluations): ~2.2 times the cost of ``"rk4"`` with step 0.01 at equal load (1.1-1.5 s under
+a load of 5-8, ~0.9 s expected at a load of 2) and 36-43 times faster than ``"DOP853"``
+(6,485 evaluations).
 
 Output times may repeat: every method integrates over the distinct times and copies the
 rows back.
