@@ -1,0 +1,723 @@
+"""From desired link rates to motion targets (docs/cosim.md, "Mapping rates to motion").
+
+The controller speaks rates (``W[i, j]`` = desired Poisson rate of the transmission
+``j -> i``); robots need points to drive to. Two mappings turn the rates of one sample into
+targets, and both leave the realised rates to physics and the channel:
+
+- :class:`FormationMapping` (*separation targets*): the rate of a link is a decreasing
+  function of the separation, ``expected_rate(d) = beta(d) Pr(LOS at d) 1[d <= R]``, so a
+  desired rate is a separation ``d* = separation_for_rate(omega)``. Every robot balances its
+  coverage anchor against the separation targets of its links (a weighted least-squares
+  problem solved jointly for the team at every sample, :func:`formation_targets`).
+- :class:`PatrolMapping` (*visit frequencies*): robots keep home sites out of each other's
+  range and raise a link's rate by visiting; a deficit-counter schedule turns contact
+  frequencies into trips (see the class docstring for who visits whom, what happens when
+  the host is away, and how the robot's time maps onto the controller's budget).
+
+Both implement :class:`Mapping`: ``candidates`` (the links the controller may use now and
+their per-edge upper bounds), ``plan`` (once per sample, with the decided rates) and
+``targets`` (every physics step, cheap). The channel enters only through two callables,
+``expected_rate(d)`` and its inverse ``separation_for_rate(omega)``, both vectorised, so the
+mappings are tested without a forest.
+
+Coverage helpers: :func:`coverage_anchors` (deterministic spread-out points, Lloyd
+relaxation towards a centroidal Voronoi tessellation of the box) and
+:func:`coverage_fraction` (share of the box within sensing radius of a robot, on a grid).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from rhcast.errors import ConfigError, InputError
+
+__all__ = [
+    "Mapping", "RateFn", "coverage_anchors", "coverage_fraction", "pair_rates",
+    "FormationMapping", "FormationPlan", "formation_targets", "formation_objective",
+    "PatrolMapping", "PatrolPlan", "visit_hazard", "SUCCESS_MODELS",
+]
+
+#: A vectorised map from separations (m) to rates (1/s), or from rates to separations.
+RateFn = Callable[[np.ndarray], np.ndarray]
+
+#: How :class:`PatrolMapping` converts a desired rate into a contact frequency.
+SUCCESS_MODELS = ("hazard", "probability")
+
+_PLASTIC = 1.324717957244746025960908854  # root of x^3 = x + 1: the R2 low-discrepancy sequence
+
+
+def _box(width, height) -> tuple[float, float]:
+    try:
+        w, h = float(width), float(height)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"width and height must be numbers > 0; got {width!r}, {height!r}") from exc
+    if not (np.isfinite(w) and np.isfinite(h) and w > 0 and h > 0):
+        raise InputError(f"width and height must be finite numbers > 0; got {width!r}, {height!r}")
+    return w, h
+
+
+def _points(p, name: str, n: int | None = None) -> np.ndarray:
+    a = np.asarray(p, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 2 or (n is not None and a.shape[0] != n):
+        want = f"({n}, 2)" if n is not None else "(n, 2)"
+        raise InputError(f"{name} must be an array of shape {want}; got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name} must be finite")
+    return a
+
+
+# ---------------------------------------------------------------------------------- coverage
+def coverage_anchors(n: int, width: float, height: float, *, iterations: int = 80,
+                     samples_per_robot: int = 400) -> np.ndarray:
+    """``n`` spread-out points over the ``width x height`` box (origin at a corner).
+
+    Lloyd's algorithm on a regular grid of sample points: start from the R2 low-discrepancy
+    sequence (deterministic), assign every sample to its nearest point, move each point to
+    the mean of its samples, repeat. The fixed point is a centroidal Voronoi tessellation:
+    each point sits at the centroid of its own cell, which is what minimises the mean
+    squared distance from the box to the nearest robot. The result depends only on ``n``
+    and the box (no randomness), and is cached.
+
+    Args:
+        n: number of points (>= 1).
+        width, height: box size, m.
+        iterations: cap on Lloyd iterations (stops earlier once no point moves by more than
+            1e-6 of the box size).
+        samples_per_robot: density of the sample grid (at least 4000 samples, at most 80000).
+
+    Returns:
+        ``(n, 2)`` points strictly inside the box.
+
+    Raises:
+        InputError: bad ``n`` or box.
+    """
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 1:
+        raise InputError(f"n must be an integer >= 1; got {n!r}")
+    w, h = _box(width, height)
+    return _anchors_cached(int(n), w, h, int(iterations), int(samples_per_robot)).copy()
+
+
+@lru_cache(maxsize=64)
+def _anchors_cached(n: int, w: float, h: float, iterations: int, samples_per_robot: int) -> np.ndarray:
+    total = int(np.clip(samples_per_robot * n, 4000, 80000))
+    nx = max(2, int(round(math.sqrt(total * w / h))))
+    ny = max(2, int(round(total / nx)))
+    gx = (np.arange(nx) + 0.5) * (w / nx)
+    gy = (np.arange(ny) + 0.5) * (h / ny)
+    grid = np.column_stack([np.repeat(gx, ny), np.tile(gy, nx)])
+    k = np.arange(1, n + 1)[:, None]
+    alpha = np.array([1.0 / _PLASTIC, 1.0 / _PLASTIC**2])
+    p = np.mod(0.5 + alpha * k, 1.0) * np.array([w, h])
+    tol = 1e-6 * max(w, h)
+    for _ in range(iterations):
+        _, owner = cKDTree(p).query(grid)
+        counts = np.bincount(owner, minlength=n)
+        sx = np.bincount(owner, weights=grid[:, 0], minlength=n)
+        sy = np.bincount(owner, weights=grid[:, 1], minlength=n)
+        # a point that owns no sample (only possible if n approaches the sample count) stays
+        new = np.where(counts[:, None] > 0, np.column_stack([sx, sy]) / np.maximum(counts, 1)[:, None], p)
+        moved = float(np.max(np.abs(new - p)))
+        p = new
+        if moved <= tol:
+            break
+    p.setflags(write=False)
+    return p
+
+
+def coverage_fraction(positions, width: float, height: float, radius: float, *,
+                      resolution: float | None = None) -> float:
+    """Fraction of the box within ``radius`` of at least one robot, measured on a grid.
+
+    The box is divided into square-ish cells of side about ``resolution``; a cell counts as
+    covered when its centre lies within ``radius`` of a robot. Every robot marks the cells
+    of its bounding window in one vectorised pass, so the cost is ``O(n (radius/res)^2)``,
+    independent of the box area beyond the grid allocation. The grid error is of order
+    ``perimeter(covered) * resolution / area``.
+
+    Args:
+        positions: ``(n, 2)`` robot positions, m (robots outside the box cover what they
+            reach inside it).
+        width, height: box size, m.
+        radius: sensing radius, m (>= 0).
+        resolution: cell size, m; default ``min(radius, width, height) / 20``.
+
+    Returns:
+        Covered fraction in [0, 1].
+    """
+    w, h = _box(width, height)
+    P = _points(positions, "positions")
+    if not (np.isfinite(radius) and radius >= 0):
+        raise InputError(f"radius must be a finite number >= 0; got {radius!r}")
+    if resolution is None:
+        resolution = max(min(radius, w, h) / 20.0, 1e-9 * max(w, h))
+    if not (np.isfinite(resolution) and resolution > 0):
+        raise InputError(f"resolution must be a finite number > 0; got {resolution!r}")
+    if P.shape[0] == 0 or radius == 0:
+        return 0.0
+    nx = max(1, int(round(w / resolution)))
+    ny = max(1, int(round(h / resolution)))
+    cx, cy = w / nx, h / ny
+    kx = int(math.ceil(2 * radius / cx)) + 2
+    ky = int(math.ceil(2 * radius / cy)) + 2
+    ix0 = np.floor((P[:, 0] - radius) / cx).astype(np.int64)
+    iy0 = np.floor((P[:, 1] - radius) / cy).astype(np.int64)
+    ix = ix0[:, None, None] + np.arange(kx)[None, :, None]  # (n, kx, 1)
+    iy = iy0[:, None, None] + np.arange(ky)[None, None, :]  # (n, 1, ky)
+    dx = (ix + 0.5) * cx - P[:, 0, None, None]
+    dy = (iy + 0.5) * cy - P[:, 1, None, None]
+    hit = (dx * dx + dy * dy <= radius * radius) & (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+    grid = np.zeros((nx, ny), dtype=bool)
+    ixb, iyb = np.broadcast_arrays(ix, iy)
+    grid[ixb[hit], iyb[hit]] = True
+    return float(grid.mean())
+
+
+# ---------------------------------------------------------------------------------- protocol
+@runtime_checkable
+class Mapping(Protocol):
+    """What the co-simulation drives: rates in, motion targets out.
+
+    Call order in a run: ``reset()``; then at every sample ``candidates`` (to build the
+    controller's topology), the policy decides, ``plan`` (with the decided rates); and at
+    every physics step ``targets``.
+    """
+
+    def reset(self) -> None:
+        """Forget all schedule state (called before each run)."""
+
+    def candidates(self, positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Links the controller may use on the coming interval.
+
+        Returns:
+            ``(pairs, omega_max)``: ``(L, 2)`` unordered pairs ``i < j`` and ``(L,)`` upper
+            bounds on the rate each pair can physically realise within ``dt``.
+        """
+
+    def plan(self, t: float, positions: np.ndarray, edges: np.ndarray, omega: np.ndarray,
+             dt: float) -> None:
+        """Take the decided rates (``edges`` ``(E, 2)`` of ``(i, j)``, rate ``j -> i``)."""
+
+    def targets(self, t: float, positions: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        """Target point of every robot now, and what each is doing (free text)."""
+
+
+def pair_rates(n: int, edges, omega) -> tuple[np.ndarray, np.ndarray]:
+    """Collapse directed desired rates to one rate per unordered pair: the larger direction.
+
+    The channel is symmetric (while a link is up both directions complete at ``beta(d)``),
+    so a pair must realise the larger of ``omega_ij`` and ``omega_ji``; the other direction
+    then gets at least what it asked for.
+
+    Returns:
+        ``(pairs, rate)``: ``(L, 2)`` pairs ``i < j`` (sorted) and ``(L,)`` rates.
+    """
+    E = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    w = np.asarray(omega, dtype=np.float64).reshape(-1)
+    if E.shape[0] != w.size:
+        raise InputError(f"edges and omega must have the same length; got {E.shape[0]} and {w.size}")
+    if E.size == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
+    lo, hi = np.minimum(E[:, 0], E[:, 1]), np.maximum(E[:, 0], E[:, 1])
+    key = lo * n + hi
+    uniq, inv = np.unique(key, return_inverse=True)
+    rate = np.zeros(uniq.size)
+    np.maximum.at(rate, inv, w)
+    return np.column_stack([uniq // n, uniq % n]), rate
+
+
+# ---------------------------------------------------------------------------------- formation
+def formation_objective(P, anchors, pairs, d_star, *, w_anchor: float, w_link: float) -> float:
+    """The separation-target objective (docs/cosim.md)::
+
+        F(P) = w_anchor sum_i |p_i - a_i|^2 + w_link sum_(i,j) max(0, |p_i - p_j| - d*_ij)^2
+
+    A link only pulls (the hinge): a pair closer than ``d*`` already realises at least its
+    rate, and closer robots cover less, so nothing pushes them apart but their anchors.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    F = w_anchor * float(np.sum((P - anchors) ** 2))
+    if pairs.size:
+        d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
+        F += w_link * float(np.sum(np.maximum(0.0, d - d_star) ** 2))
+    return F
+
+
+def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: float = 100.0,
+                      start=None, max_iter: int = 50, tol: float = 1e-9) -> np.ndarray:
+    """Minimise :func:`formation_objective` over the team's target points.
+
+    Levenberg-Marquardt on the ``2n`` coordinates with the (symmetric positive definite)
+    Gauss-Newton normal matrix assembled densely: ``2 w_a I + 2 w_l sum_active J_l^T J_l``.
+    The objective is continuously differentiable (squared hinge) and the active set settles
+    within a few iterations. No box constraint is needed: projecting every point onto the
+    convex hull of the anchors shortens every anchor offset and every pairwise distance, so
+    a minimiser lies in that hull, inside the box.
+
+    Args:
+        anchors: ``(n, 2)`` anchor points.
+        pairs: ``(L, 2)`` linked pairs.
+        d_star: ``(L,)`` separation targets, m (> 0).
+        w_anchor, w_link: weights (> 0). With one link between two anchors ``D`` apart, the
+            link ends ``(D - d*) / (1 + 2 w_link / w_anchor)`` longer than ``d*``.
+        start: initial points (default: the anchors).
+        max_iter: iteration cap.
+        tol: stop when the relative decrease of the objective falls below ``tol``.
+
+    Returns:
+        ``(n, 2)`` target points.
+    """
+    A = _points(anchors, "anchors")
+    n = A.shape[0]
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    ds = np.asarray(d_star, dtype=np.float64).reshape(-1)
+    if ds.size != pairs.shape[0]:
+        raise InputError(f"d_star must have one entry per pair; got {ds.size} for {pairs.shape[0]} pairs")
+    if not (w_anchor > 0 and w_link > 0):
+        raise InputError(f"w_anchor and w_link must be > 0; got {w_anchor!r}, {w_link!r}")
+    P = A.copy() if start is None else _points(start, "start", n).copy()
+    if pairs.shape[0] == 0:
+        return A.copy()
+    i, j = pairs[:, 0], pairs[:, 1]
+    lam = 1e-3 * w_anchor
+
+    def parts(P):
+        diff = P[i] - P[j]
+        d = np.sqrt(np.sum(diff * diff, axis=1))
+        r = np.maximum(0.0, d - ds)
+        F = w_anchor * float(np.sum((P - A) ** 2)) + w_link * float(np.sum(r * r))
+        return F, diff, d, r
+
+    F, diff, d, r = parts(P)
+    diag = np.arange(2 * n)
+    for _ in range(max_iter):
+        act = r > 0
+        g = 2.0 * w_anchor * (P - A)
+        rr, cc, vv = [diag], [diag], [np.full(2 * n, 2.0 * w_anchor)]
+        if np.any(act):
+            ia, ja = i[act], j[act]
+            u = diff[act] / np.maximum(d[act], 1e-12)[:, None]  # d|p_i - p_j| / dp_i
+            gl = 2.0 * w_link * r[act][:, None] * u
+            g[:, 0] += np.bincount(ia, gl[:, 0], minlength=n) - np.bincount(ja, gl[:, 0], minlength=n)
+            g[:, 1] += np.bincount(ia, gl[:, 1], minlength=n) - np.bincount(ja, gl[:, 1], minlength=n)
+            # Gauss-Newton 2x2 blocks u u^T of every active link, at (ii, jj) with + and (ij, ji) with -
+            uu = (2.0 * w_link * u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+            a_blk = np.concatenate([ia, ja, ia, ja])
+            b_blk = np.concatenate([ia, ja, ja, ia])
+            sgn = np.repeat([1.0, 1.0, -1.0, -1.0], ia.size)
+            pq = np.array([[0, 0], [0, 1], [1, 0], [1, 1]])
+            rr.append((2 * a_blk[:, None] + pq[:, 0]).reshape(-1))
+            cc.append((2 * b_blk[:, None] + pq[:, 1]).reshape(-1))
+            vv.append((sgn[:, None] * np.tile(uu, (4, 1))).reshape(-1))
+        gv = g.reshape(-1)
+        if float(np.max(np.abs(gv))) <= 1e-12 * (1.0 + w_anchor):
+            break
+        H = sp.csc_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(2 * n, 2 * n))
+        while True:
+            # sparse LU: the matrix has one 2x2 block per robot and per active link; dense LAPACK
+            # would also be fast single-threaded but thrashes when BLAS threads share busy cores
+            step = spla.spsolve(H + sp.identity(2 * n, format="csc") * lam, -gv).reshape(n, 2)
+            Pn = P + step
+            Fn, diffn, dn, rn = parts(Pn)
+            if Fn <= F:
+                lam = max(lam * 0.3, 1e-9 * w_anchor)
+                break
+            lam *= 10.0
+            if lam > 1e12 * (w_anchor + w_link):
+                return P
+        decrease = F - Fn
+        P, F, diff, d, r = Pn, Fn, diffn, dn, rn
+        if decrease <= tol * (1.0 + F):
+            break
+    return P
+
+
+@dataclass(frozen=True)
+class FormationPlan:
+    """What :class:`FormationMapping` decided at one sample.
+
+    Attributes:
+        t: sample time.
+        pairs: ``(L, 2)`` pairs that carry a separation target.
+        rate: ``(L,)`` desired pair rate (the larger direction, clipped to the achievable
+            range).
+        d_star: ``(L,)`` separation targets, m.
+        targets: ``(n, 2)`` target points.
+    """
+
+    t: float
+    pairs: np.ndarray = field(repr=False)
+    rate: np.ndarray = field(repr=False)
+    d_star: np.ndarray = field(repr=False)
+    targets: np.ndarray = field(repr=False)
+
+
+class FormationMapping:
+    """Separation targets: robots hold their coverage anchors and close in where rates are wanted.
+
+    At each sample the desired rates are collapsed to one rate per pair (:func:`pair_rates`,
+    the larger direction). A pair whose rate is at least ``omega_floor`` gets the separation
+    target ``d* = separation_for_rate(omega)`` (rates above what ``d_min`` gives are capped
+    there; rates below ``expected_rate(R)`` ask for ``d* = R``, staying in range); smaller
+    rates are ignored, so a link the controller has switched off does not hold robots
+    together. The team's targets minimise :func:`formation_objective`, warm-started from
+    the previous sample's targets.
+
+    Candidate links (:meth:`candidates`) are the pairs within the planning range
+    ``R + 2 v_max dt``: beyond it no pair can come within ``R`` before the next sample. A
+    pair's bound is the rate at the closest separation reachable within ``dt`` when both
+    robots close in at full speed, ``omega_max = expected_rate(max(d - 2 v_max dt, d_min))``.
+
+    Args:
+        anchors: ``(n, 2)`` coverage anchors (e.g. :func:`coverage_anchors`).
+        expected_rate: vectorised ``d -> rate`` (0 beyond ``R``).
+        separation_for_rate: vectorised inverse on ``[expected_rate(R), expected_rate(d_min)]``.
+        R: communication range, m.
+        v_max: robot speed bound, m/s.
+        d_min: closest separation a target may ask for (robot discs plus clearance), m.
+        w_anchor, w_link: objective weights.
+        omega_floor: rates below this (1/s) carry no separation target.
+    """
+
+    def __init__(self, anchors, *, expected_rate: RateFn, separation_for_rate: RateFn, R: float, v_max: float,
+                 d_min: float, w_anchor: float = 1.0, w_link: float = 100.0, omega_floor: float = 1e-3):
+        self.anchors = _points(anchors, "anchors")
+        for name, v in (("R", R), ("v_max", v_max), ("d_min", d_min), ("w_anchor", w_anchor),
+                        ("w_link", w_link)):
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0; got {v!r}")
+        if d_min >= R:
+            raise ConfigError(f"d_min must be below R; got d_min = {d_min!r}, R = {R!r}")
+        if not (np.isfinite(omega_floor) and omega_floor >= 0):
+            raise ConfigError(f"omega_floor must be a finite number >= 0; got {omega_floor!r}")
+        self.n = self.anchors.shape[0]
+        self.expected_rate = expected_rate
+        self.separation_for_rate = separation_for_rate
+        self.R, self.v_max, self.d_min = float(R), float(v_max), float(d_min)
+        self.w_anchor, self.w_link, self.omega_floor = float(w_anchor), float(w_link), float(omega_floor)
+        ends = np.asarray(expected_rate(np.array([self.d_min, self.R])), dtype=np.float64)
+        self.rate_max, self.rate_at_R = float(ends[0]), float(ends[1])
+        if not (self.rate_max > 0 and self.rate_max >= self.rate_at_R >= 0):
+            raise ConfigError(f"expected_rate must be positive and non-increasing on [d_min, R]; got "
+                              f"{self.rate_max!r} at d_min and {self.rate_at_R!r} at R")
+        self.plan_: FormationPlan | None = None
+
+    def reset(self) -> None:
+        """Targets go back to the anchors."""
+        self.plan_ = None
+
+    def planning_range(self, dt: float) -> float:
+        """``R + 2 v_max dt``: pairs farther apart cannot come in range within ``dt``."""
+        return self.R + 2.0 * self.v_max * float(dt)
+
+    def candidates(self, positions, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs within the planning range and the rate each can reach within ``dt``."""
+        P = _points(positions, "positions", self.n)
+        pairs = np.array(sorted(cKDTree(P).query_pairs(self.planning_range(dt))), dtype=np.int64).reshape(-1, 2)
+        if pairs.shape[0] == 0:
+            return pairs, np.zeros(0)
+        d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
+        reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
+        return pairs, np.asarray(self.expected_rate(reach), dtype=np.float64)
+
+    def separations(self, rate) -> np.ndarray:
+        """Separation targets for pair rates (capped to ``[d_min, R]``)."""
+        w = np.asarray(rate, dtype=np.float64)
+        out = np.full(w.shape, self.R)
+        mid = w > self.rate_at_R
+        top = w >= self.rate_max
+        out[top] = self.d_min
+        inner = mid & ~top
+        if np.any(inner):
+            out[inner] = np.clip(np.asarray(self.separation_for_rate(w[inner]), dtype=np.float64), self.d_min, self.R)
+        return out
+
+    def plan(self, t: float, positions, edges, omega, dt: float) -> FormationPlan:
+        """Separation targets for the decided rates and the team's new target points."""
+        pairs, rate = pair_rates(self.n, edges, omega)
+        keep = rate >= max(self.omega_floor, 1e-300)
+        pairs, rate = pairs[keep], rate[keep]
+        d_star = self.separations(rate)
+        start = self.plan_.targets if self.plan_ is not None else None
+        P = formation_targets(self.anchors, pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link, start=start)
+        self.plan_ = FormationPlan(t=float(t), pairs=pairs, rate=np.minimum(rate, self.rate_max), d_star=d_star,
+                                   targets=P)
+        return self.plan_
+
+    def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
+        """The last plan's targets (the anchors before the first plan)."""
+        if self.plan_ is None:
+            return self.anchors.copy(), ["anchor"] * self.n
+        linked = np.zeros(self.n, dtype=bool)
+        linked[self.plan_.pairs.reshape(-1)] = True
+        return self.plan_.targets, ["formation" if k else "anchor" for k in linked]
+
+
+# ---------------------------------------------------------------------------------- patrol
+def visit_hazard(expected_rate: RateFn, *, tau_c: float, contact_distance: float, R: float, speed: float,
+                 nodes: int = 64) -> float:
+    """Expected hazard integral of one visit, ``H = int rate dt`` over the visit.
+
+    The visitor drives in from range ``R`` to ``contact_distance``, dwells ``tau_c`` there,
+    and drives out again; at speed ``v`` the in-range legs contribute
+    ``(2 / v) int_{d_c}^{R} expected_rate(s) ds`` (Gauss-Legendre), the dwell
+    ``tau_c expected_rate(d_c)``. With ``R -> d_c`` this is the ``beta tau_c`` of a bare
+    contact.
+    """
+    dwell = tau_c * float(np.asarray(expected_rate(np.array([contact_distance])))[0])
+    if R <= contact_distance:
+        return dwell
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    s = 0.5 * (R - contact_distance) * (x + 1.0) + contact_distance
+    legs = 0.5 * (R - contact_distance) * float(np.sum(w * np.asarray(expected_rate(s), dtype=np.float64)))
+    return dwell + 2.0 * legs / speed
+
+
+@dataclass(frozen=True)
+class PatrolPlan:
+    """What :class:`PatrolMapping` decided at one sample.
+
+    Attributes:
+        t: sample time.
+        pairs: ``(L, 2)`` candidate pairs ``i < j`` (the home graph).
+        rate: ``(L,)`` desired pair rate (the larger direction).
+        frequency: ``(L,)`` contact frequency the pair needs, 1/s (before scaling).
+        visits: ``(n, n)`` visit frequency ``f[i, j]`` of robot ``i`` to ``j``'s site after
+            scaling, 1/s.
+        load: ``(n,)`` share of each robot's time the unscaled visits would take.
+        scale: ``(L,)`` factor applied to each pair's frequency to fit every robot's time.
+    """
+
+    t: float
+    pairs: np.ndarray = field(repr=False)
+    rate: np.ndarray = field(repr=False)
+    frequency: np.ndarray = field(repr=False)
+    visits: np.ndarray = field(repr=False)
+    load: np.ndarray = field(repr=False)
+    scale: np.ndarray = field(repr=False)
+
+
+class PatrolMapping:
+    """Visit frequencies: robots guard home sites and raise a link's rate by visiting.
+
+    **Contacts.** A visit from ``i`` to ``j`` takes ``c_ij = travel_ij + tau_c``: the round
+    trip between the homes at ``speed`` (straight-line distance times ``detour``, for the
+    trees) and a dwell of ``tau_c`` at ``contact_distance`` from ``j``'s site. Its expected
+    hazard is ``H_ij`` (:func:`visit_hazard`: the dwell plus the in-range legs), so the
+    contact succeeds with ``p_ij = 1 - exp(-H_ij)``.
+
+    **Frequencies.** A pair needs contacts at ``f_ij = omega_ij / H_ij`` (``success =
+    "hazard"``, default) or ``f_ij = omega_ij / p_ij`` (``"probability"``). The first
+    matches the Poisson semantics of the controller: ``k`` contacts fail together with
+    probability ``(1 - p)^k = exp(-k H)``, the same as a constant rate whose integral is
+    ``k H``; the second counts expected successful contacts and over-visits by the factor
+    ``H / p`` (the two agree as ``H -> 0``). ``omega_ij`` is the larger direction of the
+    pair (a contact serves both).
+
+    **Who visits whom.** The pair's contacts are shared in proportion to the directed
+    demands: ``i`` visits ``j`` at ``f_ij omega_ij / (omega_ij + omega_ji)`` (the receiver
+    goes to the sender; a symmetric link budget splits evenly).
+
+    **Time budget.** Robot ``i``'s load is ``L_i = sum_j f[i, j] c_ij``; it must stay within
+    ``utilisation`` (< 1: the schedule needs slack to wait for hosts). A pair's frequency is
+    scaled by ``min(1, u / L_i, u / L_j)``, which brings every load within ``u``. The
+    controller's budget models have unit edge weights; the exact time budget is the weighted
+    ``sum_j omega_ij c_ij / H_ij <= u``, so pick ``mu`` near ``u H / c`` for typical ``c``,
+    and the scaling absorbs the rest (it shows in the realised-rate accounting).
+
+    **Schedule.** Deficit counters: ``D[i, j]`` grows by ``f[i, j]`` per second (capped at
+    ``credit_cap``). A robot is *free* when it is at home, not visiting and hosting nobody.
+    At every call of :meth:`targets` the due visits (``D >= 1``) are dispatched in order of
+    decreasing deficit, each to a host that is not away (at home, possibly already hosting);
+    dispatching spends one credit and *locks* the host, which may not leave until the
+    visitor's dwell ends. So a visitor never finds its host away; a visit due to a host
+    that is away waits (its credit keeps growing up to the cap), which lowers the realised
+    rate below the desired one. A visitor that has not arrived after
+    ``3 x`` its expected travel time (a robot stuck on trees) gives up and goes home.
+
+    Candidate links (:meth:`candidates`) are the pairs whose homes are within
+    ``visit_range``; a pair's bound is its rate when both robots spend all their ``u`` on
+    visiting each other, ``omega_max = 2 u H_ij / c_ij`` (hazard) or ``2 u p_ij / c_ij``.
+
+    Args:
+        homes: ``(n, 2)`` home sites.
+        expected_rate: vectorised ``d -> rate``.
+        R: communication range, m.
+        speed: cruise speed used for travel times, m/s.
+        tau_c: dwell per contact, s.
+        contact_distance: distance from the host's site at which the visitor dwells, m.
+        visit_range: largest home distance of a candidate pair, m.
+        detour: travel-time factor over the straight line (trees), >= 1.
+        utilisation: share of a robot's time visits may use, in (0, 1].
+        success: one of :data:`SUCCESS_MODELS`.
+        credit_cap: largest deficit a pair can build up, >= 1.
+        arrive_tol: a visitor has arrived within this distance of its dwell point, m.
+    """
+
+    def __init__(self, homes, *, expected_rate: RateFn, R: float, speed: float, tau_c: float,
+                 contact_distance: float, visit_range: float, detour: float = 1.3, utilisation: float = 0.8,
+                 success: str = "hazard", credit_cap: float = 2.0, arrive_tol: float = 0.75):
+        self.homes = _points(homes, "homes")
+        self.n = n = self.homes.shape[0]
+        for name, v in (("R", R), ("speed", speed), ("tau_c", tau_c), ("contact_distance", contact_distance),
+                        ("visit_range", visit_range), ("arrive_tol", arrive_tol)):
+            if not (np.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a finite number > 0; got {v!r}")
+        if not (np.isfinite(detour) and detour >= 1):
+            raise ConfigError(f"detour must be a finite number >= 1; got {detour!r}")
+        if not (0 < utilisation <= 1):
+            raise ConfigError(f"utilisation must be in (0, 1]; got {utilisation!r}")
+        if success not in SUCCESS_MODELS:
+            raise ConfigError(f"success must be one of {', '.join(SUCCESS_MODELS)}; got {success!r}")
+        if not (np.isfinite(credit_cap) and credit_cap >= 1):
+            raise ConfigError(f"credit_cap must be a finite number >= 1; got {credit_cap!r}")
+        if contact_distance >= R:
+            raise ConfigError(f"contact_distance must be below R; got {contact_distance!r} >= R = {R!r}")
+        self.R, self.speed, self.tau_c = float(R), float(speed), float(tau_c)
+        self.contact_distance, self.detour = float(contact_distance), float(detour)
+        self.utilisation, self.success, self.credit_cap = float(utilisation), success, float(credit_cap)
+        self.arrive_tol = float(arrive_tol)
+        pairs = np.array(sorted(cKDTree(self.homes).query_pairs(float(visit_range))), dtype=np.int64).reshape(-1, 2)
+        self.pairs = pairs
+        dist = np.linalg.norm(self.homes[pairs[:, 0]] - self.homes[pairs[:, 1]], axis=1) if pairs.size else np.zeros(0)
+        self.home_distance = dist
+        self.H = visit_hazard(expected_rate, tau_c=self.tau_c, contact_distance=self.contact_distance, R=self.R,
+                              speed=self.speed)
+        self.p_contact = 1.0 - math.exp(-self.H)
+        self.per_contact = self.H if success == "hazard" else self.p_contact
+        # round trip in the forest: the dwell point is contact_distance short of the host's site
+        self.travel = 2.0 * self.detour * np.maximum(dist - self.contact_distance, 0.0) / self.speed
+        self.cost = self.travel + self.tau_c
+        self._cost = np.zeros((n, n))
+        if pairs.size:
+            self._cost[pairs[:, 0], pairs[:, 1]] = self.cost
+            self._cost[pairs[:, 1], pairs[:, 0]] = self.cost
+        self.reset()
+
+    # ---------------------------------------------------------------- state
+    def reset(self) -> None:
+        """Everyone at home, no credits, no visits."""
+        n = self.n
+        self.credit = np.zeros((n, n))
+        self.visits = np.zeros((n, n))
+        self.mode = np.zeros(n, dtype=np.int64)  # 0 home, 1 outbound, 2 dwell, 3 inbound
+        self.peer = np.full(n, -1, dtype=np.int64)  # host of a visitor
+        self.until = np.zeros(n)  # dwell end (mode 2) or give-up time (mode 1)
+        self.hosting = np.zeros(n, dtype=np.int64)  # visitors committed to this host
+        self.t_last: float | None = None
+        self.plan_: PatrolPlan | None = None
+        self.completed = np.zeros((n, n), dtype=np.int64)  # finished dwells, visitor x host
+
+    def omega_max(self) -> np.ndarray:
+        """Per-pair rate when both robots spend their whole ``utilisation`` on each other."""
+        return 2.0 * self.utilisation * self.per_contact / self.cost
+
+    def candidates(self, positions, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The home graph and :meth:`omega_max` (fixed: homes do not move)."""
+        return self.pairs.copy(), self.omega_max()
+
+    def frequencies(self, edges, omega) -> PatrolPlan:
+        """Visit frequencies for decided rates (no state change)."""
+        n = self.n
+        E = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        w = np.asarray(omega, dtype=np.float64).reshape(-1)
+        Wd = np.zeros((n, n))
+        if E.size:
+            np.maximum.at(Wd, (E[:, 0], E[:, 1]), np.maximum(w, 0.0))
+        pi, pj = self.pairs[:, 0], self.pairs[:, 1]
+        a, b = Wd[pi, pj], Wd[pj, pi]  # omega_ij (j -> i, i receives) and omega_ji
+        rate = np.maximum(a, b)
+        f = rate / self.per_contact
+        tot = a + b
+        share_i = np.where(tot > 0, a / np.where(tot > 0, tot, 1.0), 0.5)
+        F = np.zeros((n, n))
+        F[pi, pj] = f * share_i
+        F[pj, pi] = f * (1.0 - share_i)
+        load = np.sum(F * self._cost, axis=1)
+        s = np.minimum(1.0, self.utilisation / np.maximum(load, 1e-300))
+        scale = np.minimum(s[pi], s[pj]) if pi.size else np.zeros(0)
+        V = np.zeros((n, n))
+        V[pi, pj] = F[pi, pj] * scale
+        V[pj, pi] = F[pj, pi] * scale
+        return PatrolPlan(t=0.0, pairs=self.pairs, rate=rate, frequency=f, visits=V, load=load, scale=scale)
+
+    def plan(self, t: float, positions, edges, omega, dt: float) -> PatrolPlan:
+        """Re-plan the visit frequencies from the decided rates (counters carry over)."""
+        p = self.frequencies(edges, omega)
+        self.plan_ = PatrolPlan(t=float(t), pairs=p.pairs, rate=p.rate, frequency=p.frequency, visits=p.visits,
+                                load=p.load, scale=p.scale)
+        self.visits = p.visits
+        return self.plan_
+
+    def _dwell_point(self, i: int, j: int) -> np.ndarray:
+        v = self.homes[i] - self.homes[j]
+        nv = float(np.hypot(v[0], v[1]))
+        u = v / nv if nv > 0 else np.array([1.0, 0.0])
+        return self.homes[j] + self.contact_distance * u
+
+    def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
+        """Advance the schedule to time ``t`` and return every robot's target.
+
+        Credits accrue over the time since the previous call; visitors that reached their
+        dwell point start dwelling, finished dwells release their host and head home, and
+        due visits are dispatched.
+        """
+        P = _points(positions, "positions", self.n)
+        t = float(t)
+        gap = 0.0 if self.t_last is None else max(0.0, t - self.t_last)
+        self.t_last = t
+        if gap > 0:
+            np.minimum(self.credit + self.visits * gap, self.credit_cap, out=self.credit)
+        for i in np.flatnonzero(self.mode == 1):
+            j = int(self.peer[i])
+            if np.linalg.norm(P[i] - self._dwell_point(i, j)) <= self.arrive_tol:
+                self.mode[i], self.until[i] = 2, t + self.tau_c
+            elif t >= self.until[i]:  # stuck: give up, free the host
+                self.mode[i] = 3
+                self.hosting[j] -= 1
+        for i in np.flatnonzero((self.mode == 2) & (self.until <= t)):
+            j = int(self.peer[i])
+            self.mode[i] = 3
+            self.hosting[j] -= 1
+            self.completed[i, j] += 1
+        at_home = np.linalg.norm(P - self.homes, axis=1) <= self.arrive_tol
+        back = (self.mode == 3) & at_home
+        self.mode[back] = 0
+        self.peer[back] = -1
+        self._dispatch(t, at_home)
+        T = self.homes.copy()
+        modes = ["home"] * self.n
+        for i in np.flatnonzero(self.mode != 0):
+            if self.mode[i] in (1, 2):
+                j = int(self.peer[i])
+                T[i] = self._dwell_point(i, j)
+                modes[i] = f"visit:{j}"
+            else:
+                modes[i] = "return"
+        for i in np.flatnonzero((self.mode == 0) & (self.hosting > 0)):
+            modes[i] = "host"
+        return T, modes
+
+    def _dispatch(self, t: float, at_home: np.ndarray) -> None:
+        due_i, due_j = np.nonzero(self.credit >= 1.0)
+        if due_i.size == 0:
+            return
+        order = np.lexsort((due_j, due_i, -self.credit[due_i, due_j]))
+        for k in order:
+            i, j = int(due_i[k]), int(due_j[k])
+            free = self.mode[i] == 0 and self.hosting[i] == 0 and at_home[i]
+            host_there = self.mode[j] == 0 and at_home[j]
+            if not (free and host_there):
+                continue
+            self.mode[i], self.peer[i] = 1, j
+            self.until[i] = t + 3.0 * max(self._cost[i, j] - self.tau_c, 1.0) / 2.0
+            self.hosting[j] += 1
+            self.credit[i, j] -= 1.0
