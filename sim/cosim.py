@@ -1,0 +1,466 @@
+"""The co-simulation loop: a policy's rates become motion, physics and trees decide what is sent.
+
+Two clocks (docs/cosim.md): physics steps of ``h = 1 / physics_hz`` and controller samples
+every ``dt = steps_per_sample * h``. At every sample ``t_k``:
+
+1. the informed state ``X(t_k)`` is sampled;
+2. the mapping lists the candidate links and their per-edge bounds ``omega_max`` (pairs
+   within the planning range ``R + 2 v_max dt`` for separation targets; the home graph
+   for visits) and the policy decides rates on them (:class:`rhcast.control.policy.Topology`);
+3. the mapping turns the decided rates into motion targets.
+
+At every physics step ``[t, t + h)``: the channel evaluates every in-range pair's line of
+sight at the positions of ``t`` and holds ``rate = beta(d) * LOS`` over the step;
+transmissions over the step are drawn exactly (relays inside the step included); the
+realised hazard ``rate * h`` is added to each decision edge's interval integral; then the
+robots drive one step towards their targets.
+
+Everything observable is emitted as :mod:`rhcast.records` records, in time order, to the
+observers (``RunInfo`` first, ``Summary`` last); ``sim`` never imports ``logs``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from rhcast import records as rec
+from rhcast.comms import moment_closure
+from rhcast.control.decision import Decision
+from rhcast.control.mapping import FormationMapping, Mapping, PatrolMapping, coverage_anchors, coverage_fraction
+from rhcast.control.policy import Topology
+from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, reliability_from_intervals
+from rhcast.errors import ConfigError, InputError
+from rhcast.sim.scenario import POLICIES, ScenarioConfig
+
+__all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer"]
+
+#: Shares of the team at which the time to inform is reported.
+INFORM_LEVELS = (0.2, 0.4, 0.6, 0.8, 1.0)
+
+Observer = Callable[[rec.Record], None]
+
+
+class CoveragePolicy:
+    """No communication-aware motion: every candidate rate is 0, robots keep to their anchors.
+
+    A :class:`~rhcast.control.policy.Policy`; its decisions predict nothing (``q`` is NaN).
+
+    Args:
+        n: number of robots.
+        dt: sample period (s).
+    """
+
+    def __init__(self, n: int, *, dt: float):
+        self.n = int(n)
+        self.dt = float(dt)
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def decide(self, t: float, x, *, topology: Topology | None = None) -> Decision:
+        """Zero rates on every candidate link."""
+        E = 0 if topology is None else topology.n_edges
+        z = np.zeros(self.n)
+        return Decision(t=float(t), W=np.zeros((self.n, self.n)), omega=np.zeros(E), status="optimal", slack=0.0,
+                        q=np.full(self.n, np.nan), target=z, cost=0.0, iterations=0, solve_time=0.0,
+                        message="coverage only")
+
+
+@dataclass(frozen=True)
+class CosimResult:
+    """Outcome of one co-simulation run.
+
+    Attributes:
+        scenario, policy: names.
+        seed: the run's root seed.
+        n: robots.
+        informed_times: ``(n,)`` time each robot was informed (``inf`` if never; 0 for the
+            source).
+        t_inform: time at which ``20/40/60/80/100 %`` of the team was informed (``None``
+            if never within the run).
+        t_end: simulated broadcast seconds (after the warm-up).
+        coverage: time average of the covered share of the box over the sample times.
+        coverage_trace: ``(K,)`` covered share at every sample.
+        rate: realised against desired rates (:class:`~rhcast.control.realised.RateRatio`).
+        reliability: predicted ``q`` against outcomes
+            (:class:`~rhcast.control.realised.ReliabilityTable`; empty for policies that
+            predict nothing).
+        status_counts: decisions by status.
+        n_transmissions: transmissions that informed a robot.
+        wall_time: wall-clock seconds of the broadcast phase.
+        realtime_factor: ``t_end / wall_time``.
+        timings: wall-clock seconds by part (``physics``, ``los``, ``channel``,
+            ``controller``, ``mapping``, ``bounds``, ``observers``, ``warmup``, ``setup``).
+        complete: every robot informed.
+    """
+
+    scenario: str
+    policy: str
+    seed: int
+    n: int
+    informed_times: np.ndarray = field(repr=False)
+    t_inform: tuple
+    t_end: float
+    coverage: float
+    coverage_trace: np.ndarray = field(repr=False)
+    rate: RateRatio = field(repr=False)
+    reliability: ReliabilityTable = field(repr=False)
+    status_counts: dict
+    n_transmissions: int
+    wall_time: float
+    realtime_factor: float
+    timings: dict = field(repr=False)
+    complete: bool
+
+    @property
+    def broadcast_time(self) -> float:
+        """Time at which the last robot was informed (``inf`` if some never was)."""
+        return float(np.max(self.informed_times))
+
+    def metrics(self) -> dict[str, Any]:
+        """Everything but the wall-clock figures: a pure function of the config and the seed."""
+        rr = self.rate
+        return {
+            "scenario": self.scenario, "policy": self.policy, "seed": self.seed, "n": self.n,
+            "t_inform": [None if v is None else float(v) for v in self.t_inform],
+            "t_end": float(self.t_end), "complete": bool(self.complete),
+            "coverage": float(self.coverage),
+            "rate_ratio": {"pooled": _num(rr.pooled), "p10": _num(rr.p10), "median": _num(rr.median),
+                           "p90": _num(rr.p90), "n_links": rr.n_links, "desired": float(rr.desired),
+                           "realised": float(rr.realised)},
+            "status_counts": dict(self.status_counts), "n_transmissions": int(self.n_transmissions),
+            "reliability": self.reliability.rows(),
+        }
+
+    def to_json(self) -> dict[str, Any]:
+        """The command line's JSON object: :meth:`metrics` plus ``wall_time`` and ``realtime_factor``."""
+        out = self.metrics()
+        out["wall_time"] = float(self.wall_time)
+        out["realtime_factor"] = _num(self.realtime_factor)
+        return out
+
+
+def _num(v: float) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def inform_times(informed_times: np.ndarray, levels: Sequence[float] = INFORM_LEVELS) -> tuple:
+    """Time at which each share of the team was informed (``None`` if never)."""
+    T = np.sort(np.asarray(informed_times, dtype=np.float64))
+    n = T.size
+    out = []
+    for lv in levels:
+        k = max(1, int(math.ceil(lv * n - 1e-9)))
+        out.append(float(T[k - 1]) if np.isfinite(T[k - 1]) else None)
+    return tuple(out)
+
+
+# ---------------------------------------------------------------------------------- building
+def channel_model(config: ScenarioConfig):
+    """The :class:`rhcast.comms.channel.ChannelModel` of a scenario (mean tree radius for the closed form)."""
+    from rhcast.comms.channel import ChannelModel, make_beta
+
+    ch = config.channel
+    beta = (make_beta("constant", beta0=ch.beta) if ch.beta_model == "constant"
+            else make_beta("exponential", beta0=ch.beta, length=ch.decay_length))
+    rho = float(config.forest.radius.moment(1))
+    d_min = 2.0 * config.robots.radius + config.mapping.gap
+    return ChannelModel(beta=beta, density=config.forest.density, radius=rho, R=ch.range,
+                        robot_radius=config.robots.radius, d_min=d_min)
+
+
+def _free_points(forest, points: np.ndarray, radius: float, clearance: float) -> np.ndarray:
+    """Move points that a robot disc cannot occupy out of the trees they overlap (radially)."""
+    P = np.array(points, dtype=np.float64)
+    if forest.n_trees == 0:
+        return P
+    for _ in range(8):  # a point pushed out of one tree may land in a neighbour: repeat
+        gap = forest.clearance(P, radius)
+        bad = np.flatnonzero(gap < clearance)
+        if bad.size == 0:
+            break
+        _, k = forest.kdtree.query(P[bad])
+        c, r = forest.centers[k], forest.radii[k]
+        v = P[bad] - c
+        nv = np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
+        P[bad] = c + v / nv * (r + radius + clearance + 1e-6)[:, None]
+    lo = radius + clearance
+    P[:, 0] = np.clip(P[:, 0], lo, forest.width - lo)
+    P[:, 1] = np.clip(P[:, 1], lo, forest.height - lo)
+    return P
+
+
+def build_mapping(config: ScenarioConfig, channel, forest) -> Mapping:
+    """The scenario's mapping, with anchors (or homes) moved out of this forest's trees."""
+    n = config.robots.count
+    anchors = coverage_anchors(n, config.forest.width, config.forest.height)
+    anchors = _free_points(forest, anchors, config.robots.radius, max(config.robots.clearance, 0.1))
+    m = config.mapping
+    if m.kind == "formation":
+        return FormationMapping(anchors, expected_rate=channel.expected_rate,
+                                separation_for_rate=lambda w: channel.separation_for_rate(w, clip=True),
+                                R=channel.R, v_max=config.robots.max_speed, d_min=channel.d_min,
+                                w_anchor=m.w_anchor, w_link=m.w_link, omega_floor=m.omega_floor)
+    return PatrolMapping(anchors, expected_rate=channel.expected_rate, R=channel.R,
+                         speed=config.robots.max_speed, tau_c=m.tau_c, contact_distance=m.contact_distance,
+                         visit_range=config.visit_range(), detour=m.detour, utilisation=m.utilisation,
+                         success=m.success, credit_cap=m.credit_cap)
+
+
+def build_policy(config: ScenarioConfig, n: int):
+    """The scenario's policy (``rhc``, ``open-loop`` or ``coverage``)."""
+    p = config.policy
+    if p.kind == "coverage":
+        return CoveragePolicy(n, dt=p.dt)
+    from rhcast.control import OpenLoop, RecedingHorizonController
+
+    if p.kind == "open-loop":
+        return OpenLoop(n=n, mu=p.mu, budget=p.budget, dt=p.dt, omega_min=p.omega_min)
+    return RecedingHorizonController(n=n, mu=p.mu, r=p.r, dt=p.dt, budget=p.budget, predictor=p.predictor,
+                                     constraint=p.constraint, omega_min=p.omega_min,
+                                     slack_weight=p.slack_weight, max_iter=p.max_iter)
+
+
+def _policy_name(policy) -> str:
+    return getattr(policy, "name", type(policy).__name__)
+
+
+class _Clock:
+    """Wall-clock seconds by part."""
+
+    PARTS = ("setup", "warmup", "physics", "los", "channel", "controller", "mapping", "coverage", "bounds",
+             "observers")
+
+    def __init__(self):
+        self.s = dict.fromkeys(self.PARTS, 0.0)
+
+
+class CoSimulation:
+    """A scenario's closed loop: policy, mapping, robots in the forest, channel.
+
+    Args:
+        config: the :class:`~rhcast.sim.scenario.ScenarioConfig`.
+        policy: a :class:`~rhcast.control.policy.Policy` to use instead of the one the
+            config names (its ``dt`` must equal ``config.policy.dt``).
+        policy_name: name reported for a custom ``policy`` (default its class name).
+
+    Example:
+        >>> from rhcast.sim.scenario import load_scenario
+        >>> cfg = load_scenario("forest-formation", overrides={"run": {"duration": 5.0}})
+        >>> result = CoSimulation(cfg).run(seed=1)   # doctest: +SKIP
+    """
+
+    def __init__(self, config: ScenarioConfig, *, policy=None, policy_name: str | None = None):
+        if not isinstance(config, ScenarioConfig):
+            raise InputError(f"config must be a ScenarioConfig; got {type(config).__name__}")
+        if policy is not None and abs(float(getattr(policy, "dt", np.nan)) - config.policy.dt) > 1e-12:
+            raise InputError(f"policy.dt must equal config.policy.dt = {config.policy.dt}; "
+                             f"got {getattr(policy, 'dt', None)!r}")
+        self.config = config
+        self._policy = policy
+        self.policy_name = policy_name or (config.policy.kind if policy is None else _policy_name(policy))
+
+    def run(self, *, seed: int | None = None, observers: Iterable[Observer] = (),
+            progress: Callable[[float, float], None] | None = None) -> CosimResult:
+        """Run the scenario once.
+
+        Args:
+            seed: root seed (default ``config.run.seed``); forest, placement and channel
+                draws all derive from it.
+            observers: callables receiving every :mod:`rhcast.records` record in time order.
+            progress: called as ``progress(t, duration)`` at every sample.
+
+        Returns:
+            The :class:`CosimResult`.
+
+        Raises:
+            ConfigError: the world cannot be built (e.g. robots cannot be placed).
+        """
+        from rhcast.comms.channel import LinkLayer, transmit
+        from rhcast.sim.world import World
+
+        cfg = self.config
+        seed = cfg.run.seed if seed is None else int(seed)
+        if seed < 0:
+            raise InputError(f"seed must be an integer >= 0; got {seed}")
+        obs = list(observers)
+        clock = _Clock()
+        tick = time.perf_counter
+
+        def emit(record: rec.Record) -> None:
+            t_obs = tick()
+            for o in obs:
+                o(record)
+            clock.s["observers"] += tick() - t_obs
+
+        start = tick()
+        world = World(cfg)
+        world.reset(seed=seed)
+        forest = world.forest
+        n = cfg.robots.count
+        channel = channel_model(cfg)
+        mapping = build_mapping(cfg, channel, forest)
+        policy = self._policy if self._policy is not None else build_policy(cfg, n)
+        policy.reset()
+        mapping.reset()
+        h = cfg.h
+        S = cfg.steps_per_sample
+        dt = S * h
+        plan_range = (mapping.planning_range(dt) if isinstance(mapping, FormationMapping) else channel.R)
+        layer = LinkLayer(forest.centers, forest.radii, R=channel.R, beta=channel.beta, planning_range=plan_range)
+        rng = world.channel_rng
+        predicts = not isinstance(policy, CoveragePolicy) and cfg.policy.kind == "rhc"
+        bounds_on = cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
+        clock.s["setup"] = tick() - start
+        if obs:
+            emit(rec.RunInfo(kind="cosim", scenario=cfg.name, seed=seed, config=cfg.to_dict(), n=n,
+                             policy=self.policy_name))
+            emit(forest.to_record())
+
+        # warm-up: drive to the anchors / homes, no channel, no records
+        t_w = tick()
+        P = world.positions
+        targets, modes = mapping.targets(0.0, P)
+        world.set_targets(targets)
+        for _ in range(int(round(cfg.run.warmup * cfg.physics_hz))):
+            world.step()
+        mapping.reset()
+        clock.s["warmup"] = tick() - t_w
+
+        run_start = tick()
+        informed = np.zeros(n, dtype=bool)
+        informed[cfg.source] = True
+        T = np.where(informed, 0.0, np.inf)
+        K = max(1, int(math.ceil(cfg.run.duration / dt - 1e-9)))
+        rec_every = max(1, int(round(cfg.physics_hz / cfg.run.record_hz)))
+        W_box, H_box = cfg.forest.width, cfg.forest.height
+        cov_trace: list[float] = []
+        intervals: list[rec.IntervalRates] = []
+        status_counts: dict[str, int] = {}
+        n_tx = 0
+        step_index = 0
+        last_targets: np.ndarray | None = None
+        last_modes: list[str] | None = None
+        t_end = 0.0
+        P = world.positions
+        for k in range(K):
+            t0 = k * dt
+            if progress is not None:
+                progress(t0, cfg.run.duration)
+            t_c = tick()
+            cov_trace.append(coverage_fraction(P, W_box, H_box, cfg.mapping.sensing_radius,
+                                               resolution=cfg.mapping.coverage_resolution))
+            clock.s["coverage"] += tick() - t_c
+            if obs:
+                emit(rec.Informed(t=t0, informed=informed.copy()))
+            if cfg.run.stop_when_informed and informed.all():
+                break
+            # the sample: candidates, decision, plan
+            t_m = tick()
+            pairs, wmax = mapping.candidates(P, dt)
+            clock.s["mapping"] += tick() - t_m
+            rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+            cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+            ub = np.concatenate([wmax, wmax])
+            topo = Topology(n=n, rows=rows, cols=cols, omega_max=ub)
+            t_p = tick()
+            decision = policy.decide(t0, informed.astype(np.int64), topology=topo)
+            clock.s["controller"] += tick() - t_p
+            W = np.asarray(decision.W)
+            omega = W[rows, cols] if rows.size else np.zeros(0)
+            status_counts[decision.status] = status_counts.get(decision.status, 0) + 1
+            edges = np.column_stack([rows, cols]).astype(np.int64)
+            bounds = None
+            if bounds_on and not informed.all():
+                t_b = tick()
+                lo, up = moment_closure.expected_informed_bounds(W, informed.astype(np.int64), [dt], method="rk4",
+                                                                 step=dt / 8)
+                bounds = np.array([lo[0], up[0]])
+                clock.s["bounds"] += tick() - t_b
+            q_pred = np.asarray(decision.q, dtype=np.float64) if predicts else np.full(n, np.nan)
+            if obs:
+                emit(rec.DecisionRecord(t=t0, edges=edges, omega=omega, status=decision.status,
+                                        slack=float(decision.slack), cost=float(decision.cost),
+                                        iterations=int(decision.iterations), solve_time=float(decision.solve_time),
+                                        q=np.asarray(decision.q, dtype=np.float64),
+                                        target=np.asarray(decision.target, dtype=np.float64),
+                                        message=str(decision.message), informed_bounds=bounds))
+            t_m = tick()
+            mapping.plan(t0, P, edges, omega, dt)
+            clock.s["mapping"] += tick() - t_m
+            edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
+            realised = np.zeros(rows.size)
+            start_state = informed.copy()
+            for s in range(S):
+                t = t0 + s * h
+                t_m = tick()
+                targets, modes = mapping.targets(t, P)
+                if last_targets is None or not np.array_equal(targets, last_targets):
+                    world.set_targets(targets)
+                    last_targets = targets.copy()
+                clock.s["mapping"] += tick() - t_m
+                if obs and (s == 0 or modes != last_modes):
+                    emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
+                last_modes = modes
+                t_l = tick()
+                links = layer.update(P)
+                clock.s["los"] += tick() - t_l
+                if obs and step_index % rec_every == 0:
+                    emit(rec.Poses(t=t, positions=P, velocities=world.velocities))
+                    emit(links.to_record(t))
+                t_x = tick()
+                lp = links.pairs
+                if lp.size and edge_code.size:
+                    codes = lp[:, 0] * n + lp[:, 1]
+                    pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
+                    realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
+                if not informed.all():
+                    up = links.rate > 0
+                    if np.any(informed[lp[up, 0]] != informed[lp[up, 1]]):
+                        tx = transmit(informed, lp, links.rate, h, rng=rng)
+                        if len(tx):
+                            informed[tx.receiver] = True
+                            T[tx.receiver] = t + tx.time
+                            n_tx += len(tx)
+                            if obs:
+                                for r in tx.records(t):
+                                    emit(r)
+                clock.s["channel"] += tick() - t_x
+                t_w = tick()
+                world.step()
+                P = world.positions
+                clock.s["physics"] += tick() - t_w
+                step_index += 1
+            t_end = t0 + dt
+            interval = rec.IntervalRates(t0=t0, t1=t_end, edges=edges, desired=omega * dt, realised=realised,
+                                         q_pred=q_pred, uninformed_at_start=~start_state,
+                                         uninformed_at_end=~informed)
+            intervals.append(interval)
+            if obs:
+                emit(interval)
+        else:
+            if obs:
+                emit(rec.Informed(t=t_end, informed=informed.copy()))
+        wall = tick() - run_start
+        result = CosimResult(
+            scenario=cfg.name, policy=self.policy_name, seed=seed, n=n, informed_times=T,
+            t_inform=inform_times(T), t_end=float(t_end),
+            coverage=float(np.mean(cov_trace)) if cov_trace else float("nan"),
+            coverage_trace=np.array(cov_trace), rate=rate_ratio(intervals),
+            reliability=reliability_from_intervals(intervals), status_counts=status_counts, n_transmissions=n_tx,
+            wall_time=wall, realtime_factor=t_end / wall if wall > 0 else float("inf"),
+            timings=dict(clock.s), complete=bool(informed.all()))
+        if obs:
+            emit(rec.Summary(t=float(t_end), metrics=result.metrics()))
+        return result
+
+
+def run_cosim(config: ScenarioConfig, *, seed: int | None = None, observers: Iterable[Observer] = (),
+              progress: Callable[[float, float], None] | None = None, policy=None) -> CosimResult:
+    """Run a scenario once: ``CoSimulation(config, policy=policy).run(seed=..., ...)``."""
+    return CoSimulation(config, policy=policy).run(seed=seed, observers=observers, progress=progress)
