@@ -23,7 +23,7 @@ from scipy.stats import norm
 
 from rhcast.errors import InputError
 
-__all__ = ["RateRatio", "rate_ratio", "ReliabilityTable", "reliability_table", "reliability_from_intervals",
+__all__ = ["RateRatio", "rate_ratio", "RECEIVERS", "ReliabilityTable", "reliability_table", "reliability_from_intervals",
            "wilson_interval"]
 
 
@@ -52,33 +52,51 @@ class RateRatio:
     ratios: np.ndarray = field(repr=False)
 
 
-def rate_ratio(intervals: Iterable, *, min_desired: float = 0.5) -> RateRatio:
+#: Which edges :func:`rate_ratio` counts.
+RECEIVERS = ("uninformed", "all")
+
+
+def rate_ratio(intervals: Iterable, *, min_desired: float = 0.5, receivers: str = "uninformed") -> RateRatio:
     """Pool :class:`~rhcast.records.IntervalRates` records into realised/desired ratios.
 
+    By default an edge ``(i, j)`` counts in an interval only if its receiver ``i`` was
+    uninformed at the interval's start: a rate into an informed robot has no effect (it
+    stays informed), and the physical hazard on such links, which nobody asked for, would
+    otherwise swamp the sum.
+
     Args:
-        intervals: records with ``edges`` ``(E, 2)``, ``desired`` and ``realised`` ``(E,)``.
+        intervals: records with ``edges`` ``(E, 2)``, ``desired`` and ``realised`` ``(E,)``
+            (and ``uninformed_at_start`` ``(n,)``).
         min_desired: an edge enters the per-edge spread only if the run asked it for at
             least this many expected transmissions (a ratio of two tiny integrals is noise).
+        receivers: ``"uninformed"`` (default) or ``"all"`` edges.
 
     Returns:
         A :class:`RateRatio`.
     """
     if not (np.isfinite(min_desired) and min_desired >= 0):
         raise InputError(f"min_desired must be a finite number >= 0; got {min_desired!r}")
+    if receivers not in RECEIVERS:
+        raise InputError(f"receivers must be one of {', '.join(RECEIVERS)}; got {receivers!r}")
     keys, des, rea = [], [], []
     for rec in intervals:
         E = np.asarray(rec.edges, dtype=np.int64).reshape(-1, 2)
+        d = np.asarray(rec.desired, dtype=np.float64).reshape(-1)
+        r = np.asarray(rec.realised, dtype=np.float64).reshape(-1)
+        if E.shape[0] != d.size or d.size != r.size:
+            raise InputError("every interval record needs one desired and one realised value per edge")
+        if receivers == "uninformed" and E.shape[0]:
+            keep = np.asarray(rec.uninformed_at_start, dtype=bool)[E[:, 0]]
+            E, d, r = E[keep], d[keep], r[keep]
         keys.append(E)
-        des.append(np.asarray(rec.desired, dtype=np.float64).reshape(-1))
-        rea.append(np.asarray(rec.realised, dtype=np.float64).reshape(-1))
+        des.append(d)
+        rea.append(r)
     if not keys:
         nan = float("nan")
         return RateRatio(nan, 0.0, 0.0, 0, nan, nan, nan, np.zeros((0, 2), dtype=np.int64), np.zeros(0))
     E = np.concatenate(keys)
     D = np.concatenate(des)
     Rz = np.concatenate(rea)
-    if E.shape[0] != D.size or D.size != Rz.size:
-        raise InputError("every interval record needs one desired and one realised value per edge")
     total_d, total_r = float(D.sum()), float(Rz.sum())
     pooled = total_r / total_d if total_d > 0 else float("nan")
     if E.shape[0] == 0:

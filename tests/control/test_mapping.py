@@ -282,14 +282,22 @@ def _interval(t0, edges, desired, realised, q=None, u0=None, u1=None, n=3):
 
 
 def test_rate_ratio_pools_and_spreads_over_edges():
-    recs = [_interval(0.0, [[0, 1], [1, 2]], [1.0, 2.0], [0.5, 2.0]),
-            _interval(1.0, [[0, 1], [2, 0]], [1.0, 0.1], [1.5, 0.0])]
+    everyone = [True, True, True]
+    recs = [_interval(0.0, [[0, 1], [1, 2]], [1.0, 2.0], [0.5, 2.0], u0=everyone),
+            _interval(1.0, [[0, 1], [2, 0]], [1.0, 0.1], [1.5, 0.0], u0=everyone)]
     rr = rate_ratio(recs, min_desired=0.5)
     assert rr.pooled == pytest.approx(4.0 / 4.1)
     assert rr.n_links == 2  # (2, 0) asked for 0.1 < 0.5
     np.testing.assert_array_equal(rr.edges, [[0, 1], [1, 2]])
     np.testing.assert_allclose(rr.ratios, [1.0, 1.0])
     assert math.isnan(rate_ratio([]).pooled)
+
+
+def test_rate_ratio_counts_only_edges_into_uninformed_robots_by_default():
+    # robot 1 informed at the start: the hazard on (1, 0) changes nothing and is left out
+    recs = [_interval(0.0, [[0, 1], [1, 0]], [1.0, 0.01], [1.2, 1.2], u0=[True, False, True])]
+    assert rate_ratio(recs).pooled == pytest.approx(1.2)
+    assert rate_ratio(recs, receivers="all").pooled == pytest.approx(2.4 / 1.01)
 
 
 def test_wilson_interval_matches_the_formula():
