@@ -37,7 +37,8 @@ from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, rel
 from rhcast.errors import ConfigError, InputError
 from rhcast.sim.scenario import POLICIES, ScenarioConfig
 
-__all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer"]
+__all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer", "Recorder",
+           "inform_times", "channel_model", "build_mapping", "build_policy"]
 
 #: Shares of the team at which the time to inform is reported.
 INFORM_LEVELS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -69,6 +70,30 @@ class CoveragePolicy:
         return Decision(t=float(t), W=np.zeros((self.n, self.n)), omega=np.zeros(E), status="optimal", slack=0.0,
                         q=np.full(self.n, np.nan), target=z, cost=0.0, iterations=0, solve_time=0.0,
                         message="coverage only")
+
+
+class Recorder:
+    """An observer that keeps the records it receives (all, or only some types), in order.
+
+    Args:
+        types: record classes to keep (default: every record).
+
+    Example:
+        >>> rec_ = Recorder()
+        >>> # run_cosim(cfg, observers=[rec_]); rec_.of(records.Transmission)
+    """
+
+    def __init__(self, types: Iterable[type] | None = None):
+        self.types = tuple(types) if types is not None else None
+        self.records: list[rec.Record] = []
+
+    def __call__(self, record: rec.Record) -> None:
+        if self.types is None or isinstance(record, self.types):
+            self.records.append(record)
+
+    def of(self, cls: type) -> list:
+        """The kept records of type ``cls``, in order."""
+        return [r for r in self.records if isinstance(r, cls)]
 
 
 @dataclass(frozen=True)

@@ -343,3 +343,24 @@ def test_reliability_rejects_bad_input():
         reliability_table([1.2], [True])
     with pytest.raises(InputError, match="same length"):
         reliability_table([0.2, 0.3], [True])
+
+
+def test_formation_with_the_forest_channel_realises_the_expected_rate_at_the_targets():
+    from rhcast.comms.channel import ChannelModel, make_beta
+
+    ch = ChannelModel(beta=make_beta("constant", beta0=1.0), density=0.14, radius=0.3, R=20.0, robot_radius=0.25,
+                      d_min=1.0)
+    A = coverage_anchors(8, 50.0, 50.0)
+    m = FormationMapping(A, expected_rate=ch.expected_rate,
+                         separation_for_rate=lambda w: ch.separation_for_rate(w, clip=True), R=ch.R, v_max=1.5,
+                         d_min=ch.d_min, w_link=1e4)
+    pairs, wmax = m.candidates(A, 1.0)
+    assert np.all(wmax <= ch.max_rate + 1e-12) and np.all(wmax > 0)
+    omega = np.minimum(0.6, wmax)
+    edges = np.concatenate([pairs, pairs[:, ::-1]])
+    plan = m.plan(0.0, A, edges, np.concatenate([omega, omega]), dt=1.0)
+    T = m.targets(0.0, A)[0]
+    d = np.linalg.norm(T[plan.pairs[:, 0]] - T[plan.pairs[:, 1]], axis=1)
+    got = ch.expected_rate(d)
+    # every pair reaches at least 99 % of its rate; pairs already closer than d* do better
+    assert np.all(got >= 0.99 * plan.rate)

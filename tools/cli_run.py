@@ -1,0 +1,476 @@
+"""``rhcast run``, ``rhcast compare`` and ``rhcast bench cosim``: co-simulation from the command line.
+
+Library functions (usable from scripts and tests) come first: :func:`load_config` (a
+scenario by name or file, a partial TOML on top, the usual overrides),
+:func:`summary_table`, :func:`compare_policies` with :func:`paired_interval`, and
+:func:`compare_table`. The typer commands at the bottom are thin wrappers registered in
+:mod:`rhcast.tools.cli` and follow the contract of :mod:`rhcast.tools.clikit`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Iterable, Optional, Sequence
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from rhcast.errors import ConfigError, InputError
+
+__all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_table",
+           "run", "compare", "bench_cosim"]
+
+#: Policies compared by ``rhcast compare`` (the first is the reference).
+COMPARE_POLICIES = ("rhc", "open-loop", "coverage")
+
+
+# ------------------------------------------------------------------------------ configuration
+def load_config(name: str, *, config: Path | None = None, seed: int | None = None, robots: int | None = None,
+                policy: str | None = None):
+    """The scenario ``name`` (built-in name or TOML path), with a partial TOML file and overrides on top.
+
+    Args:
+        name: built-in scenario (``rhcast.sim.scenario.scenario_names()``) or a ``.toml`` path.
+        config: a TOML file whose tables are deep-merged over the scenario (only the fields
+            to change, e.g. ``[robots]\\ncount = 20``); unknown or ill-typed fields are errors.
+        seed, robots, policy: the command line's overrides (``run.seed``, ``robots.count``,
+            ``policy.kind``).
+
+    Raises:
+        ConfigError: unknown scenario or policy, unreadable file, invalid field (named).
+    """
+    from rhcast.sim.scenario import POLICIES, load_scenario
+
+    if policy is not None and policy not in POLICIES:
+        raise ConfigError(f"unknown policy {policy!r}; valid policies: {', '.join(POLICIES)}")
+    overrides: dict[str, Any] = {}
+    if config is not None:
+        p = Path(config)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {str(p)!r}: {exc.strerror or exc}") from None
+        try:
+            overrides = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        cfg = load_scenario(name, overrides=overrides or None)
+    except ConfigError as exc:
+        raise ConfigError(f"{config}: {exc}" if config is not None and "invalid" in str(exc) else str(exc)) from None
+    return cfg.with_overrides(seed=seed, robots=robots, policy=policy)
+
+
+# ------------------------------------------------------------------------------ tables
+def _fmt(v, digits: int = 1, unit: str = "") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}{unit}"
+
+
+def summary_table(result) -> Table:
+    """The run's summary: times to inform, coverage, realised/desired rates, statuses, speed."""
+    t = Table(title=f"{result.scenario}  policy={result.policy}  seed={result.seed}  robots={result.n}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for lv, v in zip((20, 40, 60, 80, 100), result.t_inform):
+        t.add_row(f"time to inform {lv} %", "never" if v is None else f"{v:.2f} s")
+    t.add_row("coverage (time average)", f"{100 * result.coverage:.1f} %")
+    rr = result.rate
+    t.add_row("realised / desired rate (pooled)", _fmt(rr.pooled, 3))
+    t.add_row("per-link ratio p10 / median / p90",
+              f"{_fmt(rr.p10, 2)} / {_fmt(rr.median, 2)} / {_fmt(rr.p90, 2)}  ({rr.n_links} links)")
+    t.add_row("controller status", ", ".join(f"{k} {v}" for k, v in sorted(result.status_counts.items())) or "-")
+    t.add_row("transmissions", str(result.n_transmissions))
+    t.add_row("simulated", f"{result.t_end:.1f} s" + ("" if result.complete else " (not everyone informed)"))
+    t.add_row("wall time", f"{result.wall_time:.2f} s")
+    t.add_row("real-time factor", f"{result.realtime_factor:.0f} x")
+    return t
+
+
+def reliability_table_rich(table) -> Table:
+    """The reliability table (predicted probability of staying uninformed against outcomes)."""
+    t = Table(title="reliability: predicted Pr(still uninformed at t + dt) against outcome")
+    for c in ("predicted bin", "cases", "mean predicted", "observed", f"{100 * table.confidence:.0f} % CI"):
+        t.add_column(c, justify="right")
+    for r in table.rows():
+        t.add_row(f"[{r['bin'][0]:.1f}, {r['bin'][1]:.1f})", str(r["count"]), f"{r['predicted']:.3f}",
+                  f"{r['observed']:.3f}", f"[{r['ci'][0]:.3f}, {r['ci'][1]:.3f}]")
+    return t
+
+
+# ------------------------------------------------------------------------------ compare
+@dataclass(frozen=True)
+class PairedStat:
+    """Mean of ``a - b`` over paired samples with a t confidence interval.
+
+    Attributes:
+        mean_a, mean_b: sample means.
+        diff: mean of ``a - b``.
+        lo, hi: confidence interval of ``diff`` (``nan`` with fewer than 2 pairs).
+        n: pairs.
+    """
+
+    mean_a: float
+    mean_b: float
+    diff: float
+    lo: float
+    hi: float
+    n: int
+
+
+def paired_interval(a: Sequence[float], b: Sequence[float], *, confidence: float = 0.95) -> PairedStat:
+    """Paired-difference t interval: ``mean(a - b) +- t_{(1+c)/2, n-1} sd(a - b) / sqrt(n)``."""
+    from scipy.stats import t as student
+
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    if x.shape != y.shape or x.ndim != 1:
+        raise InputError(f"a and b must be 1-D of the same length; got {x.shape} and {y.shape}")
+    d = x - y
+    n = d.size
+    if n == 0:
+        nan = float("nan")
+        return PairedStat(nan, nan, nan, nan, nan, 0)
+    m = float(d.mean())
+    if n < 2:
+        return PairedStat(float(x.mean()), float(y.mean()), m, float("nan"), float("nan"), n)
+    half = float(student.ppf(0.5 + confidence / 2, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    return PairedStat(float(x.mean()), float(y.mean()), m, m - half, m + half, n)
+
+
+def _run_one(args: tuple) -> dict:
+    """Worker: one (scenario config dict, policy, seed) run -> its metrics (picklable)."""
+    cfg_dict, policy, seed = args
+    from rhcast.sim.cosim import run_cosim
+    from rhcast.sim.scenario import ScenarioConfig
+
+    cfg = ScenarioConfig.from_dict(cfg_dict).with_overrides(policy=policy)
+    res = run_cosim(cfg, seed=seed)
+    out = res.metrics()
+    out["broadcast_time"] = res.broadcast_time if res.complete else float(res.t_end)
+    out["wall_time"] = res.wall_time
+    return out
+
+
+def _init_worker() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+
+
+def compare_policies(cfg, *, seeds: Sequence[int], policies: Sequence[str] = COMPARE_POLICIES, workers: int = 1,
+                     on_done=None) -> dict[str, list[dict]]:
+    """Run every policy on every seed of one scenario (paired by seed).
+
+    Each run is a pure function of its configuration and seed, so the results do not depend
+    on ``workers``; they are returned ordered by seed.
+
+    Args:
+        cfg: the :class:`~rhcast.sim.scenario.ScenarioConfig` (its ``policy.kind`` is replaced).
+        seeds: root seeds.
+        policies: policy kinds to run.
+        workers: processes (1 runs in this process).
+        on_done: called with each finished run's metrics (progress).
+
+    Returns:
+        ``{policy: [metrics per seed, in seed order]}``.
+    """
+    tasks = [(cfg.to_dict(), p, int(s)) for p in policies for s in seeds]
+    results: dict[tuple[str, int], dict] = {}
+    if workers <= 1:
+        for task in tasks:
+            m = _run_one(task)
+            results[(task[1], task[2])] = m
+            if on_done:
+                on_done(m)
+    else:
+        import multiprocessing as mp
+
+        env = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        os.environ.update({k: "1" for k in env})  # one BLAS thread per worker: the workers are the parallelism
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=_init_worker) as pool:
+                futures = {pool.submit(_run_one, t): t for t in tasks}
+                try:
+                    from concurrent.futures import as_completed
+
+                    for fut in as_completed(futures):
+                        t = futures[fut]
+                        m = fut.result()
+                        results[(t[1], t[2])] = m
+                        if on_done:
+                            on_done(m)
+                except BaseException:
+                    for f in futures:
+                        f.cancel()
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
+        finally:
+            for k, v in env.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    return {p: [results[(p, int(s))] for s in seeds] for p in policies}
+
+
+def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> dict[str, Any]:
+    """Paired statistics of broadcast time (100 %) and coverage against ``reference``.
+
+    A run in which someone was never informed counts with its simulated duration: a lower
+    bound on its broadcast time, so the means of such a policy are lower bounds too (the
+    share of complete runs is reported beside them).
+    """
+    ref = runs[reference]
+    tb_ref = [m["broadcast_time"] for m in ref]
+    cov_ref = [m["coverage"] for m in ref]
+    out: dict[str, Any] = {"reference": reference, "seeds": len(ref), "policies": {}}
+    for p, ms in runs.items():
+        tb = [m["broadcast_time"] for m in ms]
+        cov = [m["coverage"] for m in ms]
+        st = paired_interval(tb, tb_ref)
+        sc = paired_interval(cov, cov_ref)
+        ratios = [m["rate_ratio"]["pooled"] for m in ms if m["rate_ratio"]["pooled"] is not None]
+        out["policies"][p] = {
+            "broadcast_time_mean": st.mean_a, "complete": sum(bool(m["complete"]) for m in ms) / len(ms),
+            "diff_vs_reference": st.diff, "diff_ci": [st.lo, st.hi],
+            "coverage_mean": sc.mean_a, "coverage_diff_vs_reference": sc.diff, "coverage_diff_ci": [sc.lo, sc.hi],
+            "rate_ratio_mean": float(np.mean(ratios)) if ratios else None,
+        }
+    return out
+
+
+def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
+    """One scenario's comparison as a table."""
+    ref = summary["reference"]
+    t = Table(title=f"{scenario}: {summary['seeds']} seeds, paired by seed against {ref} (95 % CI)")
+    for c in ("policy", "complete", "broadcast time (s)", f"minus {ref} (s)", "coverage", f"coverage minus {ref}",
+              "rate ratio"):
+        t.add_column(c, justify="right")
+    for p, s in summary["policies"].items():
+        same = p == ref
+        t.add_row(p, f"{100 * s['complete']:.0f} %", f"{s['broadcast_time_mean']:.1f}",
+                  "-" if same else f"{s['diff_vs_reference']:+.1f} [{s['diff_ci'][0]:+.1f}, {s['diff_ci'][1]:+.1f}]",
+                  f"{100 * s['coverage_mean']:.1f} %",
+                  "-" if same else (f"{100 * s['coverage_diff_vs_reference']:+.1f} "
+                                    f"[{100 * s['coverage_diff_ci'][0]:+.1f}, {100 * s['coverage_diff_ci'][1]:+.1f}] pt"),
+                  _fmt(s["rate_ratio_mean"], 2))
+    return t
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return None if not np.isfinite(o) else float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def _clean(o):
+    """Replace NaN and inf by None (strict JSON)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    return o
+
+
+def dumps(obj) -> str:
+    """Strict JSON (NaN and inf become null)."""
+    return json.dumps(_clean(obj), default=_json_default)
+
+
+# ------------------------------------------------------------------------------ commands
+def _policy_check(value: str) -> str:
+    from rhcast.sim.scenario import POLICIES
+
+    if value not in POLICIES:
+        raise typer.BadParameter(f"must be one of {', '.join(POLICIES)}; got {value!r}")
+    return value
+
+
+class _LateProgress:
+    """A progress bar that appears only once a run has taken ``after`` seconds, on a terminal."""
+
+    def __init__(self, label: str, *, enabled: bool, after: float = 2.0):
+        self.label, self.enabled, self.after = label, enabled and sys.stderr.isatty(), after
+        self.start = time.perf_counter()
+        self.bar = None
+        self.task = None
+
+    def __call__(self, t: float, total: float) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            if time.perf_counter() - self.start < self.after:
+                return
+            from rhcast.tools.clikit import progress
+
+            self.bar = progress()
+            self.bar.start()
+            self.task = self.bar.add_task(self.label, total=int(round(total)), label="sim s")
+        self.bar.update(self.task, completed=int(t))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def run(
+    name: Annotated[str, typer.Argument(help="Scenario: forest-formation, forest-patrol, forest-large, or a .toml file.")],
+    seed: Annotated[Optional[int], typer.Option(help="Root seed (default: the scenario's run.seed).")] = None,
+    robots: Annotated[Optional[int], typer.Option(help="Number of robots (overrides robots.count).")] = None,
+    policy: Annotated[str, typer.Option(callback=_policy_check, help="rhc, open-loop or coverage.")] = "rhc",
+    config: Annotated[Optional[Path], typer.Option(help="TOML file merged over the scenario (fields to change).")]
+    = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
+    = False,
+    plot: Annotated[Optional[Path], typer.Option(help="Write a PNG of the forest, trajectories and links.")] = None,
+) -> None:
+    """Run one scenario and print its summary (or JSON).
+
+    Args:
+        name: scenario name or TOML path.
+        seed: root seed.
+        robots: team size.
+        policy: policy kind.
+        config: partial TOML merged over the scenario.
+        json_out: JSON instead of tables.
+        plot: PNG output path.
+    """
+    from rhcast.tools.clikit import check_out_file, interruptible, print_table, say
+
+    if seed is not None and seed < 0:
+        raise typer.BadParameter(f"must be >= 0; got {seed}", param_hint="'--seed'")
+    if robots is not None and robots < 1:
+        raise typer.BadParameter(f"must be >= 1; got {robots}", param_hint="'--robots'")
+    if plot is not None:
+        check_out_file(plot, option="--plot")
+    cfg = load_config(name, config=config, seed=seed, robots=robots, policy=policy)
+    from rhcast import records
+    from rhcast.sim.cosim import CoSimulation, Recorder
+
+    observers = []
+    rec = None
+    if plot is not None:
+        rec = Recorder(types=(records.RunInfo, records.Forest, records.Poses, records.Links, records.Transmission))
+        observers.append(rec)
+    bar = _LateProgress(cfg.name, enabled=not json_out)
+    try:
+        with interruptible("nothing was written"):
+            result = CoSimulation(cfg).run(observers=observers, progress=bar)
+    finally:
+        bar.close()
+    if plot is not None:
+        from rhcast.tools.cosim_plot import plot_run
+
+        plot_run(rec.records, plot, title=f"{cfg.name}, policy {result.policy}, seed {result.seed}")
+    if json_out:
+        typer.echo(dumps(result.to_json()))
+        return
+    print_table(summary_table(result))
+    if result.reliability.total:
+        print_table(reliability_table_rich(result.reliability))
+    if plot is not None:
+        say(f"wrote {plot}")
+
+
+def compare(
+    names: Annotated[list[str], typer.Argument(help="Scenario(s), or 'all' for every built-in one.")],
+    seeds: Annotated[int, typer.Option(help="Seeds per policy (paired across policies), >= 2.")] = 50,
+    first_seed: Annotated[int, typer.Option(help="First seed (seeds are first_seed, first_seed + 1, ...).")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes (results do not depend on it).")] = 2,
+    robots: Annotated[Optional[int], typer.Option(help="Number of robots (overrides robots.count).")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="TOML file merged over every scenario.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
+    = False,
+) -> None:
+    """Broadcast time of rhc against open loop and coverage only, paired by seed, per scenario.
+
+    Args:
+        names: scenarios.
+        seeds: number of seeds.
+        first_seed: first seed.
+        workers: processes.
+        robots: team size.
+        config: partial TOML merged over every scenario.
+        json_out: JSON instead of tables.
+    """
+    from rhcast.sim.scenario import scenario_names
+    from rhcast.tools.clikit import interruptible, print_table, progress
+
+    if seeds < 2:
+        raise typer.BadParameter(f"must be >= 2 (a paired interval needs two pairs); got {seeds}",
+                                 param_hint="'--seeds'")
+    if workers < 1:
+        raise typer.BadParameter(f"must be >= 1; got {workers}", param_hint="'--workers'")
+    if first_seed < 0:
+        raise typer.BadParameter(f"must be >= 0; got {first_seed}", param_hint="'--first-seed'")
+    todo = list(scenario_names()) if names == ["all"] else names
+    cfgs = [load_config(nm, config=config, robots=robots) for nm in todo]  # all checked before any run
+    seed_list = list(range(first_seed, first_seed + seeds))
+    out = {}
+    show = not json_out and sys.stderr.isatty()
+    with interruptible("nothing was written"):
+        for nm, cfg in zip(todo, cfgs):
+            bar = progress() if show else None
+            if bar is not None:
+                bar.start()
+                task = bar.add_task(nm, total=len(seed_list) * len(COMPARE_POLICIES), label="runs")
+            try:
+                runs = compare_policies(cfg, seeds=seed_list, workers=workers,
+                                        on_done=(lambda m: bar.update(task, advance=1)) if bar else None)
+            finally:
+                if bar is not None:
+                    bar.stop()
+            out[nm] = {"summary": compare_summary(runs), "runs": runs}
+            if not json_out:
+                print_table(compare_table(nm, out[nm]["summary"]))
+    if json_out:
+        typer.echo(dumps({k: v["summary"] for k, v in out.items()}))
+
+
+def bench_cosim(
+    repeat: Annotated[int, typer.Option(help="Timed runs per case (median reported), >= 1.")] = 3,
+    duration: Annotated[float, typer.Option(help="Simulated seconds per run, > 0.")] = 60.0,
+    quick: Annotated[bool, typer.Option("--quick", help="Short runs for a smoke test.")] = False,
+    out: Annotated[Optional[Path], typer.Option(help="Also write the rows as JSON to this file.")] = None,
+) -> None:
+    """Simulated seconds per wall second, headless, controller included, with the time shares.
+
+    Args:
+        repeat: runs per case.
+        duration: simulated seconds per run.
+        quick: shorter runs.
+        out: JSON file for the rows.
+    """
+    from rhcast.tools.bench_cosim import bench_table, run_bench
+    from rhcast.tools.clikit import check_out_file, interruptible, print_table, say
+
+    if repeat < 1:
+        raise typer.BadParameter(f"must be >= 1; got {repeat}", param_hint="'--repeat'")
+    if not (math.isfinite(duration) and duration > 0):
+        raise typer.BadParameter(f"must be a number > 0; got {duration}", param_hint="'--duration'")
+    if out is not None:
+        check_out_file(out, option="--out")
+    with interruptible("nothing was written"):
+        rows = run_bench(repeat=1 if quick else repeat, duration=min(duration, 10.0) if quick else duration)
+    print_table(bench_table(rows))
+    if out is not None:
+        Path(out).write_text(dumps(rows), encoding="utf-8")
+        say(f"wrote {out}")
