@@ -267,6 +267,12 @@ from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, inspect_cmd, replay
 app.command("inspect", help=INSPECT_HELP)(inspect_cmd)
 app.command("replay", help=REPLAY_HELP)(replay_cmd)
 
+from rhcast.tools.cli_run import BENCH_HELP, COMPARE_HELP, RUN_HELP, bench_cosim, compare, run  # noqa: E402
+
+app.command("run", help=RUN_HELP)(run)
+app.command("compare", help=COMPARE_HELP)(compare)
+bench_app.command("cosim", help=BENCH_HELP)(bench_cosim)
+
 
 def main() -> None:
     """Console-script entry point: run :data:`app`."""

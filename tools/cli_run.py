@@ -9,7 +9,6 @@ scenario by name or file, a partial TOML on top, the usual overrides),
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -25,9 +24,15 @@ import typer
 from rich.table import Table
 
 from rhcast.errors import ConfigError, InputError
+from rhcast.tools.clikit import check_out_file, in_range, interruptible, one_of, print_table, progress, say
+from rhcast.tools.io import dumps
 
-__all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_table",
-           "run", "compare", "bench_cosim"]
+__all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_summary",
+           "compare_table", "run", "compare", "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
+
+RUN_HELP = "Run a forest co-simulation scenario and print its summary (or --json)."
+COMPARE_HELP = "Broadcast time of rhc against open loop and coverage only, paired by seed (95 % CIs)."
+BENCH_HELP = "Co-simulation speed: simulated seconds per wall second, with the share of each part."
 
 #: Policies compared by ``rhcast compare`` (the first is the reference).
 COMPARE_POLICIES = ("rhc", "open-loop", "coverage")
@@ -269,41 +274,7 @@ def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
     return t
 
 
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return None if not np.isfinite(o) else float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
-def _clean(o):
-    """Replace NaN and inf by None (strict JSON)."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    return o
-
-
-def dumps(obj) -> str:
-    """Strict JSON (NaN and inf become null)."""
-    return json.dumps(_clean(obj), default=_json_default)
-
-
 # ------------------------------------------------------------------------------ commands
-def _policy_check(value: str) -> str:
-    from rhcast.sim.scenario import POLICIES
-
-    if value not in POLICIES:
-        raise typer.BadParameter(f"must be one of {', '.join(POLICIES)}; got {value!r}")
-    return value
-
-
 class _LateProgress:
     """A progress bar that appears only once a run has taken ``after`` seconds, on a terminal."""
 
@@ -333,14 +304,18 @@ class _LateProgress:
 
 def run(
     name: Annotated[str, typer.Argument(help="Scenario: forest-formation, forest-patrol, forest-large, or a .toml file.")],
-    seed: Annotated[Optional[int], typer.Option(help="Root seed (default: the scenario's run.seed).")] = None,
-    robots: Annotated[Optional[int], typer.Option(help="Number of robots (overrides robots.count).")] = None,
-    policy: Annotated[str, typer.Option(callback=_policy_check, help="rhc, open-loop or coverage.")] = "rhc",
+    seed: Annotated[Optional[int], typer.Option(callback=in_range(ge=0),
+                                                help="Root seed, >= 0 (default: the scenario's run.seed).")] = None,
+    robots: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                  help="Number of robots, >= 1 (overrides robots.count).")] = None,
+    policy: Annotated[str, typer.Option(callback=one_of(("rhc", "open-loop", "coverage")),
+                                        help="rhc, open-loop or coverage.")] = "rhc",
     config: Annotated[Optional[Path], typer.Option(help="TOML file merged over the scenario (fields to change).")]
     = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
     = False,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG of the forest, trajectories and links.")] = None,
+    log: Annotated[Optional[Path], typer.Option(help="Write every record of the run to this MCAP file.")] = None,
 ) -> None:
     """Run one scenario and print its summary (or JSON).
 
@@ -352,30 +327,36 @@ def run(
         config: partial TOML merged over the scenario.
         json_out: JSON instead of tables.
         plot: PNG output path.
+        log: MCAP output path.
     """
-    from rhcast.tools.clikit import check_out_file, interruptible, print_table, say
-
-    if seed is not None and seed < 0:
-        raise typer.BadParameter(f"must be >= 0; got {seed}", param_hint="'--seed'")
-    if robots is not None and robots < 1:
-        raise typer.BadParameter(f"must be >= 1; got {robots}", param_hint="'--robots'")
     if plot is not None:
         check_out_file(plot, option="--plot")
+    if log is not None:
+        check_out_file(log, option="--log")
     cfg = load_config(name, config=config, seed=seed, robots=robots, policy=policy)
     from rhcast import records
     from rhcast.sim.cosim import CoSimulation, Recorder
 
-    observers = []
+    observers: list = []
     rec = None
     if plot is not None:
         rec = Recorder(types=(records.RunInfo, records.Forest, records.Poses, records.Links, records.Transmission))
         observers.append(rec)
+    logger = None
+    if log is not None:
+        from rhcast.logs import McapLogger
+
+        logger = McapLogger(log, command_line=" ".join(sys.argv), robot_radius=cfg.robots.radius)
+        observers.append(logger)
     bar = _LateProgress(cfg.name, enabled=not json_out)
+    kept = f"the log up to now is in {log}" if log is not None else "nothing was written"
     try:
-        with interruptible("nothing was written"):
+        with interruptible(kept):
             result = CoSimulation(cfg).run(observers=observers, progress=bar)
     finally:
         bar.close()
+        if logger is not None:
+            logger.close()
     if plot is not None:
         from rhcast.tools.cosim_plot import plot_run
 
@@ -386,19 +367,26 @@ def run(
     print_table(summary_table(result))
     if result.reliability.total:
         print_table(reliability_table_rich(result.reliability))
-    if plot is not None:
-        say(f"wrote {plot}")
+    for p in (plot, log):
+        if p is not None:
+            say(f"wrote {p}")
 
 
 def compare(
     names: Annotated[list[str], typer.Argument(help="Scenario(s), or 'all' for every built-in one.")],
-    seeds: Annotated[int, typer.Option(help="Seeds per policy (paired across policies), >= 2.")] = 50,
-    first_seed: Annotated[int, typer.Option(help="First seed (seeds are first_seed, first_seed + 1, ...).")] = 0,
-    workers: Annotated[int, typer.Option(help="Worker processes (results do not depend on it).")] = 2,
-    robots: Annotated[Optional[int], typer.Option(help="Number of robots (overrides robots.count).")] = None,
+    seeds: Annotated[int, typer.Option(callback=in_range(ge=2),
+                                       help="Seeds per policy (paired across policies), >= 2.")] = 50,
+    first_seed: Annotated[int, typer.Option(callback=in_range(ge=0),
+                                            help="First seed, >= 0 (seeds are first_seed, first_seed + 1, ...).")] = 0,
+    workers: Annotated[int, typer.Option(callback=in_range(ge=1),
+                                         help="Worker processes, >= 1 (results do not depend on it).")] = 2,
+    robots: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                  help="Number of robots, >= 1 (overrides robots.count).")] = None,
     config: Annotated[Optional[Path], typer.Option(help="TOML file merged over every scenario.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
     = False,
+    out: Annotated[Optional[Path], typer.Option(help="Also write every run's metrics and the summary as JSON.")]
+    = None,
 ) -> None:
     """Broadcast time of rhc against open loop and coverage only, paired by seed, per scenario.
 
@@ -410,25 +398,22 @@ def compare(
         robots: team size.
         config: partial TOML merged over every scenario.
         json_out: JSON instead of tables.
+        out: JSON output path.
     """
     from rhcast.sim.scenario import scenario_names
-    from rhcast.tools.clikit import interruptible, print_table, progress
+    from rhcast.tools.io import write_json
 
-    if seeds < 2:
-        raise typer.BadParameter(f"must be >= 2 (a paired interval needs two pairs); got {seeds}",
-                                 param_hint="'--seeds'")
-    if workers < 1:
-        raise typer.BadParameter(f"must be >= 1; got {workers}", param_hint="'--workers'")
-    if first_seed < 0:
-        raise typer.BadParameter(f"must be >= 0; got {first_seed}", param_hint="'--first-seed'")
+    if out is not None:
+        check_out_file(out, option="--out")
     todo = list(scenario_names()) if names == ["all"] else names
     cfgs = [load_config(nm, config=config, robots=robots) for nm in todo]  # all checked before any run
     seed_list = list(range(first_seed, first_seed + seeds))
-    out = {}
+    results: dict[str, Any] = {}
     show = not json_out and sys.stderr.isatty()
-    with interruptible("nothing was written"):
+    with interruptible(lambda: f"finished scenarios: {', '.join(results) or 'none'} (nothing was written)"):
         for nm, cfg in zip(todo, cfgs):
             bar = progress() if show else None
+            task = None
             if bar is not None:
                 bar.start()
                 task = bar.add_task(nm, total=len(seed_list) * len(COMPARE_POLICIES), label="runs")
@@ -438,17 +423,22 @@ def compare(
             finally:
                 if bar is not None:
                     bar.stop()
-            out[nm] = {"summary": compare_summary(runs), "runs": runs}
+            results[nm] = {"summary": compare_summary(runs), "runs": runs}
             if not json_out:
-                print_table(compare_table(nm, out[nm]["summary"]))
+                print_table(compare_table(nm, results[nm]["summary"]))
+    if out is not None:
+        write_json(results, out)
     if json_out:
-        typer.echo(dumps({k: v["summary"] for k, v in out.items()}))
+        typer.echo(dumps({k: v["summary"] for k, v in results.items()}))
+    elif out is not None:
+        say(f"wrote {out}")
 
 
 def bench_cosim(
-    repeat: Annotated[int, typer.Option(help="Timed runs per case (median reported), >= 1.")] = 3,
-    duration: Annotated[float, typer.Option(help="Simulated seconds per run, > 0.")] = 60.0,
-    quick: Annotated[bool, typer.Option("--quick", help="Short runs for a smoke test.")] = False,
+    repeat: Annotated[int, typer.Option(callback=in_range(ge=1), help="Timed runs per case (median), >= 1.")] = 3,
+    duration: Annotated[float, typer.Option(callback=in_range(gt=0), help="Simulated seconds per run, > 0.")]
+    = 60.0,
+    quick: Annotated[bool, typer.Option("--quick", help="One short run per case (a smoke test).")] = False,
     out: Annotated[Optional[Path], typer.Option(help="Also write the rows as JSON to this file.")] = None,
 ) -> None:
     """Simulated seconds per wall second, headless, controller included, with the time shares.
@@ -456,21 +446,17 @@ def bench_cosim(
     Args:
         repeat: runs per case.
         duration: simulated seconds per run.
-        quick: shorter runs.
+        quick: one 10 s run per case.
         out: JSON file for the rows.
     """
     from rhcast.tools.bench_cosim import bench_table, run_bench
-    from rhcast.tools.clikit import check_out_file, interruptible, print_table, say
+    from rhcast.tools.io import write_json
 
-    if repeat < 1:
-        raise typer.BadParameter(f"must be >= 1; got {repeat}", param_hint="'--repeat'")
-    if not (math.isfinite(duration) and duration > 0):
-        raise typer.BadParameter(f"must be a number > 0; got {duration}", param_hint="'--duration'")
     if out is not None:
         check_out_file(out, option="--out")
     with interruptible("nothing was written"):
         rows = run_bench(repeat=1 if quick else repeat, duration=min(duration, 10.0) if quick else duration)
     print_table(bench_table(rows))
     if out is not None:
-        Path(out).write_text(dumps(rows), encoding="utf-8")
+        write_json(rows, out)
         say(f"wrote {out}")
