@@ -237,18 +237,45 @@ def build_mapping(config: ScenarioConfig, channel, forest) -> Mapping:
                          success=m.success, credit_cap=m.credit_cap)
 
 
-def build_policy(config: ScenarioConfig, n: int):
-    """The scenario's policy (``rhc``, ``open-loop`` or ``coverage``)."""
+#: Teams up to this size compile the controller once, on the complete graph.
+COMPLETE_SUPERSET_MAX = 30
+
+
+def candidate_adjacency(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Symmetric 0/1 ``(n, n)`` pattern of unordered ``pairs``."""
+    A = np.zeros((n, n))
+    if pairs.size:
+        A[pairs[:, 0], pairs[:, 1]] = 1.0
+        A[pairs[:, 1], pairs[:, 0]] = 1.0
+    return A
+
+
+def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
+    """The scenario's policy (``rhc``, ``open-loop`` or ``coverage``) on the initial candidates.
+
+    Args:
+        config: the scenario.
+        n: robots.
+        adjacency: ``(n, n)`` pattern of the candidate links at the first sample.
+        superset: links later topologies may hold (compiled for once; see
+            :class:`~rhcast.control.RecedingHorizonController`).
+    """
     p = config.policy
     if p.kind == "coverage":
         return CoveragePolicy(n, dt=p.dt)
     from rhcast.control import OpenLoop, RecedingHorizonController
 
     if p.kind == "open-loop":
-        return OpenLoop(n=n, mu=p.mu, budget=p.budget, dt=p.dt, omega_min=p.omega_min)
-    return RecedingHorizonController(n=n, mu=p.mu, r=p.r, dt=p.dt, budget=p.budget, predictor=p.predictor,
+        return OpenLoop(adjacency, mu=p.mu, budget=p.budget, dt=p.dt)
+    return RecedingHorizonController(adjacency, mu=p.mu, r=p.r, dt=p.dt, budget=p.budget, predictor=p.predictor,
                                      constraint=p.constraint, omega_min=p.omega_min,
-                                     slack_weight=p.slack_weight, max_iter=p.max_iter)
+                                     slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset)
+
+
+def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    return np.array(sorted(cKDTree(P).query_pairs(r)), dtype=np.int64).reshape(-1, 2)
 
 
 def _policy_name(policy) -> str:
@@ -330,17 +357,12 @@ class CoSimulation:
         n = cfg.robots.count
         channel = channel_model(cfg)
         mapping = build_mapping(cfg, channel, forest)
-        policy = self._policy if self._policy is not None else build_policy(cfg, n)
-        policy.reset()
-        mapping.reset()
         h = cfg.h
         S = cfg.steps_per_sample
         dt = S * h
         plan_range = (mapping.planning_range(dt) if isinstance(mapping, FormationMapping) else channel.R)
         layer = LinkLayer(forest.centers, forest.radii, R=channel.R, beta=channel.beta, planning_range=plan_range)
         rng = world.channel_rng
-        predicts = not isinstance(policy, CoveragePolicy) and cfg.policy.kind == "rhc"
-        bounds_on = cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
         clock.s["setup"] = tick() - start
         if obs:
             emit(rec.RunInfo(kind="cosim", scenario=cfg.name, seed=seed, config=cfg.to_dict(), n=n,
@@ -357,6 +379,24 @@ class CoSimulation:
         mapping.reset()
         clock.s["warmup"] = tick() - t_w
 
+        t_s = tick()
+        P = world.positions
+        if self._policy is not None:
+            policy = self._policy
+        else:
+            pairs0, _ = mapping.candidates(P, dt)
+            superset = None
+            if n <= COMPLETE_SUPERSET_MAX:
+                superset = np.ones((n, n))
+            elif isinstance(mapping, FormationMapping):
+                far = _pairs_within(P, 2.0 * mapping.planning_range(dt))
+                superset = candidate_adjacency(n, far)
+            policy = build_policy(cfg, n, candidate_adjacency(n, pairs0), superset=superset)
+        policy.reset()
+        clock.s["setup"] += tick() - t_s
+
+        predicts = self._policy is None and cfg.policy.kind == "rhc"
+        bounds_on = cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
         run_start = tick()
         informed = np.zeros(n, dtype=bool)
         informed[cfg.source] = True
