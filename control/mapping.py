@@ -252,15 +252,19 @@ def formation_objective(P, anchors, pairs, d_star, *, w_anchor: float, w_link: f
 
 
 def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: float = 100.0,
-                      start=None, max_iter: int = 50, tol: float = 1e-9) -> np.ndarray:
+                      start=None, max_iter: int = 50, gtol: float = 1e-9) -> np.ndarray:
     """Minimise :func:`formation_objective` over the team's target points.
 
-    Levenberg-Marquardt on the ``2n`` coordinates with the (symmetric positive definite)
-    Gauss-Newton normal matrix assembled densely: ``2 w_a I + 2 w_l sum_active J_l^T J_l``.
-    The objective is continuously differentiable (squared hinge) and the active set settles
-    within a few iterations. No box constraint is needed: projecting every point onto the
-    convex hull of the anchors shortens every anchor offset and every pairwise distance, so
-    a minimiser lies in that hull, inside the box.
+    The objective is convex (a squared hinge of the convex ``|p_i - p_j|`` plus a strictly
+    convex quadratic) and continuously differentiable, with a piecewise smooth gradient, so
+    Newton's method with the exact Hessian of the active links and an Armijo backtracking
+    line search converges in a handful of iterations (about 8 from a warm start on the
+    scenarios). Per active link the Hessian block is
+    ``2 w_link (u u^T + r / d (I - u u^T))`` with ``u`` the unit vector between the pair,
+    ``d`` its distance and ``r = d - d*`` its excess; the anchors add ``2 w_anchor I``, which
+    keeps the matrix positive definite. No box constraint is needed: projecting every
+    point onto the convex hull of the anchors shortens every anchor offset and every
+    pairwise distance, so the minimiser lies in that hull, inside the box.
 
     Args:
         anchors: ``(n, 2)`` anchor points.
@@ -270,7 +274,7 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
             link ends ``(D - d*) / (1 + 2 w_link / w_anchor)`` longer than ``d*``.
         start: initial points (default: the anchors).
         max_iter: iteration cap.
-        tol: stop when the relative decrease of the objective falls below ``tol``.
+        gtol: stop when the largest gradient component is below ``gtol (1 + w_anchor)``.
 
     Returns:
         ``(n, 2)`` target points.
@@ -283,61 +287,71 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
         raise InputError(f"d_star must have one entry per pair; got {ds.size} for {pairs.shape[0]} pairs")
     if not (w_anchor > 0 and w_link > 0):
         raise InputError(f"w_anchor and w_link must be > 0; got {w_anchor!r}, {w_link!r}")
-    P = A.copy() if start is None else _points(start, "start", n).copy()
     if pairs.shape[0] == 0:
         return A.copy()
+    P = A.copy() if start is None else _points(start, "start", n).copy()
     i, j = pairs[:, 0], pairs[:, 1]
-    lam = 1e-3 * w_anchor
+    m = 2 * n
+    dense = m <= _DENSE_MAX
+    pq_r = np.array([0, 0, 1, 1])
+    pq_c = np.array([0, 1, 0, 1])
+    eye = np.array([1.0, 0.0, 0.0, 1.0])
 
     def parts(P):
         diff = P[i] - P[j]
         d = np.sqrt(np.sum(diff * diff, axis=1))
         r = np.maximum(0.0, d - ds)
-        F = w_anchor * float(np.sum((P - A) ** 2)) + w_link * float(np.sum(r * r))
-        return F, diff, d, r
+        return w_anchor * float(np.sum((P - A) ** 2)) + w_link * float(np.sum(r * r)), diff, d, r
 
     F, diff, d, r = parts(P)
-    diag = np.arange(2 * n)
     for _ in range(max_iter):
         act = r > 0
         g = 2.0 * w_anchor * (P - A)
-        rr, cc, vv = [diag], [diag], [np.full(2 * n, 2.0 * w_anchor)]
+        rows, cols, vals = [np.arange(m)], [np.arange(m)], [np.full(m, 2.0 * w_anchor)]
         if np.any(act):
-            ia, ja = i[act], j[act]
-            u = diff[act] / np.maximum(d[act], 1e-12)[:, None]  # d|p_i - p_j| / dp_i
-            gl = 2.0 * w_link * r[act][:, None] * u
+            ia, ja, da, ra = i[act], j[act], d[act], r[act]
+            u = diff[act] / np.maximum(da, 1e-12)[:, None]  # d|p_i - p_j| / dp_i
+            gl = 2.0 * w_link * ra[:, None] * u
             g[:, 0] += np.bincount(ia, gl[:, 0], minlength=n) - np.bincount(ja, gl[:, 0], minlength=n)
             g[:, 1] += np.bincount(ia, gl[:, 1], minlength=n) - np.bincount(ja, gl[:, 1], minlength=n)
-            # Gauss-Newton 2x2 blocks u u^T of every active link, at (ii, jj) with + and (ij, ji) with -
-            uu = (2.0 * w_link * u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+            c = (ra / np.maximum(da, 1e-12))[:, None]
+            uu = (u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+            blk = 2.0 * w_link * ((1.0 - c) * uu + c * eye)  # (La, 4): rows of the 2x2 blocks
             a_blk = np.concatenate([ia, ja, ia, ja])
             b_blk = np.concatenate([ia, ja, ja, ia])
             sgn = np.repeat([1.0, 1.0, -1.0, -1.0], ia.size)
-            pq = np.array([[0, 0], [0, 1], [1, 0], [1, 1]])
-            rr.append((2 * a_blk[:, None] + pq[:, 0]).reshape(-1))
-            cc.append((2 * b_blk[:, None] + pq[:, 1]).reshape(-1))
-            vv.append((sgn[:, None] * np.tile(uu, (4, 1))).reshape(-1))
+            rows.append((2 * a_blk[:, None] + pq_r).reshape(-1))
+            cols.append((2 * b_blk[:, None] + pq_c).reshape(-1))
+            vals.append((sgn[:, None] * np.tile(blk, (4, 1))).reshape(-1))
         gv = g.reshape(-1)
-        if float(np.max(np.abs(gv))) <= 1e-12 * (1.0 + w_anchor):
+        if float(np.max(np.abs(gv))) <= gtol * (1.0 + w_anchor):
             break
-        H = sp.csc_matrix((np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(2 * n, 2 * n))
-        while True:
-            # sparse LU: the matrix has one 2x2 block per robot and per active link; dense LAPACK
-            # would also be fast single-threaded but thrashes when BLAS threads share busy cores
-            step = spla.spsolve(H + sp.identity(2 * n, format="csc") * lam, -gv).reshape(n, 2)
-            Pn = P + step
-            Fn, diffn, dn, rn = parts(Pn)
-            if Fn <= F:
-                lam = max(lam * 0.3, 1e-9 * w_anchor)
+        rr, cc, vv = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        if dense:
+            H = np.bincount(rr * m + cc, weights=vv, minlength=m * m).reshape(m, m)
+            step = np.linalg.solve(H, -gv)
+        else:
+            # sparse LU: one 2x2 block per robot and per active link; dense LAPACK on large
+            # systems thrashes when BLAS threads share busy cores
+            step = spla.spsolve(sp.csc_matrix((vv, (rr, cc)), shape=(m, m)), -gv)
+        step = step.reshape(n, 2)
+        slope = float(gv @ step.reshape(-1))
+        s = 1.0
+        while True:  # Armijo backtracking (the Newton direction descends: H is positive definite)
+            Fn, diffn, dn, rn = parts(P + s * step)
+            if Fn <= F + 1e-4 * s * slope or s < 1e-8:
                 break
-            lam *= 10.0
-            if lam > 1e12 * (w_anchor + w_link):
-                return P
-        decrease = F - Fn
-        P, F, diff, d, r = Pn, Fn, diffn, dn, rn
-        if decrease <= tol * (1.0 + F):
+            s *= 0.5
+        moved = s * float(np.max(np.abs(step)))
+        P = P + s * step
+        F, diff, d, r = Fn, diffn, dn, rn
+        if moved <= 1e-10 * (1.0 + float(np.max(np.abs(A)))):
             break
     return P
+
+
+#: Largest system (2n unknowns) solved densely by :func:`formation_targets`.
+_DENSE_MAX = 80
 
 
 @dataclass(frozen=True)
@@ -376,19 +390,28 @@ class FormationMapping:
     pair's bound is the rate at the closest separation reachable within ``dt`` when both
     robots close in at full speed, ``omega_max = expected_rate(max(d - 2 v_max dt, d_min))``.
 
+    The inverse is read from a table of ``expected_rate`` on ``table_points`` separations
+    in ``[d_min, R]`` (built once; the largest tabulated separation whose rate is at least
+    ``omega``, refined by linear interpolation to the next point), accurate to
+    ``(R - d_min) / table_points`` in distance, unless an exact ``separation_for_rate`` is
+    given.
+
     Args:
         anchors: ``(n, 2)`` coverage anchors (e.g. :func:`coverage_anchors`).
-        expected_rate: vectorised ``d -> rate`` (0 beyond ``R``).
-        separation_for_rate: vectorised inverse on ``[expected_rate(R), expected_rate(d_min)]``.
+        expected_rate: vectorised ``d -> rate`` (0 beyond ``R``), non-increasing.
+        separation_for_rate: optional exact vectorised inverse on
+            ``[expected_rate(R), expected_rate(d_min)]`` (default: the table).
         R: communication range, m.
         v_max: robot speed bound, m/s.
         d_min: closest separation a target may ask for (robot discs plus clearance), m.
         w_anchor, w_link: objective weights.
         omega_floor: rates below this (1/s) carry no separation target.
+        table_points: size of the inverse table.
     """
 
-    def __init__(self, anchors, *, expected_rate: RateFn, separation_for_rate: RateFn, R: float, v_max: float,
-                 d_min: float, w_anchor: float = 1.0, w_link: float = 100.0, omega_floor: float = 1e-3):
+    def __init__(self, anchors, *, expected_rate: RateFn, separation_for_rate: RateFn | None = None, R: float,
+                 v_max: float, d_min: float, w_anchor: float = 1.0, w_link: float = 100.0, omega_floor: float = 1e-3,
+                 table_points: int = 4096):
         self.anchors = _points(anchors, "anchors")
         for name, v in (("R", R), ("v_max", v_max), ("d_min", d_min), ("w_anchor", w_anchor),
                         ("w_link", w_link)):
@@ -408,7 +431,11 @@ class FormationMapping:
         if not (self.rate_max > 0 and self.rate_max >= self.rate_at_R >= 0):
             raise ConfigError(f"expected_rate must be positive and non-increasing on [d_min, R]; got "
                               f"{self.rate_max!r} at d_min and {self.rate_at_R!r} at R")
+        self._table_d = np.linspace(self.d_min, self.R, max(int(table_points), 2))
+        # a running minimum makes the table non-increasing even if rounding is not
+        self._table_w = np.minimum.accumulate(np.asarray(expected_rate(self._table_d), dtype=np.float64))
         self.plan_: FormationPlan | None = None
+        self._modes: list[str] = ["anchor"] * self.n
 
     def reset(self) -> None:
         """Targets go back to the anchors."""
@@ -437,8 +464,21 @@ class FormationMapping:
         out[top] = self.d_min
         inner = mid & ~top
         if np.any(inner):
-            out[inner] = np.clip(np.asarray(self.separation_for_rate(w[inner]), dtype=np.float64), self.d_min, self.R)
+            if self.separation_for_rate is not None:
+                d = np.asarray(self.separation_for_rate(w[inner]), dtype=np.float64)
+            else:
+                d = self._table_inverse(w[inner])
+            out[inner] = np.clip(d, self.d_min, self.R)
         return out
+
+    def _table_inverse(self, w: np.ndarray) -> np.ndarray:
+        """Largest tabulated-and-interpolated separation whose rate is at least ``w``."""
+        tw, td = self._table_w, self._table_d
+        # k: last index with tw[k] >= w (tw is non-increasing, so search the negated table)
+        k = np.clip(np.searchsorted(-tw, -w, side="right") - 1, 0, td.size - 2)
+        w0, w1 = tw[k], tw[k + 1]
+        frac = np.where(w0 > w1, (w0 - w) / np.where(w0 > w1, w0 - w1, 1.0), 0.0)
+        return td[k] + np.clip(frac, 0.0, 1.0) * (td[k + 1] - td[k])
 
     def plan(self, t: float, positions, edges, omega, dt: float) -> FormationPlan:
         """Separation targets for the decided rates and the team's new target points."""
@@ -450,15 +490,16 @@ class FormationMapping:
         P = formation_targets(self.anchors, pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link, start=start)
         self.plan_ = FormationPlan(t=float(t), pairs=pairs, rate=np.minimum(rate, self.rate_max), d_star=d_star,
                                    targets=P)
+        linked = np.zeros(self.n, dtype=bool)
+        linked[pairs.reshape(-1)] = True
+        self._modes = ["formation" if k else "anchor" for k in linked]
         return self.plan_
 
     def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
         """The last plan's targets (the anchors before the first plan)."""
         if self.plan_ is None:
-            return self.anchors.copy(), ["anchor"] * self.n
-        linked = np.zeros(self.n, dtype=bool)
-        linked[self.plan_.pairs.reshape(-1)] = True
-        return self.plan_.targets, ["formation" if k else "anchor" for k in linked]
+            return self.anchors, ["anchor"] * self.n
+        return self.plan_.targets, self._modes
 
 
 # ---------------------------------------------------------------------------------- patrol

@@ -38,7 +38,7 @@ from rhcast.errors import ConfigError, InputError
 from rhcast.sim.scenario import POLICIES, ScenarioConfig
 
 __all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer", "Recorder",
-           "inform_times", "channel_model", "build_mapping", "build_policy"]
+           "inform_times", "channel_model", "build_mapping", "build_policy", "step_transmissions"]
 
 #: Shares of the team at which the time to inform is reported.
 INFORM_LEVELS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -227,9 +227,7 @@ def build_mapping(config: ScenarioConfig, channel, forest) -> Mapping:
     anchors = _free_points(forest, anchors, config.robots.radius, max(config.robots.clearance, 0.1))
     m = config.mapping
     if m.kind == "formation":
-        return FormationMapping(anchors, expected_rate=channel.expected_rate,
-                                separation_for_rate=lambda w: channel.separation_for_rate(w, clip=True),
-                                R=channel.R, v_max=config.robots.max_speed, d_min=channel.d_min,
+        return FormationMapping(anchors, expected_rate=channel.expected_rate, R=channel.R, v_max=config.robots.max_speed, d_min=channel.d_min,
                                 w_anchor=m.w_anchor, w_link=m.w_link, omega_floor=m.omega_floor)
     return PatrolMapping(anchors, expected_rate=channel.expected_rate, R=channel.R,
                          speed=config.robots.max_speed, tau_c=m.tau_c, contact_distance=m.contact_distance,
@@ -270,6 +268,56 @@ def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
     return RecedingHorizonController(adjacency, mu=p.mu, r=p.r, dt=p.dt, budget=p.budget, predictor=p.predictor,
                                      constraint=p.constraint, omega_min=p.omega_min,
                                      slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset)
+
+
+def step_transmissions(informed: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float,
+                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact transmissions of one physics step with the link rates held.
+
+    Equivalent in law to :func:`rhcast.comms.channel.transmit` but cheap when nothing
+    happens, which is most steps: only *frontier* links (up, one end informed) can inform
+    anyone, and the first of them fires after ``T ~ Exp(Lambda)`` with ``Lambda`` their
+    total rate. One uniform ``u`` decides: ``T = -ln(u) / Lambda``, so nothing happens in
+    the step when ``u < exp(-Lambda h)``. Otherwise the first transmission is at ``T`` on a
+    frontier link chosen with probability proportional to its rate, and by memorylessness
+    the rest of the step ``[T, h)`` is drawn by ``transmit`` from the new state (relays
+    inside the step included).
+
+    Returns:
+        ``(time, receiver, sender)`` arrays, times from the start of the step, ascending.
+    """
+    from rhcast.comms.channel import transmit
+
+    if pairs.size == 0:
+        return _NO_TX
+    i, j = pairs[:, 0], pairs[:, 1]
+    xi, xj = informed[i], informed[j]
+    fr = (rate > 0) & (xi != xj)
+    if not fr.any():
+        return _NO_TX
+    w = rate[fr]
+    lam = float(w.sum())
+    u = rng.random()
+    if u <= math.exp(-lam * h):
+        return _NO_TX
+    T = -math.log(u) / lam
+    k = int(np.searchsorted(np.cumsum(w), rng.random() * lam, side="right"))
+    k = min(k, w.size - 1)
+    a, b = int(i[fr][k]), int(j[fr][k])
+    snd, rcv = (a, b) if informed[a] else (b, a)
+    x = informed.copy()
+    x[rcv] = True
+    times, rcvs, snds = [T], [rcv], [snd]
+    rest = h - T
+    if rest > 0 and not x.all():
+        tx = transmit(x, pairs, rate, rest, rng=rng)
+        times.extend((T + tx.time).tolist())
+        rcvs.extend(tx.receiver.tolist())
+        snds.extend(tx.sender.tolist())
+    return np.array(times), np.array(rcvs, dtype=np.int64), np.array(snds, dtype=np.int64)
+
+
+_NO_TX = (np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
 
 
 def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
@@ -333,7 +381,7 @@ class CoSimulation:
         Raises:
             ConfigError: the world cannot be built (e.g. robots cannot be placed).
         """
-        from rhcast.comms.channel import LinkLayer, transmit
+        from rhcast.comms.channel import LinkLayer
         from rhcast.sim.world import World
 
         cfg = self.config
@@ -362,7 +410,7 @@ class CoSimulation:
         dt = S * h
         plan_range = (mapping.planning_range(dt) if isinstance(mapping, FormationMapping) else channel.R)
         layer = LinkLayer(forest.centers, forest.radii, R=channel.R, beta=channel.beta, planning_range=plan_range)
-        rng = world.channel_rng
+        rng = np.random.default_rng(world.seed_sequence("channel"))
         clock.s["setup"] = tick() - start
         if obs:
             emit(rec.RunInfo(kind="cosim", scenario=cfg.name, seed=seed, config=cfg.to_dict(), n=n,
@@ -396,7 +444,8 @@ class CoSimulation:
         clock.s["setup"] += tick() - t_s
 
         predicts = self._policy is None and cfg.policy.kind == "rhc"
-        bounds_on = cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
+        # the bounds only go into DecisionRecords: skip them when nobody listens
+        bounds_on = bool(obs) and cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
         run_start = tick()
         informed = np.zeros(n, dtype=bool)
         informed[cfg.source] = True
@@ -465,10 +514,13 @@ class CoSimulation:
                 t = t0 + s * h
                 t_m = tick()
                 targets, modes = mapping.targets(t, P)
-                if last_targets is None or not np.array_equal(targets, last_targets):
+                changed = last_targets is None or not np.array_equal(targets, last_targets)
+                clock.s["mapping"] += tick() - t_m
+                if changed:
+                    t_w = tick()
                     world.set_targets(targets)
                     last_targets = targets.copy()
-                clock.s["mapping"] += tick() - t_m
+                    clock.s["physics"] += tick() - t_w
                 if obs and (s == 0 or modes != last_modes):
                     emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
                 last_modes = modes
@@ -485,16 +537,14 @@ class CoSimulation:
                     pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
                     realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
                 if not informed.all():
-                    up = links.rate > 0
-                    if np.any(informed[lp[up, 0]] != informed[lp[up, 1]]):
-                        tx = transmit(informed, lp, links.rate, h, rng=rng)
-                        if len(tx):
-                            informed[tx.receiver] = True
-                            T[tx.receiver] = t + tx.time
-                            n_tx += len(tx)
-                            if obs:
-                                for r in tx.records(t):
-                                    emit(r)
+                    tt, rcv, snd = step_transmissions(informed, lp, links.rate, h, rng)
+                    if rcv.size:
+                        informed[rcv] = True
+                        T[rcv] = t + tt
+                        n_tx += int(rcv.size)
+                        if obs:
+                            for a, b, c in zip(tt, rcv, snd):
+                                emit(rec.Transmission(t=t + float(a), receiver=int(b), sender=int(c)))
                 clock.s["channel"] += tick() - t_x
                 t_w = tick()
                 world.step()

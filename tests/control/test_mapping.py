@@ -364,3 +364,13 @@ def test_formation_with_the_forest_channel_realises_the_expected_rate_at_the_tar
     got = ch.expected_rate(d)
     # every pair reaches at least 99 % of its rate; pairs already closer than d* do better
     assert np.all(got >= 0.99 * plan.rate)
+
+
+def test_table_inverse_agrees_with_the_exact_inverse_to_the_table_step():
+    m_table = _mapping(np.zeros((2, 2)))
+    m_exact = FormationMapping(np.zeros((2, 2)), expected_rate=exp_rate, separation_for_rate=exp_inverse, R=R,
+                               v_max=1.5, d_min=1.0)
+    w = np.linspace(exp_rate(R) * 1.001, exp_rate(1.0) * 0.999, 200)
+    np.testing.assert_allclose(m_table.separations(w), m_exact.separations(w), atol=(R - 1.0) / 4096)
+    # and the rate at the interpolated separation is omega to within 1e-6 (relative)
+    assert np.all(exp_rate(m_table.separations(w)) >= w * (1 - 1e-6))
