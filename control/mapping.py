@@ -42,11 +42,16 @@ from rhcast.errors import ConfigError, InputError
 __all__ = [
     "Mapping", "RateFn", "coverage_anchors", "coverage_fraction", "pair_rates",
     "FormationMapping", "FormationPlan", "formation_targets", "formation_objective",
-    "PatrolMapping", "PatrolPlan", "visit_hazard", "SUCCESS_MODELS",
+    "PatrolMapping", "PatrolPlan", "visit_hazard", "SUCCESS_MODELS", "BOUNDS",
 ]
 
 #: A vectorised map from separations (m) to rates (1/s), or from rates to separations.
 RateFn = Callable[[np.ndarray], np.ndarray]
+
+#: Per-edge bounds of :class:`FormationMapping`.
+BOUNDS = ("endpoint", "average")
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(12)
 
 #: How :class:`PatrolMapping` converts a desired rate into a contact frequency.
 SUCCESS_MODELS = ("hazard", "probability")
@@ -204,6 +209,12 @@ class Mapping(Protocol):
     def plan(self, t: float, positions: np.ndarray, edges: np.ndarray, omega: np.ndarray,
              dt: float) -> None:
         """Take the decided rates (``edges`` ``(E, 2)`` of ``(i, j)``, rate ``j -> i``)."""
+
+    def observe(self, t0: float, t1: float, edges: np.ndarray, desired: np.ndarray, realised: np.ndarray) -> None:
+        """What ``[t0, t1)`` (an interval or part of one) realised on the decision edges (integrals)."""
+
+    def replan(self, t: float, positions: np.ndarray) -> None:
+        """Update the targets between samples (after :meth:`observe`)."""
 
     def targets(self, t: float, positions: np.ndarray) -> tuple[np.ndarray, list[str]]:
         """Target point of every robot now, and what each is doing (free text)."""
@@ -407,11 +418,18 @@ class FormationMapping:
         w_anchor, w_link: objective weights.
         omega_floor: rates below this (1/s) carry no separation target.
         table_points: size of the inverse table.
+        feedback_gain: gain ``k`` of the realised-rate feedback, per second (0 turns it off:
+            the pure expected-rate mapping); see :meth:`observe`.
+        feedback_max: cap on the log-gain of a pair.
+        bound: ``"endpoint"`` (``omega_max`` is the rate at the closest separation reachable
+            within ``dt``) or ``"average"`` (the rate averaged over the interval while the
+            pair closes at full speed: what the pair can deliver over the interval).
     """
 
     def __init__(self, anchors, *, expected_rate: RateFn, separation_for_rate: RateFn | None = None, R: float,
                  v_max: float, d_min: float, w_anchor: float = 1.0, w_link: float = 100.0, omega_floor: float = 1e-3,
-                 table_points: int = 4096):
+                 table_points: int = 4096, feedback_gain: float = 0.0, feedback_max: float = 5.0,
+                 bound: str = "endpoint"):
         self.anchors = _points(anchors, "anchors")
         for name, v in (("R", R), ("v_max", v_max), ("d_min", d_min), ("w_anchor", w_anchor),
                         ("w_link", w_link)):
@@ -421,6 +439,13 @@ class FormationMapping:
             raise ConfigError(f"d_min must be below R; got d_min = {d_min!r}, R = {R!r}")
         if not (np.isfinite(omega_floor) and omega_floor >= 0):
             raise ConfigError(f"omega_floor must be a finite number >= 0; got {omega_floor!r}")
+        for name, v in (("feedback_gain", feedback_gain), ("feedback_max", feedback_max)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0; got {v!r}")
+        self.feedback_gain, self.feedback_max = float(feedback_gain), float(feedback_max)
+        if bound not in BOUNDS:
+            raise ConfigError(f"bound must be one of {', '.join(BOUNDS)}; got {bound!r}")
+        self.bound = bound
         self.n = self.anchors.shape[0]
         self.expected_rate = expected_rate
         self.separation_for_rate = separation_for_rate
@@ -436,10 +461,12 @@ class FormationMapping:
         self._table_w = np.minimum.accumulate(np.asarray(expected_rate(self._table_d), dtype=np.float64))
         self.plan_: FormationPlan | None = None
         self._modes: list[str] = ["anchor"] * self.n
+        self.gain: dict[int, float] = {}
 
     def reset(self) -> None:
-        """Targets go back to the anchors."""
+        """Targets go back to the anchors; the feedback forgets every pair."""
         self.plan_ = None
+        self.gain: dict[int, float] = {}
 
     def planning_range(self, dt: float) -> float:
         """``R + 2 v_max dt``: pairs farther apart cannot come in range within ``dt``."""
@@ -452,8 +479,14 @@ class FormationMapping:
         if pairs.shape[0] == 0:
             return pairs, np.zeros(0)
         d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
-        reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
-        return pairs, np.asarray(self.expected_rate(reach), dtype=np.float64)
+        if self.bound == "endpoint":
+            reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
+            return pairs, np.asarray(self.expected_rate(reach), dtype=np.float64)
+        # mean of the rate along the closing trajectory d(s) = max(d - 2 v s, d_min), s in [0, dt]
+        s = 0.5 * float(dt) * (_GL_X + 1.0)
+        traj = np.maximum(d[:, None] - 2.0 * self.v_max * s[None, :], self.d_min)
+        w = np.asarray(self.expected_rate(traj.reshape(-1)), dtype=np.float64).reshape(traj.shape)
+        return pairs, 0.5 * (w @ _GL_W)
 
     def separations(self, rate) -> np.ndarray:
         """Separation targets for pair rates (capped to ``[d_min, R]``)."""
@@ -485,7 +518,11 @@ class FormationMapping:
         pairs, rate = pair_rates(self.n, edges, omega)
         keep = rate >= max(self.omega_floor, 1e-300)
         pairs, rate = pairs[keep], rate[keep]
-        d_star = self.separations(rate)
+        asked = rate
+        if self.gain:
+            codes = pairs[:, 0] * self.n + pairs[:, 1]
+            asked = rate * np.exp(np.array([self.gain.get(int(c), 0.0) for c in codes]))
+        d_star = self.separations(asked)
         start = self.plan_.targets if self.plan_ is not None else None
         P = formation_targets(self.anchors, pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link, start=start)
         self.plan_ = FormationPlan(t=float(t), pairs=pairs, rate=np.minimum(rate, self.rate_max), d_star=d_star,
@@ -494,6 +531,66 @@ class FormationMapping:
         linked[pairs.reshape(-1)] = True
         self._modes = ["formation" if k else "anchor" for k in linked]
         return self.plan_
+
+    def replan(self, t: float, positions) -> FormationPlan | None:
+        """Re-solve the targets for the current rates with the feedback's updated gains.
+
+        Called between samples, after :meth:`observe` of the elapsed part of the interval,
+        so a blocked pair closes in without waiting for the next sample.
+        """
+        if self.plan_ is None or self.plan_.pairs.shape[0] == 0 or not self.gain:
+            return self.plan_
+        p = self.plan_
+        codes = p.pairs[:, 0] * self.n + p.pairs[:, 1]
+        asked = p.rate * np.exp(np.array([self.gain.get(int(c), 0.0) for c in codes]))
+        d_star = self.separations(asked)
+        if np.array_equal(d_star, p.d_star):
+            return p
+        P = formation_targets(self.anchors, p.pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link,
+                              start=p.targets)
+        self.plan_ = FormationPlan(t=p.t, pairs=p.pairs, rate=p.rate, d_star=d_star, targets=P)
+        return self.plan_
+
+    def observe(self, t0: float, t1: float, edges, desired, realised) -> None:
+        """Realised-rate feedback over ``[t0, t1)`` (a sample interval or a part of one).
+
+        A pair's separation target assumes the *expected* line of sight at that distance;
+        in the actual forest the link may be blocked there, and a static pair stays
+        blocked. So every pair that is asked for a rate keeps a log-gain ``g`` (0 at first)
+        and asks the channel for ``omega e^g``: over each observed span of length ``tau``
+        ``g <- clip(g - k tau clip(ln((R + eps) / (D + eps)), -1, 1), 0, feedback_max)``,
+        with ``D`` and ``R`` the pair's desired and realised integrals over the span (the
+        larger direction) and ``k`` the gain per second, so the target tightens while the
+        pair realises less than asked and relaxes back when it realises more. Pairs not
+        asked for decay towards 0 (``g <- g / 2`` per call).
+
+        Args:
+            t0, t1: the span.
+            edges: ``(E, 2)`` the interval's decision edges ``(i, j)``.
+            desired, realised: ``(E,)`` their integrals over the span.
+        """
+        if self.feedback_gain == 0.0:
+            return
+        n = self.n
+        _, dsum = pair_rates(n, edges, desired)
+        pairs, rsum = pair_rates(n, edges, realised)
+        tau = max(float(t1) - float(t0), 1e-12)
+        eps = 1e-3 * tau * max(self.omega_floor, 1e-6)
+        active = dsum >= self.omega_floor * tau
+        seen = set()
+        for (i, j), d_, r_, a in zip(pairs.tolist(), dsum.tolist(), rsum.tolist(), active.tolist()):
+            if not a:
+                continue
+            c = i * n + j
+            seen.add(c)
+            e = min(1.0, max(-1.0, math.log((r_ + eps) / (d_ + eps))))
+            g = min(self.feedback_max, max(0.0, self.gain.get(c, 0.0) - self.feedback_gain * tau * e))
+            self.gain[c] = g
+        for c in list(self.gain):
+            if c not in seen:
+                self.gain[c] *= 0.5
+                if self.gain[c] < 1e-3:
+                    del self.gain[c]
 
     def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
         """The last plan's targets (the anchors before the first plan)."""
@@ -697,6 +794,12 @@ class PatrolMapping:
                                 load=p.load, scale=p.scale)
         self.visits = p.visits
         return self.plan_
+
+    def observe(self, t0: float, t1: float, edges, desired, realised) -> None:
+        """No feedback: the schedule is driven by the frequencies alone."""
+
+    def replan(self, t: float, positions) -> None:
+        """Nothing to do between samples (:meth:`targets` runs the schedule at every step)."""
 
     def _dwell_point(self, i: int, j: int) -> np.ndarray:
         v = self.homes[i] - self.homes[j]

@@ -65,11 +65,14 @@ class CoveragePolicy:
 
     def decide(self, t: float, x, *, topology: Topology | None = None) -> Decision:
         """Zero rates on every candidate link."""
-        E = 0 if topology is None else topology.n_edges
+        if topology is None:
+            edges = np.zeros((0, 2), dtype=np.int64)
+        else:
+            edges = np.column_stack([topology.rows, topology.cols]).astype(np.int64)
         z = np.zeros(self.n)
-        return Decision(t=float(t), W=np.zeros((self.n, self.n)), omega=np.zeros(E), status="optimal", slack=0.0,
-                        q=np.full(self.n, np.nan), target=z, cost=0.0, iterations=0, solve_time=0.0,
-                        message="coverage only")
+        return Decision(t=float(t), W=np.zeros((self.n, self.n)), omega=np.zeros(edges.shape[0]), edges=edges,
+                        status="optimal", slack=0.0, q=np.full(self.n, np.nan), target=z, cost=0.0, iterations=0,
+                        solve_time=0.0, message="coverage only")
 
 
 class Recorder:
@@ -227,8 +230,10 @@ def build_mapping(config: ScenarioConfig, channel, forest) -> Mapping:
     anchors = _free_points(forest, anchors, config.robots.radius, max(config.robots.clearance, 0.1))
     m = config.mapping
     if m.kind == "formation":
-        return FormationMapping(anchors, expected_rate=channel.expected_rate, R=channel.R, v_max=config.robots.max_speed, d_min=channel.d_min,
-                                w_anchor=m.w_anchor, w_link=m.w_link, omega_floor=m.omega_floor)
+        return FormationMapping(anchors, expected_rate=channel.expected_rate, R=channel.R,
+                                v_max=config.robots.max_speed, d_min=channel.d_min, w_anchor=m.w_anchor,
+                                w_link=m.w_link, omega_floor=m.omega_floor, feedback_gain=m.feedback_gain,
+                                bound=m.bound)
     return PatrolMapping(anchors, expected_rate=channel.expected_rate, R=channel.R,
                          speed=config.robots.max_speed, tau_c=m.tau_c, contact_distance=m.contact_distance,
                          visit_range=config.visit_range(), detour=m.detour, utilisation=m.utilisation,
@@ -452,6 +457,7 @@ class CoSimulation:
         T = np.where(informed, 0.0, np.inf)
         K = max(1, int(math.ceil(cfg.run.duration / dt - 1e-9)))
         rec_every = max(1, int(round(cfg.physics_hz / cfg.run.record_hz)))
+        replan_every = max(1, int(round(cfg.physics_hz / cfg.mapping.replan_hz)))
         W_box, H_box = cfg.forest.width, cfg.forest.height
         cov_trace: list[float] = []
         intervals: list[rec.IntervalRates] = []
@@ -509,10 +515,16 @@ class CoSimulation:
             clock.s["mapping"] += tick() - t_m
             edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
             realised = np.zeros(rows.size)
+            seen = np.zeros(rows.size)  # realised already passed to mapping.observe
+            t_seen = t0
             start_state = informed.copy()
             for s in range(S):
                 t = t0 + s * h
                 t_m = tick()
+                if s and s % replan_every == 0:
+                    mapping.observe(t_seen, t, edges, omega * (t - t_seen), realised - seen)
+                    mapping.replan(t, P)
+                    seen, t_seen = realised.copy(), t
                 targets, modes = mapping.targets(t, P)
                 changed = last_targets is None or not np.array_equal(targets, last_targets)
                 clock.s["mapping"] += tick() - t_m
@@ -556,6 +568,9 @@ class CoSimulation:
                                          q_pred=q_pred, uninformed_at_start=~start_state,
                                          uninformed_at_end=~informed)
             intervals.append(interval)
+            t_m = tick()
+            mapping.observe(t_seen, t_end, edges, omega * (t_end - t_seen), realised - seen)
+            clock.s["mapping"] += tick() - t_m
             if obs:
                 emit(interval)
         else:

@@ -85,6 +85,13 @@ class MappingConfig(ConfigModel):
             ``d_min = 2 r_b + gap``.
         w_anchor, w_link: weights of the formation objective.
         omega_floor: pair rates below this carry no separation target (1/s).
+        feedback_gain: gain of the realised-rate feedback of the separation targets, per
+            second (0: the pure expected-rate mapping).
+        replan_hz: rate at which the separation targets are re-solved between samples with
+            the feedback's gains (at most the physics rate).
+        bound: the per-edge bound of separation targets, ``"endpoint"`` (the rate at the
+            closest separation reachable within ``dt``) or ``"average"`` (the rate averaged
+            over the interval while the pair closes at full speed).
         tau_c: dwell of a patrol contact (s).
         contact_distance: distance from the host's site at which a visitor dwells (m).
         visit_range: home distance within which two robots are candidate partners (m);
@@ -102,6 +109,9 @@ class MappingConfig(ConfigModel):
     w_anchor: _Pos = 1.0
     w_link: _Pos = 100.0
     omega_floor: _NonNeg = 0.01
+    feedback_gain: _NonNeg = 5.0
+    replan_hz: _Pos = 5.0
+    bound: Literal["endpoint", "average"] = "average"
     tau_c: _Pos = 3.0
     contact_distance: _Pos = 1.5
     visit_range: _Pos | None = None
@@ -159,6 +169,8 @@ class ScenarioConfig(WorldConfig):
         if self.policy.predictor == "exact" and self.policy.kind == "rhc" and self.robots.count > EXACT_MAX_ROBOTS:
             problems.append(f"policy.predictor: 'exact' is allowed up to {EXACT_MAX_ROBOTS} robots (2^n states); "
                             f"use 'rmc' (got robots.count = {self.robots.count})")
+        if self.mapping.replan_hz > self.physics_hz:
+            problems.append(f"mapping.replan_hz: at most physics_hz = {self.physics_hz} (got {self.mapping.replan_hz})")
         if self.run.record_hz > self.physics_hz:
             problems.append(f"run.record_hz: at most physics_hz = {self.physics_hz} (got {self.run.record_hz})")
         if self.run.duration < self.policy.dt:

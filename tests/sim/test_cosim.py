@@ -34,8 +34,9 @@ class HalfCap:
         if topology is not None and topology.n_edges:
             W[topology.rows, topology.cols] = np.minimum(0.5 * topology.omega_max, self.level)
         z = np.zeros(self.n)
-        return Decision(t=t, W=W, omega=W[topology.rows, topology.cols], status="optimal", slack=0.0, q=z,
-                        target=z, cost=0.0, iterations=0, solve_time=0.0)
+        edges = np.column_stack([topology.rows, topology.cols]).astype(np.int64)
+        return Decision(t=t, W=W, omega=W[topology.rows, topology.cols], edges=edges, status="optimal", slack=0.0,
+                        q=z, target=z, cost=0.0, iterations=0, solve_time=0.0)
 
 
 def small(**changes) -> ScenarioConfig:
