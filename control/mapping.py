@@ -671,8 +671,9 @@ class PatrolMapping:
     ``sum_j omega_ij c_ij / H_ij <= u``, so pick ``mu`` near ``u H / c`` for typical ``c``,
     and the scaling absorbs the rest (it shows in the realised-rate accounting).
 
-    **Schedule.** Deficit counters: ``D[i, j]`` grows by ``f[i, j]`` per second (capped at
-    ``credit_cap``). A robot is *free* when it is at home, not visiting and hosting nobody.
+    **Schedule.** Deficit counters: ``D[i, j]`` starts at 1/2 and grows by ``f[i, j]`` per
+    second (capped at ``credit_cap``), so the ``k``-th visit of a steady frequency is due at
+    ``(k - 1/2) / f``. A robot is *free* when it is at home, not visiting and hosting nobody.
     At every call of :meth:`targets` the due visits (``D >= 1``) are dispatched in order of
     decreasing deficit, each to a host that is not away (at home, possibly already hosting);
     dispatching spends one credit and *locks* the host, which may not leave until the
@@ -701,7 +702,7 @@ class PatrolMapping:
     """
 
     def __init__(self, homes, *, expected_rate: RateFn, R: float, speed: float, tau_c: float,
-                 contact_distance: float, visit_range: float, detour: float = 1.3, utilisation: float = 0.8,
+                 contact_distance: float, visit_range: float, detour: float = 1.3, utilisation: float = 0.5,
                  success: str = "hazard", credit_cap: float = 2.0, arrive_tol: float = 0.75):
         self.homes = _points(homes, "homes")
         self.n = n = self.homes.shape[0]
@@ -744,7 +745,9 @@ class PatrolMapping:
     def reset(self) -> None:
         """Everyone at home, no credits, no visits."""
         n = self.n
-        self.credit = np.zeros((n, n))
+        # half a credit each: the k-th visit of a steady frequency f is due at (k - 1/2) / f,
+        # the midpoint schedule, rather than a whole period late
+        self.credit = np.full((n, n), 0.5)
         self.visits = np.zeros((n, n))
         self.mode = np.zeros(n, dtype=np.int64)  # 0 home, 1 outbound, 2 dwell, 3 inbound
         self.peer = np.full(n, -1, dtype=np.int64)  # host of a visitor

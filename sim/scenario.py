@@ -116,7 +116,7 @@ class MappingConfig(ConfigModel):
     contact_distance: _Pos = 1.5
     visit_range: _Pos | None = None
     detour: Annotated[float, Strict(), Field(ge=1, allow_inf_nan=False)] = 1.3
-    utilisation: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.8
+    utilisation: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.5
     success: Literal["hazard", "probability"] = "hazard"
     credit_cap: Annotated[float, Strict(), Field(ge=1, allow_inf_nan=False)] = 2.0
 

@@ -1,0 +1,70 @@
+"""forest-formation: 15 robots relay a message through a Poisson forest by separation targets.
+
+The robots cover a 60 x 60 m box (500 trees expected) from their coverage anchors; robot 0
+holds the message. The controller's rates become separation targets: a pair asked for a
+higher rate closes in (closer robots see each other more often, but cover less).
+
+A plain script: copy it, edit the numbers in ``CONFIG`` (the same tables and fields as the
+TOML scenario files, see docs/cosim.md), and run it::
+
+    python forest_formation.py [--seed S] [--policy rhc|open-loop|coverage] [--plot run.png]
+
+``rhcast run forest-formation`` runs the same configuration (``rhcast/sim/scenarios/forest-formation.toml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from rhcast.sim.cosim import CoSimulation, Recorder
+from rhcast.sim.scenario import ScenarioConfig
+
+CONFIG = {
+    "name": "forest-formation",
+    "physics_hz": 50.0,
+    "source": 0,
+    "forest": {"width": 60.0, "height": 60.0, "density": 0.1389, "radius": 0.3},
+    "robots": {"count": 15, "radius": 0.25, "max_speed": 1.5, "max_accel": 1.0, "placement": "uniform"},
+    "channel": {"range": 20.0, "beta_model": "constant", "beta": 1.0},
+    "policy": {"kind": "rhc", "predictor": "rmc", "budget": "link", "mu": 2.0, "r": 0.5, "dt": 1.0},
+    "mapping": {
+        "kind": "formation", "sensing_radius": 8.0, "coverage_resolution": 0.5, "gap": 0.5, "w_anchor": 1.0,
+        "w_link": 100.0, "omega_floor": 0.01, "bound": "average", "feedback_gain": 5.0, "replan_hz": 5.0,
+    },
+    "run": {
+        "duration": 120.0, "warmup": 60.0, "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
+        "informed_bounds": True,
+    },
+}
+
+
+def config() -> ScenarioConfig:
+    """The scenario as a validated :class:`~rhcast.sim.scenario.ScenarioConfig`."""
+    return ScenarioConfig.from_dict(CONFIG)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the scenario once and print its summary."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
+    parser.add_argument("--policy", choices=("rhc", "open-loop", "coverage"), default=None)
+    parser.add_argument("--plot", default=None, help="write a PNG of the run here")
+    args = parser.parse_args(argv)
+    cfg = config().with_overrides(seed=args.seed, policy=args.policy)
+    recorder = Recorder() if args.plot else None
+    result = CoSimulation(cfg).run(observers=[recorder] if recorder else [])
+
+    from rhcast.tools.cli_run import reliability_table_rich, summary_table
+    from rhcast.tools.clikit import print_table
+
+    print_table(summary_table(result))
+    if result.reliability.total:
+        print_table(reliability_table_rich(result.reliability))
+    if args.plot:
+        from rhcast.tools.cosim_plot import plot_run
+
+        print("wrote", plot_run(recorder.records, args.plot, title=f"{cfg.name} ({result.policy})"))
+
+
+if __name__ == "__main__":
+    main()

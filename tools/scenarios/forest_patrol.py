@@ -1,0 +1,69 @@
+"""forest-patrol: 15 robots guard home sites and spread a message by visiting each other.
+
+Home sites 15 m apart in a 60 x 60 m forest, out of each other's 10 m radio range; the
+controller's rates become visit frequencies realised by a deficit-counter schedule.
+
+A plain script: copy it, edit the numbers in ``CONFIG`` (the same tables and fields as the
+TOML scenario files, see docs/cosim.md), and run it::
+
+    python forest_patrol.py [--seed S] [--policy rhc|open-loop|coverage] [--plot run.png]
+
+``rhcast run forest-patrol`` runs the same configuration (``rhcast/sim/scenarios/forest-patrol.toml``).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from rhcast.sim.cosim import CoSimulation, Recorder
+from rhcast.sim.scenario import ScenarioConfig
+
+CONFIG = {
+    "name": "forest-patrol",
+    "physics_hz": 50.0,
+    "source": 0,
+    "forest": {"width": 60.0, "height": 60.0, "density": 0.1389, "radius": 0.3},
+    "robots": {"count": 15, "radius": 0.25, "max_speed": 1.5, "max_accel": 1.0, "placement": "uniform"},
+    "channel": {"range": 10.0, "beta_model": "constant", "beta": 0.2},
+    "policy": {"kind": "rhc", "predictor": "rmc", "budget": "link", "mu": 0.08, "r": 0.04, "dt": 5.0},
+    "mapping": {
+        "kind": "patrol", "sensing_radius": 8.0, "coverage_resolution": 0.5, "tau_c": 4.0,
+        "contact_distance": 1.5, "detour": 1.3, "utilisation": 0.5, "success": "hazard", "credit_cap": 2.0,
+    },
+    "run": {
+        "duration": 900.0, "warmup": 60.0, "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
+        "informed_bounds": True,
+    },
+}
+
+
+def config() -> ScenarioConfig:
+    """The scenario as a validated :class:`~rhcast.sim.scenario.ScenarioConfig`."""
+    return ScenarioConfig.from_dict(CONFIG)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the scenario once and print its summary."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
+    parser.add_argument("--policy", choices=("rhc", "open-loop", "coverage"), default=None)
+    parser.add_argument("--plot", default=None, help="write a PNG of the run here")
+    args = parser.parse_args(argv)
+    cfg = config().with_overrides(seed=args.seed, policy=args.policy)
+    recorder = Recorder() if args.plot else None
+    result = CoSimulation(cfg).run(observers=[recorder] if recorder else [])
+
+    from rhcast.tools.cli_run import reliability_table_rich, summary_table
+    from rhcast.tools.clikit import print_table
+
+    print_table(summary_table(result))
+    if result.reliability.total:
+        print_table(reliability_table_rich(result.reliability))
+    if args.plot:
+        from rhcast.tools.cosim_plot import plot_run
+
+        print("wrote", plot_run(recorder.records, args.plot, title=f"{cfg.name} ({result.policy})"))
+
+
+if __name__ == "__main__":
+    main()
