@@ -70,9 +70,14 @@ def load_config(name: str, *, config: Path | None = None, seed: int | None = Non
             raise ConfigError(f"{p}: not valid TOML: {exc}") from None
     try:
         cfg = load_scenario(name, overrides=overrides or None)
+        return cfg.with_overrides(seed=seed, robots=robots, policy=policy)
     except ConfigError as exc:
-        raise ConfigError(f"{config}: {exc}" if config is not None and "invalid" in str(exc) else str(exc)) from None
-    return cfg.with_overrides(seed=seed, robots=robots, policy=policy)
+        # one line (the command line prints "error: <message>"); the problems stay separate
+        text = "; ".join(part.strip() for part in str(exc).splitlines() if part.strip())
+        text = text.replace(":;", ":")
+        if config is not None and "invalid ScenarioConfig" in text:
+            text = f"{config} (merged over {name}): {text}"
+        raise ConfigError(text) from None
 
 
 # ------------------------------------------------------------------------------ tables

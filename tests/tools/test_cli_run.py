@@ -1,0 +1,185 @@
+"""``rhcast run``, ``rhcast compare``, ``rhcast bench cosim``: outputs and bad input.
+
+Bad input exits with code 2 and one ``error:`` line naming the field or option (no
+traceback); ``--json`` is one object whose content, but for the wall-clock figures, is a
+function of the configuration and seed; compare results do not depend on the worker count.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from rhcast.sim.scenario import ScenarioConfig, load_scenario, scenario_names
+from rhcast.tools import cli_run
+from rhcast.tools.cli import app
+from rhcast.tools.cli_run import paired_interval
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[2]
+
+TINY = """
+name = "tiny"
+physics_hz = 20.0
+
+[forest]
+width = 30.0
+height = 30.0
+density = 0.05
+radius = 0.3
+
+[robots]
+count = 4
+max_speed = 1.0
+placement = "uniform"
+
+[channel]
+range = 14.0
+
+[policy]
+kind = "rhc"
+mu = 2.0
+r = 0.5
+dt = 1.0
+max_iter = 3
+
+[mapping]
+kind = "formation"
+coverage_resolution = 1.0
+
+[run]
+duration = 15.0
+warmup = 5.0
+"""
+
+
+@pytest.fixture
+def tiny(tmp_path) -> Path:
+    p = tmp_path / "tiny.toml"
+    p.write_text(TINY)
+    return p
+
+
+def _error_line(res) -> str:
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, res.stderr
+    return lines[0]
+
+
+def test_unknown_scenario_lists_the_valid_ones():
+    line = _error_line(runner.invoke(app, ["run", "forest-nope"]))
+    for name in scenario_names():
+        assert name in line
+
+
+def test_unknown_policy_is_a_usage_error_listing_the_choices():
+    line = _error_line(runner.invoke(app, ["run", "forest-formation", "--policy", "greedy"]))
+    assert "'--policy'" in line and "rhc, open-loop, coverage" in line and "greedy" in line
+
+
+@pytest.mark.parametrize("text, field", [
+    ("[forest]\ndensity = -0.2\n", "forest.density"),
+    ("[channel]\nrange = 0.0\n", "channel.range"),
+    ("[channel]\nrange = -3.0\n", "channel.range"),
+    ("[robots]\ncolour = 'red'\n", "robots.colour"),
+    ("[policy]\nmu = 'lots'\n", "policy.mu"),
+    ("[mapping]\nkind = 'swarm'\n", "mapping.kind"),
+])
+def test_bad_fields_in_a_config_file_name_the_field(tmp_path, text, field):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    line = _error_line(runner.invoke(app, ["run", "forest-formation", "--config", str(cfg)]))
+    assert field in line
+
+
+def test_more_robots_than_the_box_can_hold(tmp_path):
+    cfg = tmp_path / "crowd.toml"
+    cfg.write_text("[forest]\nwidth = 8.0\nheight = 8.0\n[robots]\nplacement = 'uniform'\nradius = 0.5\n")
+    line = _error_line(runner.invoke(app, ["run", "forest-formation", "--config", str(cfg), "--robots", "80"]))
+    assert "robots.count" in line
+
+
+def test_negative_seed_and_zero_robots_are_usage_errors():
+    assert "'--seed'" in _error_line(runner.invoke(app, ["run", "forest-formation", "--seed", "-1"]))
+    assert "'--robots'" in _error_line(runner.invoke(app, ["run", "forest-formation", "--robots", "0"]))
+
+
+def test_not_toml_is_one_error_line(tmp_path):
+    cfg = tmp_path / "x.toml"
+    cfg.write_text("this is = = not toml")
+    assert "not valid TOML" in _error_line(runner.invoke(app, ["run", "forest-formation", "--config", str(cfg)]))
+
+
+def test_json_is_one_object_and_a_function_of_config_and_seed(tiny):
+    outs = []
+    for _ in range(2):
+        res = runner.invoke(app, ["run", str(tiny), "--seed", "3", "--json"])
+        assert res.exit_code == 0, res.output
+        outs.append(json.loads(res.stdout))
+    a, b = outs
+    for key in ("t_inform", "coverage", "rate_ratio", "status_counts", "realtime_factor", "wall_time", "seed",
+                "policy", "scenario"):
+        assert key in a
+    assert len(a["t_inform"]) == 5 and a["seed"] == 3 and a["policy"] == "rhc" and a["scenario"] == "tiny"
+    for d in (a, b):
+        d.pop("wall_time")
+        d.pop("realtime_factor")
+    assert a == b
+
+
+def test_run_prints_the_summary_and_writes_the_plot_and_log(tiny, tmp_path):
+    png, log = tmp_path / "run.png", tmp_path / "run.mcap"
+    res = runner.invoke(app, ["run", str(tiny), "--policy", "open-loop", "--plot", str(png), "--log", str(log)])
+    assert res.exit_code == 0, res.output
+    for text in ("time to inform 100 %", "coverage", "realised / desired", "real-time factor"):
+        assert text in res.stdout
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    from rhcast.logs import read_log
+
+    got = read_log(log)
+    assert got.run.scenario == "tiny" and got.run.policy == "open-loop"
+    assert got.summary is not None
+    tx = got.records.get("/rhcast/transmissions", ())
+    assert len(tx) == got.summary.metrics["n_transmissions"]
+
+
+def test_compare_does_not_depend_on_the_worker_count(tiny):
+    cfg = load_scenario(str(tiny)).updated({"run": {"duration": 8.0}})
+    one = cli_run.compare_policies(cfg, seeds=[0, 1], workers=1)
+    two = cli_run.compare_policies(cfg, seeds=[0, 1], workers=2)
+    strip = {k: [{x: y for x, y in m.items() if x != "wall_time"} for m in v] for k, v in one.items()}
+    assert strip == {k: [{x: y for x, y in m.items() if x != "wall_time"} for m in v] for k, v in two.items()}
+    summary = cli_run.compare_summary(one)
+    assert set(summary["policies"]) == {"rhc", "open-loop", "coverage"}
+
+
+def test_paired_interval_matches_the_t_formula():
+    a, b = [3.0, 5.0, 4.0, 6.0], [1.0, 2.0, 2.0, 3.0]
+    st = paired_interval(a, b)
+    # d = [2, 3, 2, 3]: mean 2.5, sd 0.57735, t_{0.975, 3} = 3.182446
+    half = 3.182446305284263 * 0.5773502691896258 / 2.0
+    assert st.diff == pytest.approx(2.5) and st.lo == pytest.approx(2.5 - half) and st.hi == pytest.approx(2.5 + half)
+    assert st.n == 4 and st.mean_a == pytest.approx(4.5)
+
+
+def test_compare_and_bench_reject_bad_options():
+    assert "'--seeds'" in _error_line(runner.invoke(app, ["compare", "forest-formation", "--seeds", "1"]))
+    assert "'--workers'" in _error_line(runner.invoke(app, ["compare", "forest-formation", "--workers", "0"]))
+    assert "forest-formation" in _error_line(runner.invoke(app, ["compare", "forest-nope", "--seeds", "2"]))
+    assert "'--repeat'" in _error_line(runner.invoke(app, ["bench", "cosim", "--repeat", "0"]))
+
+
+@pytest.mark.parametrize("name", ["forest-formation", "forest-patrol", "forest-large"])
+def test_scenario_scripts_build_the_builtin_scenarios(name):
+    path = ROOT / "tools" / "scenarios" / f"{name.replace('-', '_')}.py"
+    spec = importlib.util.spec_from_file_location(f"script_{name}", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert isinstance(mod.config(), ScenarioConfig)
+    assert mod.config() == load_scenario(name)
