@@ -21,6 +21,7 @@ observers (``RunInfo`` first, ``Summary`` last); ``sim`` never imports ``logs``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from rhcast.errors import ConfigError, InputError
 from rhcast.sim.scenario import POLICIES, ScenarioConfig
 
 __all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer", "Recorder",
-           "inform_times", "channel_model", "build_mapping", "build_policy", "step_transmissions"]
+           "inform_times", "channel_model", "build_mapping", "build_policy", "world_config", "start_forest"]
 
 #: Shares of the team at which the time to inform is reported.
 INFORM_LEVELS = (0.2, 0.4, 0.6, 0.8, 1.0)
@@ -122,8 +123,10 @@ class CosimResult:
         n_transmissions: transmissions that informed a robot.
         wall_time: wall-clock seconds of the broadcast phase.
         realtime_factor: ``t_end / wall_time``.
-        timings: wall-clock seconds by part (``physics``, ``los``, ``channel``,
-            ``controller``, ``mapping``, ``bounds``, ``observers``, ``warmup``, ``setup``).
+        timings: wall-clock seconds by part: ``physics`` (the world's step: motion,
+            pymunk and transmissions), ``los`` (its link layer), ``channel`` (the rate
+            ledger), ``controller``, ``mapping``, ``coverage``, ``bounds``, ``observers``,
+            and ``setup`` (outside the timed broadcast phase).
         complete: every robot informed.
     """
 
@@ -190,16 +193,62 @@ def inform_times(informed_times: np.ndarray, levels: Sequence[float] = INFORM_LE
 
 # ---------------------------------------------------------------------------------- building
 def channel_model(config: ScenarioConfig):
-    """The :class:`rhcast.comms.channel.ChannelModel` of a scenario (mean tree radius for the closed form)."""
-    from rhcast.comms.channel import ChannelModel, make_beta
+    """The channel's closed forms for a scenario, with ``d_min = 2 r_b + mapping.gap``.
 
-    ch = config.channel
-    beta = (make_beta("constant", beta0=ch.beta) if ch.beta_model == "constant"
-            else make_beta("exponential", beta0=ch.beta, length=ch.decay_length))
-    rho = float(config.forest.radius.moment(1))
-    d_min = 2.0 * config.robots.radius + config.mapping.gap
-    return ChannelModel(beta=beta, density=config.forest.density, radius=rho, R=ch.range,
-                        robot_radius=config.robots.radius, d_min=d_min)
+    Raises:
+        ConfigError: the tree radius is a distribution (the closed forms take one radius).
+    """
+    return dataclasses.replace(config.channel_model(), d_min=2.0 * config.robots.radius + config.mapping.gap)
+
+
+def start_forest(config: ScenarioConfig, seed: int):
+    """The forest :class:`~rhcast.sim.World` builds for ``seed``, drawn from the same stream.
+
+    The world derives one ``SeedSequence(seed, spawn_key=(k,))`` per concern (its
+    :data:`~rhcast.sim.world.STREAMS`), so the forest depends on the seed and the forest
+    table alone; drawing it first lets the team start at anchors moved out of its trees.
+    """
+    from rhcast.sim.forest import generate_forest
+    from rhcast.sim.world import STREAMS
+
+    return generate_forest(config.forest, rng=np.random.SeedSequence(seed, spawn_key=(STREAMS.index("forest"),)))
+
+
+def world_config(config: ScenarioConfig, seed: int) -> tuple[ScenarioConfig, np.ndarray]:
+    """The world the run steps: start positions and the link layer's planning range.
+
+    With ``run.start = "anchors"`` the robots start at their coverage anchors (the homes of
+    ``patrol``), moved out of the trees of this seed's forest; the link layer lists the
+    pairs within the formation's planning range ``R + 2 v_max dt`` (what
+    :class:`~rhcast.records.Links` records carry).
+
+    Returns:
+        ``(config, anchors)``: the configuration to build the world from and the anchors.
+    """
+    n = config.robots.count
+    forest = start_forest(config, seed)
+    anchors = coverage_anchors(n, config.forest.width, config.forest.height)
+    rb, clr = config.robots.radius, max(config.robots.clearance, 0.1)
+    anchors = _free_points(forest, anchors, rb, clr)
+    if config.run.start == "anchors":
+        from scipy.spatial import cKDTree
+
+        tight = forest.clearance(anchors, rb) < config.robots.clearance
+        close = cKDTree(anchors).query_pairs(2.0 * rb + config.robots.clearance) if n > 1 else set()
+        if tight.any() or close:
+            raise ConfigError(
+                f"robots.count: {n} robots of radius {rb} m do not fit at their coverage anchors in the "
+                f"{config.forest.width} x {config.forest.height} m box with this forest (density "
+                f"{config.forest.density}); use fewer or smaller robots, a larger box, a lower forest.density, "
+                f"or run.start = 'placement'")
+    changes: dict[str, Any] = {}
+    if config.run.start == "anchors":
+        changes["robots"] = {"placement": "points", "points": [[float(x), float(y)] for x, y in anchors]}
+        changes["run"] = {"start": "placement"}  # the world now places the robots at these points
+    if config.mapping.kind == "formation":
+        plan = config.channel.range + 2.0 * config.robots.max_speed * config.policy.dt
+        changes["channel"] = {"planning_range": max(plan, config.channel.planning_range or 0.0)}
+    return (config.updated(changes) if changes else config), anchors
 
 
 def _free_points(forest, points: np.ndarray, radius: float, clearance: float) -> np.ndarray:
@@ -223,11 +272,8 @@ def _free_points(forest, points: np.ndarray, radius: float, clearance: float) ->
     return P
 
 
-def build_mapping(config: ScenarioConfig, channel, forest) -> Mapping:
-    """The scenario's mapping, with anchors (or homes) moved out of this forest's trees."""
-    n = config.robots.count
-    anchors = coverage_anchors(n, config.forest.width, config.forest.height)
-    anchors = _free_points(forest, anchors, config.robots.radius, max(config.robots.clearance, 0.1))
+def build_mapping(config: ScenarioConfig, channel, anchors: np.ndarray) -> Mapping:
+    """The scenario's mapping around ``anchors`` (the coverage anchors, or the patrol homes)."""
     m = config.mapping
     if m.kind == "formation":
         return FormationMapping(anchors, expected_rate=channel.expected_rate, R=channel.R,
@@ -275,56 +321,6 @@ def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
                                      slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset)
 
 
-def step_transmissions(informed: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float,
-                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact transmissions of one physics step with the link rates held.
-
-    Equivalent in law to :func:`rhcast.comms.channel.transmit` but cheap when nothing
-    happens, which is most steps: only *frontier* links (up, one end informed) can inform
-    anyone, and the first of them fires after ``T ~ Exp(Lambda)`` with ``Lambda`` their
-    total rate. One uniform ``u`` decides: ``T = -ln(u) / Lambda``, so nothing happens in
-    the step when ``u < exp(-Lambda h)``. Otherwise the first transmission is at ``T`` on a
-    frontier link chosen with probability proportional to its rate, and by memorylessness
-    the rest of the step ``[T, h)`` is drawn by ``transmit`` from the new state (relays
-    inside the step included).
-
-    Returns:
-        ``(time, receiver, sender)`` arrays, times from the start of the step, ascending.
-    """
-    from rhcast.comms.channel import transmit
-
-    if pairs.size == 0:
-        return _NO_TX
-    i, j = pairs[:, 0], pairs[:, 1]
-    xi, xj = informed[i], informed[j]
-    fr = (rate > 0) & (xi != xj)
-    if not fr.any():
-        return _NO_TX
-    w = rate[fr]
-    lam = float(w.sum())
-    u = rng.random()
-    if u <= math.exp(-lam * h):
-        return _NO_TX
-    T = -math.log(u) / lam
-    k = int(np.searchsorted(np.cumsum(w), rng.random() * lam, side="right"))
-    k = min(k, w.size - 1)
-    a, b = int(i[fr][k]), int(j[fr][k])
-    snd, rcv = (a, b) if informed[a] else (b, a)
-    x = informed.copy()
-    x[rcv] = True
-    times, rcvs, snds = [T], [rcv], [snd]
-    rest = h - T
-    if rest > 0 and not x.all():
-        tx = transmit(x, pairs, rate, rest, rng=rng)
-        times.extend((T + tx.time).tolist())
-        rcvs.extend(tx.receiver.tolist())
-        snds.extend(tx.sender.tolist())
-    return np.array(times), np.array(rcvs, dtype=np.int64), np.array(snds, dtype=np.int64)
-
-
-_NO_TX = (np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
-
-
 def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
     from scipy.spatial import cKDTree
 
@@ -335,11 +331,24 @@ def _policy_name(policy) -> str:
     return getattr(policy, "name", type(policy).__name__)
 
 
+def _time_calls(obj, name: str, clock: "_Clock", part: str) -> None:
+    """Wrap ``obj.name`` (an instance's method) so its wall time adds to ``clock.s[part]``."""
+    fn = getattr(obj, name)
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            clock.s[part] += time.perf_counter() - t
+
+    setattr(obj, name, timed)
+
+
 class _Clock:
     """Wall-clock seconds by part."""
 
-    PARTS = ("setup", "warmup", "physics", "los", "channel", "controller", "mapping", "coverage", "bounds",
-             "observers")
+    PARTS = ("setup", "physics", "los", "channel", "controller", "mapping", "coverage", "bounds", "observers")
 
     def __init__(self):
         self.s = dict.fromkeys(self.PARTS, 0.0)
@@ -386,7 +395,6 @@ class CoSimulation:
         Raises:
             ConfigError: the world cannot be built (e.g. robots cannot be placed).
         """
-        from rhcast.comms.channel import LinkLayer
         from rhcast.sim.world import World
 
         cfg = self.config
@@ -404,36 +412,17 @@ class CoSimulation:
             clock.s["observers"] += tick() - t_obs
 
         start = tick()
-        world = World(cfg)
-        world.reset(seed=seed)
-        forest = world.forest
+        wcfg, anchors = world_config(cfg, seed)
+        world = World(wcfg)
+        info = world.reset(seed=seed)
         n = cfg.robots.count
         channel = channel_model(cfg)
-        mapping = build_mapping(cfg, channel, forest)
+        mapping = build_mapping(cfg, channel, anchors)
+        mapping.reset()
         h = cfg.h
         S = cfg.steps_per_sample
         dt = S * h
-        plan_range = (mapping.planning_range(dt) if isinstance(mapping, FormationMapping) else channel.R)
-        layer = LinkLayer(forest.centers, forest.radii, R=channel.R, beta=channel.beta, planning_range=plan_range)
-        rng = np.random.default_rng(world.seed_sequence("channel"))
-        clock.s["setup"] = tick() - start
-        if obs:
-            emit(rec.RunInfo(kind="cosim", scenario=cfg.name, seed=seed, config=cfg.to_dict(), n=n,
-                             policy=self.policy_name))
-            emit(forest.to_record())
-
-        # warm-up: drive to the anchors / homes, no channel, no records
-        t_w = tick()
-        P = world.positions
-        targets, modes = mapping.targets(0.0, P)
-        world.set_targets(targets)
-        for _ in range(int(round(cfg.run.warmup * cfg.physics_hz))):
-            world.step()
-        mapping.reset()
-        clock.s["warmup"] = tick() - t_w
-
-        t_s = tick()
-        P = world.positions
+        P = info.positions
         if self._policy is not None:
             policy = self._policy
         else:
@@ -442,19 +431,20 @@ class CoSimulation:
             if n <= COMPLETE_SUPERSET_MAX:
                 superset = np.ones((n, n))
             elif isinstance(mapping, FormationMapping):
-                far = _pairs_within(P, 2.0 * mapping.planning_range(dt))
-                superset = candidate_adjacency(n, far)
+                superset = candidate_adjacency(n, _pairs_within(P, 2.0 * mapping.planning_range(dt)))
             policy = build_policy(cfg, n, candidate_adjacency(n, pairs0), superset=superset)
         policy.reset()
-        clock.s["setup"] += tick() - t_s
-
+        _time_calls(world.links, "update", clock, "los")
         predicts = self._policy is None and cfg.policy.kind == "rhc"
         # the bounds only go into DecisionRecords: skip them when nobody listens
         bounds_on = bool(obs) and cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
+        clock.s["setup"] = tick() - start
+        if obs:
+            emit(rec.RunInfo(kind="cosim", scenario=cfg.name, seed=seed, config=cfg.to_dict(), n=n,
+                             policy=self.policy_name))
+            emit(world.forest_record())
+
         run_start = tick()
-        informed = np.zeros(n, dtype=bool)
-        informed[cfg.source] = True
-        T = np.where(informed, 0.0, np.inf)
         K = max(1, int(math.ceil(cfg.run.duration / dt - 1e-9)))
         rec_every = max(1, int(round(cfg.physics_hz / cfg.run.record_hz)))
         replan_every = max(1, int(round(cfg.physics_hz / cfg.mapping.replan_hz)))
@@ -467,7 +457,7 @@ class CoSimulation:
         last_targets: np.ndarray | None = None
         last_modes: list[str] | None = None
         t_end = 0.0
-        P = world.positions
+        informed = np.asarray(info.informed, dtype=bool).copy()
         for k in range(K):
             t0 = k * dt
             if progress is not None:
@@ -531,16 +521,15 @@ class CoSimulation:
                 if changed:
                     t_w = tick()
                     world.set_targets(targets)
-                    last_targets = targets.copy()
+                    last_targets = np.array(targets, copy=True)
                     clock.s["physics"] += tick() - t_w
                 if obs and (s == 0 or modes != last_modes):
                     emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
                 last_modes = modes
-                t_l = tick()
-                links = layer.update(P)
-                clock.s["los"] += tick() - t_l
+                # the links of t are held over [t, t + h): the world's transmissions use them
+                links = world.link_state
                 if obs and step_index % rec_every == 0:
-                    emit(rec.Poses(t=t, positions=P, velocities=world.velocities))
+                    emit(rec.Poses(t=t, positions=P, velocities=info.velocities))
                     emit(links.to_record(t))
                 t_x = tick()
                 lp = links.pairs
@@ -548,21 +537,18 @@ class CoSimulation:
                     codes = lp[:, 0] * n + lp[:, 1]
                     pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
                     realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
-                if not informed.all():
-                    tt, rcv, snd = step_transmissions(informed, lp, links.rate, h, rng)
-                    if rcv.size:
-                        informed[rcv] = True
-                        T[rcv] = t + tt
-                        n_tx += int(rcv.size)
-                        if obs:
-                            for a, b, c in zip(tt, rcv, snd):
-                                emit(rec.Transmission(t=t + float(a), receiver=int(b), sender=int(c)))
                 clock.s["channel"] += tick() - t_x
                 t_w = tick()
-                world.step()
-                P = world.positions
+                info = world.step()
+                P = info.positions
                 clock.s["physics"] += tick() - t_w
+                if info.transmissions:
+                    n_tx += len(info.transmissions)
+                    if obs:
+                        for tr in info.transmissions:
+                            emit(tr)
                 step_index += 1
+            informed = np.asarray(info.informed, dtype=bool).copy()
             t_end = t0 + dt
             interval = rec.IntervalRates(t0=t0, t1=t_end, edges=edges, desired=omega * dt, realised=realised,
                                          q_pred=q_pred, uninformed_at_start=~start_state,
@@ -577,6 +563,9 @@ class CoSimulation:
             if obs:
                 emit(rec.Informed(t=t_end, informed=informed.copy()))
         wall = tick() - run_start
+        T = world.informed_times
+        timings = dict(clock.s)
+        timings["physics"] -= timings["los"]  # the world's step runs its link layer: report it apart
         result = CosimResult(
             scenario=cfg.name, policy=self.policy_name, seed=seed, n=n, informed_times=T,
             t_inform=inform_times(T), t_end=float(t_end),
@@ -584,7 +573,7 @@ class CoSimulation:
             coverage_trace=np.array(cov_trace), rate=rate_ratio(intervals),
             reliability=reliability_from_intervals(intervals), status_counts=status_counts, n_transmissions=n_tx,
             wall_time=wall, realtime_factor=t_end / wall if wall > 0 else float("inf"),
-            timings=dict(clock.s), complete=bool(informed.all()))
+            timings=timings, complete=bool(informed.all()))
         if obs:
             emit(rec.Summary(t=float(t_end), metrics=result.metrics()))
         return result

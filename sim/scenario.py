@@ -126,9 +126,10 @@ class RunConfig(ConfigModel):
     """The ``[run]`` table.
 
     Attributes:
-        duration: broadcast time budget (s, after the warm-up).
-        warmup: seconds the robots drive to their anchors (or homes) before the message
-            appears at the source; no channel and no records during it.
+        duration: broadcast time budget (s).
+        start: ``"anchors"`` (the team starts deployed at its coverage anchors, the homes of
+            ``patrol``, moved out of the trees; ``robots.placement`` is not used) or
+            ``"placement"`` (where ``robots.placement`` puts it).
         record_hz: rate of the ``Poses`` and ``Links`` records (Hz, at most the physics rate).
         seed: root seed of the run (forest, placement, channel).
         stop_when_informed: end the run as soon as every robot is informed.
@@ -137,7 +138,7 @@ class RunConfig(ConfigModel):
     """
 
     duration: _Pos = 300.0
-    warmup: _NonNeg = 60.0
+    start: Literal["anchors", "placement"] = "anchors"
     record_hz: _Pos = 10.0
     seed: Annotated[int, Strict(), Field(ge=0)] = 0
     stop_when_informed: Annotated[bool, Strict()] = True
@@ -171,6 +172,9 @@ class ScenarioConfig(WorldConfig):
                             f"use 'rmc' (got robots.count = {self.robots.count})")
         if self.mapping.replan_hz > self.physics_hz:
             problems.append(f"mapping.replan_hz: at most physics_hz = {self.physics_hz} (got {self.mapping.replan_hz})")
+        if self.run.start == "anchors" and self.robots.placement == "points":
+            problems.append("run.start: 'anchors' places the robots itself, so robots.points would be ignored; "
+                            "use run.start = 'placement' (got robots.placement = 'points')")
         if self.run.record_hz > self.physics_hz:
             problems.append(f"run.record_hz: at most physics_hz = {self.physics_hz} (got {self.run.record_hz})")
         if self.run.duration < self.policy.dt:

@@ -48,7 +48,7 @@ def small(**changes) -> ScenarioConfig:
         "channel": {"range": 15.0, "beta_model": "constant", "beta": 1.0},
         "policy": {"kind": "coverage", "dt": 1.0},
         "mapping": {"kind": "formation", "sensing_radius": 6.0, "coverage_resolution": 1.0},
-        "run": {"duration": 30.0, "warmup": 5.0, "record_hz": 5.0},
+        "run": {"duration": 30.0, "record_hz": 5.0},
     }
     cfg = ScenarioConfig.from_dict(base)
     return cfg.updated(changes) if changes else cfg
@@ -99,14 +99,13 @@ def test_observers_get_runinfo_first_summary_last_and_records_in_time_order():
 
 
 def test_static_team_without_trees_matches_the_exact_sampled_simulator():
-    # no trees, robots placed at their anchors and kept there (zero rates: targets = anchors):
-    # the channel is the constant-rate SI chain W[i, j] = beta 1[d_ij <= R]
+    # no trees, robots start at their anchors and stay (zero rates: targets = anchors): the
+    # channel is the constant-rate SI chain W[i, j] = beta 1[d_ij <= R]
     n, box, R, beta = 6, 30.0, 13.0, 0.4
     A = coverage_anchors(n, box, box)
     # static robots: the physics rate does not matter (transmissions are exact within a step)
     cfg = small(physics_hz=10.0, forest={"width": box, "height": box, "density": 0.0},
-                robots={"placement": "points", "points": [list(map(float, p)) for p in A]},
-                channel={"range": R, "beta": beta}, run={"duration": 400.0, "warmup": 0.0, "record_hz": 1.0})
+                channel={"range": R, "beta": beta}, run={"duration": 400.0, "record_hz": 1.0})
     d = np.linalg.norm(A[:, None] - A[None], axis=-1)
     W = np.where((d <= R) & (d > 0), beta, 0.0)
     assert (W > 0).sum(axis=1).min() >= 1
@@ -129,7 +128,7 @@ def test_empirical_line_of_sight_matches_the_closed_form_for_robots_of_positive_
     rho, rb, lam = 0.45, 0.35, 0.12
     cfg = small(forest={"width": 50.0, "height": 50.0, "density": lam, "radius": rho},
                 robots={"count": 30, "radius": rb, "clearance": 0.0, "max_speed": 1.0},
-                channel={"range": 25.0}, run={"duration": 1.0, "warmup": 0.0, "record_hz": 20.0})
+                channel={"range": 25.0}, run={"duration": 1.0, "start": "placement", "record_hz": 20.0})
     bins = np.array([0.7, 3.0, 6.0, 10.0, 15.0, 25.0])
     resid = np.zeros((0, bins.size - 1))
     count = np.zeros(bins.size - 1)
@@ -172,6 +171,7 @@ def test_builtin_scenarios_load_and_validate():
     ({"mapping": {"kind": "patrol"}, "channel": {"range": 30.0}}, "mapping.kind"),
     ({"mapping": {"colour": "red"}}, "mapping.colour"),
     ({"run": {"duration": "long"}}, "run.duration"),
+    ({"robots": {"placement": "points", "points": [[5.0, 5.0]] * 6}}, "run.start"),
 ])
 def test_bad_scenario_fields_are_config_errors_naming_the_field(changes, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

@@ -53,7 +53,6 @@ coverage_resolution = 1.0
 
 [run]
 duration = 15.0
-warmup = 5.0
 """
 
 

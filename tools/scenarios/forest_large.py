@@ -32,7 +32,7 @@ CONFIG = {
         "w_link": 100.0, "omega_floor": 0.01, "bound": "average", "feedback_gain": 5.0, "replan_hz": 5.0,
     },
     "run": {
-        "duration": 120.0, "warmup": 90.0, "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
+        "duration": 120.0, "start": "anchors", "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
         "informed_bounds": True,
     },
 }

@@ -31,7 +31,7 @@ CONFIG = {
         "contact_distance": 1.5, "detour": 1.3, "utilisation": 0.5, "success": "hazard", "credit_cap": 2.0,
     },
     "run": {
-        "duration": 900.0, "warmup": 60.0, "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
+        "duration": 900.0, "start": "anchors", "record_hz": 10.0, "seed": 0, "stop_when_informed": True,
         "informed_bounds": True,
     },
 }
