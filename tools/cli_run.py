@@ -107,15 +107,20 @@ def summary_table(result) -> Table:
     return t
 
 
-def reliability_table_rich(table) -> Table:
-    """The reliability table (predicted probability of staying uninformed against outcomes)."""
-    t = Table(title="reliability: predicted Pr(still uninformed at t + dt) against outcome")
-    for c in ("predicted bin", "cases", "mean predicted", "observed", f"{100 * table.confidence:.0f} % CI"):
+def reliability_rows_table(rows: list[dict], *, confidence: float = 0.95, title: str = "") -> Table:
+    """Reliability rows (``bin``, ``count``, ``predicted``, ``observed``, ``ci``) as a table."""
+    t = Table(title=title or "reliability: predicted Pr(still uninformed at t + dt) against outcome")
+    for c in ("predicted bin", "cases", "mean predicted", "observed", f"{100 * confidence:.0f} % CI"):
         t.add_column(c, justify="right")
-    for r in table.rows():
+    for r in rows:
         t.add_row(f"[{r['bin'][0]:.1f}, {r['bin'][1]:.1f})", str(r["count"]), f"{r['predicted']:.3f}",
                   f"{r['observed']:.3f}", f"[{r['ci'][0]:.3f}, {r['ci'][1]:.3f}]")
     return t
+
+
+def reliability_table_rich(table) -> Table:
+    """A :class:`~rhcast.control.realised.ReliabilityTable` as a table."""
+    return reliability_rows_table(table.rows(), confidence=table.confidence)
 
 
 # ------------------------------------------------------------------------------ compare
@@ -235,12 +240,35 @@ def compare_policies(cfg, *, seeds: Sequence[int], policies: Sequence[str] = COM
     return {p: [results[(p, int(s))] for s in seeds] for p in policies}
 
 
+def pooled_reliability(runs: Iterable[dict]) -> list[dict]:
+    """Sum the reliability rows of many runs (same bins): counts, mean prediction, observed share, Wilson CI."""
+    from rhcast.control.realised import wilson_interval
+
+    acc: dict[tuple, list[float]] = {}
+    for m in runs:
+        for r in m.get("reliability", []):
+            key = tuple(r["bin"])
+            a = acc.setdefault(key, [0.0, 0.0, 0.0])
+            a[0] += r["count"]
+            a[1] += r["predicted"] * r["count"]
+            a[2] += r["observed"] * r["count"]
+    out = []
+    for key in sorted(acc):
+        c, qs, ks = acc[key]
+        lo, hi = wilson_interval(round(ks), c)
+        out.append({"bin": list(key), "count": int(c), "predicted": qs / c, "observed": ks / c,
+                    "ci": [float(lo), float(hi)]})
+    return out
+
+
 def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> dict[str, Any]:
     """Paired statistics of broadcast time (100 %) and coverage against ``reference``.
 
     A run in which someone was never informed counts with its simulated duration: a lower
     bound on its broadcast time, so the means of such a policy are lower bounds too (the
-    share of complete runs is reported beside them).
+    share of complete runs is reported beside them). The rate ratio is pooled over every
+    run (total realised over total desired hazard); its spread is the median over runs of
+    each run's per-link p10 / median / p90.
     """
     ref = runs[reference]
     tb_ref = [m["broadcast_time"] for m in ref]
@@ -251,12 +279,22 @@ def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> d
         cov = [m["coverage"] for m in ms]
         st = paired_interval(tb, tb_ref)
         sc = paired_interval(cov, cov_ref)
-        ratios = [m["rate_ratio"]["pooled"] for m in ms if m["rate_ratio"]["pooled"] is not None]
+        des = sum(m["rate_ratio"]["desired"] for m in ms)
+        rea = sum(m["rate_ratio"]["realised"] for m in ms)
+
+        def med(key):
+            vals = [m["rate_ratio"][key] for m in ms if m["rate_ratio"][key] is not None]
+            return float(np.median(vals)) if vals else None
+
         out["policies"][p] = {
             "broadcast_time_mean": st.mean_a, "complete": sum(bool(m["complete"]) for m in ms) / len(ms),
             "diff_vs_reference": st.diff, "diff_ci": [st.lo, st.hi],
             "coverage_mean": sc.mean_a, "coverage_diff_vs_reference": sc.diff, "coverage_diff_ci": [sc.lo, sc.hi],
-            "rate_ratio_mean": float(np.mean(ratios)) if ratios else None,
+            "rate_ratio_pooled": rea / des if des > 0 else None,
+            "rate_ratio_spread": {"p10": med("p10"), "median": med("median"), "p90": med("p90")},
+            "status_counts": {k: sum(m["status_counts"].get(k, 0) for m in ms)
+                              for k in sorted({k for m in ms for k in m["status_counts"]})},
+            "reliability": pooled_reliability(ms),
         }
     return out
 
@@ -266,7 +304,7 @@ def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
     ref = summary["reference"]
     t = Table(title=f"{scenario}: {summary['seeds']} seeds, paired by seed against {ref} (95 % CI)")
     for c in ("policy", "complete", "broadcast time (s)", f"minus {ref} (s)", "coverage", f"coverage minus {ref}",
-              "rate ratio"):
+              "rate ratio (pooled)"):
         t.add_column(c, justify="right")
     for p, s in summary["policies"].items():
         same = p == ref
@@ -275,7 +313,7 @@ def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
                   f"{100 * s['coverage_mean']:.1f} %",
                   "-" if same else (f"{100 * s['coverage_diff_vs_reference']:+.1f} "
                                     f"[{100 * s['coverage_diff_ci'][0]:+.1f}, {100 * s['coverage_diff_ci'][1]:+.1f}] pt"),
-                  _fmt(s["rate_ratio_mean"], 2))
+                  _fmt(s["rate_ratio_pooled"], 2))
     return t
 
 
@@ -431,6 +469,9 @@ def compare(
             results[nm] = {"summary": compare_summary(runs), "runs": runs}
             if not json_out:
                 print_table(compare_table(nm, results[nm]["summary"]))
+                rel = results[nm]["summary"]["policies"]["rhc"]["reliability"]
+                if rel:
+                    print_table(reliability_rows_table(rel, title=f"{nm}: rhc reliability, pooled over seeds"))
     if out is not None:
         write_json(results, out)
     if json_out:
