@@ -286,8 +286,10 @@ def build_mapping(config: ScenarioConfig, channel, anchors: np.ndarray) -> Mappi
                          success=m.success, credit_cap=m.credit_cap)
 
 
-#: Teams up to this size compile the controller once, on the complete graph.
-COMPLETE_SUPERSET_MAX = 30
+#: The controller's superset: pairs within this multiple of the planning range are listed
+#: in every topology (``omega_max = 0`` beyond the planning range) so that the links of the
+#: near future are compiled for before they are needed (recompiles stay rare).
+SUPERSET_FACTOR = 1.5
 
 
 def candidate_adjacency(n: int, pairs: np.ndarray) -> np.ndarray:
@@ -318,7 +320,8 @@ def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
         return OpenLoop(adjacency, mu=p.mu, budget=p.budget, dt=p.dt)
     return RecedingHorizonController(adjacency, mu=p.mu, r=p.r, dt=p.dt, budget=p.budget, predictor=p.predictor,
                                      constraint=p.constraint, omega_min=p.omega_min,
-                                     slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset)
+                                     slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset,
+                                     jacobian_hops=None if p.jacobian_hops == "dense" else p.jacobian_hops)
 
 
 def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
@@ -423,15 +426,12 @@ class CoSimulation:
         S = cfg.steps_per_sample
         dt = S * h
         P = info.positions
+        near = (SUPERSET_FACTOR * mapping.planning_range(dt)) if isinstance(mapping, FormationMapping) else None
         if self._policy is not None:
             policy = self._policy
         else:
             pairs0, _ = mapping.candidates(P, dt)
-            superset = None
-            if n <= COMPLETE_SUPERSET_MAX:
-                superset = np.ones((n, n))
-            elif isinstance(mapping, FormationMapping):
-                superset = candidate_adjacency(n, _pairs_within(P, 2.0 * mapping.planning_range(dt)))
+            superset = candidate_adjacency(n, _pairs_within(P, near)) if near is not None else None
             policy = build_policy(cfg, n, candidate_adjacency(n, pairs0), superset=superset)
         policy.reset()
         _time_calls(world.links, "update", clock, "los")
@@ -474,6 +474,12 @@ class CoSimulation:
             t_m = tick()
             pairs, wmax = mapping.candidates(P, dt)
             clock.s["mapping"] += tick() - t_m
+            if near is not None:  # list the near future too, at omega_max = 0
+                far = _pairs_within(P, near)
+                codes = pairs[:, 0] * n + pairs[:, 1]
+                extra = far[~np.isin(far[:, 0] * n + far[:, 1], codes)]
+                pairs = np.concatenate([pairs, extra])
+                wmax = np.concatenate([wmax, np.zeros(extra.shape[0])])
             rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
             cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
             ub = np.concatenate([wmax, wmax])

@@ -60,6 +60,8 @@ class PolicyConfig(ConfigModel):
         omega_min: lower bound on every candidate rate (1/s).
         slack_weight: penalty per unit of constraint violation.
         max_iter: cap on convex solves per step.
+        jacobian_hops: sparsity of the linearised constraint of the SCP subproblem (``"auto"``,
+            ``"dense"``, or an integer number of hops; 1 is about twice as fast on 100 robots).
     """
 
     kind: Literal["rhc", "open-loop", "coverage"] = "rhc"
@@ -72,6 +74,7 @@ class PolicyConfig(ConfigModel):
     omega_min: _NonNeg = 0.0
     slack_weight: _Pos = 1000.0
     max_iter: Annotated[int, Strict(), Field(ge=1, le=200)] = 15
+    jacobian_hops: Literal["auto", "dense"] | Annotated[int, Strict(), Field(ge=1, le=10)] = "auto"
 
 
 class MappingConfig(ConfigModel):

@@ -25,7 +25,8 @@ CONFIG = {
     "robots": {"count": 100, "radius": 0.25, "max_speed": 1.5, "max_accel": 1.0, "placement": "uniform"},
     "channel": {"range": 20.0, "beta_model": "constant", "beta": 1.0},
     "policy": {
-        "kind": "rhc", "predictor": "rmc", "budget": "link", "mu": 2.0, "r": 0.5, "dt": 1.0, "max_iter": 3,
+        "kind": "rhc", "predictor": "rmc", "budget": "link", "mu": 2.0, "r": 0.5, "dt": 1.0, "max_iter": 6,
+        "jacobian_hops": 1,
     },
     "mapping": {
         "kind": "formation", "sensing_radius": 8.0, "coverage_resolution": 0.5, "gap": 0.5, "w_anchor": 1.0,
