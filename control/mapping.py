@@ -14,7 +14,7 @@ targets, and both leave the realised rates to physics and the channel:
   frequencies into trips (see the class docstring for who visits whom, what happens when
   the host is away, and how the robot's time maps onto the controller's budget).
 
-Both implement :class:`Mapping`: ``candidates`` (the links the controller may use now and
+Both implement :class:`MotionMapping`: ``candidates`` (the links the controller may use now and
 their per-edge upper bounds), ``plan`` (once per sample, with the decided rates) and
 ``targets`` (every physics step, cheap). The channel enters only through two callables,
 ``expected_rate(d)`` and its inverse ``separation_for_rate(omega)``, both vectorised, so the
@@ -40,7 +40,7 @@ from scipy.spatial import cKDTree
 from rhcast.errors import ConfigError, InputError
 
 __all__ = [
-    "Mapping", "RateFn", "coverage_anchors", "coverage_fraction", "pair_rates",
+    "MotionMapping", "RateFn", "coverage_anchors", "coverage_fraction", "pair_rates",
     "FormationMapping", "FormationPlan", "formation_targets", "formation_objective",
     "PatrolMapping", "PatrolPlan", "visit_hazard", "SUCCESS_MODELS", "BOUNDS",
 ]
@@ -187,12 +187,14 @@ def coverage_fraction(positions, width: float, height: float, radius: float, *,
 
 # ---------------------------------------------------------------------------------- protocol
 @runtime_checkable
-class Mapping(Protocol):
+class MotionMapping(Protocol):
     """What the co-simulation drives: rates in, motion targets out.
 
     Call order in a run: ``reset()``; then at every sample ``candidates`` (to build the
-    controller's topology), the policy decides, ``plan`` (with the decided rates); and at
-    every physics step ``targets``.
+    controller's topology), the policy decides, ``plan`` (with the decided rates); at every
+    physics step ``targets``; between samples (at the re-plan rate) ``observe`` of the
+    elapsed part of the interval and ``replan``; and at the end of each interval
+    ``observe`` of its rest.
     """
 
     def reset(self) -> None:

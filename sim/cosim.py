@@ -32,11 +32,11 @@ import numpy as np
 from rhcast import records as rec
 from rhcast.comms import moment_closure
 from rhcast.control.decision import Decision
-from rhcast.control.mapping import FormationMapping, Mapping, PatrolMapping, coverage_anchors, coverage_fraction
+from rhcast.control.mapping import FormationMapping, MotionMapping, PatrolMapping, coverage_anchors, coverage_fraction
 from rhcast.control.policy import Topology
 from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, reliability_from_intervals
 from rhcast.errors import ConfigError, InputError
-from rhcast.sim.scenario import POLICIES, ScenarioConfig
+from rhcast.sim.scenario import ScenarioConfig
 
 __all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer", "Recorder",
            "inform_times", "channel_model", "build_mapping", "build_policy", "world_config", "start_forest"]
@@ -83,8 +83,11 @@ class Recorder:
         types: record classes to keep (default: every record).
 
     Example:
-        >>> rec_ = Recorder()
-        >>> # run_cosim(cfg, observers=[rec_]); rec_.of(records.Transmission)
+        >>> from rhcast import records
+        >>> keep = Recorder(types=(records.Transmission,))
+        >>> keep(records.Transmission(t=1.5, receiver=2, sender=0))
+        >>> [(r.receiver, r.sender) for r in keep.of(records.Transmission)]
+        [(2, 0)]
     """
 
     def __init__(self, types: Iterable[type] | None = None):
@@ -272,7 +275,7 @@ def _free_points(forest, points: np.ndarray, radius: float, clearance: float) ->
     return P
 
 
-def build_mapping(config: ScenarioConfig, channel, anchors: np.ndarray) -> Mapping:
+def build_mapping(config: ScenarioConfig, channel, anchors: np.ndarray) -> MotionMapping:
     """The scenario's mapping around ``anchors`` (the coverage anchors, or the patrol homes)."""
     m = config.mapping
     if m.kind == "formation":

@@ -374,3 +374,41 @@ def test_table_inverse_agrees_with_the_exact_inverse_to_the_table_step():
     np.testing.assert_allclose(m_table.separations(w), m_exact.separations(w), atol=(R - 1.0) / 4096)
     # and the rate at the interpolated separation is omega to within 1e-6 (relative)
     assert np.all(exp_rate(m_table.separations(w)) >= w * (1 - 1e-6))
+
+
+def test_feedback_tightens_a_blocked_pair_and_relaxes_a_pair_that_overdelivers():
+    A = np.array([[0.0, 0.0], [16.0, 0.0], [40.0, 40.0], [56.0, 40.0]])
+    m = _mapping(A, feedback_gain=5.0, w_link=1e4)
+    edges = np.array([[0, 1], [1, 0], [2, 3], [3, 2]])
+    omega = np.full(4, 0.6)
+    m.plan(0.0, A, edges, omega, dt=1.0)
+    d0 = m.plan_.d_star.copy()
+    np.testing.assert_allclose(d0, exp_inverse(0.6))
+    # pair (0, 1) realised nothing (blocked), pair (2, 3) exactly what it was asked
+    for k in range(5):
+        m.observe(0.2 * k, 0.2 * (k + 1), edges, omega * 0.2, np.array([0.0, 0.0, 0.12, 0.12]))
+    m.replan(1.0, A)
+    g = 5.0 * 0.2 * 5  # five spans of 0.2 s at the clipped log-error of -1
+    np.testing.assert_allclose(m.plan_.d_star[0], max(exp_inverse(0.6 * math.exp(g)), 1.0))
+    np.testing.assert_allclose(m.plan_.d_star[1], d0[1])
+    # then the blocked pair clears and delivers e times the request: the gain falls back
+    m.observe(1.0, 1.2, edges, omega * 0.2, np.array([0.12 * math.e] * 2 + [0.12] * 2))
+    assert m.gain[1] == pytest.approx(g - 5.0 * 0.2 * 1.0)
+    # pairs not asked for any more decay to nothing
+    for k in range(12):
+        m.observe(2.0 + k, 3.0 + k, edges, np.zeros(4), np.zeros(4))
+    assert m.gain == {}
+    m_off = _mapping(A)  # feedback_gain = 0: the pure expected-rate mapping
+    m_off.plan(0.0, A, edges, omega, dt=1.0)
+    m_off.observe(0.0, 1.0, edges, omega, np.zeros(4))
+    m_off.replan(1.0, A)
+    np.testing.assert_allclose(m_off.plan_.d_star, d0)
+
+
+def test_average_bound_is_the_mean_rate_along_the_closing_trajectory():
+    P = np.array([[0.0, 0.0], [10.0, 0.0]])
+    m = _mapping(P, bound="average")
+    pairs, wmax = m.candidates(P, 2.0)  # closes at 2 v = 3 m/s from 10 m: 10 -> 4 m over 2 s
+    want = BETA / (A_DECAY * 6.0) * (math.exp(-A_DECAY * 4.0) - math.exp(-A_DECAY * 10.0))
+    assert wmax[0] == pytest.approx(want, rel=1e-10)
+    assert wmax[0] < _mapping(P).candidates(P, 2.0)[1][0]  # below the endpoint bound

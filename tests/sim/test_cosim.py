@@ -115,7 +115,6 @@ def test_static_team_without_trees_matches_the_exact_sampled_simulator():
     ref = np.array([simulate_sampled(lambda t, x: W, x0, dt=1.0, t_max=400.0, rng=1000 + s).broadcast_time
                     for s in range(600)])
     assert np.all(np.isfinite(sim)) and np.all(np.isfinite(ref))
-    print("KS p", ks_2samp(sim, ref).pvalue, sim.mean(), ref.mean())
     assert ks_2samp(sim, ref).pvalue > 1e-3
     # the mean within 4 standard errors of the reference
     se = math.sqrt(sim.var(ddof=1) / sim.size + ref.var(ddof=1) / ref.size)
@@ -149,7 +148,6 @@ def test_empirical_line_of_sight_matches_the_closed_form_for_robots_of_positive_
     # cluster-robust z per bin (pairs of one forest are correlated; forests are independent)
     z = resid.sum(axis=0) / np.sqrt((resid**2).sum(axis=0))
     assert np.all(count > 150), count
-    print("LOS z", z, count, frac / count)
     assert np.all(np.abs(z) < 4), (z, frac / count)
 
 
@@ -188,3 +186,20 @@ def test_more_robots_than_the_box_holds_is_a_config_error():
 def test_unknown_scenario_lists_the_valid_ones():
     with pytest.raises(ConfigError, match="forest-formation"):
         load_scenario("forest-nope")
+
+
+def test_patrol_spreads_the_message_only_by_visits():
+    cfg = small(physics_hz=10.0, forest={"width": 40.0, "height": 40.0, "density": 0.02},
+                robots={"count": 4, "max_speed": 1.0},
+                channel={"range": 8.0, "beta": 0.5},
+                policy={"kind": "open-loop", "mu": 0.3, "dt": 2.0},
+                mapping={"kind": "patrol", "tau_c": 2.0, "contact_distance": 1.2, "visit_range": 30.0},
+                run={"duration": 600.0, "record_hz": 1.0})
+    rec = Recorder(types=(records.Targets, records.Transmission))
+    res = run_cosim(cfg, seed=2, observers=[rec])
+    assert res.complete
+    visits = {m for t in rec.of(records.Targets) for m in t.mode if m.startswith("visit:")}
+    assert visits
+    # coverage only: everyone stays home, out of range, and nobody is ever informed
+    idle = run_cosim(cfg.updated({"policy": {"kind": "coverage"}, "run": {"duration": 100.0}}), seed=2)
+    assert idle.t_inform[1] is None and idle.n_transmissions == 0
