@@ -115,7 +115,7 @@ class CosimResult:
             source).
         t_inform: time at which ``20/40/60/80/100 %`` of the team was informed (``None``
             if never within the run).
-        t_end: simulated broadcast seconds (after the warm-up).
+        t_end: simulated seconds of the run (the end of the last interval).
         coverage: time average of the covered share of the box over the sample times.
         coverage_trace: ``(K,)`` covered share at every sample.
         rate: realised against desired rates (:class:`~rhcast.control.realised.RateRatio`).

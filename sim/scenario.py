@@ -6,7 +6,7 @@ A :class:`ScenarioConfig` is a :class:`rhcast.sim.config.WorldConfig` (the ``[fo
 - ``[policy]`` (:class:`PolicyConfig`): which policy decides the rates and its parameters;
 - ``[mapping]`` (:class:`MappingConfig`): how rates become motion (separation targets or
   visit frequencies) and the coverage sensing radius;
-- ``[run]`` (:class:`RunConfig`): duration, warm-up, record rate and seed.
+- ``[run]`` (:class:`RunConfig`): duration, start, record rate and seed.
 
 Every table is frozen and validated; unknown keys and ill-typed values raise
 :class:`rhcast.ConfigError` naming the field. The built-in scenarios live as TOML files in
