@@ -96,6 +96,11 @@ def test_observers_get_runinfo_first_summary_last_and_records_in_time_order():
     dec = rec.of(records.DecisionRecord)
     iv = rec.of(records.IntervalRates)
     assert len(dec) == len(iv) and [d.t for d in dec] == [i.t0 for i in iv]
+    # moment-closure bounds on E[S(t + dt)] at the decided rates: between S(t) and n
+    informed = {r.t: int(r.informed.sum()) for r in rec.of(records.Informed)}
+    for d in dec:
+        lo, up = d.informed_bounds
+        assert informed[d.t] - 1e-9 <= lo <= up <= 6 + 1e-9
 
 
 def test_static_team_without_trees_matches_the_exact_sampled_simulator():
