@@ -255,23 +255,42 @@ def world_config(config: ScenarioConfig, seed: int) -> tuple[ScenarioConfig, np.
 
 
 def _free_points(forest, points: np.ndarray, radius: float, clearance: float) -> np.ndarray:
-    """Move points that a robot disc cannot occupy out of the trees they overlap (radially)."""
-    P = np.array(points, dtype=np.float64)
+    """Move points that a robot disc cannot occupy to a nearby point where it can.
+
+    First radially out of the tree a point overlaps (a few rounds, since a pushed point may
+    land in a neighbour); points still blocked (inside a thicket) go to the nearest free
+    point of rings of candidates around them, 0.25 m apart, up to 10 m. The result stays
+    in the box by ``radius + clearance``.
+    """
+    orig = np.array(points, dtype=np.float64)
+    P = orig.copy()
     if forest.n_trees == 0:
         return P
-    for _ in range(8):  # a point pushed out of one tree may land in a neighbour: repeat
-        gap = forest.clearance(P, radius)
-        bad = np.flatnonzero(gap < clearance)
+    lo = radius + clearance
+    hi = np.array([forest.width - lo, forest.height - lo])
+
+    def inside(Q):
+        return np.clip(Q, lo, hi)
+
+    for _ in range(4):
+        bad = np.flatnonzero(forest.clearance(P, radius) < clearance)
         if bad.size == 0:
-            break
+            return P
         _, k = forest.kdtree.query(P[bad])
         c, r = forest.centers[k], forest.radii[k]
         v = P[bad] - c
         nv = np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
-        P[bad] = c + v / nv * (r + radius + clearance + 1e-6)[:, None]
-    lo = radius + clearance
-    P[:, 0] = np.clip(P[:, 0], lo, forest.width - lo)
-    P[:, 1] = np.clip(P[:, 1], lo, forest.height - lo)
+        P[bad] = inside(c + v / nv * (r + radius + clearance + 1e-6)[:, None])
+    bad = np.flatnonzero(forest.clearance(P, radius) < clearance)
+    ang = np.linspace(0.0, 2.0 * np.pi, 24, endpoint=False)
+    ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    for i in bad:
+        for rad in np.arange(0.25, 10.0 + 1e-9, 0.25):
+            cand = inside(orig[i] + rad * ring)
+            ok = np.flatnonzero(forest.clearance(cand, radius) >= clearance)
+            if ok.size:
+                P[i] = cand[ok[np.argmin(np.linalg.norm(cand[ok] - orig[i], axis=1))]]
+                break
     return P
 
 

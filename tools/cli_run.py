@@ -164,13 +164,20 @@ def paired_interval(a: Sequence[float], b: Sequence[float], *, confidence: float
 
 
 def _run_one(args: tuple) -> dict:
-    """Worker: one (scenario config dict, policy, seed) run -> its metrics (picklable)."""
+    """Worker: one (scenario config dict, policy, seed) run -> its metrics (picklable).
+
+    A seed whose world cannot be built (a :class:`~rhcast.errors.ConfigError`, e.g. robots
+    that do not fit in its forest) gives ``{"error": message}`` instead.
+    """
     cfg_dict, policy, seed = args
     from rhcast.sim.cosim import run_cosim
     from rhcast.sim.scenario import ScenarioConfig
 
     cfg = ScenarioConfig.from_dict(cfg_dict).with_overrides(policy=policy)
-    res = run_cosim(cfg, seed=seed)
+    try:
+        res = run_cosim(cfg, seed=seed)
+    except ConfigError as exc:
+        return {"error": str(exc).splitlines()[0], "seed": seed, "policy": policy}
     out = res.metrics()
     out["broadcast_time"] = res.broadcast_time if res.complete else float(res.t_end)
     out["wall_time"] = res.wall_time
@@ -270,10 +277,13 @@ def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> d
     run (total realised over total desired hazard); its spread is the median over runs of
     each run's per-link p10 / median / p90.
     """
+    # a seed that failed for any policy leaves the pairing (and is reported)
+    failed = sorted({m["seed"] for ms in runs.values() for m in ms if "error" in m})
+    runs = {p: [m for m in ms if m["seed"] not in failed] for p, ms in runs.items()}
     ref = runs[reference]
     tb_ref = [m["broadcast_time"] for m in ref]
     cov_ref = [m["coverage"] for m in ref]
-    out: dict[str, Any] = {"reference": reference, "seeds": len(ref), "policies": {}}
+    out: dict[str, Any] = {"reference": reference, "seeds": len(ref), "failed_seeds": failed, "policies": {}}
     for p, ms in runs.items():
         tb = [m["broadcast_time"] for m in ms]
         cov = [m["coverage"] for m in ms]
@@ -302,7 +312,9 @@ def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> d
 def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
     """One scenario's comparison as a table."""
     ref = summary["reference"]
-    t = Table(title=f"{scenario}: {summary['seeds']} seeds, paired by seed against {ref} (95 % CI)")
+    skipped = summary.get("failed_seeds") or []
+    note = f" ({len(skipped)} seeds could not be built: {skipped})" if skipped else ""
+    t = Table(title=f"{scenario}: {summary['seeds']} seeds, paired by seed against {ref} (95 % CI){note}")
     for c in ("policy", "complete", "broadcast time (s)", f"minus {ref} (s)", "coverage", f"coverage minus {ref}",
               "rate ratio (pooled)"):
         t.add_column(c, justify="right")

@@ -208,3 +208,19 @@ def test_patrol_spreads_the_message_only_by_visits():
     # coverage only: everyone stays home, out of range, and nobody is ever informed
     idle = run_cosim(cfg.updated({"policy": {"kind": "coverage"}, "run": {"duration": 100.0}}), seed=2)
     assert idle.t_inform[1] is None and idle.n_transmissions == 0
+
+
+def test_anchors_in_a_thicket_move_to_the_nearest_free_point():
+    from rhcast.sim.cosim import _free_points
+    from rhcast.sim.forest import Forest
+
+    # a tree on the anchor inside a ring of eight touching trees: radial pushes land in the ring
+    ang = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    ring = np.column_stack([10 + 1.1 * np.cos(ang), 10 + 1.1 * np.sin(ang)])
+    forest = Forest(width=20.0, height=20.0, centers=np.vstack([[10.0, 10.0], ring]), radii=np.full(9, 0.6))
+    P = _free_points(forest, np.array([[10.0, 10.0], [3.0, 3.0]]), 0.25, 0.1)
+    gap = forest.clearance(P, 0.25)
+    assert np.all(gap >= 0.1)
+    np.testing.assert_array_equal(P[1], [3.0, 3.0])  # a free anchor stays where it is
+    # nearest free point: just outside the ring (1.1 + 0.6 + 0.25 + 0.1 = 2.05 m), on the 0.25 m grid
+    assert 2.0 <= np.linalg.norm(P[0] - [10.0, 10.0]) <= 2.05 + 0.25 + 1e-9
