@@ -222,5 +222,11 @@ def test_anchors_in_a_thicket_move_to_the_nearest_free_point():
     gap = forest.clearance(P, 0.25)
     assert np.all(gap >= 0.1)
     np.testing.assert_array_equal(P[1], [3.0, 3.0])  # a free anchor stays where it is
-    # nearest free point: just outside the ring (1.1 + 0.6 + 0.25 + 0.1 = 2.05 m), on the 0.25 m grid
-    assert 2.0 <= np.linalg.norm(P[0] - [10.0, 10.0]) <= 2.05 + 0.25 + 1e-9
+    # the nearest free ring point: no candidate on a smaller ring (0.25 m apart) is free, and
+    # the ring's outer edge (1.1 + 0.6 + 0.25 + 0.1 = 2.05 m) bounds the distance
+    d = np.linalg.norm(P[0] - [10.0, 10.0])
+    assert d <= 2.05 + 0.25 + 1e-9
+    circle = np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)),
+                              np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))])
+    for rad in np.arange(0.25, d - 0.125, 0.25):
+        assert np.all(forest.clearance(10.0 + rad * circle, 0.25) < 0.1)
