@@ -407,7 +407,8 @@ class FormationMapping:
     in ``[d_min, R]`` (built once; the largest tabulated separation whose rate is at least
     ``omega``, refined by linear interpolation to the next point), accurate to
     ``(R - d_min) / table_points`` in distance, unless an exact ``separation_for_rate`` is
-    given.
+    given; the bounds of :meth:`candidates` interpolate the same table (relative error
+    ~1e-6 at 4096 points).
 
     Args:
         anchors: ``(n, 2)`` coverage anchors (e.g. :func:`coverage_anchors`).
@@ -483,12 +484,17 @@ class FormationMapping:
         d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
         if self.bound == "endpoint":
             reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
-            return pairs, np.asarray(self.expected_rate(reach), dtype=np.float64)
+            return pairs, self._table_rate(reach)
         # mean of the rate along the closing trajectory d(s) = max(d - 2 v s, d_min), s in [0, dt]
         s = 0.5 * float(dt) * (_GL_X + 1.0)
         traj = np.maximum(d[:, None] - 2.0 * self.v_max * s[None, :], self.d_min)
-        w = np.asarray(self.expected_rate(traj.reshape(-1)), dtype=np.float64).reshape(traj.shape)
+        w = self._table_rate(traj.reshape(-1)).reshape(traj.shape)
         return pairs, 0.5 * (w @ _GL_W)
+
+    def _table_rate(self, d: np.ndarray) -> np.ndarray:
+        """``expected_rate`` read from the table (linear interpolation; 0 beyond ``R``)."""
+        d = np.asarray(d, dtype=np.float64)
+        return np.where(d <= self.R, np.interp(d, self._table_d, self._table_w), 0.0)
 
     def separations(self, rate) -> np.ndarray:
         """Separation targets for pair rates (capped to ``[d_min, R]``)."""

@@ -158,7 +158,7 @@ def test_candidates_are_the_pairs_within_planning_range_with_the_reachable_rate(
     dt = 2.0  # planning range R + 2 v dt = 12 + 6 = 18
     pairs, wmax = m.candidates(P, dt)
     np.testing.assert_array_equal(pairs, [[0, 1], [1, 2]])
-    np.testing.assert_allclose(wmax, exp_rate([max(10 - 6.0, 1.0), max(16 - 6.0, 1.0)]))
+    np.testing.assert_allclose(wmax, exp_rate([max(10 - 6.0, 1.0), max(16 - 6.0, 1.0)]), rtol=1e-5)
 
 
 def test_formation_plan_realises_the_desired_rate_at_the_targets():
@@ -410,5 +410,5 @@ def test_average_bound_is_the_mean_rate_along_the_closing_trajectory():
     m = _mapping(P, bound="average")
     pairs, wmax = m.candidates(P, 2.0)  # closes at 2 v = 3 m/s from 10 m: 10 -> 4 m over 2 s
     want = BETA / (A_DECAY * 6.0) * (math.exp(-A_DECAY * 4.0) - math.exp(-A_DECAY * 10.0))
-    assert wmax[0] == pytest.approx(want, rel=1e-10)
+    assert wmax[0] == pytest.approx(want, rel=1e-5)  # the bounds read the rate table (4096 points)
     assert wmax[0] < _mapping(P).candidates(P, 2.0)[1][0]  # below the endpoint bound
