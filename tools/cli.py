@@ -170,6 +170,12 @@ app.add_typer(sweep_app, name="sweep")
 app.command("paper", help=PAPER_HELP, short_help=PAPER_SHORT_HELP)(paper_cmd)
 bench_app.command("sweep", help=BENCH_HELP)(bench_sweep_cmd)
 
+from rhcast.tools.cli_run import BENCH_HELP as COSIM_BENCH_HELP, COMPARE_HELP, RUN_HELP, bench_cosim, compare, run  # noqa: E402,E501
+
+app.command("run", help=RUN_HELP)(run)
+app.command("compare", help=COMPARE_HELP)(compare)
+bench_app.command("cosim", help=COSIM_BENCH_HELP)(bench_cosim)
+
 
 def main() -> None:
     """Console-script entry point: run :data:`app`."""
