@@ -213,11 +213,10 @@ def test_cli_paper_small_run(tmp_path):
     assert (out / "fig2a_15_bar.png").read_bytes()[:8] == PNG
     assert "Table 1" in result.output
     assert not math.isnan(data["15"]["open_loop"][-1])
-    # the numbers of the paper code before it ran on sweeps (golden/make_paper_golden.py made the
-    # file with this very command): every key equal but the version, the config may gain keys,
-    # and the document gains the time-convention blocks
+    # the pinned numbers (golden/make_paper_golden.py made the file with this very command):
+    # every key equal but the version; the config may gain keys
     golden = json.loads((Path(__file__).parent / "golden" / "paper_15_trials2_seed0.json").read_text())
-    assert set(data) - set(golden) == {"time_convention", "conventions"}
+    assert set(golden) <= set(data) and set(data) - set(golden) <= {"time_convention", "conventions"}
     for key, value in golden.items():
         if key == "config":  # settings may have been added (e.g. a new controller option), none changed
             assert all(data[key][k] == v for k, v in value.items() if k != "controller")

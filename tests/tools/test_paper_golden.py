@@ -1,9 +1,13 @@
 """``rhcast paper`` on the sweep machinery gives the numbers of the paper code it replaced.
 
-The golden files in ``golden/`` were computed by the paper code of commit e17ead0 (its own
-worker pool and records), before ``rhcast paper`` became a sweep; ``golden/make_paper_golden.py``
-says how. Same configuration and seeds, same ``table1.json`` and ``cost_speed.json``, number
-for number: the bootstrap draws, the t quantiles and every mean are computed in the same order.
+The golden files in ``golden/`` were first computed by the paper code of commit e17ead0 (its own
+worker pool and records), before ``rhcast paper`` became a sweep, and this test showed the sweep
+machinery gave them number for number. They were regenerated once, on purpose, when the
+controller's SCP changed its iterates (one exact Jacobian per step plus Broyden updates, a direct
+Clarabel QP): a different but equally valid decision path gives different trials.
+``golden/make_paper_golden.py`` says how. Same configuration and seeds, same ``table1.json`` and
+``cost_speed.json``, number for number: the bootstrap draws, the t quantiles and every mean are
+computed in the same order.
 Only the ``config`` block may gain keys, and the documents may gain the time-convention blocks.
 The 15-node file is pinned by ``test_paper.py::test_cli_paper_small_run`` (the same command).
 """

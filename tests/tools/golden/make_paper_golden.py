@@ -1,7 +1,9 @@
 """Regenerate the golden outputs of ``rhcast paper`` pinned by ``tests/tools/test_paper_golden.py``.
 
-The files in this folder were produced by this script at commit e17ead0 (before ``rhcast
-paper`` ran on the sweep machinery), with the paper code of that commit::
+The files in this folder were first produced by this script at commit e17ead0 (before ``rhcast
+paper`` ran on the sweep machinery), with the paper code of that commit, and regenerated with the
+current code when the controller's SCP iterates changed (the speed work: one exact Jacobian per
+step, Broyden updates, a direct Clarabel QP), which changes the decisions and so the trials::
 
     .venv/bin/python tests/tools/golden/make_paper_golden.py
 
