@@ -48,7 +48,9 @@ class Param:
         name: key in the spec and column of the table.
         type: ``"float"``, ``"int"``, ``"str"`` or ``"bool"``. A float parameter accepts
             integers (``mu = 2``); no other conversion is made (``"2"`` is not a number).
-        default: value when the spec does not set it.
+        default: value when the spec does not set it; ``None`` means "not set" (the trial
+            then takes the value from elsewhere, e.g. the scenario file of a ``scenario``
+            trial) and is stored as null.
         help: one line for ``docs/sweeps.md`` and error messages.
         choices: allowed values (strings), or ``None``.
         ge, gt, le: inclusive / exclusive lower and inclusive upper bound of a number.
@@ -180,8 +182,9 @@ class TrialKind:
             (e.g. the exact predictor needs few nodes); run on every configuration before
             anything runs.
         code: modules (or packages: all their ``.py`` files) whose source the outcomes depend
-            on; their digest (with ``libraries``' versions) is stored per row, and rows of other
-            code are re-run on resume.
+            on, or data files as ``"package:GLOB"`` (``"rhcast.sim:scenarios/*.toml"``); their
+            digest (with ``libraries``' versions) is stored per row, and rows of other code are
+            re-run on resume.
         libraries: distributions whose versions the outcomes depend on (``"numpy"``, ...).
         logs: ``logs() -> str | None``: why per-trial logs cannot be written (``None``: they can).
         seed_help: what the seed selects, for the docs.
@@ -212,7 +215,8 @@ class TrialKind:
         for p in self.params:
             if p.name.startswith("wall_"):
                 raise ConfigError(f"trial kind {self.name!r}: parameter {p.name!r} must not start with wall_")
-            p.convert(p.default, f"default of {self.name} parameter {p.name}")
+            if p.default is not None:  # None: unset, the trial takes its value from elsewhere
+                p.convert(p.default, f"default of {self.name} parameter {p.name}")
         outcomes = {c.name for c in self.outcomes}
         if not set(self.summary) <= outcomes:
             raise ConfigError(f"trial kind {self.name!r}: summary names unknown outcomes "
@@ -249,6 +253,7 @@ def table_columns(kind: TrialKind) -> tuple[Column, ...]:
 KINDS: Mapping[str, str] = MappingProxyType({
     "network": "rhcast.tools.sweep.network:KIND",
     "calibration": "rhcast.tools.sweep.calibration:KIND",
+    "scenario": "rhcast.tools.sweep.scenario:KIND",
 })
 
 
@@ -287,6 +292,10 @@ def _files(name: str) -> list[tuple[str, Path]]:
     """``(label, path)`` of module ``name``'s source, or of every module of package ``name``;
     labels are module-qualified (``rhcast.comms/exact.py``), so the digest does not depend on
     where the code is installed."""
+    if ":" in name:  # data files of a package: "package:GLOB"
+        pkg, _, pattern = name.partition(":")
+        root = Path(importlib.import_module(pkg).__file__).parent
+        return [(f"{pkg}/{f.relative_to(root).as_posix()}", f) for f in sorted(root.glob(pattern)) if f.is_file()]
     mod = importlib.import_module(name)
     path = Path(mod.__file__)
     if path.name == "__init__.py":

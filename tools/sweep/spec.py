@@ -204,8 +204,12 @@ def _seeds(value: Any, where: str) -> tuple[int, ...]:
 
 def _known(kind: TrialKind, name: str, where: str) -> None:
     if kind.param(name) is None:
-        raise ConfigError(f"{where}: unknown parameter of {kind.name} trials; known: "
-                          f"{', '.join(p.name for p in kind.params)}")
+        import difflib
+
+        names = [p.name for p in kind.params]
+        close = difflib.get_close_matches(name, names, n=3, cutoff=0.6)
+        hint = f"did you mean {' or '.join(close)}? " if close else ""
+        raise ConfigError(f"{where}: unknown parameter of {kind.name} trials; {hint}known: {', '.join(names)}")
 
 
 def _table(value: Any, where: str) -> Mapping[str, Any]:
@@ -214,12 +218,30 @@ def _table(value: Any, where: str) -> Mapping[str, Any]:
     return value
 
 
+def _flat(kind: TrialKind, table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``table`` with nested tables joined into dotted parameter names.
+
+    TOML reads ``forest.density = 0.1`` (a dotted key) as ``{"forest": {"density": 0.1}}``;
+    a kind whose parameters are dotted names (``forest.density``) takes both spellings, and
+    ``"forest.density" = 0.1`` (a quoted key) too. No parameter takes a table, so every
+    nested table is joined.
+    """
+    out: dict[str, Any] = {}
+    for key, value in table.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(_flat(kind, value, f"{name}."))
+        else:
+            out[name] = value
+    return out
+
+
 def _block_grid(kind: TrialKind, table: Mapping[str, Any], origin: str, fixed: Mapping[str, Any],
                 prefix: str) -> Block:
     if not table:
         raise ConfigError(f"{prefix}{origin}: empty grid (give at least one axis, or leave the grid out)")
     axes = []
-    for name, raw in table.items():
+    for name, raw in _flat(kind, table).items():
         where = f"{prefix}{origin}.{name}"
         _known(kind, name, where)
         if name in fixed:
@@ -239,7 +261,7 @@ def _block_grid(kind: TrialKind, table: Mapping[str, Any], origin: str, fixed: M
 def _block_point(kind: TrialKind, table: Mapping[str, Any], origin: str, fixed: Mapping[str, Any],
                  prefix: str) -> Block:
     axes = []
-    for name, raw in table.items():
+    for name, raw in _flat(kind, table).items():
         where = f"{prefix}{origin}.{name}"
         _known(kind, name, where)
         if name in fixed:
@@ -289,7 +311,7 @@ def spec_from_dict(d: Mapping[str, Any], *, source: str = "<dict>", name: str | 
         raise ConfigError(f"{pre}sweep.description: must be a string; got {desc!r}")
 
     fixed = {}
-    for pname, raw in _table(d.get("parameters", {}), f"{pre}parameters").items():
+    for pname, raw in _flat(kind, _table(d.get("parameters", {}), f"{pre}parameters")).items():
         _known(kind, pname, f"{pre}parameters.{pname}")
         fixed[pname] = kind.param(pname).convert(raw, f"{pre}parameters.{pname}")
 

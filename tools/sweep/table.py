@@ -214,7 +214,8 @@ def read_table(path: Path | str) -> tuple[list[str], list[dict[str, Any]]]:
     cols = _columns_of(next(iter(kinds))) if len(kinds) == 1 else None
     types = {c.name: c.type for c in cols} if cols else {}
     kind = get_kind(next(iter(kinds))) if cols else None
-    params = {p.name for p in kind.params} if kind else set()
+    # a string parameter that can be unset (default None) reads an empty field back as null
+    params = {p.name for p in kind.params if p.default is not None} if kind else set()
     rows = []
     try:
         for r in raw:

@@ -163,6 +163,8 @@ def load_code(kind: str) -> str:
 
     k = get_kind(kind)
     for name in k.code:
+        if ":" in name:  # data files, read by the trial itself
+            continue
         mod = importlib.import_module(name)
         for info in pkgutil.iter_modules(getattr(mod, "__path__", [])):
             with contextlib.suppress(ImportError):  # an optional dependency: reported by the trial that needs it
