@@ -2,41 +2,34 @@
 
 Library functions (usable from scripts and tests) come first: :func:`load_config` (a
 scenario by name or file, a partial TOML on top, the usual overrides),
-:func:`summary_table`, :func:`compare_policies` with :func:`paired_interval`, and
-:func:`compare_table`. The typer commands at the bottom are thin wrappers registered in
+:func:`summary_table` and :func:`compare_table`. ``rhcast compare`` is a sweep of
+``scenario`` trials over the shipped spec ``specs/compare.toml``; its statistics are in
+:mod:`rhcast.tools.compare`. The typer commands at the bottom are thin wrappers registered in
 :mod:`rhcast.tools.cli` and follow the contract of :mod:`rhcast.tools.clikit`.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Iterable, Optional, Sequence
+from typing import Annotated, Any, Optional
 
-import numpy as np
 import typer
 from rich.table import Table
 
-from rhcast.errors import ConfigError, InputError
+from rhcast.errors import ConfigError
 from rhcast.tools.clikit import check_out_file, in_range, interruptible, one_of, print_table, progress, say
 from rhcast.tools.io import dumps
 
-__all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_summary",
-           "compare_table", "run", "compare", "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
+__all__ = ["load_config", "summary_table", "compare_summary", "pooled_reliability", "compare_table", "run", "compare",
+           "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
 
 RUN_HELP = "Run a forest co-simulation scenario and print its summary (or --json)."
 COMPARE_HELP = "Broadcast time of rhc against open loop and coverage only, paired by seed (95 % CIs)."
 BENCH_HELP = "Co-simulation speed: simulated seconds per wall second, with the share of each part."
-
-#: Policies compared by ``rhcast compare`` (the first is the reference).
-COMPARE_POLICIES = ("rhc", "open-loop", "coverage")
-
 
 # ------------------------------------------------------------------------------ configuration
 def load_config(name: str, *, config: Path | None = None, seed: int | None = None, robots: int | None = None,
@@ -124,189 +117,7 @@ def reliability_table_rich(table) -> Table:
 
 
 # ------------------------------------------------------------------------------ compare
-@dataclass(frozen=True)
-class PairedStat:
-    """Mean of ``a - b`` over paired samples with a t confidence interval.
-
-    Attributes:
-        mean_a, mean_b: sample means.
-        diff: mean of ``a - b``.
-        lo, hi: confidence interval of ``diff`` (``nan`` with fewer than 2 pairs).
-        n: pairs.
-    """
-
-    mean_a: float
-    mean_b: float
-    diff: float
-    lo: float
-    hi: float
-    n: int
-
-
-def paired_interval(a: Sequence[float], b: Sequence[float], *, confidence: float = 0.95) -> PairedStat:
-    """Paired-difference t interval: ``mean(a - b) +- t_{(1+c)/2, n-1} sd(a - b) / sqrt(n)``."""
-    from scipy.stats import t as student
-
-    x = np.asarray(a, dtype=np.float64)
-    y = np.asarray(b, dtype=np.float64)
-    if x.shape != y.shape or x.ndim != 1:
-        raise InputError(f"a and b must be 1-D of the same length; got {x.shape} and {y.shape}")
-    d = x - y
-    n = d.size
-    if n == 0:
-        nan = float("nan")
-        return PairedStat(nan, nan, nan, nan, nan, 0)
-    m = float(d.mean())
-    if n < 2:
-        return PairedStat(float(x.mean()), float(y.mean()), m, float("nan"), float("nan"), n)
-    half = float(student.ppf(0.5 + confidence / 2, n - 1) * d.std(ddof=1) / math.sqrt(n))
-    return PairedStat(float(x.mean()), float(y.mean()), m, m - half, m + half, n)
-
-
-def _run_one(args: tuple) -> dict:
-    """Worker: one (scenario config dict, policy, seed) run -> its metrics (picklable).
-
-    A seed whose world cannot be built (a :class:`~rhcast.errors.ConfigError`, e.g. robots
-    that do not fit in its forest) gives ``{"error": message}`` instead.
-    """
-    cfg_dict, policy, seed = args
-    from rhcast.sim.cosim import run_cosim
-    from rhcast.sim.scenario import ScenarioConfig
-
-    cfg = ScenarioConfig.from_dict(cfg_dict).with_overrides(policy=policy)
-    try:
-        res = run_cosim(cfg, seed=seed)
-    except ConfigError as exc:
-        return {"error": str(exc).splitlines()[0], "seed": seed, "policy": policy}
-    out = res.metrics()
-    out["broadcast_time"] = res.broadcast_time if res.complete else float(res.t_end)
-    out["wall_time"] = res.wall_time
-    return out
-
-
-def _init_worker() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
-
-
-def compare_policies(cfg, *, seeds: Sequence[int], policies: Sequence[str] = COMPARE_POLICIES, workers: int = 1,
-                     on_done=None) -> dict[str, list[dict]]:
-    """Run every policy on every seed of one scenario (paired by seed).
-
-    Each run is a pure function of its configuration and seed, so the results do not depend
-    on ``workers``; they are returned ordered by seed.
-
-    Args:
-        cfg: the :class:`~rhcast.sim.scenario.ScenarioConfig` (its ``policy.kind`` is replaced).
-        seeds: root seeds.
-        policies: policy kinds to run.
-        workers: processes (1 runs in this process).
-        on_done: called with each finished run's metrics (progress).
-
-    Returns:
-        ``{policy: [metrics per seed, in seed order]}``.
-    """
-    tasks = [(cfg.to_dict(), p, int(s)) for p in policies for s in seeds]
-    results: dict[tuple[str, int], dict] = {}
-    if workers <= 1:
-        for task in tasks:
-            m = _run_one(task)
-            results[(task[1], task[2])] = m
-            if on_done:
-                on_done(m)
-    else:
-        import multiprocessing as mp
-
-        env = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-        os.environ.update({k: "1" for k in env})  # one BLAS thread per worker: the workers are the parallelism
-        try:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                     initializer=_init_worker) as pool:
-                futures = {pool.submit(_run_one, t): t for t in tasks}
-                try:
-                    from concurrent.futures import as_completed
-
-                    for fut in as_completed(futures):
-                        t = futures[fut]
-                        m = fut.result()
-                        results[(t[1], t[2])] = m
-                        if on_done:
-                            on_done(m)
-                except BaseException:
-                    for f in futures:
-                        f.cancel()
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    raise
-        finally:
-            for k, v in env.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-    return {p: [results[(p, int(s))] for s in seeds] for p in policies}
-
-
-def pooled_reliability(runs: Iterable[dict]) -> list[dict]:
-    """Sum the reliability rows of many runs (same bins): counts, mean prediction, observed share, Wilson CI."""
-    from rhcast.control.realised import wilson_interval
-
-    acc: dict[tuple, list[float]] = {}
-    for m in runs:
-        for r in m.get("reliability", []):
-            key = tuple(r["bin"])
-            a = acc.setdefault(key, [0.0, 0.0, 0.0])
-            a[0] += r["count"]
-            a[1] += r["predicted"] * r["count"]
-            a[2] += r["observed"] * r["count"]
-    out = []
-    for key in sorted(acc):
-        c, qs, ks = acc[key]
-        lo, hi = wilson_interval(round(ks), c)
-        out.append({"bin": list(key), "count": int(c), "predicted": qs / c, "observed": ks / c,
-                    "ci": [float(lo), float(hi)]})
-    return out
-
-
-def compare_summary(runs: dict[str, list[dict]], *, reference: str = "rhc") -> dict[str, Any]:
-    """Paired statistics of broadcast time (100 %) and coverage against ``reference``.
-
-    A run in which someone was never informed counts with its simulated duration: a lower
-    bound on its broadcast time, so the means of such a policy are lower bounds too (the
-    share of complete runs is reported beside them). The rate ratio is pooled over every
-    run (total realised over total desired hazard); its spread is the median over runs of
-    each run's per-link p10 / median / p90.
-    """
-    # a seed that failed for any policy leaves the pairing (and is reported)
-    failed = sorted({m["seed"] for ms in runs.values() for m in ms if "error" in m})
-    runs = {p: [m for m in ms if m["seed"] not in failed] for p, ms in runs.items()}
-    ref = runs[reference]
-    tb_ref = [m["broadcast_time"] for m in ref]
-    cov_ref = [m["coverage"] for m in ref]
-    out: dict[str, Any] = {"reference": reference, "seeds": len(ref), "failed_seeds": failed, "policies": {}}
-    for p, ms in runs.items():
-        tb = [m["broadcast_time"] for m in ms]
-        cov = [m["coverage"] for m in ms]
-        st = paired_interval(tb, tb_ref)
-        sc = paired_interval(cov, cov_ref)
-        des = sum(m["rate_ratio"]["desired"] for m in ms)
-        rea = sum(m["rate_ratio"]["realised"] for m in ms)
-
-        def med(key):
-            vals = [m["rate_ratio"][key] for m in ms if m["rate_ratio"][key] is not None]
-            return float(np.median(vals)) if vals else None
-
-        out["policies"][p] = {
-            "broadcast_time_mean": st.mean_a, "complete": sum(bool(m["complete"]) for m in ms) / len(ms),
-            "diff_vs_reference": st.diff, "diff_ci": [st.lo, st.hi],
-            "coverage_mean": sc.mean_a, "coverage_diff_vs_reference": sc.diff, "coverage_diff_ci": [sc.lo, sc.hi],
-            "rate_ratio_pooled": rea / des if des > 0 else None,
-            "rate_ratio_spread": {"p10": med("p10"), "median": med("median"), "p90": med("p90")},
-            "status_counts": {k: sum(m["status_counts"].get(k, 0) for m in ms)
-                              for k in sorted({k for m in ms for k in m["status_counts"]})},
-            "reliability": pooled_reliability(ms),
-        }
-    return out
+from rhcast.tools.compare import compare_summary, pooled_reliability  # noqa: E402  (the statistics, one place)
 
 
 def compare_table(scenario: str, summary: dict[str, Any]) -> Table:
@@ -433,63 +244,128 @@ def compare(
                                        help="Seeds per policy (paired across policies), >= 2.")] = 50,
     first_seed: Annotated[int, typer.Option(callback=in_range(ge=0),
                                             help="First seed, >= 0 (seeds are first_seed, first_seed + 1, ...).")] = 0,
-    workers: Annotated[int, typer.Option(callback=in_range(ge=1),
-                                         help="Worker processes, >= 1 (results do not depend on it).")] = 2,
+    workers: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                   help="Local worker processes, >= 1 (default 2; results do not "
+                                                        "depend on it).")] = None,
     robots: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
-                                                  help="Number of robots, >= 1 (overrides robots.count).")] = None,
-    config: Annotated[Optional[Path], typer.Option(help="TOML file merged over every scenario.")] = None,
+                                                  help="Number of robots, >= 1 (sets robots.count).")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="TOML file of scenario fields fixed for every trial "
+                                                        "(only the fields to change).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
     = False,
     out: Annotated[Optional[Path], typer.Option(help="Also write every run's metrics and the summary as JSON.")]
     = None,
+    table: Annotated[Optional[Path], typer.Option(help="The sweep table, created or resumed: .parquet or .csv "
+                                                       "(default out/sweeps/compare.parquet, .csv without "
+                                                       "pyarrow).")] = None,
+    log_dir: Annotated[Optional[Path], typer.Option(help="Write one MCAP log per run: DIR/TRIAL_KEY.mcap.")]
+    = None,
+    scheduler: Annotated[Optional[str], typer.Option(help="Run on this Dask scheduler, e.g. tcp://HOST:8786.")]
+    = None,
+    dask_local: Annotated[Optional[int], typer.Option(callback=in_range(ge=1),
+                                                      help="Run on a local Dask cluster of N workers, >= 1.")]
+    = None,
+    spec: Annotated[Optional[Path], typer.Option(help="Run this copy of the shipped compare.toml spec.")] = None,
 ) -> None:
     """Broadcast time of rhc against open loop and coverage only, paired by seed, per scenario.
+
+    A sweep of the spec ``compare.toml`` (``--spec`` for a copy) into a resumable table: a
+    killed or interrupted comparison is completed by running the same command again.
 
     Args:
         names: scenarios.
         seeds: number of seeds.
         first_seed: first seed.
-        workers: processes.
+        workers: local processes.
         robots: team size.
-        config: partial TOML merged over every scenario.
+        config: partial scenario TOML fixed for every trial.
         json_out: JSON instead of tables.
         out: JSON output path.
+        table: the sweep table.
+        log_dir: per-run MCAP logs.
+        scheduler: Dask scheduler address.
+        dask_local: local Dask cluster size.
+        spec: a comparison spec.
     """
     from rhcast.sim.scenario import scenario_names
+    from rhcast.tools.cli_sweep import progress_label
+    from rhcast.tools.clikit import check_out_dir
+    from rhcast.tools.compare import POLICY_PARAM, REFERENCE, compare_groups, compare_spec
     from rhcast.tools.io import write_json
+    from rhcast.tools.sweep import load_spec, make_backend, run_sweep
+    from rhcast.tools.sweep.scenario import overrides_to_params
+    from rhcast.tools.sweep.table import default_suffix, table_format
 
+    given = [o for o, v in (("--workers", workers), ("--scheduler", scheduler), ("--dask-local", dask_local))
+             if v is not None]
+    if len(given) > 1:
+        raise typer.BadParameter(f"give one of --workers, --scheduler, --dask-local; got {' and '.join(given)}",
+                                 param_hint=f"'{given[1]}'")
     if out is not None:
         check_out_file(out, option="--out")
-    todo = list(scenario_names()) if names == ["all"] else names
-    cfgs = [load_config(nm, config=config, robots=robots) for nm in todo]  # all checked before any run
-    seed_list = list(range(first_seed, first_seed + seeds))
+    if log_dir is not None:
+        check_out_dir(log_dir, option="--log-dir")
+    fixed: dict[str, Any] = {}
+    if config is not None:
+        try:
+            doc = tomllib.loads(config.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ConfigError(f"cannot read config file {str(config)!r}: {exc.strerror or exc}") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{config}: not valid TOML: {exc}") from None
+        fixed.update(overrides_to_params(doc, where=str(config)))
+    if robots is not None:
+        fixed["robots.count"] = robots
+    todo = list(scenario_names()) if names == ["all"] else list(dict.fromkeys(names))
+    base = load_spec(spec) if spec is not None else None
+    sweep = compare_spec(todo, seeds=range(first_seed, first_seed + seeds), parameters=fixed, base=base)  # all
+    # configurations are checked here, before anything runs
+    reference = str(sweep.report.get("reference", REFERENCE))
+    path = table if table is not None else Path("out") / "sweeps" / f"{sweep.name}{default_suffix()}"
+    check_out_file(path, option="--table")
+    try:
+        table_format(path)
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--table'") from None
+    backend = make_backend(workers=workers if given else 2, scheduler=scheduler, dask_local=dask_local)
+    total = len(sweep.trials())
+    state = {"done": 0}
+
+    def kept() -> str:
+        if not state["done"]:
+            return f"no run had finished yet ({path} holds nothing new)"
+        return f"{state['done']} of {total} runs are saved in {path}; run the same command again to resume"
+
+    with interruptible(kept), progress() as bars:
+        bar = bars.add_task("compare", total=total, label="starting")
+
+        def tick(e) -> None:
+            state["done"] = e.done
+            bars.update(bar, completed=e.done, label=progress_label(e))
+
+        result = run_sweep(sweep, table=path, backend=backend, log_dir=log_dir, tick=tick)
     results: dict[str, Any] = {}
-    show = not json_out and sys.stderr.isatty()
-    with interruptible(lambda: f"finished scenarios: {', '.join(results) or 'none'} (nothing was written)"):
-        for nm, cfg in zip(todo, cfgs):
-            bar = progress() if show else None
-            task = None
-            if bar is not None:
-                bar.start()
-                task = bar.add_task(nm, total=len(seed_list) * len(COMPARE_POLICIES), label="runs")
-            try:
-                runs = compare_policies(cfg, seeds=seed_list, workers=workers,
-                                        on_done=(lambda m: bar.update(task, advance=1)) if bar else None)
-            finally:
-                if bar is not None:
-                    bar.stop()
-            results[nm] = {"summary": compare_summary(runs), "runs": runs}
-            if not json_out:
-                print_table(compare_table(nm, results[nm]["summary"]))
-                rel = results[nm]["summary"]["policies"]["rhc"]["reliability"]
-                if rel:
-                    print_table(reliability_rows_table(rel, title=f"{nm}: rhc reliability, pooled over seeds"))
+    for label, runs in compare_groups(sweep, result.rows).items():
+        results[label] = {"summary": compare_summary(runs, reference=reference), "runs": runs}
+        if not json_out:
+            summary = results[label]["summary"]
+            print_table(compare_table(label, summary))
+            rel = summary["policies"][reference]["reliability"]
+            if rel:
+                print_table(reliability_rows_table(rel, title=f"{label}: {reference} reliability, pooled over seeds"))
     if out is not None:
         write_json(results, out)
     if json_out:
         typer.echo(dumps({k: v["summary"] for k, v in results.items()}))
-    elif out is not None:
-        say(f"wrote {out}")
+        return
+    say(f"{result.ran} runs, {result.resumed} already in the table; {result.backend}, {result.wall_seconds:.1f} s; "
+        f"table: {result.table}" + (f"; logs: {log_dir}" if log_dir is not None else "")
+        + (f"; wrote {out}" if out is not None else ""))
+    errors = [r for r in result.rows if r["status"] != "ok"]
+    if errors:
+        say(f"note: {len(errors)} runs failed (left out of the pairing; their errors are in the table; the same "
+            f"command retries them); first: {errors[0][POLICY_PARAM]} seed {errors[0]['seed']}: {errors[0]['error']}",
+            err=True)
 
 
 def bench_cosim(

@@ -17,7 +17,6 @@ from typer.testing import CliRunner
 from rhcast.sim.scenario import ScenarioConfig, load_scenario, scenario_names
 from rhcast.tools import cli_run
 from rhcast.tools.cli import app
-from rhcast.tools.cli_run import paired_interval
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[2]
@@ -148,23 +147,20 @@ def test_run_prints_the_summary_and_writes_the_plot_and_log(tiny, tmp_path):
     assert len(tx) == got.summary.metrics["n_transmissions"]
 
 
-def test_compare_does_not_depend_on_the_worker_count(tiny):
-    cfg = load_scenario(str(tiny)).updated({"run": {"duration": 8.0}})
-    one = cli_run.compare_policies(cfg, seeds=[0, 1], workers=1)
-    two = cli_run.compare_policies(cfg, seeds=[0, 1], workers=2)
-    strip = {k: [{x: y for x, y in m.items() if x != "wall_time"} for m in v] for k, v in one.items()}
-    assert strip == {k: [{x: y for x, y in m.items() if x != "wall_time"} for m in v] for k, v in two.items()}
-    summary = cli_run.compare_summary(one)
-    assert set(summary["policies"]) == {"rhc", "open-loop", "coverage"}
-
-
-def test_paired_interval_matches_the_t_formula():
-    a, b = [3.0, 5.0, 4.0, 6.0], [1.0, 2.0, 2.0, 3.0]
-    st = paired_interval(a, b)
-    # d = [2, 3, 2, 3]: mean 2.5, sd 0.57735, t_{0.975, 3} = 3.182446
-    half = 3.182446305284263 * 0.5773502691896258 / 2.0
-    assert st.diff == pytest.approx(2.5) and st.lo == pytest.approx(2.5 - half) and st.hi == pytest.approx(2.5 + half)
-    assert st.n == 4 and st.mean_a == pytest.approx(4.5)
+def test_compare_is_a_resumable_sweep_with_the_same_json(tiny, tmp_path):
+    table = tmp_path / "compare.csv"
+    args = ["compare", str(tiny), "--seeds", "2", "--config", str(tmp_path / "short.toml"), "--table", str(table),
+            "--workers", "2"]
+    (tmp_path / "short.toml").write_text("[run]\nduration = 8.0\n")
+    first = runner.invoke(app, [*args, "--json"])
+    assert first.exit_code == 0, first.output
+    again = runner.invoke(app, args)  # every run read back from the table
+    assert again.exit_code == 0, again.output
+    assert "0 runs, 6 already in the table" in again.output
+    summary = json.loads(first.stdout)[str(tiny)]  # keyed by the scenario as given
+    assert set(summary["policies"]) == {"rhc", "open-loop", "coverage"} and summary["seeds"] == 2
+    third = runner.invoke(app, [*args, "--json"])
+    assert json.loads(third.stdout) == json.loads(first.stdout)
 
 
 def test_compare_and_bench_reject_bad_options():

@@ -132,7 +132,7 @@ def test_bad_sweep_tables_name_the_field(case, body, match):
 
 
 def test_bad_kinds_and_toml():
-    with pytest.raises(ConfigError, match=r"sweep\.kind: must be one of network, calibration or 'module:attribute'; "
+    with pytest.raises(ConfigError, match=r"sweep\.kind: must be one of network, calibration, scenario or 'module:attribute'; "
                                           r"got 'cosim'"):
         parse_spec('[sweep]\nkind = "cosim"\nseeds = [0]')
     with pytest.raises(ConfigError, match=r"sweep\.kind: .*cannot load no_such_module:KIND"):
