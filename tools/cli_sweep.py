@@ -206,8 +206,8 @@ def plot_cmd(
     table: Annotated[Path, typer.Argument(metavar="TABLE", help="A sweep table (.parquet or .csv).")],
     x: Annotated[str, typer.Option("--x", help="Parameter on the x axis, e.g. r.")],
     y: Annotated[str, typer.Option("--y", help="Outcome on the y axis, e.g. t100.")],
-    hue: Annotated[Optional[str], typer.Option(help="Column of the curves (default: method, if the table has "
-                                                    "it; 'none' for one curve).")] = None,
+    hue: Annotated[Optional[str], typer.Option(help="Column of the curves (default: method or policy.kind, if "
+                                                    "the table has it; 'none' for one curve).")] = None,
     where: Annotated[Optional[list[str]], typer.Option(help="Keep rows with NAME=VALUE (repeatable).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="PNG to write (default: beside the table, "
                                                 "TABLE-Y-vs-X.png).")] = None,
@@ -231,7 +231,7 @@ def plot_cmd(
     check_out_file(png, option="--out")
     columns, rows = read_table(table)
     if hue is None:
-        hue = "method" if "method" in columns else None
+        hue = next((c for c in ("method", "policy.kind") if c in columns), None)
     elif hue.lower() == "none":
         hue = None
     for opt, name in (("--x", x), ("--y", y), ("--hue", hue)):
@@ -378,14 +378,17 @@ def _one_of_conventions(value: str) -> str:
 
 # ---------------------------------------------------------------------- rhcast bench sweep
 
-BENCH_HELP = ("Throughput of sweeps: trials per second of the paper's 100-node RMC trial and of trivial "
-              "trials (the overhead per trial) on 1 and 2 local workers and a 2-worker Dask LocalCluster.")
+BENCH_HELP = ("Throughput of sweeps: trials per second of the paper's 100-node RMC trial, of forest-formation "
+              "co-simulations and of trivial trials (the overhead per trial) on 1 and 2 local workers and a "
+              "2-worker Dask LocalCluster.")
 
 
 def bench_sweep_cmd(
     repeat: Annotated[int, typer.Option(callback=in_range(ge=1), help="Runs per case, >= 1 (median).")] = 3,
     quick: Annotated[bool, typer.Option("--quick", help="Few trials per case (a smoke run).")] = False,
     dask: Annotated[bool, typer.Option("--dask/--no-dask", help="Include the Dask LocalCluster case.")] = True,
+    workload: Annotated[Optional[list[str]], typer.Option(metavar="NAME", help="Only this workload (repeatable): network-100-rmc, "
+                                                               "forest-formation, calibration.")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
 ) -> None:
     """Run :func:`rhcast.tools.sweep.bench.bench_sweep` and print its table.
@@ -394,6 +397,7 @@ def bench_sweep_cmd(
         repeat: runs per case.
         quick: small trial counts.
         dask: include the Dask case.
+        workload: workloads to run (default all).
         out: JSON file for the rows.
     """
     from rhcast.tools.io import write_json
@@ -401,12 +405,17 @@ def bench_sweep_cmd(
 
     if out is not None:
         check_out_file(out, option="--out")
+    chosen = list(dict.fromkeys(workload)) if workload else list(WORKLOADS)
+    unknown = [w for w in chosen if w not in WORKLOADS]
+    if unknown:
+        raise typer.BadParameter(f"must be one of {', '.join(WORKLOADS)}; got {unknown[0]!r}", param_hint="'--workload'")
     backends = [b for b in BACKENDS if dask or not b.startswith("dask")]
-    trials = {"network-100-rmc": 4, "calibration": 40} if quick else dict(WORKLOADS)
+    quick_trials = {"network-100-rmc": 4, "forest-formation": 4, "calibration": 40}
+    trials = {w: (quick_trials if quick else WORKLOADS)[w] for w in chosen}
     total = repeat * len(backends) * sum(trials.values())
     with interruptible("nothing was written (the rows are written when every case is done)"), progress() as bars:
         task = bars.add_task("sweep", total=total, label="")
-        rows = bench_sweep(tuple(WORKLOADS), backends, trials=trials, repeat=repeat,
+        rows = bench_sweep(tuple(chosen), backends, trials=trials, repeat=repeat,
                            tick=lambda: bars.update(task, advance=1))
     table = Table(title=f"sweep throughput (median of {repeat} runs; steady state excludes start-up)")
     for name in ("workload", "backend", "trials", "wall s", "start-up s", "trials/s", "efficiency", "overhead ms",

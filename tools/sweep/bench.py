@@ -1,6 +1,11 @@
 """Throughput of the sweep machinery (``rhcast bench sweep``): trials per second on one core,
 on every core and on a 2-worker Dask ``LocalCluster``, and the overhead per trial.
 
+Workloads: ``network-100-rmc`` (the paper's 100-node RMC-controlled network trial),
+``forest-formation`` (one ``scenario`` trial of the built-in scenario as shipped: rhc, 15
+robots, 500 trees, its default 120 s budget, ending once everyone is informed) and
+``calibration`` (no work: the machinery's own cost).
+
 Each case runs a fresh sweep into a fresh table (so the journal and table writes are
 counted) and times it from the tick of every finished trial:
 
@@ -42,11 +47,15 @@ BACKENDS: dict[str, tuple[str, Callable[[], object]]] = {
 
 
 def bench_spec(workload: str, trials: int) -> SweepSpec:
-    """The spec of a workload: ``network-100-rmc`` (the paper's 100-node RMC trial) or
-    ``calibration`` (no work: the overhead), with ``trials`` seeds."""
+    """The spec of a workload: ``network-100-rmc`` (the paper's 100-node RMC trial),
+    ``forest-formation`` (the scenario as shipped) or ``calibration`` (no work: the overhead),
+    with ``trials`` seeds."""
     if workload == "network-100-rmc":
         params = {"n": 100, "p": 0.05, "mu": 4.0, "dt": 0.1, "r": 2.8, "t_max": 50.0, "method": "rmc", "stream": 1}
         d = {"sweep": {"kind": "network", "seeds": {"start": 0, "stop": trials}}, "parameters": params}
+    elif workload == "forest-formation":
+        d = {"sweep": {"kind": "scenario", "seeds": {"start": 0, "stop": trials}},
+             "parameters": {"scenario": "forest-formation"}}
     elif workload == "calibration":
         d = {"sweep": {"kind": "calibration", "seeds": {"start": 0, "stop": trials}}}
     else:
@@ -57,7 +66,7 @@ def bench_spec(workload: str, trials: int) -> SweepSpec:
 
 
 #: Workloads and their default trial counts.
-WORKLOADS = {"network-100-rmc": 16, "calibration": 400}
+WORKLOADS = {"network-100-rmc": 16, "forest-formation": 24, "calibration": 400}
 
 
 @dataclass(frozen=True)
