@@ -177,7 +177,7 @@ def compare_summary(runs: Mapping[str, list[dict]], *, reference: str = REFERENC
             return float(np.median(vals)) if vals else None
 
         out["policies"][p] = {
-            "broadcast_time_mean": st.mean_a, "complete": sum(bool(m["complete"]) for m in ms) / len(ms),
+            "broadcast_time_mean": st.mean_a, "complete": (sum(bool(m["complete"]) for m in ms) / len(ms) if ms else float("nan")),
             "diff_vs_reference": st.diff, "diff_ci": [st.lo, st.hi],
             "coverage_mean": sc.mean_a, "coverage_diff_vs_reference": sc.diff, "coverage_diff_ci": [sc.lo, sc.hi],
             "rate_ratio_pooled": rea / des if des > 0 else None,
