@@ -187,6 +187,8 @@ class TrialKind:
             re-run on resume.
         libraries: distributions whose versions the outcomes depend on (``"numpy"``, ...).
         logs: ``logs() -> str | None``: why per-trial logs cannot be written (``None``: they can).
+        log_options: ``log_options(params) -> dict``: keyword arguments of the trial's
+            :class:`~rhcast.logs.McapLogger` (e.g. ``robot_radius`` for the Foxglove scene).
         seed_help: what the seed selects, for the docs.
         summary: outcomes the command line summarises per configuration at the end of a sweep.
     """
@@ -201,6 +203,7 @@ class TrialKind:
     code: tuple[str, ...] = ()
     libraries: tuple[str, ...] = ()
     logs: Callable[[], str | None] | None = None
+    log_options: Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None
     seed_help: str = "the trial's random streams"
     summary: tuple[str, ...] = ()
     _by_name: Mapping[str, Param] = field(init=False, repr=False, compare=False)

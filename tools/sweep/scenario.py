@@ -270,10 +270,15 @@ def run_trial(params: Mapping[str, Any], seed: int, *, observers: Sequence[Any] 
     }
 
 
+def _log_options(params: Mapping[str, Any]) -> dict[str, Any]:
+    return {"robot_radius": scenario_config(params).robots.radius}  # the robots' size in the Foxglove scene
+
+
 KIND = TrialKind(
     name="scenario", version=1, params=PARAMS, outcomes=OUTCOMES, run=run_trial, check=_check,
     code=("rhcast.comms", "rhcast.control", "rhcast.sim", "rhcast.sim:scenarios/*.toml"),
     libraries=("numpy", "scipy", "pymunk", "cvxpy", "clarabel", "osqp", "pydantic"), logs=lambda: None,
+    log_options=_log_options,
     help="One closed-loop co-simulation of a forest scenario (rhcast run), with any of its configuration "
          "fields swept by dotted name; rhcast compare is a sweep of these.",
     seed_help="the run's root seed: the forest, the start and the channel (paired across policies and settings)",

@@ -126,8 +126,9 @@ def execute(task: TrialTask) -> dict[str, Any]:
         if task.log_path is not None:
             from rhcast.logs import McapLogger
 
+            options = dict(kind.log_options(task.params)) if kind.log_options is not None else {}
             logger = McapLogger(task.log_path, command_line=f"rhcast sweep trial {task.key} (seed {task.seed})",
-                                protect_sigint=False)
+                                protect_sigint=False, **options)
             observers = (logger,)
         outcomes = kind.run(dict(task.params), int(task.seed), observers=observers)
         if logger is not None:
