@@ -419,6 +419,9 @@ class CoSimulation:
 
         Raises:
             ConfigError: the world cannot be built (e.g. robots cannot be placed).
+            KeyboardInterrupt: Ctrl-C during the run; with observers, the run first emits
+                a ``Summary`` of what it simulated so far (its metrics carry
+                ``"interrupted": True``), so a log of it is complete up to that point.
         """
         from rhcast.sim.world import World
 
@@ -480,116 +483,125 @@ class CoSimulation:
         last_modes: list[str] | None = None
         t_end = 0.0
         informed = np.asarray(info.informed, dtype=bool).copy()
-        for k in range(K):
-            t0 = k * dt
-            if progress is not None:
-                progress(t0, cfg.run.duration)
-            t_c = tick()
-            cov_trace.append(coverage_fraction(P, W_box, H_box, cfg.mapping.sensing_radius,
-                                               resolution=cfg.mapping.coverage_resolution))
-            clock.s["coverage"] += tick() - t_c
-            if obs:
-                emit(rec.Informed(t=t0, informed=informed.copy()))
-            if cfg.run.stop_when_informed and informed.all():
-                break
-            # the sample: candidates, decision, plan
-            t_m = tick()
-            pairs, wmax = mapping.candidates(P, dt)
-            clock.s["mapping"] += tick() - t_m
-            if near is not None:  # list the near future too, at omega_max = 0
-                far = _pairs_within(P, near)
-                codes = pairs[:, 0] * n + pairs[:, 1]
-                extra = far[~np.isin(far[:, 0] * n + far[:, 1], codes)]
-                pairs = np.concatenate([pairs, extra])
-                wmax = np.concatenate([wmax, np.zeros(extra.shape[0])])
-            rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
-            cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
-            ub = np.concatenate([wmax, wmax])
-            topo = Topology(n=n, rows=rows, cols=cols, omega_max=ub)
-            t_p = tick()
-            decision = policy.decide(t0, informed.astype(np.int64), topology=topo)
-            clock.s["controller"] += tick() - t_p
-            W = np.asarray(decision.W)
-            omega = W[rows, cols] if rows.size else np.zeros(0)
-            status_counts[decision.status] = status_counts.get(decision.status, 0) + 1
-            edges = np.column_stack([rows, cols]).astype(np.int64)
-            bounds = None
-            if bounds_on and not informed.all():
-                t_b = tick()
-                lo, up = moment_closure.expected_informed_bounds(W, informed.astype(np.int64), [dt], method="rk4",
-                                                                 step=dt / 8)
-                bounds = np.array([lo[0], up[0]])
-                clock.s["bounds"] += tick() - t_b
-            q_pred = np.asarray(decision.q, dtype=np.float64) if predicts else np.full(n, np.nan)
-            if obs:
-                emit(rec.DecisionRecord(t=t0, edges=edges, omega=omega, status=decision.status,
-                                        slack=float(decision.slack), cost=float(decision.cost),
-                                        iterations=int(decision.iterations), solve_time=float(decision.solve_time),
-                                        q=np.asarray(decision.q, dtype=np.float64),
-                                        target=np.asarray(decision.target, dtype=np.float64),
-                                        message=str(decision.message), informed_bounds=bounds))
-            t_m = tick()
-            mapping.plan(t0, P, edges, omega, dt)
-            clock.s["mapping"] += tick() - t_m
-            edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
-            realised = np.zeros(rows.size)
-            seen = np.zeros(rows.size)  # realised already passed to mapping.observe
-            t_seen = t0
-            start_state = informed.copy()
-            for s in range(S):
-                t = t0 + s * h
+        interrupted = False  # Ctrl-C: the run still ends with its (partial) Summary, then re-raises
+        t_now = 0.0
+        try:
+            for k in range(K):
+                t0 = k * dt
+                if progress is not None:
+                    progress(t0, cfg.run.duration)
+                t_c = tick()
+                cov_trace.append(coverage_fraction(P, W_box, H_box, cfg.mapping.sensing_radius,
+                                                   resolution=cfg.mapping.coverage_resolution))
+                clock.s["coverage"] += tick() - t_c
+                if obs:
+                    emit(rec.Informed(t=t0, informed=informed.copy()))
+                if cfg.run.stop_when_informed and informed.all():
+                    break
+                # the sample: candidates, decision, plan
                 t_m = tick()
-                if s and s % replan_every == 0:
-                    mapping.observe(t_seen, t, edges, omega * (t - t_seen), realised - seen)
-                    mapping.replan(t, P)
-                    seen, t_seen = realised.copy(), t
-                targets, modes = mapping.targets(t, P)
-                changed = last_targets is None or not np.array_equal(targets, last_targets)
+                pairs, wmax = mapping.candidates(P, dt)
                 clock.s["mapping"] += tick() - t_m
-                if changed:
+                if near is not None:  # list the near future too, at omega_max = 0
+                    far = _pairs_within(P, near)
+                    codes = pairs[:, 0] * n + pairs[:, 1]
+                    extra = far[~np.isin(far[:, 0] * n + far[:, 1], codes)]
+                    pairs = np.concatenate([pairs, extra])
+                    wmax = np.concatenate([wmax, np.zeros(extra.shape[0])])
+                rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+                cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+                ub = np.concatenate([wmax, wmax])
+                topo = Topology(n=n, rows=rows, cols=cols, omega_max=ub)
+                t_p = tick()
+                decision = policy.decide(t0, informed.astype(np.int64), topology=topo)
+                clock.s["controller"] += tick() - t_p
+                W = np.asarray(decision.W)
+                omega = W[rows, cols] if rows.size else np.zeros(0)
+                status_counts[decision.status] = status_counts.get(decision.status, 0) + 1
+                edges = np.column_stack([rows, cols]).astype(np.int64)
+                bounds = None
+                if bounds_on and not informed.all():
+                    t_b = tick()
+                    lo, up = moment_closure.expected_informed_bounds(W, informed.astype(np.int64), [dt], method="rk4",
+                                                                     step=dt / 8)
+                    bounds = np.array([lo[0], up[0]])
+                    clock.s["bounds"] += tick() - t_b
+                q_pred = np.asarray(decision.q, dtype=np.float64) if predicts else np.full(n, np.nan)
+                if obs:
+                    emit(rec.DecisionRecord(t=t0, edges=edges, omega=omega, status=decision.status,
+                                            slack=float(decision.slack), cost=float(decision.cost),
+                                            iterations=int(decision.iterations), solve_time=float(decision.solve_time),
+                                            q=np.asarray(decision.q, dtype=np.float64),
+                                            target=np.asarray(decision.target, dtype=np.float64),
+                                            message=str(decision.message), informed_bounds=bounds))
+                t_m = tick()
+                mapping.plan(t0, P, edges, omega, dt)
+                clock.s["mapping"] += tick() - t_m
+                edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
+                realised = np.zeros(rows.size)
+                seen = np.zeros(rows.size)  # realised already passed to mapping.observe
+                t_seen = t0
+                start_state = informed.copy()
+                for s in range(S):
+                    t = t0 + s * h
+                    t_m = tick()
+                    if s and s % replan_every == 0:
+                        mapping.observe(t_seen, t, edges, omega * (t - t_seen), realised - seen)
+                        mapping.replan(t, P)
+                        seen, t_seen = realised.copy(), t
+                    targets, modes = mapping.targets(t, P)
+                    changed = last_targets is None or not np.array_equal(targets, last_targets)
+                    clock.s["mapping"] += tick() - t_m
+                    if changed:
+                        t_w = tick()
+                        world.set_targets(targets)
+                        last_targets = np.array(targets, copy=True)
+                        clock.s["physics"] += tick() - t_w
+                    if obs and (s == 0 or modes != last_modes):
+                        emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
+                    last_modes = modes
+                    # the links of t are held over [t, t + h): the world's transmissions use them
+                    links = world.link_state
+                    if obs and step_index % rec_every == 0:
+                        emit(rec.Poses(t=t, positions=P, velocities=info.velocities))
+                        emit(links.to_record(t))
+                    t_x = tick()
+                    lp = links.pairs
+                    if lp.size and edge_code.size:
+                        codes = lp[:, 0] * n + lp[:, 1]
+                        pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
+                        realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
+                    clock.s["channel"] += tick() - t_x
                     t_w = tick()
-                    world.set_targets(targets)
-                    last_targets = np.array(targets, copy=True)
+                    info = world.step()
+                    P = info.positions
                     clock.s["physics"] += tick() - t_w
-                if obs and (s == 0 or modes != last_modes):
-                    emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
-                last_modes = modes
-                # the links of t are held over [t, t + h): the world's transmissions use them
-                links = world.link_state
-                if obs and step_index % rec_every == 0:
-                    emit(rec.Poses(t=t, positions=P, velocities=info.velocities))
-                    emit(links.to_record(t))
-                t_x = tick()
-                lp = links.pairs
-                if lp.size and edge_code.size:
-                    codes = lp[:, 0] * n + lp[:, 1]
-                    pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
-                    realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
-                clock.s["channel"] += tick() - t_x
-                t_w = tick()
-                info = world.step()
-                P = info.positions
-                clock.s["physics"] += tick() - t_w
-                if info.transmissions:
-                    n_tx += len(info.transmissions)
-                    if obs:
-                        for tr in info.transmissions:
-                            emit(tr)
-                step_index += 1
-            informed = np.asarray(info.informed, dtype=bool).copy()
-            t_end = t0 + dt
-            interval = rec.IntervalRates(t0=t0, t1=t_end, edges=edges, desired=omega * dt, realised=realised,
-                                         q_pred=q_pred, uninformed_at_start=~start_state,
-                                         uninformed_at_end=~informed)
-            intervals.append(interval)
-            t_m = tick()
-            mapping.observe(t_seen, t_end, edges, omega * (t_end - t_seen), realised - seen)
-            clock.s["mapping"] += tick() - t_m
-            if obs:
-                emit(interval)
-        else:
-            if obs:
-                emit(rec.Informed(t=t_end, informed=informed.copy()))
+                    if info.transmissions:
+                        n_tx += len(info.transmissions)
+                        if obs:
+                            for tr in info.transmissions:
+                                emit(tr)
+                    step_index += 1
+                informed = np.asarray(info.informed, dtype=bool).copy()
+                t_end = t0 + dt
+                interval = rec.IntervalRates(t0=t0, t1=t_end, edges=edges, desired=omega * dt, realised=realised,
+                                             q_pred=q_pred, uninformed_at_start=~start_state,
+                                             uninformed_at_end=~informed)
+                intervals.append(interval)
+                t_m = tick()
+                mapping.observe(t_seen, t_end, edges, omega * (t_end - t_seen), realised - seen)
+                clock.s["mapping"] += tick() - t_m
+                if obs:
+                    emit(interval)
+            else:
+                if obs:
+                    emit(rec.Informed(t=t_end, informed=informed.copy()))
+        except KeyboardInterrupt:
+            if not obs:
+                raise
+            interrupted = True
+            t_end = max(t_end, t_now)
+            informed = np.asarray(world.informed_times <= t_end, dtype=bool)
         wall = tick() - run_start
         T = world.informed_times
         timings = dict(clock.s)
@@ -603,7 +615,12 @@ class CoSimulation:
             wall_time=wall, realtime_factor=t_end / wall if wall > 0 else float("inf"),
             timings=timings, complete=bool(informed.all()))
         if obs:
-            emit(rec.Summary(t=float(t_end), metrics=result.metrics()))
+            metrics = result.metrics()
+            if interrupted:
+                metrics["interrupted"] = True
+            emit(rec.Summary(t=float(t_end), metrics=metrics))
+        if interrupted:
+            raise KeyboardInterrupt
         return result
 
 

@@ -9,8 +9,11 @@ scenario by name or file, a partial TOML on top, the usual overrides),
 
 from __future__ import annotations
 
+import datetime
 import math
 import os
+import re
+import shlex
 import sys
 import time
 import tomllib
@@ -24,13 +27,15 @@ import typer
 from rich.table import Table
 
 from rhcast.errors import ConfigError, InputError
-from rhcast.tools.clikit import check_out_file, in_range, interruptible, one_of, print_table, progress, say
+from rhcast.tools.clikit import (check_out_file, in_range, interruptible, one_of, print_table, progress, say,
+                                 usage_error)
 from rhcast.tools.io import dumps
 
 __all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_summary",
-           "compare_table", "run", "compare", "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
+           "compare_table", "default_log_path", "RUNS_DIR", "run", "compare", "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
 
-RUN_HELP = "Run a forest co-simulation scenario and print its summary (or --json)."
+RUN_HELP = ("Run a forest co-simulation scenario, log it to MCAP (runs/ unless --log or --no-log) and print its "
+            "summary (or --json).")
 COMPARE_HELP = "Broadcast time of rhc against open loop and coverage only, paired by seed (95 % CIs)."
 BENCH_HELP = "Co-simulation speed: simulated seconds per wall second, with the share of each part."
 
@@ -357,6 +362,28 @@ class _LateProgress:
             self.bar.stop()
 
 
+#: Folder of the logs ``rhcast run`` writes when no ``--log`` is given.
+RUNS_DIR = Path("runs")
+
+
+def default_log_path(scenario: str, seed: int, *, now: datetime.datetime | None = None,
+                     folder: Path = RUNS_DIR) -> Path:
+    """Where ``rhcast run`` logs by default: ``runs/<scenario>-<seed>-<UTC YYYYmmddTHHMMSSZ>.mcap``.
+
+    Characters of the scenario name that are unsafe in file names become ``_``.
+
+    Args:
+        scenario: the scenario's name (``ScenarioConfig.name``).
+        seed: the run's root seed.
+        now: the time to stamp (default: now, UTC).
+        folder: the folder (default ``runs``, relative to the working directory).
+    """
+    now = now or datetime.datetime.now(datetime.timezone.utc)
+    stamp = now.astimezone(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", scenario).strip("._") or "run"
+    return Path(folder) / f"{safe}-{int(seed)}-{stamp}.mcap"
+
+
 def run(
     name: Annotated[str, typer.Argument(help="Scenario: forest-formation, forest-patrol, forest-large, or a .toml file.")],
     seed: Annotated[Optional[int], typer.Option(callback=in_range(ge=0),
@@ -370,9 +397,14 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead of tables.")]
     = False,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG of the forest, trajectories and links.")] = None,
-    log: Annotated[Optional[Path], typer.Option(help="Write every record of the run to this MCAP file.")] = None,
+    log: Annotated[Optional[Path], typer.Option(
+        help="MCAP log of every record of the run (default: runs/SCENARIO-SEED-UTCTIME.mcap).")] = None,
+    no_log: Annotated[bool, typer.Option("--no-log", help="Write no log.")] = False,
+    rrd: Annotated[Optional[Path], typer.Option(
+        metavar="OUT.rrd", help="Also replay the log into this rerun recording (open it with: rerun OUT.rrd).")]
+    = None,
 ) -> None:
-    """Run one scenario and print its summary (or JSON).
+    """Run one scenario, log it to MCAP (unless --no-log) and print its summary (or JSON).
 
     Args:
         name: scenario name or TOML path.
@@ -382,13 +414,26 @@ def run(
         config: partial TOML merged over the scenario.
         json_out: JSON instead of tables.
         plot: PNG output path.
-        log: MCAP output path.
+        log: MCAP output path (default :func:`default_log_path`).
+        no_log: write no log.
+        rrd: rerun recording written from the log after the run.
     """
+    if no_log and log is not None:
+        raise usage_error("--log and --no-log cannot be combined: choose one", "--no-log")
+    if no_log and rrd is not None:
+        raise usage_error("--rrd is made from the run's log: drop --no-log", "--rrd")
     if plot is not None:
         check_out_file(plot, option="--plot")
+    if rrd is not None:
+        if rrd.suffix != ".rrd":
+            raise usage_error(f"must name a .rrd file; got {str(rrd)!r}", "--rrd")
+        check_out_file(rrd, option="--rrd")
     if log is not None:
         check_out_file(log, option="--log")
     cfg = load_config(name, config=config, seed=seed, robots=robots, policy=policy)
+    if log is None and not no_log:
+        log = default_log_path(cfg.name, cfg.run.seed)
+        check_out_file(log, option="--log")
     from rhcast import records
     from rhcast.sim.cosim import CoSimulation, Recorder
 
@@ -401,30 +446,54 @@ def run(
     if log is not None:
         from rhcast.logs import McapLogger
 
-        logger = McapLogger(log, command_line=" ".join(sys.argv), robot_radius=cfg.robots.radius)
+        logger = McapLogger(log, command_line=shlex.join(["rhcast", *sys.argv[1:]]), robot_radius=cfg.robots.radius)
         observers.append(logger)
     bar = _LateProgress(cfg.name, enabled=not json_out)
-    kept = f"the log up to now is in {log}" if log is not None else "nothing was written"
-    try:
-        with interruptible(kept):
+
+    def kept() -> str:
+        if logger is None:
+            return "nothing was written"
+        t = logger.stats().last_time
+        return (f"the run up to t = {t:.1f} s is in {log} (a finished, indexed log with the partial summary; "
+                f"rhcast replay {log} --save OUT.rrd makes its recording)")
+
+    status = None
+    with interruptible(kept):
+        try:
             result = CoSimulation(cfg).run(observers=observers, progress=bar)
-    finally:
-        bar.close()
-        if logger is not None:
-            logger.close()
+        except BaseException as exc:
+            status = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"failed: {type(exc).__name__}"
+            raise
+        finally:
+            bar.close()
+            if logger is not None:
+                logger.close(status=status)  # finished and indexed, whatever happened
     if plot is not None:
         from rhcast.tools.cosim_plot import plot_run
 
         plot_run(rec.records, plot, title=f"{cfg.name}, policy {result.policy}, seed {result.seed}")
+    rrd_stats = None
+    if rrd is not None:
+        from rhcast.logs import read_log
+        from rhcast.logs import replay as rp
+
+        with interruptible(f"the log is in {log}; no recording was written"):
+            rrd_stats = rp.save_rrd(read_log(log, topics=rp.REPLAY_TOPICS), rrd, robot_radius=cfg.robots.radius)
     if json_out:
         typer.echo(dumps(result.to_json()))
-        return
-    print_table(summary_table(result))
-    if result.reliability.total:
-        print_table(reliability_table_rich(result.reliability))
-    for p in (plot, log):
-        if p is not None:
-            say(f"wrote {p}")
+    else:
+        print_table(summary_table(result))
+        if result.reliability.total:
+            print_table(reliability_table_rich(result.reliability))
+    err = json_out  # stdout holds only the JSON object
+    if plot is not None:
+        say(f"wrote {plot}", err=err)
+    if log is not None:
+        size = log.stat().st_size
+        say(f"wrote the log {log} ({size / 1e6:.2f} MB): open it in Foxglove, or with "
+            f"rhcast inspect|replay|verify {log}", err=err)
+    if rrd is not None:
+        say(f"wrote the recording {rrd} ({len(rrd_stats.rows)} entities): open it with rerun {rrd}", err=err)
 
 
 def compare(

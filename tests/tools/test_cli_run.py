@@ -56,6 +56,12 @@ duration = 15.0
 """
 
 
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path, monkeypatch):
+    """Every test runs in its own folder: ``rhcast run`` logs to ``runs/`` by default."""
+    monkeypatch.chdir(tmp_path)
+
+
 @pytest.fixture
 def tiny(tmp_path) -> Path:
     p = tmp_path / "tiny.toml"
@@ -146,6 +152,67 @@ def test_run_prints_the_summary_and_writes_the_plot_and_log(tiny, tmp_path):
     assert got.summary is not None
     tx = got.records.get("/rhcast/transmissions", ())
     assert len(tx) == got.summary.metrics["n_transmissions"]
+
+
+def test_run_logs_to_runs_by_default_and_not_with_no_log(tiny, tmp_path):
+    import datetime as dt
+    import re
+
+    before = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    res = runner.invoke(app, ["run", str(tiny), "--seed", "3"])
+    after = dt.datetime.now(dt.timezone.utc)
+    assert res.exit_code == 0, res.output
+    logs = sorted((tmp_path / "runs").iterdir())
+    assert len(logs) == 1
+    m = re.fullmatch(r"tiny-3-(\d{8}T\d{6}Z)\.mcap", logs[0].name)
+    assert m, logs[0].name
+    stamp = dt.datetime.strptime(m.group(1), "%Y%m%dT%H%M%SZ").replace(tzinfo=dt.timezone.utc)
+    assert before <= stamp <= after
+    assert f"wrote the log {Path('runs') / logs[0].name}" in res.stdout
+    from rhcast.logs import read_log
+
+    got = read_log(logs[0])
+    assert got.recovery.complete and got.summary is not None and got.run.seed == 3
+    # --no-log: nothing new; with --json the log line goes to stderr, stdout stays one object
+    res = runner.invoke(app, ["run", str(tiny), "--seed", "4", "--no-log"])
+    assert res.exit_code == 0, res.output
+    assert sorted((tmp_path / "runs").iterdir()) == logs and "wrote the log" not in res.output
+    res = runner.invoke(app, ["run", str(tiny), "--seed", "4", "--json"])
+    assert res.exit_code == 0, res.output
+    json.loads(res.stdout)
+    assert "wrote the log runs" in res.stderr and len(list((tmp_path / "runs").iterdir())) == 2
+
+
+def test_default_log_path_is_scenario_seed_utc_time():
+    import datetime as dt
+
+    t = dt.datetime(2026, 3, 4, 5, 6, 7, tzinfo=dt.timezone.utc)
+    assert cli_run.default_log_path("forest-formation", 12, now=t) == Path("runs/forest-formation-12-20260304T050607Z.mcap")
+    assert cli_run.default_log_path("my run/1", 0, now=t).name == "my_run_1-0-20260304T050607Z.mcap"
+
+
+def test_run_writes_the_rerun_recording_from_its_log(tiny, tmp_path):
+    rrd, log = tmp_path / "out.rrd", tmp_path / "run.mcap"
+    res = runner.invoke(app, ["run", str(tiny), "--log", str(log), "--rrd", str(rrd)])
+    assert res.exit_code == 0, res.output
+    assert f"open it with rerun {rrd}" in res.stdout
+    from rerun.chunk import RrdReader
+
+    from rhcast.logs import read_log
+
+    poses = len(read_log(log)["/rhcast/poses"])
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(rrd).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    assert poses > 0 and rows.get("/world/forest/robots") == poses
+
+
+def test_log_options_that_contradict_each_other_are_usage_errors(tiny, tmp_path):
+    assert "'--no-log'" in _error_line(runner.invoke(app, ["run", str(tiny), "--no-log", "--log", "x.mcap"]))
+    assert "'--rrd'" in _error_line(runner.invoke(app, ["run", str(tiny), "--no-log", "--rrd", "x.rrd"]))
+    assert ".rrd" in _error_line(runner.invoke(app, ["run", str(tiny), "--rrd", "x.png"]))
+    assert not (tmp_path / "runs").exists()
 
 
 def test_compare_does_not_depend_on_the_worker_count(tiny):
