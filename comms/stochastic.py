@@ -195,7 +195,8 @@ def _rates_of(decision) -> Any:
     return decision.W if hasattr(decision, "W") else decision
 
 
-def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng) -> SampledRun:
+def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng,
+                     on_events: Callable[[np.ndarray, np.ndarray, np.ndarray], None] | None = None) -> SampledRun:
     """Exact SI simulation with rates chosen by ``policy`` at every ``t_k = k dt``.
 
     At each sample time the policy is called as ``policy(t_k, x)`` with ``x`` the boolean
@@ -210,6 +211,10 @@ def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng) -> Sam
         dt: sample period (> 0).
         t_max: stop once every node is informed or at ``t_max`` (> 0).
         rng: numpy Generator or int seed (keyword-only).
+        on_events: called after every interval in which someone was informed, as
+            ``on_events(times, receivers, senders)`` (1-D arrays in time order: the exact
+            time, the node informed and the node whose transmission informed it); the
+            draws do not depend on it.
 
     Raises:
         InputError: bad ``x0``, ``dt``, ``t_max`` or a returned ``W`` of the wrong shape.
@@ -246,9 +251,14 @@ def simulate_sampled(policy: Policy, x0, *, dt: float, t_max: float, rng) -> Sam
         states.append(informed)
         stimes.append(tk)
         horizon = min(dt, t_max - tk)
-        d = first_passage(Wk.T.tocsr(), np.flatnonzero(informed), rng=gen, limit=horizon).times
+        fp = first_passage(Wk.T.tocsr(), np.flatnonzero(informed), rng=gen, limit=horizon)
+        d = fp.times
         new = ~informed & (d < horizon)
         T[new] = tk + d[new]
+        if on_events is not None and new.any():
+            who = np.flatnonzero(new)
+            who = who[np.argsort(T[who], kind="stable")]
+            on_events(T[who], who, fp.predecessors[who])
         n_events += int(new.sum())
         k += 1
     if np.isfinite(T).all():

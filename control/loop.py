@@ -12,7 +12,7 @@ from rhcast.comms.stochastic import SampledRun, simulate_sampled
 from rhcast.control._validate import unreachable as _unreachable
 from rhcast.control.policy import Policy
 from rhcast.errors import InputError
-from rhcast.records import DecisionRecord, Informed, Record
+from rhcast.records import DecisionRecord, Informed, Record, Transmission
 
 __all__ = ["run_network", "share_optimal", "NetworkRun"]
 
@@ -77,8 +77,10 @@ def run_network(policy, x0, *, rng, t_max: float, dt: float | None = None,
         observers: callables that receive, at every sample, an
             :class:`~rhcast.records.Informed` record (the state the policy sees) and then,
             when the policy returns a :class:`~rhcast.control.Decision`, its
-            :class:`~rhcast.records.DecisionRecord`; after the last sample, one more
-            ``Informed`` with the state at the stop time. Records arrive in time order.
+            :class:`~rhcast.records.DecisionRecord`, then a
+            :class:`~rhcast.records.Transmission` for every node informed in the interval
+            (exact time, sender); after the last sample, one more ``Informed`` with the
+            state at the stop time. Records arrive in time order.
 
     Returns:
         The :class:`NetworkRun`: informed times, every decision, counters, and
@@ -112,7 +114,15 @@ def run_network(policy, x0, *, rng, t_max: float, dt: float | None = None,
                     obs(record)
             return decision
 
-    run = simulate_sampled(decide, x0, dt=float(step), t_max=t_max, rng=rng)
+    on_events = None
+    if observers:
+        def on_events(times, receivers, senders):
+            for t, i, j in zip(times.tolist(), receivers.tolist(), senders.tolist()):
+                tx = Transmission(t=t, receiver=i, sender=j)
+                for obs in observers:
+                    obs(tx)
+
+    run = simulate_sampled(decide, x0, dt=float(step), t_max=t_max, rng=rng, on_events=on_events)
     result = NetworkRun(**{f.name: getattr(run, f.name) for f in dataclasses.fields(run)})
     if observers:
         t_end = min(float(step) * run.n_decisions, float(t_max))

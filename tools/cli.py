@@ -159,10 +159,11 @@ def controller(
         say(f"wrote {write_json([r.as_dict() for r in rows], out)}")
 
 
-from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, inspect_cmd, replay_cmd  # noqa: E402
+from rhcast.tools.cli_logs import INSPECT_HELP, REPLAY_HELP, VERIFY_HELP, inspect_cmd, replay_cmd, verify_cmd  # noqa: E402,E501
 
 app.command("inspect", help=INSPECT_HELP)(inspect_cmd)
 app.command("replay", help=REPLAY_HELP)(replay_cmd)
+app.command("verify", help=VERIFY_HELP)(verify_cmd)
 
 from rhcast.tools.cli_sweep import BENCH_HELP, PAPER_HELP, PAPER_SHORT_HELP, bench_sweep_cmd, paper_cmd, sweep_app  # noqa: E402,E501
 

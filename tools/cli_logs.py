@@ -1,4 +1,4 @@
-"""Command-line commands for run logs: ``rhcast inspect`` and ``rhcast replay``.
+"""Command-line commands for run logs: ``rhcast inspect``, ``rhcast replay`` and ``rhcast verify``.
 
 Each command is a plain function with typer-annotated options, registered in
 :mod:`rhcast.tools.cli` with one line. They follow the command-line contract of
@@ -21,7 +21,7 @@ import typer
 
 from rhcast.tools.clikit import check_out_file, in_range, usage_error
 
-__all__ = ["inspect_cmd", "replay_cmd", "inspect_report", "INSPECT_HELP", "REPLAY_HELP"]
+__all__ = ["inspect_cmd", "replay_cmd", "verify_cmd", "inspect_report", "INSPECT_HELP", "REPLAY_HELP", "VERIFY_HELP"]
 
 INSPECT_HELP = "Summarise a run log (.mcap): topics, counts, duration, config, seed, outcome, recovery."
 REPLAY_HELP = ("Replay a run log in rerun: --save OUT.rrd (headless), --spawn (desktop viewer) or "
@@ -183,3 +183,42 @@ def replay_cmd(
     if save is not None:
         typer.echo(f"wrote {save} ({len(stats.rows)} entities) in {time.perf_counter() - start:.1f} s; "
                    f"open it with: rerun {save}")
+
+
+VERIFY_HELP = ("Re-run a logged run from its stored configuration and seed and check that its transmission "
+               "events are the same bit for bit (exit 0), or report the first that differs (exit 1).")
+
+
+def verify_cmd(
+    log: Annotated[Path, typer.Argument(metavar="RUN.mcap", help="The run log to verify.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object on stdout instead.")] = False,
+) -> None:
+    """Re-run the log's run and compare the transmission events; exit 0 same, 1 different, 2 bad input.
+
+    Args:
+        log: the ``.mcap`` file.
+        as_json: print one JSON object (keys ``path``, ``same``, ``kind``, ``scenario``,
+            ``seed``, ``policy``, ``logged``, ``rerun``, ``until``, ``notes``, ``wall_time``,
+            ``difference``).
+    """
+    from rhcast.tools.clikit import interruptible, say
+    from rhcast.tools.verify import verify_log
+
+    with interruptible("nothing was written"):
+        result = verify_log(log)
+    if as_json:
+        from rhcast.logs.codec import encode_json
+
+        sys.stdout.write(encode_json(result.to_json(), what="report").decode() + "\n")
+    else:
+        run = result.run
+        for note in result.notes:
+            say(f"note: {note}", err=True)
+        what = (f"{run.kind} {run.scenario!r}, seed {run.seed}, policy {run.policy}, {run.n} robots; "
+                f"re-run in {result.wall_time:.1f} s")
+        if result.same:
+            say(f"same: the {result.logged} transmission events of {log} are reproduced bit for bit ({what})")
+        else:
+            say(f"DIFFERENT: {result.difference.message} ({what})")
+    if not result.same:
+        raise typer.Exit(1)
