@@ -214,7 +214,8 @@ def verify_cmd(
         run = result.run
         for note in result.notes:
             say(f"note: {note}", err=True)
-        what = (f"{run.kind} {run.scenario!r}, seed {run.seed}, policy {run.policy}, {run.n} robots; "
+        what = (f"{run.kind} {run.scenario!r}, seed {run.seed}, policy {run.policy}, {run.n} "
+                f"{'nodes' if run.kind == 'network' else 'robots'}; "
                 f"re-run in {result.wall_time:.1f} s")
         if result.same:
             say(f"same: the {result.logged} transmission events of {log} are reproduced bit for bit ({what})")

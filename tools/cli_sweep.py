@@ -280,6 +280,9 @@ def paper_cmd(
              "paper's: dt * (ceil(T / dt) + 1)); table1.md shows both.")] = "continuous",
     spec: Annotated[Optional[Path], typer.Option(help="Run this copy of paper-table1.toml (paper-sweep-r.toml "
                                                       "with --sweep) instead of the shipped one.")] = None,
+    log_dir: Annotated[Optional[Path], typer.Option(help="Write one MCAP log per trial: DIR/TRIAL_KEY.mcap "
+                                                         "(trials resumed from the table are not re-run).")]
+    = None,
 ) -> None:
     """Run the paper's sweep and write ``OUT/table1.json``, ``table1.md``, ``timing.json``,
     ``trials.json``, the figures, and the sweep table ``OUT/trials.parquet``.
@@ -296,6 +299,7 @@ def paper_cmd(
         sweep: run the cost-versus-speed sweep instead of Table 1.
         time_convention: convention of ``table1.json``.
         spec: a user's spec file.
+        log_dir: per-trial MCAP logs.
     """
     # through the facade, so that tests can stand in for the computation (rhcast.tools.paper.run_paper)
     from rhcast.tools.clikit import subset_of
@@ -305,6 +309,8 @@ def paper_cmd(
     from rhcast.tools.sweep import default_suffix, load_spec, make_backend
 
     check_out_dir(out, option="--out")
+    if log_dir is not None:
+        check_out_dir(log_dir, option="--log-dir")
     given = [o for o, v in (("--workers", workers), ("--scheduler", scheduler), ("--dask-local", dask_local))
              if v is not None]
     if len(given) > 1:
@@ -348,10 +354,11 @@ def paper_cmd(
                 state["done"] += 1
                 bars.update(ids[tag], advance=1)
 
+            logs = {"log_dir": log_dir} if log_dir is not None else {}
             if sweep:
-                result = run_sweep(config, backend=backend, tick=tick, table=table)
+                result = run_sweep(config, backend=backend, tick=tick, table=table, **logs)
             else:
-                result = run_paper(config, backend=backend, tick=tick, table=table)
+                result = run_paper(config, backend=backend, tick=tick, table=table, **logs)
         if state["done"] > result.ran:
             say(f"resumed: {state['done'] - result.ran} of {total} trials were already in {table}", err=True)
         if sweep:
@@ -366,7 +373,8 @@ def paper_cmd(
                 print_table(gains_table(doc))
             say(f"{config.trials} trials per cell in {result.wall_seconds:.0f} s ({backend.description}); "
                 f"full report in {paths['table1.md']}")
-    say("wrote " + ", ".join(str(p) for p in [*paths.values(), table]))
+    say("wrote " + ", ".join(str(p) for p in [*paths.values(), table])
+        + (f"; one log per trial run in {log_dir}" if log_dir is not None else ""))
 
 
 def _one_of_conventions(value: str) -> str:

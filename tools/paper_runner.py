@@ -339,7 +339,8 @@ def paper_spec(config: PaperConfig) -> SweepSpec:
 
 
 def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick = _noop,
-              table: Path | str | None = None, backend: Backend | None = None) -> PaperResult:
+              table: Path | str | None = None, backend: Backend | None = None,
+              log_dir: Path | str | None = None) -> PaperResult:
     """Run every trial of every cell of ``config``.
 
     Args:
@@ -351,6 +352,8 @@ def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick
             are the same as without a table.
         backend: a :class:`~rhcast.tools.sweep.LocalPool` or
             :class:`~rhcast.tools.sweep.DaskBackend` (default: a local pool of ``workers``).
+        log_dir: write one MCAP log per trial run, ``LOG_DIR/<trial_key>.mcap`` (the sweep's
+            ``--log-dir``); trials read back from ``table`` are not re-run and get no log.
 
     Raises:
         ConfigError: bad ``workers``, or a trial failed (its error is recorded in the table,
@@ -363,7 +366,7 @@ def run_paper(config: PaperConfig | None = None, *, workers: int = 2, tick: Tick
     be = _backend(workers, backend)
     start = time.perf_counter()
     spec = paper_spec(config)
-    res = _run_spec(spec, table=table, backend=be, tick=_by_tag(tick))
+    res = _run_spec(spec, table=table, backend=be, tick=_by_tag(tick), log_dir=log_dir)
     _check_ok(res.rows, res.table)
     by_cell = {c.name: trial_records([r for r in res.rows if r["tag"] == c.name], c.methods, cell=c.name)
                for c in config.cells}
@@ -443,15 +446,17 @@ def r_sweep_spec(config: SweepConfig) -> SweepSpec:
 
 
 def run_sweep(config: SweepConfig | None = None, *, workers: int = 2, tick: Tick = _noop,
-              table: Path | str | None = None, backend: Backend | None = None) -> SweepResult:
+              table: Path | str | None = None, backend: Backend | None = None,
+              log_dir: Path | str | None = None) -> SweepResult:
     """Run the controlled methods at every ``r`` and the open loop once, on the same paired trials.
 
-    ``tick`` gets ``"sweep"`` per finished run; ``table`` and ``backend`` as in :func:`run_paper`.
+    ``tick`` gets ``"sweep"`` per finished run; ``table``, ``backend`` and ``log_dir`` as in
+    :func:`run_paper`.
     """
     config = config or SweepConfig()
     be = _backend(workers, backend)
     start = time.perf_counter()
-    res = _run_spec(r_sweep_spec(config), table=table, backend=be, tick=_by_tag(tick))
+    res = _run_spec(r_sweep_spec(config), table=table, backend=be, tick=_by_tag(tick), log_dir=log_dir)
     _check_ok(res.rows, res.table)
     ctrl = [r for r in res.rows if r["method"] != "open_loop"]
     by_r = [trial_records([r for r in ctrl if r["r"] == rv], config.methods, cell="sweep") for rv in config.r_values]
