@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from rhcast.control import Budget, OpenLoop, Policy, RecedingHorizonController, Topology, run_network
 from rhcast.errors import InputError
-from rhcast.records import DecisionRecord, Informed, from_dict
+from rhcast.records import DecisionRecord, Informed, Transmission, from_dict
 from tests.control import oracle
 
 COMBOS = list(itertools.product(("exact", "rmc", "onehop"), ("receiver", "sender", "link"),
@@ -287,6 +287,19 @@ def test_run_network_emits_informed_and_decision_records_in_time_order():
     run = run_network(ctrl, np.eye(7, dtype=int)[0], rng=3, t_max=40.0, observers=[seen.append])
     quiet = run_network(ctrl, np.eye(7, dtype=int)[0], rng=3, t_max=40.0)
     np.testing.assert_array_equal(run.informed_times, quiet.informed_times)  # observing changes nothing
+    assert [type(r) for r in seen][-1] is Informed
+    # every node but the source is informed once, at its informed time, by a neighbour informed before it
+    tx = [r for r in seen if isinstance(r, Transmission)]
+    assert sorted(r.receiver for r in tx) == list(range(1, 7))
+    for r in tx:
+        assert r.t == run.informed_times[r.receiver] and A[r.receiver, r.sender] != 0
+        assert run.informed_times[r.sender] < r.t
+    # each lands between the sample that held its rates and the next one
+    for i, r in enumerate(seen):
+        if isinstance(r, Transmission):
+            before = [x for x in seen[:i] if isinstance(x, DecisionRecord)][-1]
+            assert before.t <= r.t < before.t + 1.0
+    seen = [r for r in seen if not isinstance(r, Transmission)]
     kinds = [type(r) for r in seen]
     assert kinds == [Informed, DecisionRecord] * run.n_decisions + [Informed]
     times = [r.t for r in seen]
