@@ -172,10 +172,12 @@ app.command("paper", help=PAPER_HELP, short_help=PAPER_SHORT_HELP)(paper_cmd)
 bench_app.command("sweep", help=BENCH_HELP)(bench_sweep_cmd)
 
 from rhcast.tools.cli_run import BENCH_HELP as COSIM_BENCH_HELP, COMPARE_HELP, RUN_HELP, bench_cosim, compare, run  # noqa: E402,E501
+from rhcast.tools.cli_run import BENCH_LOGS_HELP, bench_logs  # noqa: E402
 
 app.command("run", help=RUN_HELP)(run)
 app.command("compare", help=COMPARE_HELP)(compare)
 bench_app.command("cosim", help=COSIM_BENCH_HELP)(bench_cosim)
+bench_app.command("logs", help=BENCH_LOGS_HELP)(bench_logs)
 
 
 def main() -> None:

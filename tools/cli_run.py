@@ -32,7 +32,7 @@ from rhcast.tools.clikit import (check_out_file, in_range, interruptible, one_of
 from rhcast.tools.io import dumps
 
 __all__ = ["load_config", "summary_table", "paired_interval", "PairedStat", "compare_policies", "compare_summary",
-           "compare_table", "default_log_path", "RUNS_DIR", "run", "compare", "bench_cosim", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
+           "compare_table", "default_log_path", "RUNS_DIR", "run", "compare", "bench_cosim", "bench_logs", "BENCH_LOGS_HELP", "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
 
 RUN_HELP = ("Run a forest co-simulation scenario, log it to MCAP (runs/ unless --log or --no-log) and print its "
             "summary (or --json).")
@@ -586,4 +586,36 @@ def bench_cosim(
     print_table(bench_table(rows))
     if out is not None:
         write_json(rows, out)
+        say(f"wrote {out}")
+
+
+BENCH_LOGS_HELP = "Logging overhead: a scenario's run time with and without its MCAP log (medians)."
+
+
+def bench_logs(
+    names: Annotated[Optional[list[str]], typer.Argument(help="Scenarios (default: forest-formation).")] = None,
+    repeat: Annotated[int, typer.Option(callback=in_range(ge=1), help="Timed runs of each kind, >= 1.")] = 3,
+    out: Annotated[Optional[Path], typer.Option(help="Also write the rows as JSON to this file.")] = None,
+) -> None:
+    """Time runs with and without their MCAP log and print the overhead.
+
+    Args:
+        names: scenarios.
+        repeat: timed runs of each kind.
+        out: JSON file for the rows.
+    """
+    from rhcast.tools.bench_logs import log_overhead, overhead_table
+    from rhcast.tools.io import write_json
+
+    if out is not None:
+        check_out_file(out, option="--out")
+    todo = names or ["forest-formation"]
+    for nm in todo:
+        load_config(nm)  # every scenario checked before anything runs
+    with interruptible("nothing was written"), progress() as bars:
+        task = bars.add_task("bench logs", total=2 * repeat * len(todo), label="")
+        rows = log_overhead(todo, repeat=repeat, tick=lambda label: bars.update(task, advance=1, label=label))
+    print_table(overhead_table(rows))
+    if out is not None:
+        write_json([r.as_dict() for r in rows], out)
         say(f"wrote {out}")
