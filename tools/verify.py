@@ -175,6 +175,9 @@ def verify_log(path: str | Path) -> VerifyResult:
     again = rerun_records(info, until=until)
     wall = time.perf_counter() - start
     redone = [r for r in again if isinstance(r, Transmission) and (until is None or r.t <= until)]
+    if info.kind == "network" and not logged and redone and log.counts.get(Transmission.TOPIC, 0) == 0:
+        raise InputError(f"{path}: this network log holds no transmission events (it was written before network "
+                         f"runs logged them): there is nothing to compare; run the trial again to log them")
     diff = event_difference(logged, redone, time_tol=0.0, labels=("log", "re-run"))
     return VerifyResult(path=Path(path), run=info, logged=len(logged), rerun=len(redone), until=until,
                         difference=diff, notes=tuple(notes), wall_time=wall)
