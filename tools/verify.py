@@ -175,6 +175,14 @@ def verify_log(path: str | Path) -> VerifyResult:
     again = rerun_records(info, until=until)
     wall = time.perf_counter() - start
     redone = [r for r in again if isinstance(r, Transmission) and (until is None or r.t <= until)]
+    for bad in rec.damaged:  # events in a chunk lost to damage are not in the log: leave them out
+        if bad.t_start is not None and bad.t_end is not None:
+            redone = [r for r in redone if not bad.t_start <= r.t <= bad.t_end]
+            notes.append(f"left out the events in t = [{bad.t_start:g}, {bad.t_end:g}] s: the log's chunk there "
+                         f"is damaged ({bad.reason})")
+        else:
+            notes.append(f"a damaged stretch of the log ({bad.reason}, {bad.length} bytes at {bad.offset}) has no "
+                         f"readable time span: a difference may come from it")
     if info.kind == "network" and not logged and redone and log.counts.get(Transmission.TOPIC, 0) == 0:
         raise InputError(f"{path}: this network log holds no transmission events (it was written before network "
                          f"runs logged them): there is nothing to compare; run the trial again to log them")

@@ -379,3 +379,25 @@ def test_ctrl_c_of_rhcast_run_finishes_the_log_with_its_summary(tmp_path):
     assert s is not None and s.metrics["interrupted"] is True and s.t >= 2.0
     assert s.metrics["n_transmissions"] == len(got[Transmission])
     _prefix_of_fresh_run(got, s.t)
+
+
+def test_verify_of_a_log_with_a_corrupted_chunk_leaves_its_events_out(logged, tmp_path):
+    from mcap.reader import make_reader
+
+    path, seen, _ = logged
+    first = next(r for r in seen.records if isinstance(r, Transmission))
+    ns = round(first.t * 1e9)
+    with open(path, "rb") as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    ci = next(c for c in chunks if c.message_start_time <= ns <= c.message_end_time)
+    data = bytearray(path.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    data[mid:mid + 8] = bytes(b ^ 0xFF for b in data[mid:mid + 8])  # inside the compressed records
+    bad = tmp_path / "corrupt.mcap"
+    bad.write_bytes(bytes(data))
+    got = read_log(bad)
+    assert got.recovery.damaged and len(got[Transmission]) < seen.counts[Transmission.TOPIC]
+    res = runner.invoke(app, ["verify", str(bad)])
+    assert res.exit_code == 0, res.output
+    assert "left out the events in t = [" in res.stderr and "is damaged" in res.stderr
+    assert f"same: the {len(got[Transmission])} transmission events" in res.stdout
