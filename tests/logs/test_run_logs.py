@@ -379,6 +379,9 @@ def test_ctrl_c_of_rhcast_run_finishes_the_log_with_its_summary(tmp_path):
     assert s is not None and s.metrics["interrupted"] is True and s.t >= 2.0
     assert s.metrics["n_transmissions"] == len(got[Transmission])
     _prefix_of_fresh_run(got, s.t)
+    res = runner.invoke(app, ["verify", str(log)])
+    assert res.exit_code == 0, res.output
+    assert f"compared the events up to t = {s.t:g} s" in res.stderr
 
 
 def test_verify_of_a_log_with_a_corrupted_chunk_leaves_its_events_out(logged, tmp_path):
