@@ -134,3 +134,39 @@ def test_bad_integrator_arguments_name_the_argument():
         moment_closure.bounds(W, [1, 0], [1.0], method="rk4", step=float("nan"))
     with pytest.raises(InputError, match=r"t must be non-decreasing \(repeated times are allowed\); got t\[1\] = 1"):
         moment_closure.bounds(W, [1, 0], [0.5, 1.0, 0.5])
+
+
+def _rhs_by_definition(W: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The closure's right-hand side written out edge by edge (docs/models.md)."""
+    n = W.shape[0]
+    ui, li, un, ln = np.clip(y, 0.0, 1.0).reshape(4, n)
+    f = np.zeros((4, n))
+    for i, j in zip(*np.nonzero(W)):
+        w = W[i, j]
+        f[0, i] += w * min(1.0 - ui[i], un[i], ui[j])
+        f[1, i] += w * max(0.0, max(1.0 - li[i], ln[i]) + li[j] - 1.0)
+        f[2, i] -= w * max(0.0, un[i] + li[j] - 1.0)
+        f[3, i] -= w * min(ln[i], ui[j])
+    return f.ravel()
+
+
+@pytest.mark.parametrize("unit", [True, False])
+def test_rhs_matches_the_definition_and_returns_fresh_arrays(rng, unit):
+    # the evaluations reuse work arrays: results must still be the definition's, and a
+    # returned right-hand side must not change when the closure is evaluated again
+    G = nx.gnp_random_graph(12, 0.4, seed=3)
+    W = nx.to_numpy_array(G) * (1.0 if unit else rng.uniform(0.2, 3.0, (12, 12)))
+    cl = moment_closure.Closure(W)
+    y1, y2 = rng.uniform(-0.1, 1.1, (2, 48))
+    f1 = cl.rhs(0.0, y1)
+    g1, codes1 = cl.rhs_codes(y1)
+    kept = f1.copy()
+    cl.rhs(0.0, y2)
+    cl.rhs_codes(y2)
+    np.testing.assert_allclose(f1, _rhs_by_definition(W, y1), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(f1, kept)
+    np.testing.assert_array_equal(g1, kept)
+    out = np.full(48, np.nan)
+    f2, _ = cl.rhs_codes(y2, codes=False, out=out)
+    assert f2 is out
+    np.testing.assert_allclose(out, _rhs_by_definition(W, y2), rtol=0, atol=1e-14)
