@@ -13,6 +13,7 @@ variation. :meth:`ReachableChain.generator` builds the sparse matrix for inspect
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -49,6 +50,54 @@ def reachable(W: sp.csr_matrix, informed: np.ndarray) -> np.ndarray:
     A = sp.csr_matrix(W.T != 0, dtype=np.float64)
     d = dijkstra(A, directed=True, indices=np.flatnonzero(informed), unweighted=True, min_only=True)
     return np.isfinite(d)
+
+
+#: Chains with at most this many uninformed nodes keep their sparse pattern cached (a 2^16-state
+#: pattern is ~8 MB); the controller assembles the same pattern at every prediction.
+_PATTERN_CACHE_MAX_M = 16
+
+
+def _pattern(m: int, transpose: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """CSR pattern of ``Q`` (or ``Q^T``) on ``2^m`` states, and where each entry's value comes from.
+
+    Returns:
+        ``(indptr, indices, gather)``, read-only: entry ``e`` of the matrix is entry
+        ``gather[e]`` of ``[rates[0], ..., rates[m - 1], diagonal]`` (flattened, ``(m + 1) 2^m``).
+        Rows are sorted by column (see :meth:`ReachableChain._assemble`).
+    """
+    N = 1 << m
+    b = np.arange(N, dtype=np.int64)
+    cols = np.empty((N, m + 1), dtype=np.int64)
+    src = np.empty((N, m + 1), dtype=np.int64)
+    keep = np.empty((N, m + 1), dtype=bool)
+    diag = m * N + b
+    if transpose:
+        for j, k in enumerate(range(m - 1, -1, -1)):
+            bit = 1 << k
+            keep[:, j] = (b & bit) != 0
+            cols[:, j] = b - bit
+            src[:, j] = k * N + (b - bit) % N  # rates[k][b - 2^k]
+        cols[:, m], src[:, m], keep[:, m] = b, diag, True
+    else:
+        cols[:, 0], src[:, 0], keep[:, 0] = b, diag, True
+        for k in range(m):
+            bit = 1 << k
+            keep[:, k + 1] = (b & bit) == 0
+            cols[:, k + 1] = b + bit
+            src[:, k + 1] = k * N + b
+    counts = keep.sum(axis=1)
+    nnz = int(counts.sum())
+    itype = np.int32 if nnz < 2**31 else np.int64
+    indptr = np.zeros(N + 1, dtype=itype)
+    np.cumsum(counts, out=indptr[1:])
+    indices = cols[keep].astype(itype)
+    gather = src[keep]
+    for a in (indptr, indices, gather):
+        a.setflags(write=False)
+    return indptr, indices, gather
+
+
+_pattern_cached = functools.lru_cache(maxsize=8)(_pattern)
 
 
 @dataclass(frozen=True)
@@ -145,37 +194,22 @@ class ReachableChain:
     def _assemble(self, *, transpose: bool, uniformized: bool) -> sp.csr_matrix:
         """``Q`` or the jump matrix ``P = I + Q / Lambda`` (``^T`` if ``transpose``), as CSR.
 
-        Built in one pass with sorted column indices: the ``Q`` / ``P`` row ``b`` holds ``b``
-        then ``b + 2^k`` (bit ``k`` clear, increasing ``k``); the transposed row ``b`` holds
-        ``b - 2^k`` (bit ``k`` set, decreasing ``k``) then ``b``.
+        Sorted column indices: the ``Q`` / ``P`` row ``b`` holds ``b`` then ``b + 2^k`` (bit
+        ``k`` clear, increasing ``k``); the transposed row ``b`` holds ``b - 2^k`` (bit ``k``
+        set, decreasing ``k``) then ``b``. The pattern depends on ``m`` alone
+        (:func:`_pattern`, cached for small chains); the values are one gather from
+        ``rates / Lambda`` and the diagonal.
         """
         N, m = self.n_states, self.m
         lam = max(self.uniform_rate, 1e-300) if uniformized else 1.0
-        b = np.arange(N, dtype=np.int64)
-        cols = np.empty((N, m + 1), dtype=np.int32)
-        vals = np.empty((N, m + 1))
-        keep = np.empty((N, m + 1), dtype=bool)
-        diag = (1.0 if uniformized else 0.0) - self.total / lam
-        if transpose:
-            for j, k in enumerate(range(m - 1, -1, -1)):
-                bit = 1 << k
-                keep[:, j] = (b & bit) != 0
-                cols[:, j] = b - bit
-                vals[:, j] = np.roll(self.rates[k], bit) / lam  # rates[k][b - 2^k]
-            cols[:, m], vals[:, m], keep[:, m] = b, diag, True
-        else:
-            cols[:, 0], vals[:, 0], keep[:, 0] = b, diag, True
-            for k in range(m):
-                bit = 1 << k
-                keep[:, k + 1] = (b & bit) == 0
-                cols[:, k + 1] = b + bit
-                vals[:, k + 1] = self.rates[k] / lam
-        indptr = np.zeros(N + 1, dtype=np.int64)
-        np.cumsum(keep.sum(axis=1), out=indptr[1:])
+        indptr, indices, gather = (_pattern_cached if m <= _PATTERN_CACHE_MAX_M else _pattern)(m, transpose)
+        ext = np.empty((m + 1) * N)
+        np.divide(self.rates.ravel(), lam, out=ext[: m * N])
+        np.subtract(1.0 if uniformized else 0.0, self.total / lam, out=ext[m * N :])
         M = sp.csr_matrix((N, N))
-        M.indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
-        M.indices = cols[keep] if indptr[-1] < 2**31 else cols[keep].astype(np.int64)
-        M.data = vals[keep]
+        M.indptr = indptr
+        M.indices = indices
+        M.data = ext[gather]
         M.has_sorted_indices = True
         return M
 

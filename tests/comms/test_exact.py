@@ -135,3 +135,36 @@ def test_more_informed_nodes_only_shrink_the_chain(rng):
     assert exact.ReachableChain.build(W, x0).n_states == 8
     p = exact.marginals(W, x0, [0.0, 1.0])
     np.testing.assert_array_equal(p[0], x0)
+
+
+def _generator_by_definition(W: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    """Dense generator over the supersets of ``x0``, entry by entry from the SI rates."""
+    free = np.flatnonzero(x0 == 0)
+    m = free.size
+    Q = np.zeros((1 << m, 1 << m))
+    for s in range(1 << m):
+        x = x0.astype(bool).copy()
+        x[free] = (s >> np.arange(m)) & 1
+        for k, node in enumerate(free):
+            if not x[node]:
+                Q[s, s | (1 << k)] = W[node, x].sum()
+        Q[s, s] = -Q[s].sum()
+    return Q
+
+
+def test_assembled_matrices_match_the_definition_for_two_chains_of_one_size(rng):
+    # the sparse pattern depends on the number of uninformed nodes only and is shared
+    # (cached) between chains of that size; the values must still be each chain's own
+    for seed in range(2):
+        W = random_rates(np.random.default_rng(seed), 7, 0.5)
+        x0 = np.zeros(7, int)
+        x0[[seed, 5]] = 1
+        chain = exact.ReachableChain.build(W, x0)
+        Q = _generator_by_definition(W, x0)
+        lam = chain.uniform_rate
+        P = np.eye(Q.shape[0]) + Q / lam
+        np.testing.assert_allclose(chain.generator().toarray(), Q, atol=1e-13)
+        np.testing.assert_allclose(chain.P.toarray(), P, atol=1e-13)
+        np.testing.assert_allclose(chain.PT.toarray(), P.T, atol=1e-13)
+        for M in (chain.P, chain.PT):  # sorted rows (the compiled kernels rely on it)
+            assert all(np.all(np.diff(M.indices[a:b]) > 0) for a, b in zip(M.indptr[:-1], M.indptr[1:]))
