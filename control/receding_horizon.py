@@ -1,11 +1,11 @@
-"""Sampled-data receding-horizon controller of broadcast rates (docs/controller.md, paper eq. 5).
+"""Sampled-data receding-horizon controller of broadcast rates (docs/controller.md, paper eq. 4).
 
 At every sample time ``t_k`` the controller sees the informed state ``X(t_k)`` and picks
 edge rates ``omega`` in the budget set U, held on ``[t_k, t_k + dt)``, solving::
 
     minimise   C(omega) + slack_weight * sum(s)
     subject to omega in U,  s >= 0,
-               q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt) + s_i      (per-node, paper eq. 5)
+               q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt) + s_i      (per-node, paper eq. 4)
          or    sum_i q_i(t_k + dt) <= (n - S(X(t_k))) exp(-r dt) + s  (network)
 
 with ``q_i = Pr(X_i(t_k + dt) = 0 | X(t_k))`` from a predictor (``exact``, ``rmc`` or
@@ -112,7 +112,7 @@ class RecedingHorizonController:
         budget: budget model, ``"receiver"`` (paper), ``"sender"`` or ``"link"``.
         predictor: ``"exact"`` (2^n-state chain, n <= 23), ``"rmc"`` (moment-closure upper
             bound, any n) or ``"onehop"`` (informed in-neighbours only; convex).
-        constraint: ``"per-node"`` (paper eq. 5) or ``"network"`` (summed over nodes).
+        constraint: ``"per-node"`` (paper eq. 4) or ``"network"`` (summed over nodes).
         omega_min: lower bound on every edge rate (a positive value keeps Assumption 1).
         cost: ``None`` for ``sum omega^2`` (QPs solved by Clarabel without cvxpy), or a
             callable ``cost(omega) -> cvxpy expression`` that is convex in the cvxpy variable
