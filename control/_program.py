@@ -6,7 +6,7 @@ linearised constraint with its trust region (sequential convex programming). Eve
 that changes from step to step is a Parameter, so a step re-solves through cvxpy's cached
 canonicalisation instead of recompiling (~1 s at n = 100).
 
-Two kinds (see docs/controller-topology.md):
+Two kinds (see docs/controller.md section 10):
 
 - *fixed*: U with constant bounds on the controller's own graph (``topology=None``);
 - *parametric*: U on a superset edge list with per-edge lower / upper bounds and the

@@ -12,7 +12,7 @@ communication graph, listed once per topology as ``rows[e] = i`` (receiver) and
 
 Plus ``omega_min <= omega_e <= mu_max`` on every edge (``mu_max`` = the largest budget).
 
-**Per-edge caps** (a moving team, see docs/controller-topology.md): :meth:`Budget.capped`
+**Per-edge caps** (a moving team, see docs/controller.md section 10): :meth:`Budget.capped`
 returns the same model on the same edge list with an upper bound ``c_e`` per edge (0 for
 an edge that is not a candidate now). Then
 

@@ -27,7 +27,7 @@ On a moving team ``decide(t, x, topology=...)`` takes the candidate links of the
 per-edge upper bounds (:class:`~rhcast.control.Topology`): the controller keeps a superset
 edge list on which decisions are expressed; with cvxpy its per-edge bounds and budget rows
 are Parameters, and it recompiles only when a candidate link outside the superset appears
-(docs/controller-topology.md).
+(docs/controller.md, section 10).
 
 Slack makes every step solvable: the status says ``optimal`` (no slack at the returned
 rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) or
@@ -82,7 +82,7 @@ class RecedingHorizonController:
 
     It satisfies :class:`~rhcast.control.Policy`. ``decide(t, x)`` plans on ``adjacency``;
     ``decide(t, x, topology=T)`` plans on the candidate links of ``T`` with their per-edge
-    upper bounds (a moving team; see docs/controller-topology.md for the capped budgets
+    upper bounds (a moving team; see docs/controller.md, section 10, for the capped budgets
     and the superset mechanism that avoids recompiling every step).
 
     **Assumption 1** (the paper's): the graph has a directed spanning tree rooted at the

@@ -1,7 +1,7 @@
 """The controller on a changing topology: candidate links and per-edge caps at every step.
 
 Decisions are judged by ``tests/control/oracle.py`` (exact chain, recomputed predictors,
-budgets with caps written out as docs/controller-topology.md states them); compiles are
+budgets with caps written out as docs/controller.md section 10 states them); compiles are
 counted with the controller's ``compiles`` attribute.
 """
 
