@@ -10,7 +10,8 @@ from rhcast.records import DecisionRecord
 
 __all__ = ["Decision", "STATUSES"]
 
-#: ``optimal``: the prediction constraint holds at the returned rates (no slack);
+#: ``optimal``: the prediction constraint holds at the returned rates (violation at most the
+#: controller's ``feas_tol``);
 #: ``relaxed``: slack was needed (the step was infeasible, or the solver stopped short);
 #: ``fallback``: the solver failed and the auxiliary law was applied.
 STATUSES = ("optimal", "relaxed", "fallback")
@@ -29,7 +30,9 @@ class Decision:
             :class:`~rhcast.control.Topology`, the controller's superset (rates exactly 0
             off the candidate links).
         status: one of :data:`STATUSES`.
-        slack: total constraint violation of the predictor at ``omega`` (0 when optimal).
+        slack: total constraint violation of the predictor at ``omega``: at most the
+            controller's ``feas_tol`` (default 1e-7), not necessarily 0, when ``optimal``;
+            0 for :class:`~rhcast.control.OpenLoop`, which has no constraint.
         q: ``(n,)`` predicted ``Pr(X_i(t + dt) = 0 | X(t))`` at ``omega`` (the predictor's value).
         target: ``(n,)`` (per-node) or ``(1,)`` (network) right-hand side of the constraint.
         cost: control cost at ``omega``.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from rhcast.comms._validate import check_positive
 from rhcast.control._validate import check_state, check_time, unreachable
 from rhcast.control.budget import Budget
 from rhcast.control.decision import Decision
@@ -21,8 +22,10 @@ class OpenLoop:
     ``decide(t, x)`` (or calling the object) returns a
     :class:`~rhcast.control.decision.Decision` with status ``optimal`` (there is no
     constraint to miss: ``target`` and ``slack`` are 0) and, for reference, ``q`` the
-    one-hop upper bound ``exp(-dt * sum_{j informed} W[i, j])`` on the probability that
-    node i is still uninformed at ``t + dt``.
+    one-hop upper bound ``exp(-dt * sum_{j informed} W[i, j])`` on the probability that an
+    uninformed node i is still uninformed at ``t + dt`` (0 for informed nodes; 1 for a node
+    with no informed in-neighbour). It is the ``onehop`` predictor's value, not the exact
+    chain's: for nodes two or more hops from the informed set it is 1.
 
     With a :class:`~rhcast.control.Topology` (``decide(t, x, topology=T)``) the split is
     over the candidate links of ``T``, capped by their ``omega_max``: each budget is
@@ -44,9 +47,7 @@ class OpenLoop:
 
     def __init__(self, adjacency, *, mu, budget: str = "receiver", dt: float = 1.0):
         self.budget = Budget.build(adjacency, mu=mu, kind=budget)
-        if not (isinstance(dt, (int, float, np.integer, np.floating)) and np.isfinite(dt) and dt > 0):
-            raise ConfigError(f"dt must be a finite number > 0; got {dt!r}")
-        self.dt = float(dt)
+        self.dt = check_positive(dt, "dt", error=ConfigError)
         self._omega = self.budget.even_split()
         self._W = self.budget.to_matrix(self._omega)
         self._edges = np.column_stack([self.budget.rows, self.budget.cols]).astype(np.int64)

@@ -9,9 +9,12 @@ Every predictor is a function ``(W, x, dt, rows, cols) -> (q, J)`` with ``q`` of
 | rmc      | moment-closure upper bound ``min(un_i, 1 - li_i)`` | O(|E|) per RHS   |
 | onehop   | ``exp(-dt * sum_{j informed} W[i, j])``           | O(|E|)           |
 
-All three are valid for the per-node constraint in the sense that ``rmc`` and ``onehop``
-are upper bounds of the exact ``q`` (the informed set only grows), so a step that meets the
-constraint with them meets it under the exact chain too.
+``onehop`` is an upper bound of the exact ``q`` (the informed set only grows), so a step
+that meets the constraint with it meets it under the exact chain too. ``rmc`` is the moment
+closure's upper bound integrated by a fixed-step RK4 (``steps = max(4, ceil(dt * lam_max /
+0.1))``), so it is an upper bound only up to that integration error, ~1e-6 (docs/controller.md
+section 3): a step that meets the constraint with ``rmc`` within ``feas_tol`` meets it under
+the exact chain to within about that error.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ def exact_predictor(W, x, dt, rows, cols, nodes=None):
 
 
 def rmc_predictor(W, x, dt, rows, cols, nodes=None):
-    """Moment-closure upper bound on ``q`` and the Jacobian of its RK4 map (rows ``nodes``)."""
+    """Moment-closure upper bound on ``q`` (up to its RK4 error, ~1e-6) and the Jacobian of its RK4 map (rows ``nodes``)."""
     from rhcast.comms.closure_sensitivity import q_upper_jacobian
 
     return q_upper_jacobian(W, x, dt, rows, cols, nodes=nodes)

@@ -44,6 +44,7 @@ from typing import Callable
 import cvxpy as cp
 import numpy as np
 
+from rhcast.comms._validate import check_positive
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
 from rhcast.control._validate import adjacency_pattern, check_state, check_time, unreachable
@@ -65,16 +66,6 @@ _MARGIN = 10.0
 JACOBIAN_UPDATES = ("broyden", "exact")
 
 CostFn = Callable[[cp.Expression], cp.Expression]
-
-
-def _positive(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} must be a number > 0; got {value!r}") from exc
-    if not (np.isfinite(v) and v > 0):
-        raise ConfigError(f"{name} must be a finite number > 0; got {value!r}")
-    return v
 
 
 class RecedingHorizonController:
@@ -162,9 +153,9 @@ class RecedingHorizonController:
                  tol: float = 1e-7, rel_stop: float = 1e-3, feas_tol: float = 1e-7, trust_radius: float | None = None,
                  solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto", superset=None,
                  jacobian_updates: str = "broyden"):
-        self.r = _positive("r", r)
-        self.dt = _positive("dt", dt)
-        self.slack_weight = _positive("slack_weight", slack_weight)
+        self.r = check_positive(r, "r", error=ConfigError)
+        self.dt = check_positive(dt, "dt", error=ConfigError)
+        self.slack_weight = check_positive(slack_weight, "slack_weight", error=ConfigError)
         if predictor not in PREDICTORS:
             raise ConfigError(f"predictor must be one of {', '.join(PREDICTORS)}; got {predictor!r}")
         if constraint not in CONSTRAINTS:

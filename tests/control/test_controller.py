@@ -199,3 +199,14 @@ def test_jacobian_pattern_sizes_and_truncated_model_reaches_the_same_status():
     np.testing.assert_allclose(d_one.q, q_full, atol=1e-12)
     with pytest.raises(ConfigError, match="jacobian_hops must be"):
         RecedingHorizonController(A, mu=2.0, r=0.22, dt=1.0, predictor="rmc", jacobian_hops=0)
+
+
+def test_open_loop_q_is_the_one_hop_bound_and_bounds_the_exact_q():
+    # path 0 - 1 - 2 - 3, receiver budget 2: node 1 spends 1 on each in-neighbour, so its
+    # one-hop bound is exp(-1); nodes 2 and 3 have no informed in-neighbour (bound 1)
+    A = nx.to_numpy_array(nx.path_graph(4))
+    d = OpenLoop(A, mu=2.0, dt=1.0).decide(0.0, [1, 0, 0, 0])
+    np.testing.assert_allclose(d.q, [0.0, np.exp(-1.0), 1.0, 1.0], rtol=0, atol=1e-15)
+    assert d.status == "optimal" and d.slack == 0.0 and not d.target.any()
+    q_exact = 1.0 - exact.marginals(d.W, [1, 0, 0, 0], [1.0])[0]
+    assert np.all(q_exact <= d.q + 1e-12) and q_exact[2] < 1.0
