@@ -21,13 +21,19 @@ Two kinds of cases (:data:`CASES`):
   :data:`MOVING_STEPS` samples.
 
 Targets are wall-clock budgets relative to ``dt`` (a step must fit well inside its sample
-period); they are reported, never asserted, and a shared machine misses them.
+period); they are reported, never asserted, and a shared machine misses them. Every step's
+CPU time (``time.process_time`` around ``decide``) is reported beside its wall-clock time:
+on a machine shared with other jobs the wall-clock time of a step includes the time the
+process waited for a core, its CPU time much less so, which makes before/after comparisons
+possible under load (the targets are still judged on wall-clock time).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from typing import Callable
+
+import time
 
 import networkx as nx
 import numpy as np
@@ -94,6 +100,7 @@ class ControllerRow:
         kind, n, predictor, budget, dt: the case.
         runs, steps: closed-loop runs, and decisions timed over all of them.
         median_s, p90_s, max_s: step wall-clock time statistics (seconds).
+        cpu_median_s, cpu_p90_s, cpu_max_s: the same statistics of the steps' CPU times.
         mean_iterations: convex solves per step.
         optimal_share, relaxed_share, fallback_share: shares of the step statuses.
         phase_shares: share of the summed step time per phase of :data:`PHASES` (empty when
@@ -112,6 +119,9 @@ class ControllerRow:
     median_s: float
     p90_s: float
     max_s: float
+    cpu_median_s: float
+    cpu_p90_s: float
+    cpu_max_s: float
     mean_iterations: float
     optimal_share: float
     relaxed_share: float
@@ -163,22 +173,45 @@ def moving_team(n: int, mean_neighbours: float, *, rng, steps: int = MOVING_STEP
     return out
 
 
-def _fixed_run(case: ControllerCase, seed: int, k: int, quick: bool) -> list:
+class _CpuTimed:
+    """A policy that forwards to ``policy`` and records the CPU time of every ``decide``."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.cpu: list[float] = []
+
+    @property
+    def dt(self) -> float:
+        return self.policy.dt
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def decide(self, t, x, **kw):
+        start = time.process_time()
+        d = self.policy.decide(t, x, **kw)
+        self.cpu.append(time.process_time() - start)
+        return d
+
+    __call__ = decide
+
+
+def _fixed_run(case: ControllerCase, seed: int, k: int, quick: bool) -> tuple[list, list]:
     G, _ = connected_gnp(case.n, case.p, seed + 1000 * k)
     A = nx.to_numpy_array(G)
-    ctrl = RecedingHorizonController(A, mu=case.mu, r=case.r, dt=case.dt, predictor=case.predictor,
-                                     budget=case.budget)
+    ctrl = _CpuTimed(RecedingHorizonController(A, mu=case.mu, r=case.r, dt=case.dt, predictor=case.predictor,
+                                               budget=case.budget))
     x0 = np.eye(case.n, dtype=int)[0]
     if quick:
-        return [ctrl.decide(0.0, x0)]
-    return list(run_network(ctrl, x0, rng=seed + k, t_max=200 * case.dt).decisions)
+        return [ctrl.decide(0.0, x0)], ctrl.cpu
+    return list(run_network(ctrl, x0, rng=seed + k, t_max=200 * case.dt).decisions), ctrl.cpu
 
 
-def _moving_run(case: ControllerCase, seed: int, k: int, quick: bool) -> list:
+def _moving_run(case: ControllerCase, seed: int, k: int, quick: bool) -> tuple[list, list]:
     rng = np.random.default_rng([seed, k])
     topologies = moving_team(case.n, case.p, rng=rng, steps=1 if quick else MOVING_STEPS, cap=case.mu)
-    ctrl = RecedingHorizonController(np.zeros((case.n, case.n)), mu=case.mu, r=case.r, dt=case.dt,
-                                     predictor=case.predictor, budget=case.budget)
+    ctrl = _CpuTimed(RecedingHorizonController(np.zeros((case.n, case.n)), mu=case.mu, r=case.r, dt=case.dt,
+                                               predictor=case.predictor, budget=case.budget))
     ctrl.reset()
     x = np.eye(case.n, dtype=bool)[0]
     decisions = []
@@ -188,7 +221,7 @@ def _moving_run(case: ControllerCase, seed: int, k: int, quick: bool) -> list:
         x = x | (broadcast_times(d.W, x, rng=rng) <= case.dt)
         if x.all():
             break
-    return decisions
+    return decisions, ctrl.cpu
 
 
 def _shares(decisions: list) -> dict:
@@ -219,18 +252,23 @@ def bench_controller(runs: int = 20, *, seed: int = 0, quick: bool = False,
     """
     rows = []
     for case in cases:
-        decisions = []
+        decisions, cpu = [], []
         for k in range(1 if quick else runs):
             run = _fixed_run if case.kind == "fixed" else _moving_run
-            decisions += run(case, seed, k, quick)
+            ds, cs = run(case, seed, k, quick)
+            decisions += ds
+            cpu += cs
             tick(f"{case.kind} {case.predictor} n={case.n}")
         times = np.array([d.solve_time for d in decisions])
+        cpu_times = np.array(cpu)
         statuses = [d.status for d in decisions]
         stats = (float(np.median(times)), float(np.percentile(times, 90)), float(np.max(times)))
         checks = [v <= t for v, t in zip(stats, case.targets) if t is not None]
         rows.append(ControllerRow(
             kind=case.kind, n=case.n, predictor=case.predictor, budget=case.budget, dt=case.dt,
             runs=1 if quick else runs, steps=len(times), median_s=stats[0], p90_s=stats[1], max_s=stats[2],
+            cpu_median_s=float(np.median(cpu_times)), cpu_p90_s=float(np.percentile(cpu_times, 90)),
+            cpu_max_s=float(np.max(cpu_times)),
             mean_iterations=float(np.mean([d.iterations for d in decisions])),
             optimal_share=statuses.count("optimal") / len(statuses),
             relaxed_share=statuses.count("relaxed") / len(statuses),
@@ -247,10 +285,11 @@ def _target(v: float | None) -> str:
 
 
 def controller_table(rows: list[ControllerRow]) -> Table:
-    """Rich table of :func:`bench_controller` rows (times in ms; phases in % of the step time)."""
+    """Rich table of :func:`bench_controller` rows (times in ms; phases in % of the step time;
+    ``cpu``: median / p90 / max CPU ms)."""
     table = Table(title="controller solve time per step (closed loop; fixed: paper graphs, receiver budget; "
                         "moving: a new topology every step, link budget)")
-    for name in ("case", "n", "predictor", "dt", "runs", "steps", "median ms", "p90 ms", "max ms", "iters",
+    for name in ("case", "n", "predictor", "dt", "runs", "steps", "median ms", "p90 ms", "max ms", "cpu ms", "iters",
                  "optimal", "relaxed", "predict", "jacobian", "solve", "compile", "other", "targets ms", "met"):
         table.add_column(name, justify="left" if name in ("case", "predictor") else "right")
     for r in rows:
@@ -259,6 +298,7 @@ def controller_table(rows: list[ControllerRow]) -> Table:
                            for t in (r.target_median_s, r.target_p90_s, r.target_max_s))
         table.add_row(r.kind, str(r.n), r.predictor, f"{r.dt:g}", str(r.runs), str(r.steps),
                       f"{1e3 * r.median_s:.3g}", f"{1e3 * r.p90_s:.3g}", f"{1e3 * r.max_s:.3g}",
+                      "/".join(f"{1e3 * v:.3g}" for v in (r.cpu_median_s, r.cpu_p90_s, r.cpu_max_s)),
                       f"{r.mean_iterations:.2f}", f"{r.optimal_share:.0%}", f"{r.relaxed_share:.0%}", *shares,
                       targets, "-" if r.met is None else ("yes" if r.met else "no"))
     return table

@@ -155,3 +155,5 @@ def test_bench_controller_quick_writes_rows(tmp_path):
         # the phase split covers the step time
         assert set(r["phase_shares"]) == {"predict", "jacobian", "solve", "compile", "other"}
         assert sum(r["phase_shares"].values()) == pytest.approx(1.0) or r["median_s"] == 0.0
+        # one step: its CPU time is every CPU statistic
+        assert r["cpu_median_s"] == r["cpu_p90_s"] == r["cpu_max_s"] >= 0.0
