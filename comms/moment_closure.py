@@ -111,41 +111,29 @@ def edge_terms(yc: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray,
         n: nodes.
         rows, cols: edge ``e`` is ``cols[e] -> rows[e]``.
         out: optional buffers of the right shapes (:func:`edge_buffers`) to write the terms
-            into; the same operations in the same order, so the same values bit for bit.
-            At ``|E| ~ 10^5`` this halves the cost of an evaluation: a fresh array of that
-            size is a fresh mapping whose pages fault on first touch.
+            into (fresh ones when None; the values do not depend on it). At ``|E| ~ 5 10^4``
+            reusing them makes an evaluation a third cheaper: a fresh array of that size is
+            a fresh memory mapping whose pages fault on first touch.
     """
     ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
-    if out is None:
-        omu = 1.0 - ui
-        a_in = np.minimum(omu, un)[rows]
-        a3 = ui[cols]
-        ga = np.minimum(a_in, a3)
-        oml = 1.0 - li
-        lic = li[cols]
-        xb = np.maximum(oml, ln)[rows] + lic - 1.0
-        gb = np.maximum(0.0, xb)
-        xc = un[rows] + lic - 1.0
-        gc = np.maximum(0.0, xc)
-        d1 = ln[rows]
-        gd = np.minimum(d1, a3)
-        return EdgeTerms(omu, oml, a_in, a3, ga, lic, xb, gb, xc, gc, d1, gd)
-    o = out
+    o = edge_buffers(n, rows.size) if out is None else out
+    # mode="clip": the indices come from a validated matrix, and numpy buffers a take with
+    # ``out`` under the default mode="raise" (twice the time)
     np.subtract(1.0, ui, out=o.omu)
-    np.take(np.minimum(o.omu, un), rows, out=o.a_in)
-    np.take(ui, cols, out=o.a3)
+    np.take(np.minimum(o.omu, un), rows, out=o.a_in, mode="clip")
+    np.take(ui, cols, out=o.a3, mode="clip")
     np.minimum(o.a_in, o.a3, out=o.ga)
     np.subtract(1.0, li, out=o.oml)
-    np.take(li, cols, out=o.lic)
-    np.take(np.maximum(o.oml, ln), rows, out=o.xb)
+    np.take(li, cols, out=o.lic, mode="clip")
+    np.take(np.maximum(o.oml, ln), rows, out=o.xb, mode="clip")
     np.add(o.xb, o.lic, out=o.xb)
     np.subtract(o.xb, 1.0, out=o.xb)
     np.maximum(0.0, o.xb, out=o.gb)
-    np.take(un, rows, out=o.xc)
+    np.take(un, rows, out=o.xc, mode="clip")
     np.add(o.xc, o.lic, out=o.xc)
     np.subtract(o.xc, 1.0, out=o.xc)
     np.maximum(0.0, o.xc, out=o.gc)
-    np.take(ln, rows, out=o.d1)
+    np.take(ln, rows, out=o.d1, mode="clip")
     np.minimum(o.d1, o.a3, out=o.gd)
     return o
 
