@@ -111,12 +111,29 @@ def edge_terms(yc: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray,
         n: nodes.
         rows, cols: edge ``e`` is ``cols[e] -> rows[e]``.
         out: optional buffers of the right shapes (:func:`edge_buffers`) to write the terms
-            into (fresh ones when None; the values do not depend on it). At ``|E| ~ 5 10^4``
-            reusing them makes an evaluation a third cheaper: a fresh array of that size is
-            a fresh memory mapping whose pages fault on first touch.
+            into (the values do not depend on it). At ``|E| ~ 5 10^4`` reusing them makes an
+            evaluation a third cheaper (a fresh array of that size is a fresh memory mapping
+            whose pages fault on first touch); at the controller's sizes the extra calls
+            cost more than they save, so ``None`` (fresh arrays) is right there.
     """
     ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
-    o = edge_buffers(n, rows.size) if out is None else out
+    if out is None:
+        # small networks (the controller's predictor): fresh arrays, fewer calls
+        omu = 1.0 - ui
+        a_in = np.minimum(omu, un)[rows]
+        a3 = ui[cols]
+        ga = np.minimum(a_in, a3)
+        oml = 1.0 - li
+        lic = li[cols]
+        xb = np.maximum(oml, ln)[rows] + lic - 1.0
+        gb = np.maximum(0.0, xb)
+        xc = un[rows] + lic - 1.0
+        gc = np.maximum(0.0, xc)
+        d1 = ln[rows]
+        gd = np.minimum(d1, a3)
+        return EdgeTerms(omu, oml, a_in, a3, ga, lic, xb, gb, xc, gc, d1, gd)
+    # the same operations in the same order, into the buffers (the same values bit for bit)
+    o = out
     # mode="clip": the indices come from a validated matrix, and numpy buffers a take with
     # ``out`` under the default mode="raise" (twice the time)
     np.subtract(1.0, ui, out=o.omu)
