@@ -184,10 +184,9 @@ class KinkRK45:
     Args:
         n: nodes.
         rows, cols, w: edge ``e`` is the rate ``w[e]`` of ``cols[e] -> rows[e]``.
-        rhs_codes: ``(y, codes=True, out=None) -> (f, codes)``: the right-hand side at ``y``
-            (written into ``out`` when given) and (unless ``codes`` is False, then None) the
-            ``(4, E)`` int8 branch codes of the a, b, c, d terms (the index of the optimal
-            candidate above).
+        rhs_codes: ``(y, codes=True) -> (f, codes)``: the right-hand side at ``y`` and (unless
+            ``codes`` is False, then None) the ``(4, E)`` int8 branch codes of the a, b, c, d
+            terms (the index of the optimal candidate above).
         rhs_codes_update: optional ``(y, f, codes, changed) -> None``: bring ``f`` and
             ``codes`` up to date in place after the entries ``changed`` of ``y`` moved (else a
             full evaluation follows every corrected step).
@@ -238,7 +237,6 @@ class KinkRK45:
         h = min(h_cap, 1e-2 / self.lam if self.lam > 0 else np.inf)
         ns = _B.size
         K = np.empty((ns + 1, y.size))
-        stage = np.empty(y.size)  # work arrays: fresh arrays of this size cost page faults
         for k, target in enumerate(t):
             while tc < target:
                 span = target - tc
@@ -246,11 +244,7 @@ class KinkRK45:
                 landing = hh == span
                 K[0] = f
                 for i in range(1, ns):
-                    # y + hh * (A_i . K), in place (the same operations: the same bits)
-                    np.einsum("i,ij->j", _A[i, :i], K[:i], out=stage)
-                    stage *= hh
-                    stage += y
-                    self.rhs_codes(stage, codes=False, out=K[i])
+                    K[i] = self.rhs_codes(y + hh * _comb(_A[i, :i], K[:i]), codes=False)[0]
                 st.nfev += ns - 1
                 y1 = y + hh * _comb(_B, K[:ns])
                 f1, codes1 = self.rhs_codes(y1)

@@ -99,84 +99,43 @@ class EdgeTerms(NamedTuple):
     gd: np.ndarray
 
 
-def edge_terms(yc: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray,
-               out: EdgeTerms | None = None) -> EdgeTerms:
+def edge_terms(yc: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray) -> EdgeTerms:
     """The edge terms of the closure at a clipped stacked state ``yc = [ui, li, un, ln]``.
 
     The one implementation of the right-hand side's arithmetic: :meth:`Closure.rhs` and the
     sensitivity code (:mod:`rhcast.comms.closure_sensitivity`) both call it.
-
-    Args:
-        yc: clipped stacked state, ``4n`` entries.
-        n: nodes.
-        rows, cols: edge ``e`` is ``cols[e] -> rows[e]``.
-        out: optional buffers of the right shapes (:func:`edge_buffers`) to write the terms
-            into (the values do not depend on it). At ``|E| ~ 5 10^4`` reusing them makes an
-            evaluation a third cheaper (a fresh array of that size is a fresh memory mapping
-            whose pages fault on first touch); at the controller's sizes the extra calls
-            cost more than they save, so ``None`` (fresh arrays) is right there.
     """
     ui, li, un, ln = yc[:n], yc[n : 2 * n], yc[2 * n : 3 * n], yc[3 * n :]
-    if out is None:
-        # small networks (the controller's predictor): fresh arrays, fewer calls
-        omu = 1.0 - ui
-        a_in = np.minimum(omu, un)[rows]
-        a3 = ui[cols]
-        ga = np.minimum(a_in, a3)
-        oml = 1.0 - li
-        lic = li[cols]
-        xb = np.maximum(oml, ln)[rows] + lic - 1.0
-        gb = np.maximum(0.0, xb)
-        xc = un[rows] + lic - 1.0
-        gc = np.maximum(0.0, xc)
-        d1 = ln[rows]
-        gd = np.minimum(d1, a3)
-        return EdgeTerms(omu, oml, a_in, a3, ga, lic, xb, gb, xc, gc, d1, gd)
-    # the same operations in the same order, into the buffers (the same values bit for bit)
-    o = out
-    # mode="clip": the indices come from a validated matrix, and numpy buffers a take with
-    # ``out`` under the default mode="raise" (twice the time)
-    np.subtract(1.0, ui, out=o.omu)
-    np.take(np.minimum(o.omu, un), rows, out=o.a_in, mode="clip")
-    np.take(ui, cols, out=o.a3, mode="clip")
-    np.minimum(o.a_in, o.a3, out=o.ga)
-    np.subtract(1.0, li, out=o.oml)
-    np.take(li, cols, out=o.lic, mode="clip")
-    np.take(np.maximum(o.oml, ln), rows, out=o.xb, mode="clip")
-    np.add(o.xb, o.lic, out=o.xb)
-    np.subtract(o.xb, 1.0, out=o.xb)
-    np.maximum(0.0, o.xb, out=o.gb)
-    np.take(un, rows, out=o.xc, mode="clip")
-    np.add(o.xc, o.lic, out=o.xc)
-    np.subtract(o.xc, 1.0, out=o.xc)
-    np.maximum(0.0, o.xc, out=o.gc)
-    np.take(ln, rows, out=o.d1, mode="clip")
-    np.minimum(o.d1, o.a3, out=o.gd)
-    return o
+    omu = 1.0 - ui
+    a_in = np.minimum(omu, un)[rows]
+    a3 = ui[cols]
+    ga = np.minimum(a_in, a3)
+    oml = 1.0 - li
+    lic = li[cols]
+    xb = np.maximum(oml, ln)[rows] + lic - 1.0
+    gb = np.maximum(0.0, xb)
+    xc = un[rows] + lic - 1.0
+    gc = np.maximum(0.0, xc)
+    d1 = ln[rows]
+    gd = np.minimum(d1, a3)
+    return EdgeTerms(omu, oml, a_in, a3, ga, lic, xb, gb, xc, gc, d1, gd)
 
 
-def edge_buffers(n: int, E: int) -> EdgeTerms:
-    """Buffers for ``edge_terms(..., out=)``: two of ``n`` entries, ten of ``E``."""
-    node = np.empty((2, n))
-    edge = np.empty((10, E))
-    return EdgeTerms(node[0], node[1], *edge)
-
-
-def assemble_rhs(n: int, rows: np.ndarray, w: np.ndarray | None, T: EdgeTerms,
-                 out: np.ndarray | None = None, scratch: np.ndarray | None = None) -> np.ndarray:
+def assemble_rhs(n: int, rows: np.ndarray, w: np.ndarray | None, T: EdgeTerms) -> np.ndarray:
     """Sum the weighted edge terms into the right-hand side ``[ui', li', un', ln']``.
 
     ``w=None`` stands for unit rates (the products ``1.0 * g`` are ``g`` exactly, so this is
-    the same result, one multiplication per term cheaper). ``out``: optional ``4n`` array
-    to write the result into (returned); ``scratch``: optional ``E`` array for the weighted
-    terms (see :func:`edge_terms` on fresh arrays).
+    the same result, one multiplication per term cheaper).
     """
-    f = np.empty(4 * n) if out is None else out
-    for k, g in enumerate((T.ga, T.gb, T.gc, T.gd)):
-        if w is not None:
-            g = w * g if scratch is None else np.multiply(w, g, out=scratch)
-        s = np.bincount(rows, g, minlength=n)
-        f[k * n : (k + 1) * n] = s if k < 2 else -s
+    f = np.empty(4 * n)
+    if w is None:
+        ga, gb, gc, gd = T.ga, T.gb, T.gc, T.gd
+    else:
+        ga, gb, gc, gd = w * T.ga, w * T.gb, w * T.gc, w * T.gd
+    f[:n] = np.bincount(rows, ga, minlength=n)
+    f[n : 2 * n] = np.bincount(rows, gb, minlength=n)
+    f[2 * n : 3 * n] = -np.bincount(rows, gc, minlength=n)
+    f[3 * n :] = -np.bincount(rows, gd, minlength=n)
     return f
 
 
@@ -244,31 +203,11 @@ class Closure:
         # Every variable bounds a probability, so only its value in [0, 1] is meaningful.
         # Clipping here also removes an instability: a lower bound rounded above 1 (or an
         # upper bound below 0) would otherwise feed back on itself and grow exponentially.
-        _, T = self._terms(y)
-        return assemble_rhs(self.n, self.rows, self._w, T, scratch=self._buffers[2])
+        yc = np.clip(y, 0.0, 1.0)
+        return assemble_rhs(self.n, self.rows, self._w, edge_terms(yc, self.n, self.rows, self.cols))
 
-    @cached_property
-    def _buffers(self) -> tuple[np.ndarray, EdgeTerms, np.ndarray]:
-        """Work arrays of one evaluation (clipped state, edge terms, weighted terms).
-
-        They make a :class:`Closure` unsafe to evaluate from two threads at once; every
-        ``solve`` builds its own.
-        """
-        return np.empty(4 * self.n), edge_buffers(self.n, self.rows.size), np.empty(self.rows.size)
-
-    def _terms(self, y: np.ndarray) -> tuple[np.ndarray, EdgeTerms]:
-        yc, buf, _ = self._buffers
-        np.clip(y, 0.0, 1.0, out=yc)
-        return yc, edge_terms(yc, self.n, self.rows, self.cols, out=buf)
-
-    def rhs_codes(self, y: np.ndarray, codes: bool = True, out: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    def rhs_codes(self, y: np.ndarray, codes: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """The right-hand side and, if ``codes``, the branch code of every edge term.
-
-        Args:
-            y: stacked state.
-            codes: also return the branch codes.
-            out: optional ``4n`` array to write ``f`` into.
 
         Returns:
             ``(f, codes)``: ``f`` as :meth:`rhs`; ``codes`` of shape ``(4, E)`` (int8), row
@@ -276,9 +215,10 @@ class Closure:
             each term (see :mod:`rhcast.comms._closure_kinks`; ties within
             ``TIE_TOL`` go to the lower index), or None.
         """
-        n, r = self.n, self.rows
-        yc, T = self._terms(y)
-        f = assemble_rhs(n, r, self._w, T, out=out, scratch=self._buffers[2])
+        n, r, c = self.n, self.rows, self.cols
+        yc = np.clip(y, 0.0, 1.0)
+        T = edge_terms(yc, n, r, c)
+        f = assemble_rhs(n, r, self._w, T)
         return f, (_branch_codes(T, yc, n, r) if codes else None)
 
     def rhs_codes_update(self, y: np.ndarray, f: np.ndarray, codes: np.ndarray, changed: np.ndarray) -> None:

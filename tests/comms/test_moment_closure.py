@@ -152,8 +152,7 @@ def _rhs_by_definition(W: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("unit", [True, False])
 def test_rhs_matches_the_definition_and_returns_fresh_arrays(rng, unit):
-    # the evaluations reuse work arrays: results must still be the definition's, and a
-    # returned right-hand side must not change when the closure is evaluated again
+    # a returned right-hand side must not change when the closure is evaluated again
     G = nx.gnp_random_graph(12, 0.4, seed=3)
     W = nx.to_numpy_array(G) * (1.0 if unit else rng.uniform(0.2, 3.0, (12, 12)))
     cl = moment_closure.Closure(W)
@@ -166,18 +165,5 @@ def test_rhs_matches_the_definition_and_returns_fresh_arrays(rng, unit):
     np.testing.assert_allclose(f1, _rhs_by_definition(W, y1), rtol=0, atol=1e-14)
     np.testing.assert_array_equal(f1, kept)
     np.testing.assert_array_equal(g1, kept)
-    out = np.full(48, np.nan)
-    f2, _ = cl.rhs_codes(y2, codes=False, out=out)
-    assert f2 is out
-    np.testing.assert_allclose(out, _rhs_by_definition(W, y2), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(cl.rhs_codes(y2, codes=False)[0], _rhs_by_definition(W, y2), rtol=0, atol=1e-14)
 
-
-def test_edge_terms_into_buffers_equal_fresh_ones_bit_for_bit(rng):
-    G = nx.gnp_random_graph(30, 0.2, seed=5)
-    W = nx.to_scipy_sparse_array(G, format="coo")
-    rows, cols = W.row.astype(np.int64), W.col.astype(np.int64)
-    yc = np.clip(rng.uniform(-0.2, 1.2, 120), 0.0, 1.0)
-    fresh = moment_closure.edge_terms(yc, 30, rows, cols)
-    buf = moment_closure.edge_terms(yc, 30, rows, cols, out=moment_closure.edge_buffers(30, rows.size))
-    for a, b in zip(fresh, buf):
-        np.testing.assert_array_equal(a, b)
