@@ -53,7 +53,8 @@ def reachable(W: sp.csr_matrix, informed: np.ndarray) -> np.ndarray:
 
 
 #: Chains with at most this many uninformed nodes keep their sparse pattern cached (a 2^16-state
-#: pattern is ~8 MB); the controller assembles the same pattern at every prediction.
+#: pattern is ~8 MB); the controller assembles the same pattern at every prediction. Larger
+#: chains are assembled without it.
 _PATTERN_CACHE_MAX_M = 16
 
 
@@ -97,7 +98,7 @@ def _pattern(m: int, transpose: bool) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return indptr, indices, gather
 
 
-_pattern_cached = functools.lru_cache(maxsize=8)(_pattern)
+_pattern_cached = functools.lru_cache(maxsize=8)(_pattern)  # (m, transpose) keys
 
 
 @dataclass(frozen=True)
@@ -196,20 +197,47 @@ class ReachableChain:
 
         Sorted column indices: the ``Q`` / ``P`` row ``b`` holds ``b`` then ``b + 2^k`` (bit
         ``k`` clear, increasing ``k``); the transposed row ``b`` holds ``b - 2^k`` (bit ``k``
-        set, decreasing ``k``) then ``b``. The pattern depends on ``m`` alone
-        (:func:`_pattern`, cached for small chains); the values are one gather from
-        ``rates / Lambda`` and the diagonal.
+        set, decreasing ``k``) then ``b``. The pattern depends on ``m`` alone: up to
+        :data:`_PATTERN_CACHE_MAX_M` uninformed nodes it is cached (:func:`_pattern`) and the
+        values are one gather from ``rates / Lambda`` and the diagonal; larger chains are
+        built in one pass (a cached pattern would be too large, and the series dominate).
+        Both give the same matrix bit for bit.
         """
         N, m = self.n_states, self.m
         lam = max(self.uniform_rate, 1e-300) if uniformized else 1.0
-        indptr, indices, gather = (_pattern_cached if m <= _PATTERN_CACHE_MAX_M else _pattern)(m, transpose)
-        ext = np.empty((m + 1) * N)
-        np.divide(self.rates.ravel(), lam, out=ext[: m * N])
-        np.subtract(1.0 if uniformized else 0.0, self.total / lam, out=ext[m * N :])
         M = sp.csr_matrix((N, N))
-        M.indptr = indptr
-        M.indices = indices
-        M.data = ext[gather]
+        if m <= _PATTERN_CACHE_MAX_M:
+            indptr, indices, gather = _pattern_cached(m, transpose)
+            ext = np.empty((m + 1) * N)
+            np.divide(self.rates.ravel(), lam, out=ext[: m * N])
+            np.subtract(1.0 if uniformized else 0.0, self.total / lam, out=ext[m * N :])
+            M.indptr, M.indices, M.data = indptr, indices, ext[gather]
+            M.has_sorted_indices = True
+            return M
+        b = np.arange(N, dtype=np.int64)
+        cols = np.empty((N, m + 1), dtype=np.int32)
+        vals = np.empty((N, m + 1))
+        keep = np.empty((N, m + 1), dtype=bool)
+        diag = (1.0 if uniformized else 0.0) - self.total / lam
+        if transpose:
+            for j, k in enumerate(range(m - 1, -1, -1)):
+                bit = 1 << k
+                keep[:, j] = (b & bit) != 0
+                cols[:, j] = b - bit
+                vals[:, j] = np.roll(self.rates[k], bit) / lam  # rates[k][b - 2^k]
+            cols[:, m], vals[:, m], keep[:, m] = b, diag, True
+        else:
+            cols[:, 0], vals[:, 0], keep[:, 0] = b, diag, True
+            for k in range(m):
+                bit = 1 << k
+                keep[:, k + 1] = (b & bit) == 0
+                cols[:, k + 1] = b + bit
+                vals[:, k + 1] = self.rates[k] / lam
+        indptr = np.zeros(N + 1, dtype=np.int64)
+        np.cumsum(keep.sum(axis=1), out=indptr[1:])
+        M.indptr = indptr.astype(np.int32) if indptr[-1] < 2**31 else indptr
+        M.indices = cols[keep] if indptr[-1] < 2**31 else cols[keep].astype(np.int64)
+        M.data = vals[keep]
         M.has_sorted_indices = True
         return M
 

@@ -168,3 +168,19 @@ def test_assembled_matrices_match_the_definition_for_two_chains_of_one_size(rng)
         np.testing.assert_allclose(chain.PT.toarray(), P.T, atol=1e-13)
         for M in (chain.P, chain.PT):  # sorted rows (the compiled kernels rely on it)
             assert all(np.all(np.diff(M.indices[a:b]) > 0) for a, b in zip(M.indptr[:-1], M.indptr[1:]))
+
+
+def test_large_chain_assembly_path_gives_the_same_matrices(rng, monkeypatch):
+    # chains above the pattern-cache size are assembled in one pass: the same matrices
+    W = random_rates(rng, 8, 0.5)
+    x0 = np.eye(8, dtype=int)[2]
+    cached = exact.ReachableChain.build(W, x0)
+    monkeypatch.setattr(exact, "_PATTERN_CACHE_MAX_M", -1)
+    direct = exact.ReachableChain.build(W, x0)
+    for tr in (False, True):
+        for un in (False, True):
+            a = cached._assemble(transpose=tr, uniformized=un)
+            b = direct._assemble(transpose=tr, uniformized=un)
+            np.testing.assert_array_equal(a.indptr, b.indptr)
+            np.testing.assert_array_equal(a.indices, b.indices)
+            np.testing.assert_array_equal(a.data, b.data)
