@@ -1,11 +1,11 @@
-"""Sampled-data receding-horizon controller of broadcast rates (docs/controller.md, paper eq. 5).
+"""Sampled-data receding-horizon controller of broadcast rates (docs/controller.md, paper eq. 4).
 
 At every sample time ``t_k`` the controller sees the informed state ``X(t_k)`` and picks
 edge rates ``omega`` in the budget set U, held on ``[t_k, t_k + dt)``, solving::
 
     minimise   C(omega) + slack_weight * sum(s)
     subject to omega in U,  s >= 0,
-               q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt) + s_i      (per-node, paper eq. 5)
+               q_i(t_k + dt) <= (1 - X_i(t_k)) exp(-r dt) + s_i      (per-node, paper eq. 4)
          or    sum_i q_i(t_k + dt) <= (n - S(X(t_k))) exp(-r dt) + s  (network)
 
 with ``q_i = Pr(X_i(t_k + dt) = 0 | X(t_k))`` from a predictor (``exact``, ``rmc`` or
@@ -27,7 +27,7 @@ On a moving team ``decide(t, x, topology=...)`` takes the candidate links of the
 per-edge upper bounds (:class:`~rhcast.control.Topology`): the controller keeps a superset
 edge list on which decisions are expressed; with cvxpy its per-edge bounds and budget rows
 are Parameters, and it recompiles only when a candidate link outside the superset appears
-(docs/controller-topology.md).
+(docs/controller.md, section 10).
 
 Slack makes every step solvable: the status says ``optimal`` (no slack at the returned
 rates), ``relaxed`` (slack used: the step was infeasible, or SCP stopped short) or
@@ -44,6 +44,7 @@ from typing import Callable
 import cvxpy as cp
 import numpy as np
 
+from rhcast.comms._validate import check_positive
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
 from rhcast.control._validate import adjacency_pattern, check_state, check_time, unreachable
@@ -67,22 +68,12 @@ JACOBIAN_UPDATES = ("broyden", "exact")
 CostFn = Callable[[cp.Expression], cp.Expression]
 
 
-def _positive(name: str, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{name} must be a number > 0; got {value!r}") from exc
-    if not (np.isfinite(v) and v > 0):
-        raise ConfigError(f"{name} must be a finite number > 0; got {value!r}")
-    return v
-
-
 class RecedingHorizonController:
     """Receding-horizon broadcast controller on a fixed graph or a changing one.
 
     It satisfies :class:`~rhcast.control.Policy`. ``decide(t, x)`` plans on ``adjacency``;
     ``decide(t, x, topology=T)`` plans on the candidate links of ``T`` with their per-edge
-    upper bounds (a moving team; see docs/controller-topology.md for the capped budgets
+    upper bounds (a moving team; see docs/controller.md, section 10, for the capped budgets
     and the superset mechanism that avoids recompiling every step).
 
     **Assumption 1** (the paper's): the graph has a directed spanning tree rooted at the
@@ -112,7 +103,7 @@ class RecedingHorizonController:
         budget: budget model, ``"receiver"`` (paper), ``"sender"`` or ``"link"``.
         predictor: ``"exact"`` (2^n-state chain, n <= 23), ``"rmc"`` (moment-closure upper
             bound, any n) or ``"onehop"`` (informed in-neighbours only; convex).
-        constraint: ``"per-node"`` (paper eq. 5) or ``"network"`` (summed over nodes).
+        constraint: ``"per-node"`` (paper eq. 4) or ``"network"`` (summed over nodes).
         omega_min: lower bound on every edge rate (a positive value keeps Assumption 1).
         cost: ``None`` for ``sum omega^2`` (QPs solved by Clarabel without cvxpy), or a
             callable ``cost(omega) -> cvxpy expression`` that is convex in the cvxpy variable
@@ -162,9 +153,9 @@ class RecedingHorizonController:
                  tol: float = 1e-7, rel_stop: float = 1e-3, feas_tol: float = 1e-7, trust_radius: float | None = None,
                  solver: str = "CLARABEL", jacobian_hops: int | str | None = "auto", superset=None,
                  jacobian_updates: str = "broyden"):
-        self.r = _positive("r", r)
-        self.dt = _positive("dt", dt)
-        self.slack_weight = _positive("slack_weight", slack_weight)
+        self.r = check_positive(r, "r", error=ConfigError)
+        self.dt = check_positive(dt, "dt", error=ConfigError)
+        self.slack_weight = check_positive(slack_weight, "slack_weight", error=ConfigError)
         if predictor not in PREDICTORS:
             raise ConfigError(f"predictor must be one of {', '.join(PREDICTORS)}; got {predictor!r}")
         if constraint not in CONSTRAINTS:
