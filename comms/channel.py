@@ -725,6 +725,8 @@ class LinkLayer:
         self._anc = np.zeros((0, 4))  # per listed pair: anchor (xi, yi, xj, yj) of its candidates
         self._has = np.zeros(0, dtype=bool)  # per listed pair: candidates gathered
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
+        self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update
+        self._pairs_out: tuple | None = None  # (pair list, reported rows, their pairs array)
 
     @property
     def stats(self) -> CacheStats:
@@ -772,15 +774,34 @@ class LinkLayer:
         keep = dist2 <= (self.radii[tree] + reach) ** 2
         return row[keep], tree[keep]
 
-    def update(self, positions) -> LinkState:
+    def update(self, positions, *, check: bool = True) -> LinkState:
         """Link state at robot ``positions`` (``(n, 2)``, m); updates the caches.
+
+        When no robot has moved since the last update, the last state is returned (the same
+        object: treat it as read-only).
+
+        Args:
+            positions: ``(n, 2)`` robot centres, m.
+            check: validate ``positions``; ``False`` skips it for callers that pass a finite
+                ``(n, 2)`` float64 array they own (the world, at every physics step).
 
         Returns:
             A :class:`LinkState`, identical to ``link_state(space, positions, ...)`` on the
             space the trees came from.
         """
-        P = _positions(positions)
+        return self._update(_positions(positions) if check else positions)
+
+    def _update(self, P: np.ndarray) -> LinkState:
+        """:meth:`update` on validated ``(n, 2)`` float64 positions."""
         n = P.shape[0]
+        last = self._last
+        if last is not None and n == self._n and np.array_equal(P, last[0]):
+            # nobody moved: the same state (bit for bit) and the same counts as computing it
+            st = self._stats
+            st[0] += 1
+            st[2] += last[2]
+            st[4] += last[3]
+            return last[1]
         if n != self._n:  # robots are indexed anew: the caches start over
             self._clear()
             self._n = n
@@ -813,12 +834,21 @@ class LinkLayer:
         blocked[row[dist2 <= self._r2[tree]]] = True
         out = np.flatnonzero(d <= self.planning_range)
         st = self._stats
+        n_in = int(np.count_nonzero(in_range))
         st[0] += 1
-        st[2] += int(np.count_nonzero(in_range))
+        st[2] += n_in
         st[3] += int(fresh.size)
         st[4] += int(row.size)
-        return _finish(np.column_stack([vi[out], vj[out]]), d[out], in_range[out],
-                       (in_range & ~blocked)[out], self.beta)
+        pc = self._pairs_out
+        if pc is not None and pc[0] is vi and np.array_equal(pc[1], out):
+            pairs = pc[2]  # the same pair list: the same (read-only) array, so callers can cache by it
+        else:
+            pairs = np.column_stack([vi[out], vj[out]])
+            pairs.setflags(write=False)
+            self._pairs_out = (vi, out, pairs)
+        state = _finish(pairs, d[out], in_range[out], (in_range & ~blocked)[out], self.beta)
+        self._last = (P.copy(), state, n_in, int(row.size))
+        return state
 
 
 # --------------------------------------------------------------------------- transmissions

@@ -532,6 +532,7 @@ class CoSimulation:
             mapping.plan(t0, P, edges, omega, dt)
             clock.s["mapping"] += tick() - t_m
             edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
+            ledger_links = ledger_pairs = None  # the ledger's cache is per interval (its edges)
             realised = np.zeros(rows.size)
             seen = np.zeros(rows.size)  # realised already passed to mapping.observe
             t_seen = t0
@@ -562,9 +563,17 @@ class CoSimulation:
                 t_x = tick()
                 lp = links.pairs
                 if lp.size and edge_code.size:
-                    codes = lp[:, 0] * n + lp[:, 1]
-                    pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
-                    realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
+                    # the link layer hands out the same state while nobody moves, and the
+                    # same pairs array while its pair list stands: reuse what depends on them
+                    if links is not ledger_links:
+                        if lp is not ledger_pairs:
+                            codes = lp[:, 0] * n + lp[:, 1]
+                            ledger_pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
+                            ledger_hit = codes[ledger_pos] == edge_code
+                            ledger_pairs = lp
+                        ledger_add = np.where(ledger_hit, links.rate[ledger_pos], 0.0) * h
+                        ledger_links = links
+                    realised += ledger_add
                 clock.s["channel"] += tick() - t_x
                 t_w = tick()
                 info = world.step()

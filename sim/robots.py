@@ -80,6 +80,9 @@ HISTORY_LENGTH = 20
 COLLISION_SLOP = 1e-4
 #: Below this many robots the robot-robot neighbours are found by brute force.
 BRUTE_FORCE_ROBOTS = 32
+#: Two robots closer than ``2 r_b +`` this (m) are "near": a resting team with a near pair
+#: is stepped in full (pymunk may hold a contact between them).
+REST_CLEARANCE = 0.1
 
 
 def arrival_time(distance: float, max_speed: float, max_accel: float) -> float:
@@ -129,6 +132,7 @@ class RobotTeam:
             at its start-of-step position.
         bumps_total: robot-robot contacts that changed a robot's velocity so far.
         replans_total: grid paths planned so far.
+        rest_steps_total: steps taken on the resting-team shortcut so far (see :meth:`step`).
     """
 
     def __init__(self, space: pymunk.Space, forest: Forest, config: RobotConfig, positions, *,
@@ -209,6 +213,14 @@ class RobotTeam:
         self._dv_max = np.full(n, self._amax * self.h)
         self._vd = np.zeros_like(p)
         self._budget = np.zeros(n)  # forces a full check after the first step
+        self._goal = self._targets
+        self._beyond = np.zeros(n)
+        # Resting team (see _rest_step): full steps in a row after which nothing had moved,
+        # and whether the resting robots are pairwise apart (None: not yet checked).
+        self._rest = 0
+        self._rest_apart: bool | None = None
+        self._rest_need = max(self._every, int(space.collision_persistence)) + 1
+        self.rest_steps_total = 0
         self._setup_batch()
 
     # --- pymunk state transfer -------------------------------------------------------
@@ -307,9 +319,20 @@ class RobotTeam:
         """One physics step: (every ``physics_hz / control_hz`` steps) the controller, then
         the acceleration-limited velocity update, ``substeps`` pymunk steps and the contacts.
 
+        A *resting* team (every robot exactly at its target with zero velocity and zero
+        command, no planned paths, no robot near a tree edge or another robot, and nothing
+        moved over the last ``max(physics_hz / control_hz, collision_persistence) + 1``
+        steps) takes a shortcut with the same result bit for bit: the full step would compute
+        zero commands, pymunk would integrate zero velocities with no contact to resolve (and
+        no cached one left), and the contact check would find nothing; only the progress
+        watchdog and the track history advance.
+
         Returns:
             ``(n,)`` bool: which robots had a contact with a tree or a box edge this step.
         """
+        if self._resting():
+            return self._rest_step()
+        p0 = self._p
         if self._steps % self._every == 0:
             self._control()
         # The arrival profile at every step: never faster than what can still stop at the
@@ -326,7 +349,44 @@ class RobotTeam:
         dt = self.h / self.substeps
         for _ in range(self.substeps):
             self.space.step(dt)
-        return self._settle()
+        contacts = self._settle()
+        if contacts.any() or self._v.any() or self._vd.any() or not np.array_equal(self._p, p0):
+            self._rest, self._rest_apart = 0, None
+        else:
+            self._rest += 1
+        return contacts
+
+    def _resting(self) -> bool:
+        """Whether the next step may take the resting-team shortcut (see :meth:`step`)."""
+        if self._rest < self._rest_need or self._paths or self._budget.min(initial=np.inf) <= 0:
+            return False
+        p = self._p
+        if not (np.array_equal(self._targets, p) and np.array_equal(self._goal, p)) or self._beyond.any():
+            return False
+        if self._rest_apart is None:  # positions are fixed while resting: check once
+            near = 2.0 * self.radius + REST_CLEARANCE
+            if self.n < 2:
+                self._rest_apart = True
+            elif self._pairs is not None:
+                i, j = self._pairs
+                self._rest_apart = bool(np.min(np.hypot(p[i, 0] - p[j, 0], p[i, 1] - p[j, 1])) > near)
+            else:
+                self._rest_apart = not cKDTree(p).query_pairs(near)
+        return self._rest_apart
+
+    def _rest_step(self) -> np.ndarray:
+        """The step of a resting team: what the full step changes when nothing moves."""
+        if self._steps % self._every == 0:
+            # the controller's state: goal = target (no paths), distance to go exactly 0
+            self._goal = self._targets
+            self._beyond = np.zeros(self.n)
+            self._watch_progress(self._p, np.zeros(self.n))
+        self._steps += 1
+        if self._steps % self._hist_every == 0:
+            self._hist[self._hist_count % HISTORY_LENGTH] = self._p
+            self._hist_count += 1
+        self.rest_steps_total += 1
+        return np.zeros(self.n, bool)
 
     def _control(self) -> None:
         """The controller: the desired velocity ``vd`` held until the next control step."""

@@ -146,6 +146,9 @@ class World:
         self._informed_time[cfg.source] = 0.0
         self._step = 0
         self._t = 0.0
+        self._quiet: LinkState | None = None  # a state on which no transmission can happen
+        self._views: dict[str, tuple[Any, np.ndarray]] = {}  # read-only copies of unchanged arrays
+        self._informed_view: np.ndarray | None = None
         self._state = self._links.update(self._team._p)
         return self._info(np.zeros(n, dtype=bool), ())
 
@@ -163,9 +166,11 @@ class World:
         # Transmissions over [t0, t0 + h) with the links of t0 held (rates fixed on the step).
         # transmit() draws nothing when no up link joins an informed and an uninformed robot,
         # so skipping it then changes no draw.
+        # The check is skipped when it already found nothing on this same link state (the link
+        # layer returns the same object while nobody moves) and nobody was informed since.
         records_ = ()
         st, x = self._state, self._informed
-        if st.pairs.size:
+        if st.pairs.size and st is not self._quiet:
             pi, pj = st.pairs[:, 0], st.pairs[:, 1]
             if np.any((st.rate > 0) & (x[pi] != x[pj])):
                 tx = transmit(x, st.pairs, st.rate, h, rng=self._channel_rng)
@@ -173,11 +178,14 @@ class World:
                     x[tx.receiver] = True
                     self._informed_time[tx.receiver] = t0 + tx.time
                     records_ = tuple(tx.records(t0))
+                    self._informed_view = None
+            else:
+                self._quiet = st
         contacts = team.step()
         self._step += 1
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
-        self._state = self._links.update(team._p)
+        self._state = self._links.update(team._p, check=False)
         return self._info(contacts, records_)
 
     def set_targets(self, points) -> None:
@@ -321,8 +329,21 @@ class World:
             raise ResetNeeded("call World.reset(seed=...) before using the world")
         return self._ss
 
+    def _view(self, key: str, a: np.ndarray) -> np.ndarray:
+        """A read-only copy of the team's array ``a``, reused while the team keeps the same
+        array object (it replaces, never mutates, its state arrays)."""
+        last = self._views.get(key)
+        if last is not None and last[0] is a:
+            return last[1]
+        v = _frozen(a)
+        self._views[key] = (a, v)
+        return v
+
     def _info(self, contacts: np.ndarray, transmissions: tuple[records.Transmission, ...]) -> StepInfo:
         team = self._team
-        return StepInfo(t=self._t, step=self._step, positions=_frozen(team._p), velocities=_frozen(team._v),
-                        contacts=_frozen(contacts), informed=_frozen(self._informed),
-                        links=self._state.to_record(self._t), transmissions=transmissions)
+        if self._informed_view is None:
+            self._informed_view = _frozen(self._informed)
+        return StepInfo(t=self._t, step=self._step, positions=self._view("p", team._p),
+                        velocities=self._view("v", team._v), contacts=_frozen(contacts),
+                        informed=self._informed_view, links=self._state.to_record(self._t),
+                        transmissions=transmissions)
