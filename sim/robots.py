@@ -221,6 +221,8 @@ class RobotTeam:
         self._rest_apart: bool | None = None
         self._rest_need = max(self._every, int(space.collision_persistence)) + 1
         self.rest_steps_total = 0
+        self._no_contacts = np.zeros(n, bool)
+        self._no_contacts.setflags(write=False)
         self._setup_batch()
 
     # --- pymunk state transfer -------------------------------------------------------
@@ -386,7 +388,7 @@ class RobotTeam:
             self._hist[self._hist_count % HISTORY_LENGTH] = self._p
             self._hist_count += 1
         self.rest_steps_total += 1
-        return np.zeros(self.n, bool)
+        return self._no_contacts
 
     def _control(self) -> None:
         """The controller: the desired velocity ``vd`` held until the next control step."""

@@ -62,8 +62,8 @@ class StepInfo:
         contacts: ``(n,)`` robots whose position was corrected this step (pushed out of a
             tree or back into the box: a contact).
         informed: ``(n,)`` who holds the message at ``t``.
-        links: channel state of the candidate pairs at ``t`` (the positions above); these
-            rates are held during the next step.
+        link_state: channel state of the candidate pairs at ``t`` (the positions above);
+            these rates are held during the next step.
         transmissions: the transmissions of this step (over ``[t - h, t)``, with the links
             of ``t - h``), in time order.
     """
@@ -74,8 +74,14 @@ class StepInfo:
     velocities: np.ndarray
     contacts: np.ndarray
     informed: np.ndarray
-    links: records.Links
+    link_state: LinkState
     transmissions: tuple[records.Transmission, ...] = ()
+
+    @property
+    def links(self) -> records.Links:
+        """:attr:`link_state` as a :class:`rhcast.records.Links` record at :attr:`t` (built on
+        demand: most steps are never recorded)."""
+        return self.link_state.to_record(self.t)
 
 
 def _seed_sequence(seed: Any) -> np.random.SeedSequence:
@@ -344,6 +350,5 @@ class World:
         if self._informed_view is None:
             self._informed_view = _frozen(self._informed)
         return StepInfo(t=self._t, step=self._step, positions=self._view("p", team._p),
-                        velocities=self._view("v", team._v), contacts=_frozen(contacts),
-                        informed=self._informed_view, links=self._state.to_record(self._t),
-                        transmissions=transmissions)
+                        velocities=self._view("v", team._v), contacts=self._view("c", contacts),
+                        informed=self._informed_view, link_state=self._state, transmissions=transmissions)
