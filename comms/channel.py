@@ -627,7 +627,8 @@ class CacheStats:
         rebuilds: rebuilds of the pair list (kd-tree over the robots).
         los_pairs: in-range pairs whose line of sight was decided, summed over updates.
         refreshes: pairs whose candidate trees were gathered anew, summed over updates.
-        candidates: (pair, tree) distance tests, summed over updates.
+        candidates: (pair, tree) distance tests, summed over updates (every listed pair's
+            candidates are tested; only in-range pairs' results count).
     """
 
     updates: int
@@ -725,8 +726,14 @@ class LinkLayer:
         self._anc = np.zeros((0, 4))  # per listed pair: anchor (xi, yi, xj, yj) of its candidates
         self._has = np.zeros(0, dtype=bool)  # per listed pair: candidates gathered
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
+        self._set_cand_trees()
         self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update
         self._pairs_out: tuple | None = None  # (pair list, reported rows, their pairs array)
+
+    def _set_cand_trees(self) -> None:
+        """Centre and squared radius of every candidate's tree, aligned with the candidates."""
+        t = self._cand_tree
+        self._cand_cx, self._cand_cy, self._cand_r2 = self._cx[t], self._cy[t], self._r2[t]
 
     @property
     def stats(self) -> CacheStats:
@@ -753,6 +760,7 @@ class LinkLayer:
         carried = old_to_new[self._cand_row]
         kept = carried >= 0
         self._cand_row, self._cand_tree = carried[kept], self._cand_tree[kept]
+        self._set_cand_trees()
         self._vi, self._vj, self._codes, self._has, self._anc = pairs[:, 0], pairs[:, 1], codes, has, anc
         self._ref = P.copy()
         self._stats[1] += 1
@@ -825,13 +833,15 @@ class LinkLayer:
             rows_new, trees_new = self._gather(ax[fresh], ay[fresh], bx[fresh], by[fresh])
             self._cand_row = np.concatenate([self._cand_row[keep], fresh[rows_new]])
             self._cand_tree = np.concatenate([self._cand_tree[keep], trees_new])
+            self._set_cand_trees()
             anc[fresh] = np.column_stack([ax[fresh], ay[fresh], bx[fresh], by[fresh]])
             self._has[fresh] = True
-        sel = in_range[self._cand_row]
-        row, tree = self._cand_row[sel], self._cand_tree[sel]
-        dist2 = _segment_point_dist2(ax[row], ay[row], bx[row], by[row], self._cx[tree], self._cy[tree])
+        # every candidate is tested (also those of pairs now out of range, whose line of sight
+        # is masked below): cheaper than selecting the in-range ones at every update
+        row = self._cand_row
+        dist2 = _segment_point_dist2(ax[row], ay[row], bx[row], by[row], self._cand_cx, self._cand_cy)
         blocked = np.zeros(d.size, dtype=bool)
-        blocked[row[dist2 <= self._r2[tree]]] = True
+        blocked[row[dist2 <= self._cand_r2]] = True
         out = np.flatnonzero(d <= self.planning_range)
         st = self._stats
         n_in = int(np.count_nonzero(in_range))
@@ -943,12 +953,21 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     hh = _real("h", h, positive=True)
     gen = as_rng(rng)
     up = r > 0
-    i, j, r = pa[up, 0].astype(np.int64), pa[up, 1].astype(np.int64), r[up]
+    i, j = pa[up, 0].astype(np.int64), pa[up, 1].astype(np.int64)
     if np.any(i == j):
         raise InputError("pairs must not pair a node with itself")
     key = np.sort(np.minimum(i, j) * n + np.maximum(i, j))
     if np.any(key[1:] == key[:-1]):
         raise InputError("pairs must not repeat a pair (in either order)")
+    return _transmit(x, pa.astype(np.int64, copy=False), r, hh, gen)
+
+
+def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen: np.random.Generator) -> Transmissions:
+    """:func:`transmit` on checked input: ``x`` boolean, ``pairs`` ``(L, 2)`` int64 of valid
+    distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator."""
+    n = x.size
+    up = rate > 0
+    i, j, r = pairs[up, 0], pairs[up, 1], rate[up]
     xi, xj = x[i], x[j]
     if not np.any(xi != xj):
         return _no_transmissions()
@@ -961,7 +980,7 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     indptr = np.zeros(n + 1, dtype=np.int32)  # int32 indices: scipy takes them without a copy
     np.cumsum(np.bincount(snd, minlength=n), out=indptr[1:])
     WT = sp.csr_matrix((w[order], rcv[order].astype(np.int32), indptr), shape=(n, n))
-    fp = first_passage(WT, np.flatnonzero(x), rng=gen, limit=hh)
-    new = np.flatnonzero(~x & (fp.times < hh))
+    fp = first_passage(WT, np.flatnonzero(x), rng=gen, limit=h)
+    new = np.flatnonzero(~x & (fp.times < h))
     new = new[np.argsort(fp.times[new], kind="stable")]
     return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])

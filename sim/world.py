@@ -24,7 +24,7 @@ import numpy as np
 import pymunk
 
 from rhcast import records
-from rhcast.comms.channel import LinkLayer, LinkState, transmit
+from rhcast.comms.channel import LinkLayer, LinkState, _transmit
 from rhcast.errors import InputError, RhcastError
 from rhcast.sim.config import WorldConfig
 from rhcast.sim.forest import Forest, generate_forest
@@ -179,7 +179,7 @@ class World:
         if st.pairs.size and st is not self._quiet:
             pi, pj = st.pairs[:, 0], st.pairs[:, 1]
             if np.any((st.rate > 0) & (x[pi] != x[pj])):
-                tx = transmit(x, st.pairs, st.rate, h, rng=self._channel_rng)
+                tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng)  # the link layer's checked pairs
                 if len(tx):
                     x[tx.receiver] = True
                     self._informed_time[tx.receiver] = t0 + tx.time
