@@ -83,6 +83,9 @@ BRUTE_FORCE_ROBOTS = 32
 #: Two robots closer than ``2 r_b +`` this (m) are "near": a resting team with a near pair
 #: is stepped in full (pymunk may hold a contact between them).
 REST_CLEARANCE = 0.1
+#: Take the resting-team shortcut of :meth:`RobotTeam.step` (``False`` steps every robot in
+#: full; the results are the same bit for bit, which the tests check).
+REST_SHORTCUT = True
 
 
 def arrival_time(distance: float, max_speed: float, max_accel: float) -> float:
@@ -360,7 +363,7 @@ class RobotTeam:
 
     def _resting(self) -> bool:
         """Whether the next step may take the resting-team shortcut (see :meth:`step`)."""
-        if self._rest < self._rest_need or self._paths or self._budget.min(initial=np.inf) <= 0:
+        if not REST_SHORTCUT or self._rest < self._rest_need or self._paths or self._budget.min(initial=np.inf) <= 0:
             return False
         p = self._p
         if not (np.array_equal(self._targets, p) and np.array_equal(self._goal, p)) or self._beyond.any():
