@@ -129,7 +129,8 @@ class CosimResult:
         timings: wall-clock seconds by part: ``physics`` (the world's step: motion,
             pymunk and transmissions), ``los`` (its link layer), ``channel`` (the rate
             ledger), ``controller``, ``mapping``, ``coverage``, ``bounds``, ``observers``,
-            and ``setup`` (outside the timed broadcast phase).
+            and ``setup`` (outside the timed broadcast phase); ``cpu`` is the process's CPU
+            seconds over the broadcast phase (less noisy than wall time on a shared machine).
         complete: every robot informed.
     """
 
@@ -467,6 +468,7 @@ class CoSimulation:
             emit(world.forest_record())
 
         run_start = tick()
+        cpu_start = time.process_time()
         K = max(1, int(math.ceil(cfg.run.duration / dt - 1e-9)))
         rec_every = max(1, int(round(cfg.physics_hz / cfg.run.record_hz)))
         replan_every = max(1, int(round(cfg.physics_hz / cfg.mapping.replan_hz)))
@@ -600,8 +602,10 @@ class CoSimulation:
             if obs:
                 emit(rec.Informed(t=t_end, informed=informed.copy()))
         wall = tick() - run_start
+        cpu = time.process_time() - cpu_start
         T = world.informed_times
         timings = dict(clock.s)
+        timings["cpu"] = cpu
         timings["physics"] -= timings["los"]  # the world's step runs its link layer: report it apart
         result = CosimResult(
             scenario=cfg.name, policy=self.policy_name, seed=seed, n=n, informed_times=T,

@@ -11,7 +11,8 @@ seeds ``0 .. repeat - 1``, in three modes:
   world (motion, pymunk, link layer, transmissions) and the loop alone.
 
 The table reports the median real-time factor (simulated seconds of the broadcast phase
-per wall second) and the median share of the wall time spent in physics (the world's
+per wall second), the same per CPU second of the process (on a shared machine the wall
+clock also counts the time other jobs held the core; CPU time does not), and the median share of the wall time spent in physics (the world's
 step: motion control, pymunk and transmissions), line of sight (the world's link layer),
 channel (the rate ledger), the controller, the mapping (targets, coverage, bounds) and
 the rest of the loop. Setup (building the world and compiling the controller) is not in
@@ -57,7 +58,7 @@ def run_bench(*, repeat: int = 3, duration: float = 60.0, cases=CASES, modes=MOD
         for mode, policy, stop in modes:
             cfg = load_scenario(name, overrides={"run": {"duration": float(duration), "stop_when_informed": stop},
                                                  "policy": {"kind": policy}})
-            factors, shares, walls, spans = [], [], [], []
+            factors, cpu_factors, shares, walls, spans = [], [], [], [], []
             for seed in range(repeat):
                 res = run_cosim(cfg, seed=seed)
                 s = res.timings
@@ -66,6 +67,7 @@ def run_bench(*, repeat: int = 3, duration: float = 60.0, cases=CASES, modes=MOD
                          "controller": s["controller"], "mapping": s["mapping"] + s["coverage"] + s["bounds"]}
                 parts["other"] = max(wall - sum(parts.values()), 0.0)
                 factors.append(res.t_end / wall)
+                cpu_factors.append(res.t_end / max(s["cpu"], 1e-9))
                 shares.append({k: v / wall for k, v in parts.items()})
                 walls.append(wall)
                 spans.append(res.t_end)
@@ -74,7 +76,8 @@ def run_bench(*, repeat: int = 3, duration: float = 60.0, cases=CASES, modes=MOD
                 "expected_trees": cfg.forest.density * cfg.forest.width * cfg.forest.height,
                 "policy": policy, "predictor": cfg.policy.predictor, "stop_when_informed": stop,
                 "sim_seconds_median": float(np.median(spans)), "repeat": repeat,
-                "realtime_factor": float(np.median(factors)), "target": target,
+                "realtime_factor": float(np.median(factors)), "cpu_factor": float(np.median(cpu_factors)),
+                "target": target,
                 "wall_median": float(np.median(walls)),
                 "shares": {k: float(np.median([sh[k] for sh in shares])) for k in PARTS},
                 "machine": platform.processor() or platform.machine(),
@@ -85,11 +88,11 @@ def run_bench(*, repeat: int = 3, duration: float = 60.0, cases=CASES, modes=MOD
 def bench_table(rows: list[dict[str, Any]]) -> Table:
     """The benchmark rows as a table."""
     t = Table(title="co-simulation speed (median over seeds; headless; simulated s per wall s)")
-    for c in ("case", "mode", "sim s", "sim s / wall s", "target", "physics", "LOS", "channel", "controller",
-              "mapping", "other"):
+    for c in ("case", "mode", "sim s", "sim s / wall s", "sim s / CPU s", "target", "physics", "LOS", "channel",
+              "controller", "mapping", "other"):
         t.add_column(c, justify="left" if c in ("case", "mode") else "right")
     for r in rows:
         sh = r["shares"]
         t.add_row(r["case"], r["mode"], f"{r['sim_seconds_median']:.0f}", f"{r['realtime_factor']:.1f} x",
-                  f">= {r['target']:.0f} x", *(f"{100 * sh[k]:.0f} %" for k in PARTS))
+                  f"{r['cpu_factor']:.1f} x", f">= {r['target']:.0f} x", *(f"{100 * sh[k]:.0f} %" for k in PARTS))
     return t
