@@ -762,6 +762,7 @@ class PatrolMapping:
         self.until = np.zeros(n)  # dwell end (mode 2) or give-up time (mode 1)
         self.hosting = np.zeros(n, dtype=np.int64)  # visitors committed to this host
         self._at_home_targets: tuple[np.ndarray, list[str]] | None = None
+        self._dwell: dict[tuple[int, int], np.ndarray] = {}
         self.t_last: float | None = None
         self.plan_: PatrolPlan | None = None
         self.completed = np.zeros((n, n), dtype=np.int64)  # finished dwells, visitor x host
@@ -814,6 +815,14 @@ class PatrolMapping:
         """Nothing to do between samples (:meth:`targets` runs the schedule at every step)."""
 
     def _dwell_point(self, i: int, j: int) -> np.ndarray:
+        # the homes do not move: each point is computed once (the schedule asks at every step)
+        key = (i, j)
+        pt = self._dwell.get(key)
+        if pt is None:
+            pt = self._dwell[key] = self._dwell_point_of(i, j)
+        return pt
+
+    def _dwell_point_of(self, i: int, j: int) -> np.ndarray:
         v = self.homes[i] - self.homes[j]
         nv = float(np.hypot(v[0], v[1]))
         u = v / nv if nv > 0 else np.array([1.0, 0.0])
