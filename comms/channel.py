@@ -786,7 +786,7 @@ class LinkLayer:
         """Link state at robot ``positions`` (``(n, 2)``, m); updates the caches.
 
         When no robot has moved since the last update, the last state is returned (the same
-        object: treat it as read-only).
+        object; its arrays are read-only).
 
         Args:
             positions: ``(n, 2)`` robot centres, m.
@@ -857,6 +857,8 @@ class LinkLayer:
             pairs.setflags(write=False)
             self._pairs_out = (vi, out, pairs)
         state = _finish(pairs, d[out], in_range[out], (in_range & ~blocked)[out], self.beta)
+        for a in (state.distance, state.in_range, state.los, state.rate):
+            a.setflags(write=False)  # the state may be handed out again (nobody moved)
         self._last = (P.copy(), state, n_in, int(row.size))
         return state
 
