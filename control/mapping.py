@@ -761,7 +761,6 @@ class PatrolMapping:
         self.peer = np.full(n, -1, dtype=np.int64)  # host of a visitor
         self.until = np.zeros(n)  # dwell end (mode 2) or give-up time (mode 1)
         self.hosting = np.zeros(n, dtype=np.int64)  # visitors committed to this host
-        self._at_home_targets: tuple[np.ndarray, list[str]] | None = None
         self._dwell: dict[tuple[int, int], np.ndarray] = {}
         self.t_last: float | None = None
         self.plan_: PatrolPlan | None = None
@@ -843,12 +842,7 @@ class PatrolMapping:
             np.minimum(self.credit + self.visits * gap, self.credit_cap, out=self.credit)
         if not self.mode.any() and not self.hosting.any() and not (self.credit >= 1.0).any():
             # everyone at home and nothing due: what the steps below would return
-            if self._at_home_targets is None:
-                T = self.homes.copy()
-                T.setflags(write=False)
-                self._at_home_targets = (T, ["home"] * self.n)
-            T, modes = self._at_home_targets
-            return T, list(modes)
+            return self.homes.copy(), ["home"] * self.n
         for i in np.flatnonzero(self.mode == 1):
             j = int(self.peer[i])
             if np.linalg.norm(P[i] - self._dwell_point(i, j)) <= self.arrive_tol:
