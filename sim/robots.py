@@ -355,7 +355,7 @@ class RobotTeam:
         for _ in range(self.substeps):
             self.space.step(dt)
         contacts = self._settle()
-        if contacts.any() or self._v.any() or self._vd.any() or not np.array_equal(self._p, p0):
+        if self._v.any() or self._vd.any() or contacts.any() or not np.array_equal(self._p, p0):
             self._rest, self._rest_apart = 0, None
         else:
             self._rest += 1
