@@ -627,7 +627,8 @@ class CacheStats:
         rebuilds: rebuilds of the pair list (kd-tree over the robots).
         los_pairs: in-range pairs whose line of sight was decided, summed over updates.
         refreshes: pairs whose candidate trees were gathered anew, summed over updates.
-        candidates: (pair, tree) distance tests, summed over updates.
+        candidates: (pair, tree) distance tests, summed over updates (every listed pair's
+            candidates are tested; only in-range pairs' results count).
     """
 
     updates: int
@@ -725,6 +726,14 @@ class LinkLayer:
         self._anc = np.zeros((0, 4))  # per listed pair: anchor (xi, yi, xj, yj) of its candidates
         self._has = np.zeros(0, dtype=bool)  # per listed pair: candidates gathered
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
+        self._set_cand_trees()
+        self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update
+        self._pairs_out: tuple | None = None  # (pair list, reported rows, their pairs array)
+
+    def _set_cand_trees(self) -> None:
+        """Centre and squared radius of every candidate's tree, aligned with the candidates."""
+        t = self._cand_tree
+        self._cand_cx, self._cand_cy, self._cand_r2 = self._cx[t], self._cy[t], self._r2[t]
 
     @property
     def stats(self) -> CacheStats:
@@ -751,6 +760,7 @@ class LinkLayer:
         carried = old_to_new[self._cand_row]
         kept = carried >= 0
         self._cand_row, self._cand_tree = carried[kept], self._cand_tree[kept]
+        self._set_cand_trees()
         self._vi, self._vj, self._codes, self._has, self._anc = pairs[:, 0], pairs[:, 1], codes, has, anc
         self._ref = P.copy()
         self._stats[1] += 1
@@ -772,15 +782,34 @@ class LinkLayer:
         keep = dist2 <= (self.radii[tree] + reach) ** 2
         return row[keep], tree[keep]
 
-    def update(self, positions) -> LinkState:
+    def update(self, positions, *, check: bool = True) -> LinkState:
         """Link state at robot ``positions`` (``(n, 2)``, m); updates the caches.
+
+        When no robot has moved since the last update, the last state is returned (the same
+        object; its arrays are read-only).
+
+        Args:
+            positions: ``(n, 2)`` robot centres, m.
+            check: validate ``positions``; ``False`` skips it for callers that pass a finite
+                ``(n, 2)`` float64 array they own (the world, at every physics step).
 
         Returns:
             A :class:`LinkState`, identical to ``link_state(space, positions, ...)`` on the
             space the trees came from.
         """
-        P = _positions(positions)
+        return self._update(_positions(positions) if check else positions)
+
+    def _update(self, P: np.ndarray) -> LinkState:
+        """:meth:`update` on validated ``(n, 2)`` float64 positions."""
         n = P.shape[0]
+        last = self._last
+        if last is not None and n == self._n and np.array_equal(P, last[0]):
+            # nobody moved: the same state (bit for bit) and the same counts as computing it
+            st = self._stats
+            st[0] += 1
+            st[2] += last[2]
+            st[4] += last[3]
+            return last[1]
         if n != self._n:  # robots are indexed anew: the caches start over
             self._clear()
             self._n = n
@@ -804,21 +833,34 @@ class LinkLayer:
             rows_new, trees_new = self._gather(ax[fresh], ay[fresh], bx[fresh], by[fresh])
             self._cand_row = np.concatenate([self._cand_row[keep], fresh[rows_new]])
             self._cand_tree = np.concatenate([self._cand_tree[keep], trees_new])
+            self._set_cand_trees()
             anc[fresh] = np.column_stack([ax[fresh], ay[fresh], bx[fresh], by[fresh]])
             self._has[fresh] = True
-        sel = in_range[self._cand_row]
-        row, tree = self._cand_row[sel], self._cand_tree[sel]
-        dist2 = _segment_point_dist2(ax[row], ay[row], bx[row], by[row], self._cx[tree], self._cy[tree])
+        # every candidate is tested (also those of pairs now out of range, whose line of sight
+        # is masked below): cheaper than selecting the in-range ones at every update
+        row = self._cand_row
+        dist2 = _segment_point_dist2(ax[row], ay[row], bx[row], by[row], self._cand_cx, self._cand_cy)
         blocked = np.zeros(d.size, dtype=bool)
-        blocked[row[dist2 <= self._r2[tree]]] = True
+        blocked[row[dist2 <= self._cand_r2]] = True
         out = np.flatnonzero(d <= self.planning_range)
         st = self._stats
+        n_in = int(np.count_nonzero(in_range))
         st[0] += 1
-        st[2] += int(np.count_nonzero(in_range))
+        st[2] += n_in
         st[3] += int(fresh.size)
         st[4] += int(row.size)
-        return _finish(np.column_stack([vi[out], vj[out]]), d[out], in_range[out],
-                       (in_range & ~blocked)[out], self.beta)
+        pc = self._pairs_out
+        if pc is not None and pc[0] is vi and np.array_equal(pc[1], out):
+            pairs = pc[2]  # the same pair list: the same (read-only) array, so callers can cache by it
+        else:
+            pairs = np.column_stack([vi[out], vj[out]])
+            pairs.setflags(write=False)
+            self._pairs_out = (vi, out, pairs)
+        state = _finish(pairs, d[out], in_range[out], (in_range & ~blocked)[out], self.beta)
+        for a in (state.distance, state.in_range, state.los, state.rate):
+            a.setflags(write=False)  # the state may be handed out again (nobody moved)
+        self._last = (P.copy(), state, n_in, int(row.size))
+        return state
 
 
 # --------------------------------------------------------------------------- transmissions
@@ -913,12 +955,21 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     hh = _real("h", h, positive=True)
     gen = as_rng(rng)
     up = r > 0
-    i, j, r = pa[up, 0].astype(np.int64), pa[up, 1].astype(np.int64), r[up]
+    i, j = pa[up, 0].astype(np.int64), pa[up, 1].astype(np.int64)
     if np.any(i == j):
         raise InputError("pairs must not pair a node with itself")
     key = np.sort(np.minimum(i, j) * n + np.maximum(i, j))
     if np.any(key[1:] == key[:-1]):
         raise InputError("pairs must not repeat a pair (in either order)")
+    return _transmit(x, pa.astype(np.int64, copy=False), r, hh, gen)
+
+
+def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen: np.random.Generator) -> Transmissions:
+    """:func:`transmit` on checked input: ``x`` boolean, ``pairs`` ``(L, 2)`` int64 of valid
+    distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator."""
+    n = x.size
+    up = rate > 0
+    i, j, r = pairs[up, 0], pairs[up, 1], rate[up]
     xi, xj = x[i], x[j]
     if not np.any(xi != xj):
         return _no_transmissions()
@@ -931,7 +982,7 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     indptr = np.zeros(n + 1, dtype=np.int32)  # int32 indices: scipy takes them without a copy
     np.cumsum(np.bincount(snd, minlength=n), out=indptr[1:])
     WT = sp.csr_matrix((w[order], rcv[order].astype(np.int32), indptr), shape=(n, n))
-    fp = first_passage(WT, np.flatnonzero(x), rng=gen, limit=hh)
-    new = np.flatnonzero(~x & (fp.times < hh))
+    fp = first_passage(WT, np.flatnonzero(x), rng=gen, limit=h)
+    new = np.flatnonzero(~x & (fp.times < h))
     new = new[np.argsort(fp.times[new], kind="stable")]
     return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])

@@ -761,6 +761,7 @@ class PatrolMapping:
         self.peer = np.full(n, -1, dtype=np.int64)  # host of a visitor
         self.until = np.zeros(n)  # dwell end (mode 2) or give-up time (mode 1)
         self.hosting = np.zeros(n, dtype=np.int64)  # visitors committed to this host
+        self._dwell: dict[tuple[int, int], np.ndarray] = {}
         self.t_last: float | None = None
         self.plan_: PatrolPlan | None = None
         self.completed = np.zeros((n, n), dtype=np.int64)  # finished dwells, visitor x host
@@ -813,6 +814,14 @@ class PatrolMapping:
         """Nothing to do between samples (:meth:`targets` runs the schedule at every step)."""
 
     def _dwell_point(self, i: int, j: int) -> np.ndarray:
+        # the homes do not move: each point is computed once (the schedule asks at every step)
+        key = (i, j)
+        pt = self._dwell.get(key)
+        if pt is None:
+            pt = self._dwell[key] = self._dwell_point_of(i, j)
+        return pt
+
+    def _dwell_point_of(self, i: int, j: int) -> np.ndarray:
         v = self.homes[i] - self.homes[j]
         nv = float(np.hypot(v[0], v[1]))
         u = v / nv if nv > 0 else np.array([1.0, 0.0])
@@ -831,6 +840,9 @@ class PatrolMapping:
         self.t_last = t
         if gap > 0:
             np.minimum(self.credit + self.visits * gap, self.credit_cap, out=self.credit)
+        if not self.mode.any() and not self.hosting.any() and not (self.credit >= 1.0).any():
+            # everyone at home and nothing due: what the steps below would return
+            return self.homes.copy(), ["home"] * self.n
         for i in np.flatnonzero(self.mode == 1):
             j = int(self.peer[i])
             if np.linalg.norm(P[i] - self._dwell_point(i, j)) <= self.arrive_tol:

@@ -129,7 +129,8 @@ class CosimResult:
         timings: wall-clock seconds by part: ``physics`` (the world's step: motion,
             pymunk and transmissions), ``los`` (its link layer), ``channel`` (the rate
             ledger), ``controller``, ``mapping``, ``coverage``, ``bounds``, ``observers``,
-            and ``setup`` (outside the timed broadcast phase).
+            and ``setup`` (outside the timed broadcast phase); ``cpu`` is the process's CPU
+            seconds over the broadcast phase (less noisy than wall time on a shared machine).
         complete: every robot informed.
     """
 
@@ -470,6 +471,7 @@ class CoSimulation:
             emit(world.forest_record())
 
         run_start = tick()
+        cpu_start = time.process_time()
         K = max(1, int(math.ceil(cfg.run.duration / dt - 1e-9)))
         rec_every = max(1, int(round(cfg.physics_hz / cfg.run.record_hz)))
         replan_every = max(1, int(round(cfg.physics_hz / cfg.mapping.replan_hz)))
@@ -538,6 +540,7 @@ class CoSimulation:
                 mapping.plan(t0, P, edges, omega, dt)
                 clock.s["mapping"] += tick() - t_m
                 edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
+                ledger_links = ledger_pairs = None  # the ledger's cache is per interval (its edges)
                 realised = np.zeros(rows.size)
                 seen = np.zeros(rows.size)  # realised already passed to mapping.observe
                 t_seen = t0
@@ -568,9 +571,17 @@ class CoSimulation:
                     t_x = tick()
                     lp = links.pairs
                     if lp.size and edge_code.size:
-                        codes = lp[:, 0] * n + lp[:, 1]
-                        pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
-                        realised += np.where(codes[pos] == edge_code, links.rate[pos], 0.0) * h
+                        # the link layer hands out the same state while nobody moves, and the
+                        # same pairs array while its pair list stands: reuse what depends on them
+                        if links is not ledger_links:
+                            if lp is not ledger_pairs:
+                                codes = lp[:, 0] * n + lp[:, 1]
+                                ledger_pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
+                                ledger_hit = codes[ledger_pos] == edge_code
+                                ledger_pairs = lp
+                            ledger_add = np.where(ledger_hit, links.rate[ledger_pos], 0.0) * h
+                            ledger_links = links
+                        realised += ledger_add
                     clock.s["channel"] += tick() - t_x
                     t_w = tick()
                     info = world.step()
@@ -603,8 +614,10 @@ class CoSimulation:
             t_end = max(t_end, t_now)
             informed = np.asarray(world.informed_times <= t_end, dtype=bool)
         wall = tick() - run_start
+        cpu = time.process_time() - cpu_start
         T = world.informed_times
         timings = dict(clock.s)
+        timings["cpu"] = cpu
         timings["physics"] -= timings["los"]  # the world's step runs its link layer: report it apart
         result = CosimResult(
             scenario=cfg.name, policy=self.policy_name, seed=seed, n=n, informed_times=T,
