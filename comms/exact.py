@@ -36,7 +36,7 @@ __all__ = [
 #: Largest number of uninformed nodes the exact chain accepts (2^22 = 4.2 M states, ~1 GB).
 EXACT_MAX_UNINFORMED = 22
 
-#: Default bound on the total-variation error of every transient distribution.
+#: Default bound on the total-variation error added by each propagation (one per output time).
 DEFAULT_TOL = 1e-13
 
 # Largest uniformization horizon Lambda * h taken in one Poisson series (keeps e^-x > 0).
@@ -300,7 +300,8 @@ def marginals(W, x0, t, *, tol: float = DEFAULT_TOL) -> np.ndarray:
         W: ``(n, n)`` rate matrix, ``W[i, j]`` = Poisson rate of j -> i (dense or sparse).
         x0: 0/1 vector of length ``n`` with at least one 1 (the informed nodes at t = 0).
         t: non-decreasing 1-D array of times >= 0 (repeats allowed: equal times give equal rows).
-        tol: bound on the total-variation error of each transient distribution.
+        tol: bound on the total-variation error added from one output time to the next (the
+            distribution at the ``k``-th distinct time is within ``k * tol``; docs/models.md).
 
     Returns:
         Array ``(len(t), n)``; row ``k`` holds ``Pr(X_i(t_k) = 1)``.
