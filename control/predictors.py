@@ -18,21 +18,47 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor", "onehop_q"]
+__all__ = ["PREDICTORS", "exact_predictor", "rmc_predictor", "onehop_predictor", "onehop_q", "predict_q"]
 
 
-def exact_predictor(W, x, dt, rows, cols):
-    """Exact ``q`` and Jacobian from the 2^n-state chain (:mod:`rhcast.comms.sensitivity`)."""
+#: Tail bound of the exact Jacobian's series: ``dt * 1e-9`` per entry is far below what a
+#: linearised step resolves; ``q`` itself is always summed to 1e-14.
+EXACT_JACOBIAN_TOL = 1e-9
+
+
+def exact_predictor(W, x, dt, rows, cols, nodes=None):
+    """Exact ``q`` and Jacobian from the 2^n-state chain (:mod:`rhcast.comms.sensitivity`).
+
+    ``nodes``: the rows of ``J`` wanted (default all), as in :func:`uninformed_jacobian`.
+    """
     from rhcast.comms.sensitivity import uninformed_jacobian
 
-    return uninformed_jacobian(W, x, dt, rows, cols)
+    return uninformed_jacobian(W, x, dt, rows, cols, tol=EXACT_JACOBIAN_TOL, nodes=nodes)
 
 
-def rmc_predictor(W, x, dt, rows, cols):
-    """Moment-closure upper bound on ``q`` and the Jacobian of its RK4 map."""
+def rmc_predictor(W, x, dt, rows, cols, nodes=None):
+    """Moment-closure upper bound on ``q`` and the Jacobian of its RK4 map (rows ``nodes``)."""
     from rhcast.comms.closure_sensitivity import q_upper_jacobian
 
-    return q_upper_jacobian(W, x, dt, rows, cols)
+    return q_upper_jacobian(W, x, dt, rows, cols, nodes=nodes)
+
+
+def predict_q(name: str, W, x, dt) -> np.ndarray:
+    """The predictor's ``q`` alone, by the same computation as with the Jacobian (equal bit for bit).
+
+    ``exact`` runs the forward series only (no adjoint pass); ``rmc`` the RK4 steps without
+    the tangent: a fraction of the cost of ``(q, J)``.
+    """
+    none = np.zeros(0, dtype=np.int64)
+    if name == "exact":
+        from rhcast.comms.sensitivity import uninformed_jacobian
+
+        return uninformed_jacobian(W, x, dt, none, none, tol=EXACT_JACOBIAN_TOL, nodes=none)[0]
+    if name == "rmc":
+        from rhcast.comms.closure_sensitivity import q_upper_jacobian
+
+        return q_upper_jacobian(W, x, dt, none, none)[0]
+    return onehop_q(W, x, dt)
 
 
 def onehop_q(W, x, dt) -> np.ndarray:
@@ -42,15 +68,15 @@ def onehop_q(W, x, dt) -> np.ndarray:
     return np.where(x, 0.0, np.exp(-dt * s))
 
 
-def onehop_predictor(W, x, dt, rows, cols):
-    """One-hop ``q`` and its Jacobian."""
+def onehop_predictor(W, x, dt, rows, cols, nodes=None):
+    """One-hop ``q`` and its Jacobian (rows ``nodes``, default all)."""
     x = np.asarray(x, dtype=bool)
     q = onehop_q(W, x, dt)
     J = np.zeros((x.size, len(rows)))
     e = np.arange(len(rows))
     on = x[cols] & ~x[rows]
     J[rows[on], e[on]] = -dt * q[rows[on]]
-    return q, J
+    return q, (J if nodes is None else J[np.asarray(nodes, dtype=np.int64)])
 
 
 #: Predictors by name.

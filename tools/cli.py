@@ -129,9 +129,10 @@ def models(
         say(f"wrote {write_report(report, out)}")
 
 
-@bench_app.command(help="Time the controller's steps in closed loop (exact n=15, rmc n=100, onehop).")
+@bench_app.command(help="Time the controller's steps in closed loop (paper cells: exact n=15, rmc n=100, onehop; "
+                        "moving teams of 15 and 100 with a new topology every step), with the time per phase.")
 def controller(
-    runs: Annotated[int, typer.Option(callback=in_range(ge=1), help="Closed-loop runs per case, >= 1.")] = 5,
+    runs: Annotated[int, typer.Option(callback=in_range(ge=1), help="Closed-loop runs per case, >= 1.")] = 20,
     quick: Annotated[bool, typer.Option("--quick", help="Only the first step of one run per case.")] = False,
     seed: Annotated[int, typer.Option(callback=in_range(ge=0), help="Seed of the graphs and simulator, >= 0.")] = 0,
     out: Annotated[Optional[Path], typer.Option(help="Also write every row as JSON to this file.")] = None,
@@ -168,6 +169,12 @@ from rhcast.tools.cli_sweep import BENCH_HELP, PAPER_HELP, PAPER_SHORT_HELP, ben
 app.add_typer(sweep_app, name="sweep")
 app.command("paper", help=PAPER_HELP, short_help=PAPER_SHORT_HELP)(paper_cmd)
 bench_app.command("sweep", help=BENCH_HELP)(bench_sweep_cmd)
+
+from rhcast.tools.cli_run import BENCH_HELP as COSIM_BENCH_HELP, COMPARE_HELP, RUN_HELP, bench_cosim, compare, run  # noqa: E402,E501
+
+app.command("run", help=RUN_HELP)(run)
+app.command("compare", help=COMPARE_HELP)(compare)
+bench_app.command("cosim", help=COSIM_BENCH_HELP)(bench_cosim)
 
 
 def main() -> None:
