@@ -15,6 +15,7 @@ import pytest
 import scipy.sparse as sp
 
 from rhcast.comms import exact
+from rhcast.errors import ExactLimitError
 from tests.conftest import random_rates
 
 
@@ -129,3 +130,44 @@ def test_tol_is_the_total_variation_budget_per_output_time(tol):
         if tol >= 1e-3:
             # the series really is cut at the budget: a loose tol buys a cheaper, less exact answer
             assert np.abs(err[0]) > 1e-3 * tol, name
+
+
+def test_slow_chain_uniformized_below_unit_rate():
+    """Path 0 -> 1 -> 2 at rates 0.3, 0.2 (every exit rate < 1): node 2 is hypoexponential.
+
+    ``Pr(X_2(t) = 1) = 1 - (b e^{-a t} - a e^{-b t}) / (b - a)``; the uniformisation rate is
+    0.3 here, so the jump matrix must be built with that rate and not a floor of 1.
+    """
+    a, b = 0.3, 0.2
+    W = np.array([[0.0, 0.0, 0.0], [a, 0.0, 0.0], [0.0, b, 0.0]])
+    t = np.array([0.5, 2.0, 7.0])
+    p = exact.marginals(W, [1, 0, 0], t)
+    np.testing.assert_allclose(p[:, 1], 1 - np.exp(-a * t), atol=1e-12)
+    np.testing.assert_allclose(p[:, 2], 1 - (b * np.exp(-a * t) - a * np.exp(-b * t)) / (b - a), atol=1e-12)
+
+
+def test_limit_on_uninformed_nodes_is_inclusive_and_names_the_alternatives():
+    W = np.ones((4, 4)) - np.eye(4)
+    x0 = [1, 0, 0, 0]
+    assert exact.ReachableChain.build(W, x0, max_uninformed=3).n_states == 8  # exactly at the limit
+    with pytest.raises(ExactLimitError, match=r"2\^3 states.*moment_closure"):
+        exact.ReachableChain.build(W, x0, max_uninformed=2)
+
+
+def test_chain_is_read_only_and_its_jump_matrices_are_valid_transposes():
+    W, x0 = next(graphs(7, 1))
+    n = W.shape[0]
+    chain = exact.ReachableChain.build(W, x0)
+    assert chain.n == n
+    for arr in (chain.informed, chain.free, chain.rates, chain.total):
+        assert not arr.flags.writeable
+        with pytest.raises(ValueError):
+            arr.flat[0] = arr.flat[0]
+    # P = I + Q / Lambda from the generator written state by state; PT its transpose, both
+    # well-formed CSR (column indices in range and sorted within rows)
+    Q = generator_by_definition(W, x0)
+    lam = float(np.max(-np.diag(Q)))
+    for M, ref in ((chain.P, np.eye(len(Q)) + Q / lam), (chain.PT, (np.eye(len(Q)) + Q / lam).T)):
+        M.check_format(full_check=True)
+        assert M.indices.min() >= 0 and M.indices.max() < len(Q)
+        np.testing.assert_allclose(M.toarray(), ref, rtol=1e-14, atol=1e-15)

@@ -12,7 +12,7 @@ import pytest
 import scipy.sparse as sp
 
 from rhcast.comms import exact
-from rhcast.comms._validate import as_rng, check_index, check_rates, check_real, check_times, check_x0
+from rhcast.comms._validate import as_rng, check_edges, check_index, check_rates, check_real, check_times, check_x0
 from rhcast.errors import InputError
 
 # a valid rate matrix with a self-loop entry (ignored by contract) on the diagonal
@@ -98,3 +98,51 @@ def test_check_real_bounds_are_closed_by_default():
     assert check_real(0.0, "p", low=0.0) == 0.0
     assert check_real(1.0, "p", high=1.0) == 1.0
     assert check_real(np.array(2, dtype=np.uint8), "p", low=0) == 2.0
+
+
+def test_check_index_accepts_indices_in_range_and_returns_int64():
+    for given in ([2, 0, 1], np.array([0, 2], dtype=np.int8), np.array([1], dtype=np.uint16)):
+        got = check_index(given, "nodes", 3)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, np.asarray(given, dtype=np.int64))
+    np.testing.assert_array_equal(check_index([0, 2], "nodes", 3), [0, 2])  # both ends of [0, n)
+    empty = check_index([], "nodes", 3)
+    assert empty.dtype == np.int64 and empty.shape == (0,)
+
+
+@pytest.mark.parametrize(
+    "given, match",
+    [
+        (np.zeros((2, 2), dtype=int), r"nodes must be a 1-D integer array of node indices; got shape \(2, 2\)"),
+        ([0.0, 1.0], "nodes must hold integer node indices; got dtype float64"),
+        ([True, False], "nodes must hold integer node indices; got dtype bool"),
+        ([-1, 2], r"nodes must hold node indices in \[0, n\) with n = 3; got values in \[-1, 2\]"),
+        ([0, 3], r"nodes must hold node indices in \[0, n\) with n = 3; got values in \[0, 3\]"),
+    ],
+)
+def test_check_index_rejects_what_is_not_a_node_index(given, match):
+    with pytest.raises(InputError, match=match):
+        check_index(given, "nodes", 3)
+
+
+def test_check_edges_pairs_rows_with_cols_and_refuses_self_loops():
+    r, c = check_edges([1, 2, 0], [0, 1, 2], 3)
+    np.testing.assert_array_equal(r, [1, 2, 0])
+    np.testing.assert_array_equal(c, [0, 1, 2])
+    assert r.dtype == c.dtype == np.int64
+    with pytest.raises(InputError, match="rows and cols must have the same length .*; got 2 and 1"):
+        check_edges([1, 2], [0], 3)
+    with pytest.raises(InputError, match=r"must not describe self-loops .*rows\[1\] = cols\[1\] = 2"):
+        check_edges([1, 2, 2], [0, 2, 2], 3)
+    with pytest.raises(InputError, match="cols must hold node indices"):
+        check_edges([1], [5], 3)
+    with pytest.raises(InputError, match="rows must hold node indices"):
+        check_edges([5], [1], 3)
+
+
+def test_as_rng_seeds_reproducibly():
+    assert as_rng(5).random() == np.random.default_rng(5).random()
+    seq = np.random.SeedSequence(11)
+    assert as_rng(seq).random() == np.random.default_rng(np.random.SeedSequence(11)).random()
+    g = np.random.default_rng(3)
+    assert as_rng(g) is g

@@ -15,7 +15,8 @@ Subcommands:
 - ``run TARGET... [--tests PATH...] [--max-children N] [--survivors]``: TARGET is a file
   (``comms/exact.py``) or a package folder (``comms``); all targets must lie in one package.
   Only the mutants of the named files are run (all of them, again, each time; results of
-  other files are kept); ``--survivors`` re-runs only the ones that survived last time (and new ones).
+  other files are kept); ``--survivors`` re-runs only the ones that survived last time (and new ones),
+  ``--not-run`` only the ones never run (to resume a stopped run).
 - ``summary PACKAGE``: per file, the number of mutants, killed, survived and untested.
 - ``results PACKAGE [--all]``: mutmut's list of surviving (``--all``: every) mutant.
 - ``show PACKAGE MUTANT``: the diff of one mutant.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import filecmp
+import fnmatch
 import json
 import os
 import shutil
@@ -153,26 +155,71 @@ def _mutmut() -> str:
     return found
 
 
-def _results(stage: Path) -> dict[str, dict[str, int | None]]:
-    """Per mutated file (repository path), mutmut's exit code of every mutant (0 = survived)."""
-    out = {}
+def _function_of(mutant: str) -> str:
+    """``rhcast.comms.exact.xǁReachableChainǁbuild__mutmut_16`` -> ``xǁReachableChainǁbuild``."""
+    return mutant.rsplit("__mutmut_", 1)[0].rsplit(".", 1)[1]
+
+
+def _metas(stage: Path):
+    """``(repository path, meta)`` of every mutated file: mutmut's exit codes and function hashes."""
     for meta in sorted((stage / "mutants" / ROOT_PACKAGE).rglob("*.py.meta")):
-        codes = json.loads(meta.read_text(encoding="utf-8"))["exit_code_by_key"]
-        if codes:
+        data = json.loads(meta.read_text(encoding="utf-8"))
+        if data["exit_code_by_key"]:
             rel = meta.relative_to(stage / "mutants" / ROOT_PACKAGE).with_suffix("")
             sub, *rest = rel.parts
-            out[str(Path(_folders()[sub], *rest))] = codes
+            yield str(Path(_folders()[sub], *rest)), data
+
+
+def _record(stage: Path, tests: list[str] | None = None) -> None:
+    """Copy mutmut's verdicts into ``ledger.json``, keyed by mutant, with the function's hash.
+
+    mutmut forgets every verdict when its test selection changes (a different ``--tests``),
+    so the verdicts are kept here: a verdict counts while its function's source is unchanged.
+    """
+    path = stage / "ledger.json"
+    ledger = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    for _, data in _metas(stage):
+        hashes = data["hash_by_function_name"]
+        for name, code in data["exit_code_by_key"].items():
+            if code is not None:
+                entry = {"code": code, "hash": hashes.get(_function_of(name))}
+                old = ledger.get(name)
+                if old and old.get("hash") == entry["hash"] and old.get("code") == code:
+                    continue
+                entry["tests"] = tests if tests is not None else (old or {}).get("tests")
+                ledger[name] = entry
+    path.write_text(json.dumps(ledger, indent=0, sort_keys=True, ensure_ascii=False), encoding="utf-8")
+
+
+def _results(stage: Path) -> dict[str, dict[str, int | None]]:
+    """Per mutated file (repository path), the exit code of every mutant (0 = survived, None = not run).
+
+    From the ledger where the function is unchanged since the verdict, else from mutmut.
+    """
+    path = stage / "ledger.json"
+    ledger = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    out = {}
+    for rel, data in _metas(stage):
+        hashes = data["hash_by_function_name"]
+        codes = {}
+        for name, code in data["exit_code_by_key"].items():
+            entry = ledger.get(name)
+            if code is None and entry and entry["hash"] == hashes.get(_function_of(name)):
+                code = entry["code"]
+            codes[name] = code
+        out[rel] = codes
     return out
 
 
 def _summary(stage: Path) -> str:
-    # exit codes as mutmut reads them (mutmut.stats.status_by_exit_code)
-    killed = {1, 3, 24, -24, 36, 152, 255, 37}
-    lines = [f"{'file':34} {'mutants':>8} {'killed':>7} {'survived':>9} {'no tests':>9} {'not run':>8}"]
+    # exit codes as mutmut reads them (mutmut.stats.status_by_exit_code); a timeout is a
+    # mutant whose tests ran over their CPU limit (a runaway loop): caught, counted apart
+    killed, timeout = {1, 3, 37}, {24, -24, 36, 152, 255}
+    lines = [f"{'file':34} {'mutants':>8} {'killed':>7} {'timeout':>8} {'survived':>9} {'no tests':>9} {'not run':>8}"]
     for path, codes in _results(stage).items():
         v = list(codes.values())
-        lines.append(f"{path:34} {len(v):8d} {sum(c in killed for c in v):7d} {v.count(0):9d} "
-                     f"{sum(c in (5, 33) for c in v):9d} {v.count(None):8d}")
+        lines.append(f"{path:34} {len(v):8d} {sum(c in killed for c in v):7d} {sum(c in timeout for c in v):8d} "
+                     f"{v.count(0):9d} {sum(c in (5, 33) for c in v):9d} {v.count(None):8d}")
     return "\n".join(lines)
 
 
@@ -194,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--tests", nargs="+", default=[], metavar="PATH", help="test files (default tests/<package>)")
     run.add_argument("--max-children", type=int, default=1, help="parallel mutmut workers (default 1)")
     run.add_argument("--survivors", action="store_true", help="re-run only surviving and not yet run mutants")
+    run.add_argument("--not-run", action="store_true", help="run only the mutants not run yet (resume a stopped run)")
+    run.add_argument("--mutants", nargs="+", default=[], metavar="GLOB",
+                     help="only mutants whose name matches a glob (e.g. '*ǁ_finish__mutmut_*')")
     summ = sub.add_parser("summary", help="count mutants per file")
     summ.add_argument("package")
     res = sub.add_parser("results", help="list surviving mutants")
@@ -206,15 +256,28 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.command == "run":
         package, patterns = _resolve(args.targets)
+        if (STAGE_ROOT / package / "mutants").exists():
+            _record(STAGE_ROOT / package)  # before mutmut resets them for a new test selection
         stage = _stage(package, args.tests)
-        if args.survivors:
+        if args.survivors or args.not_run:
+            wanted = (None,) if args.not_run else (0, None)
             prefixes = tuple(p.removesuffix("*") for p in patterns) or ("",)
             patterns = [name for codes in _results(stage).values() for name, code in codes.items()
-                        if code in (0, None) and name.startswith(prefixes)]
+                        if code in wanted and name.startswith(prefixes)]
             if not patterns:
                 print("no surviving mutants to re-run")
                 return 0
-        return _call(stage, ["run", "--max-children", str(args.max_children), *patterns])
+        if args.mutants:
+            if args.survivors or args.not_run:
+                patterns = [p for p in patterns if any(fnmatch.fnmatch(p, m) for m in args.mutants)]
+            else:
+                patterns = list(args.mutants)  # mutmut matches the globs itself
+            if not patterns:
+                print("no mutants match --mutants")
+                return 0
+        code = _call(stage, ["run", "--max-children", str(args.max_children), *patterns])
+        _record(stage, args.tests or [f"tests/{package}"])
+        return code
     stage = STAGE_ROOT / _resolve([args.package])[0]
     if not (stage / "mutants").exists():
         sys.exit(f"no mutmut run for {args.package!r} yet: run `tools/dev/mutation.py run {args.package}` first")
