@@ -1,0 +1,128 @@
+"""Controller properties that mutation testing found unpinned (docs/testing.md).
+
+Fallback decisions, ``reset`` on a grown superset and Broyden's secant update, each
+checked against a definition written here or in ``tests/control/oracle.py``: the exact
+chain's ``q``, targets from ``x``, ``r`` and ``dt``, a fresh controller's decision, and the
+secant equation ``J_new s = dq``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rhcast.control import RecedingHorizonController, Topology
+from tests.control import oracle
+
+#: 0 - 1 - 2 - 3 - 4 path plus the chord 0 - 2 (undirected)
+A5 = np.zeros((5, 5))
+for i, j in [(0, 1), (1, 2), (2, 3), (3, 4), (0, 2)]:
+    A5[i, j] = A5[j, i] = 1.0
+R, DT, MU = 0.22, 1.0, 2.0
+
+
+def _fail_solves(monkeypatch):
+    import rhcast.control._qp as qp
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("injected failure")
+
+    monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_solver_failure_decision_is_judged_by_the_predictor_at_the_auxiliary_law(monkeypatch, predictor):
+    _fail_solves(monkeypatch)
+    r = 0.5  # targets e^{-0.5} = 0.61: nodes 3 and 4 miss them under the auxiliary law
+    ctrl = RecedingHorizonController(A5, mu=MU, r=r, dt=DT, predictor=predictor)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.iterations == 1  # the one solve that failed
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    # q, slack and target of the auxiliary rates, recomputed from their definitions
+    oracle.check_decision(d, x, A=A5, mu=MU, r=r, dt=DT, omega_min=0.0, predictor=predictor, kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol)
+    assert d.slack > 0.1
+
+
+def test_predictor_failure_falls_back_with_the_worst_case_q(monkeypatch):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("injected")
+
+    monkeypatch.setattr(ctrl._fixed, "predict", broken)
+    x = np.array([1, 1, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.iterations == 0 and "injected" in d.message
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    # no prediction: every uninformed node counts as staying uninformed (q = 1)
+    np.testing.assert_array_equal(d.q, np.where(x, 0.0, 1.0))
+    b = oracle.targets(x, R, DT, "per-node")
+    assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
+
+
+def _topology(n, links, cap):
+    rows = [i for i, j in links] + [j for i, j in links]
+    cols = [j for i, j in links] + [i for i, j in links]
+    return Topology(n=n, rows=np.array(rows), cols=np.array(cols), omega_max=np.full(len(rows), cap))
+
+
+def test_reset_returns_to_the_initial_superset_and_reproduces_a_fresh_controller():
+    path = np.zeros((5, 5))
+    for k in range(4):
+        path[k, k + 1] = path[k + 1, k] = 1.0
+    kwargs = dict(mu=MU, r=R, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    T_path = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4)], 1.5)
+    T_grow = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4), (0, 3)], 1.5)  # 0 - 3 is outside the superset
+
+    used = RecedingHorizonController(path, **kwargs)
+    initial = used.superset_edges.copy()
+    used.decide(0.0, x, topology=T_path)
+    used.decide(1.0, x, topology=T_grow)
+    assert len(used.superset_edges) > len(initial)
+    used.reset()
+    np.testing.assert_array_equal(used.superset_edges, initial)
+
+    fresh = RecedingHorizonController(path, **kwargs)
+    for t, T in ((0.0, T_path), (1.0, T_grow), (2.0, T_path)):
+        a, b = used.decide(t, x, topology=T), fresh.decide(t, x, topology=T)
+        np.testing.assert_array_equal(a.edges, b.edges)
+        np.testing.assert_array_equal(a.omega, b.omega)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+    # the fixed graph too: reset forgets its warm start
+    used.reset()
+    fresh = RecedingHorizonController(path, **kwargs)
+    used.decide(0.0, x)
+    used.reset()
+    np.testing.assert_array_equal(used.decide(0.0, x).omega, fresh.decide(0.0, x).omega)
+
+
+@pytest.mark.parametrize("constraint", ["per-node", "network"])
+def test_broyden_update_meets_the_secant_equation_on_its_pattern(constraint):
+    """Schubert's update: ``J_new s = dq`` on every modelled row, zero stays zero off the pattern,
+    and the change of each row is a multiple of ``s`` restricted to the row's pattern."""
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", constraint=constraint,
+                                     jacobian_hops=1)
+    prog, bud = ctrl._fixed, ctrl.budget
+    x = np.array([1, 0, 0, 1, 0], dtype=bool)
+    mask, rows = ctrl._model_rows(prog, bud, x)
+    rng = np.random.default_rng(0)
+    E = bud.n_edges
+    Jm = np.where(mask, rng.normal(size=(rows.size, E)), 0.0)
+    s = rng.normal(size=E)
+    dq = rng.normal(size=5)
+    new = ctrl._broyden(Jm, mask, rows, s, dq, x)
+    target = dq[rows] if constraint == "per-node" else np.array([dq[~x].sum()])
+    np.testing.assert_allclose(new @ s, target, rtol=1e-12, atol=1e-12)
+    assert np.all(new[~mask] == 0.0)
+    for k in range(rows.size):
+        S = np.where(mask[k], s, 0.0)
+        change = new[k] - Jm[k]
+        c = change @ S / (S @ S)
+        np.testing.assert_allclose(change, c * S, atol=1e-12)
+    # a step that moves no edge of a row leaves that row alone
+    s0 = np.where(mask[0], 0.0, s)
+    new0 = ctrl._broyden(Jm, mask, rows, s0, dq, x)
+    np.testing.assert_array_equal(new0[0], Jm[0])
