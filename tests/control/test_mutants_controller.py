@@ -126,3 +126,55 @@ def test_broyden_update_meets_the_secant_equation_on_its_pattern(constraint):
     s0 = np.where(mask[0], 0.0, s)
     new0 = ctrl._broyden(Jm, mask, rows, s0, dq, x)
     np.testing.assert_array_equal(new0[0], Jm[0])
+
+
+def _fd_jacobian(bud, omega, x, dt, h=1e-6):
+    """Finite differences of the exact chain's ``q`` over every edge rate (forward at 0)."""
+    J = np.zeros((bud.n, bud.n_edges))
+    for e in range(bud.n_edges):
+        up, down = omega.copy(), omega.copy()
+        up[e] += h
+        down[e] = max(omega[e] - h, 0.0)
+        J[:, e] = (oracle.exact_q(bud.to_matrix(up), x, dt) - oracle.exact_q(bud.to_matrix(down), x, dt)) / (
+            up[e] - down[e])
+    return J
+
+
+@pytest.mark.parametrize("constraint", ["per-node", "network"])
+@pytest.mark.parametrize("zeros", [False, True])
+def test_linearisation_is_the_exact_chain_and_its_derivative_at_the_centre(constraint, zeros):
+    """``q`` and ``J`` of the exact predictor against the chain and its finite differences; the
+    model rows reproduce ``q - b`` at their centre and the model violation is ``sum max(row, 0)``.
+
+    With ``zeros`` some rates are 0, so only part of the network can be informed within the
+    horizon and the predictor computes the Jacobian on the reachable part only."""
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", constraint=constraint,
+                                     jacobian_hops=None)
+    prog, bud = ctrl._fixed, ctrl.budget
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    omega = bud.even_split()
+    if zeros:
+        W = bud.to_matrix(omega)
+        W[3, 2] = 0.0  # 2 -> 3 off: nodes 3 and 4 cannot be informed at these rates
+        W[1, 0] = 0.0
+        omega = W[bud.rows, bud.cols]
+    q, J = prog.predict(bud, omega, x)
+    np.testing.assert_allclose(q, oracle.exact_q(bud.to_matrix(omega), x, DT), atol=oracle.Q_TOL)
+    np.testing.assert_allclose(J, _fd_jacobian(bud, omega, x, DT), atol=1e-6)
+    if zeros:  # edges out of nodes that cannot be informed within the horizon: exactly 0
+        assert np.all(J[:, np.isin(bud.cols, [3, 4])] == 0.0)
+
+    b = oracle.targets(x, R, DT, constraint)
+    mask, rows = ctrl._model_rows(prog, bud, x)
+    Jm = ctrl._model_jacobian(J, x, mask, rows)
+    lin = ctrl._linearization(omega, q, Jm, x, b, rows)
+    q_ex = oracle.exact_q(bud.to_matrix(omega), x, DT)
+    want = (q_ex - b)[~x] if constraint == "per-node" else np.array([q_ex.sum() - b[0]])
+    np.testing.assert_allclose(lin.value(omega), want, atol=oracle.Q_TOL)
+    np.testing.assert_allclose(ctrl._row_values(q, b, x, rows), want, atol=oracle.Q_TOL)
+    want_J = J[~x] if constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
+    np.testing.assert_allclose(Jm, want_J, atol=1e-15)
+    w = omega + np.random.default_rng(1).normal(scale=0.3, size=omega.size)
+    rows_at_w = want + want_J @ (w - omega)
+    np.testing.assert_allclose(lin.value(w), rows_at_w, atol=1e-12)
+    assert ctrl._model_violation(lin, w) == pytest.approx(np.maximum(rows_at_w, 0.0).sum(), abs=1e-12)
