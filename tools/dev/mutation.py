@@ -15,10 +15,14 @@ Subcommands:
 - ``run TARGET... [--tests PATH...] [--max-children N] [--survivors]``: TARGET is a file
   (``comms/exact.py``) or a package folder (``comms``); all targets must lie in one package.
   Only the mutants of the named files are run (all of them, again, each time; results of
-  other files are kept); ``--survivors`` re-runs only the ones that survived last time (and new ones),
-  ``--not-run`` only the ones never run (to resume a stopped run).
+  other files are kept); ``--survivors`` re-runs only the ones that survived (or had no test)
+  so far, with the ``--tests`` given now (a survivor that survives the new selection too
+  survives their union); ``--not-run`` only the ones never run (to resume a stopped run);
+  ``--mutants GLOB...`` narrows any of these to mutant names matching a glob.
 - ``summary PACKAGE``: per file, the number of mutants, killed, survived and untested.
 - ``results PACKAGE [--all]``: mutmut's list of surviving (``--all``: every) mutant.
+- ``survivors PACKAGE``: every surviving mutant as ``file:line``, name, the original and the
+  mutated line (tab-separated; the line is the first changed one in the repository's file).
 - ``show PACKAGE MUTANT``: the diff of one mutant.
 
 mutmut is a developer tool and not a dependency: ``.venv/bin/pip install 'mutmut>=3.3'``.
@@ -27,6 +31,8 @@ mutmut is a developer tool and not a dependency: ``.venv/bin/pip install 'mutmut
 from __future__ import annotations
 
 import argparse
+import ast
+import difflib
 import filecmp
 import fnmatch
 import json
@@ -211,6 +217,54 @@ def _results(stage: Path) -> dict[str, dict[str, int | None]]:
     return out
 
 
+def _function_sources(path: Path, *, raw: bool = False) -> dict[str, tuple[int, list[str]]]:
+    """Every function of a file as ``name -> (first line, source lines)``.
+
+    Named as mutmut names them (``x_name``, methods ``xǁClassǁname``), or as written (``raw``:
+    mutmut's copy already holds them under those names).
+    """
+    text = path.read_text(encoding="utf-8")
+    lines = text.splitlines()
+    out = {}
+    tree = ast.parse(text)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            for item in node.body:
+                if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    key = item.name if raw else f"xǁ{node.name}ǁ{item.name}"
+                    out[key] = (item.lineno, lines[item.lineno - 1 : item.end_lineno])
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            out[node.name if raw else f"x_{node.name}"] = (node.lineno, lines[node.lineno - 1 : node.end_lineno])
+    return out
+
+
+def _survivor_lines(stage: Path, codes_wanted=(0,)) -> list[str]:
+    """``file:line  old -> new`` for every mutant with one of ``codes_wanted``, from mutmut's copy."""
+    rows = []
+    for rel, codes in _results(stage).items():
+        names = [n for n, c in codes.items() if c in codes_wanted]
+        if not names:
+            continue
+        sub, *rest = Path(rel).parts
+        pkg_rel = Path(ROOT_PACKAGE, {f: s for s, f in _folders().items()}[sub], *rest)
+        mutated = _function_sources(stage / "mutants" / pkg_rel, raw=True)
+        original = _function_sources(stage / pkg_rel)
+        for name in sorted(names, key=lambda n: (n.rsplit("__mutmut_", 1)[0], int(n.rsplit("_", 1)[1]))):
+            func = _function_of(name)
+            short = name.rsplit(".", 1)[1]
+            start, orig = original[func]
+            _, orig_m = mutated[f"{func}__mutmut_orig"] if f"{func}__mutmut_orig" in mutated else (0, [])
+            _, mut = mutated[short] if short in mutated else (0, [])
+            diff = [d for d in difflib.ndiff(orig_m[1:], mut[1:]) if d[:2] in ("- ", "+ ")]
+            old = [d[2:].strip() for d in diff if d.startswith("- ")]
+            new = [d[2:].strip() for d in diff if d.startswith("+ ")]
+            offset = next((k for k, line in enumerate(orig_m[1:]) if old and line.strip() == old[0]), None)
+            line = start + 1 + offset if offset is not None else start
+            rows.append(f"{rel}:{line}\t{short}\t{' / '.join(old)}\t{' / '.join(new)}")
+    return rows
+
+
 def _summary(stage: Path) -> str:
     # exit codes as mutmut reads them (mutmut.stats.status_by_exit_code); a timeout is a
     # mutant whose tests ran over their CPU limit (a runaway loop): caught, counted apart
@@ -240,7 +294,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("targets", nargs="+", metavar="TARGET")
     run.add_argument("--tests", nargs="+", default=[], metavar="PATH", help="test files (default tests/<package>)")
     run.add_argument("--max-children", type=int, default=1, help="parallel mutmut workers (default 1)")
-    run.add_argument("--survivors", action="store_true", help="re-run only surviving and not yet run mutants")
+    run.add_argument("--survivors", action="store_true",
+                     help="re-run only the mutants that survived (or had no tests) with the given --tests")
     run.add_argument("--not-run", action="store_true", help="run only the mutants not run yet (resume a stopped run)")
     run.add_argument("--mutants", nargs="+", default=[], metavar="GLOB",
                      help="only mutants whose name matches a glob (e.g. '*ǁ_finish__mutmut_*')")
@@ -249,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
     res = sub.add_parser("results", help="list surviving mutants")
     res.add_argument("package")
     res.add_argument("--all", action="store_true", help="list killed mutants too")
+    surv = sub.add_parser("survivors", help="surviving mutants as file:line, name, old line, new line (TSV)")
+    surv.add_argument("package")
     show = sub.add_parser("show", help="show one mutant's diff")
     show.add_argument("package")
     show.add_argument("mutant")
@@ -260,7 +317,9 @@ def main(argv: list[str] | None = None) -> int:
             _record(STAGE_ROOT / package)  # before mutmut resets them for a new test selection
         stage = _stage(package, args.tests)
         if args.survivors or args.not_run:
-            wanted = (None,) if args.not_run else (0, None)
+            wanted = {None} if args.not_run else set()
+            if args.survivors:
+                wanted |= {0, 5, 33}  # survived, or no test called the function
             prefixes = tuple(p.removesuffix("*") for p in patterns) or ("",)
             patterns = [name for codes in _results(stage).values() for name, code in codes.items()
                         if code in wanted and name.startswith(prefixes)]
@@ -283,6 +342,9 @@ def main(argv: list[str] | None = None) -> int:
         sys.exit(f"no mutmut run for {args.package!r} yet: run `tools/dev/mutation.py run {args.package}` first")
     if args.command == "summary":
         print(_summary(stage))
+        return 0
+    if args.command == "survivors":
+        print("\n".join(_survivor_lines(stage)))
         return 0
     if args.command == "results":
         return _call(stage, ["results", *(["--all", "true"] if args.all else [])])
