@@ -73,3 +73,41 @@ def test_expected_informed_bounds_are_node_sums_with_the_same_integrator():
     np.testing.assert_array_equal(lo, blo.sum(axis=1))
     np.testing.assert_array_equal(up, bup.sum(axis=1))
     assert not np.array_equal(up, moment_closure.bounds(W, x0, t)[1].sum(axis=1))
+
+
+def closure_rhs_by_definition(W: np.ndarray):
+    """The closure's equations (docs/models.md) written edge by edge, ``y = [ui, li, un, ln]``."""
+    n = W.shape[0]
+    edges = [(i, j, W[i, j]) for i in range(n) for j in range(n) if i != j and W[i, j] > 0]
+
+    def f(t, y):
+        ui, li, un, ln = np.clip(y, 0.0, 1.0).reshape(4, n)
+        d = np.zeros((4, n))
+        for i, j, w in edges:
+            d[0, i] += w * min(1 - ui[i], un[i], ui[j])
+            d[1, i] += w * max(0.0, max(1 - li[i], ln[i]) + li[j] - 1)
+            d[2, i] -= w * max(0.0, un[i] + li[j] - 1)
+            d[3, i] -= w * min(ln[i], ui[j])
+        return d.ravel()
+
+    return f
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_integrator_solves_the_closure_equations_written_out(seed):
+    from scipy.integrate import solve_ivp
+
+    rng = np.random.default_rng(seed)
+    n = 6
+    W = random_rates(rng, n, 0.6) * rng.uniform(0.3, 3.0, size=(n, n))
+    x0 = (rng.random(n) < 0.3).astype(int)
+    x0[0] = 1
+    t = np.array([0.2, 0.7, 1.5, 3.0])
+    y0 = np.concatenate([x0, x0, 1 - x0, 1 - x0]).astype(float)
+    # many small steps through the kinks: accurate to ~1e-9 against every method's 1e-6
+    ref = solve_ivp(closure_rhs_by_definition(W), (0.0, t[-1]), y0, method="DOP853", t_eval=t, rtol=1e-11,
+                    atol=1e-13, max_step=0.01).y.T
+    for method in moment_closure.METHODS:
+        sol = moment_closure.solve(W, x0, t, method=method)
+        got = np.hstack([sol.ui, sol.li, sol.un, sol.ln])
+        np.testing.assert_allclose(got, np.clip(ref, 0, 1), atol=2e-6, err_msg=method)
