@@ -178,3 +178,25 @@ def test_linearisation_is_the_exact_chain_and_its_derivative_at_the_centre(const
     rows_at_w = want + want_J @ (w - omega)
     np.testing.assert_allclose(lin.value(w), rows_at_w, atol=1e-12)
     assert ctrl._model_violation(lin, w) == pytest.approx(np.maximum(rows_at_w, 0.0).sum(), abs=1e-12)
+
+
+def test_a_repeated_step_is_reused_only_under_the_same_caps():
+    """A step that SCP left at its first solve is reused for the same state and warm start,
+    but not once the topology's caps change: a looser cap on the source's link lets its rate
+    grow past the old cap (the old rates stay feasible, so the warm start is the same)."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=1.0, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    rows, cols = np.array([1, 0, 2, 1]), np.array([0, 1, 1, 2])  # 0 -> 1, 1 -> 0, 1 -> 2, 2 -> 1
+
+    def caps(c01):
+        return Topology(n=3, rows=rows, cols=cols, omega_max=np.array([c01, MU, MU, MU]))
+
+    ctrl.decide(0.0, x, topology=caps(0.3))
+    d_tight = ctrl.decide(1.0, x, topology=caps(0.3))  # from its own result: converges at once
+    assert d_tight.iterations == 1 and d_tight.message == "converged"
+    assert d_tight.W[1, 0] == pytest.approx(0.3)
+    d_loose = ctrl.decide(2.0, x, topology=caps(MU))
+    assert d_loose.W[1, 0] > 0.3 + 0.1
+    assert d_loose.slack < d_tight.slack - 0.01
