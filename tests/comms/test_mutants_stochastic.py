@@ -51,3 +51,49 @@ def test_sampled_simulator_refuses_a_bad_t_max(t_max):
 def test_sampled_simulator_accepts_a_horizon_below_one():
     run = stochastic.simulate_sampled(_constant, X0, dt=0.1, t_max=0.5, rng=0)
     assert np.all(run.informed_times[np.isfinite(run.informed_times)] <= 0.5)
+
+
+def test_sampled_informed_times_are_exponential_for_a_constant_two_node_policy():
+    """0 -> 1 at rate a held over every period: T_1 ~ Exp(a), T_0 = 0 (mean within 4 SE)."""
+    a, dt = 1.3, 0.4
+    W2 = np.array([[0.0, 0.0], [a, 0.0]])
+    gen = np.random.default_rng(2024)
+    times = []
+    for _ in range(400):
+        run = stochastic.simulate_sampled(lambda t, x: W2, [1, 0], dt=dt, t_max=60.0, rng=gen)
+        assert run.status == "complete" and run.informed_times[0] == 0.0
+        assert run.n_events == 1 and run.n_decisions == run.sample_times.size
+        # informed within the period that started at the last sample time
+        assert run.sample_times[-1] <= run.informed_times[1] < run.sample_times[-1] + dt
+        times.append(run.informed_times[1])
+    times = np.array(times)
+    se = times.std(ddof=1) / np.sqrt(times.size)
+    assert abs(times.mean() - 1 / a) < 4 * se
+
+
+def test_sampled_run_stops_at_a_t_max_between_sample_times():
+    run = stochastic.simulate_sampled(lambda t, x: 50 * W, X0, dt=0.1, t_max=0.03, rng=5)
+    informed = np.isfinite(run.informed_times)
+    assert np.all(run.informed_times[informed] < 0.03)  # nothing after t_max, however fast
+    assert run.status == ("complete" if informed.all() else "t_max")
+    slow = stochastic.simulate_sampled(lambda t, x: 1e-9 * W, X0, dt=0.1, t_max=0.35, rng=5)
+    assert slow.status == "t_max"
+    np.testing.assert_allclose(slow.sample_times, [0.0, 0.1, 0.2, 0.3])
+
+
+def test_sampled_run_times_its_policy_within_the_call():
+    import time
+
+    start = time.perf_counter()
+    run = stochastic.simulate_sampled(_constant, X0, dt=0.5, t_max=50.0, rng=1)
+    elapsed = time.perf_counter() - start
+    assert 0.0 <= run.policy_seconds <= elapsed
+
+
+def test_sampled_run_names_a_bad_state_and_a_bad_policy_result():
+    with pytest.raises(InputError, match=r"x0 must be a 1-D 0/1 vector; got shape \(1, 3\)"):
+        stochastic.simulate_sampled(_constant, [X0], dt=0.5, t_max=5.0, rng=0)
+    with pytest.raises(InputError, match="W returned by policy must be 3 x 3; got 2 x 2"):
+        stochastic.simulate_sampled(lambda t, x: np.zeros((2, 2)), X0, dt=0.5, t_max=5.0, rng=0)
+    with pytest.raises(InputError, match="W returned by policy must hold non-negative rates"):
+        stochastic.simulate_sampled(lambda t, x: -W, X0, dt=0.5, t_max=5.0, rng=0)
