@@ -40,6 +40,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -169,7 +170,14 @@ def _function_of(mutant: str) -> str:
 def _metas(stage: Path):
     """``(repository path, meta)`` of every mutated file: mutmut's exit codes and function hashes."""
     for meta in sorted((stage / "mutants" / ROOT_PACKAGE).rglob("*.py.meta")):
-        data = json.loads(meta.read_text(encoding="utf-8"))
+        for attempt in range(20):
+            try:
+                data = json.loads(meta.read_text(encoding="utf-8"))
+                break
+            except json.JSONDecodeError:  # mutmut is rewriting it (a run in progress)
+                time.sleep(0.1)
+        else:
+            raise RuntimeError(f"cannot read {meta}")
         if data["exit_code_by_key"]:
             rel = meta.relative_to(stage / "mutants" / ROOT_PACKAGE).with_suffix("")
             sub, *rest = rel.parts
