@@ -200,3 +200,31 @@ def test_a_repeated_step_is_reused_only_under_the_same_caps():
     d_loose = ctrl.decide(2.0, x, topology=caps(MU))
     assert d_loose.W[1, 0] > 0.3 + 0.1
     assert d_loose.slack < d_tight.slack - 0.01
+
+
+def test_optimal_means_violation_at_most_feas_tol_even_when_it_is_zero():
+    # complete graph, every node adjacent to the source: the even split meets every target,
+    # so the violation is exactly 0 and feas_tol = 0 still calls the step optimal
+    n = 4
+    A = np.ones((n, n)) - np.eye(n)
+    ctrl = RecedingHorizonController(A, mu=MU, r=R, dt=DT, predictor="exact", feas_tol=0.0)
+    x = np.eye(n, dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert d.slack == 0.0 and d.status == "optimal"
+    assert isinstance(d.solve_time, float) and d.solve_time >= 0.0
+    done = ctrl.decide(1.0, np.ones(n, dtype=bool))
+    assert done.status == "optimal" and done.slack == 0.0 and np.all(done.q == 0.0)
+
+
+def test_unreachable_nodes_follow_the_links_that_may_carry_a_rate():
+    """On a topology, a node whose every candidate link is capped at 0 cannot be informed."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=R, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    T = Topology(n=3, rows=np.array([1, 0, 2, 1]), cols=np.array([0, 1, 1, 2]),
+                 omega_max=np.array([MU, MU, 0.0, 0.0]))  # the 1 - 2 link is listed but off
+    d = ctrl.decide(0.0, x, topology=T)
+    assert d.unreachable == (2,)
+    assert d.status == "relaxed" and d.W[2, 1] == 0.0 and d.q[2] == pytest.approx(1.0, abs=1e-12)
+    assert ctrl.decide(0.0, x).unreachable == ()  # the fixed graph links 1 - 2
