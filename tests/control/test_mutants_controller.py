@@ -8,10 +8,12 @@ secant equation ``J_new s = dq``.
 
 from __future__ import annotations
 
+import networkx as nx
 import numpy as np
 import pytest
 
 from rhcast.control import RecedingHorizonController, Topology
+from rhcast.control._program import hop_mask
 from tests.control import oracle
 
 #: 0 - 1 - 2 - 3 - 4 path plus the chord 0 - 2 (undirected)
@@ -228,3 +230,55 @@ def test_unreachable_nodes_follow_the_links_that_may_carry_a_rate():
     assert d.unreachable == (2,)
     assert d.status == "relaxed" and d.W[2, 1] == 0.0 and d.q[2] == pytest.approx(1.0, abs=1e-12)
     assert ctrl.decide(0.0, x).unreachable == ()  # the fixed graph links 1 - 2
+
+
+def hop_mask_by_definition(n, rows, cols, hops, on):
+    """``(i, e)`` kept when the receiver of ``e`` reaches ``i`` in at most ``hops - 1`` hops along ``on``."""
+    G = nx.DiGraph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from((int(cols[e]), int(rows[e])) for e in np.flatnonzero(on))  # j -> i
+    dist = dict(nx.all_pairs_shortest_path_length(G))
+    out = np.zeros((n, rows.size), dtype=bool)
+    for e in range(rows.size):
+        for i, d in dist[int(rows[e])].items():
+            out[i, e] = d <= hops - 1
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hop_mask_is_the_hop_distance_along_the_given_edges(seed):
+    rng = np.random.default_rng(seed)
+    n = 7
+    A = rng.random((n, n)) < 0.35
+    np.fill_diagonal(A, False)
+    rows, cols = np.nonzero(A)
+    on = rng.random(rows.size) < 0.7
+    for hops in (1, 2, 3):
+        m = hop_mask(n, rows, cols, hops, on)
+        assert m.dtype == bool
+        np.testing.assert_array_equal(m, hop_mask_by_definition(n, rows, cols, hops, on))
+        np.testing.assert_array_equal(hop_mask(n, rows, cols, hops),
+                                      hop_mask_by_definition(n, rows, cols, hops, np.ones(rows.size, bool)))
+    dense = hop_mask(n, rows, cols, None)
+    assert dense.dtype == bool and dense.shape == (n, rows.size) and dense.all()
+
+
+def test_pattern_mask_counts_hops_along_the_links_that_may_carry_a_rate():
+    """On a topology, edges capped at 0 neither enter the pattern nor shorten hop distances."""
+    ring = np.zeros((6, 6))
+    for k in range(6):
+        ring[k, (k + 1) % 6] = ring[(k + 1) % 6, k] = 1.0
+    ctrl = RecedingHorizonController(ring, mu=MU, r=R, dt=DT, predictor="exact", jacobian_hops=2)
+    links = [(k, (k + 1) % 6) for k in range(6)]
+    T = _topology(6, links, 1.0)
+    caps = T.omega_max.copy()
+    caps[(T.rows == 0) & (T.cols == 1)] = 0.0  # 1 -> 0 off
+    caps[(T.rows == 1) & (T.cols == 0)] = 0.0  # 0 -> 1 off
+    T = Topology(n=6, rows=T.rows, cols=T.cols, omega_max=caps)
+    prog, bud = ctrl._topology_program(T)
+    m = prog.pattern_mask(bud)
+    act = bud.active
+    assert not act.all()
+    want = hop_mask_by_definition(6, bud.rows, bud.cols, 2, act)
+    want[:, ~act] = False
+    np.testing.assert_array_equal(m, want)
