@@ -198,8 +198,9 @@ def _record(stage: Path, tests: list[str] | None = None) -> None:
             if code is not None:
                 entry = {"code": code, "hash": hashes.get(_function_of(name))}
                 old = ledger.get(name)
-                if old and old.get("hash") == entry["hash"] and old.get("code") == code:
-                    continue
+                same = bool(old) and old.get("hash") == entry["hash"]
+                if same and (old.get("code") == code or (code in (5, 33) and old.get("code") == 0)):
+                    continue  # unchanged, or a narrower selection without its tests: still survived
                 entry["tests"] = tests if tests is not None else (old or {}).get("tests")
                 ledger[name] = entry
     path.write_text(json.dumps(ledger, indent=0, sort_keys=True, ensure_ascii=False), encoding="utf-8")
