@@ -97,3 +97,47 @@ def test_sampled_run_names_a_bad_state_and_a_bad_policy_result():
         stochastic.simulate_sampled(lambda t, x: np.zeros((2, 2)), X0, dt=0.5, t_max=5.0, rng=0)
     with pytest.raises(InputError, match="W returned by policy must hold non-negative rates"):
         stochastic.simulate_sampled(lambda t, x: -W, X0, dt=0.5, t_max=5.0, rng=0)
+
+
+def test_sampled_run_never_informs_after_t_max_in_a_late_short_period():
+    # t_max = 0.55 with dt = 0.5: the second period is 0.05 long and must not run for 0.5
+    for seed in range(20):
+        run = stochastic.simulate_sampled(lambda t, x: 3 * W, X0, dt=0.5, t_max=0.55, rng=seed)
+        informed = np.isfinite(run.informed_times)
+        assert np.all(run.informed_times[informed] < 0.55)
+
+
+def test_sampled_run_adds_up_the_time_of_every_policy_call():
+    import time
+
+    inside = []
+
+    def policy(t, x):
+        t0 = time.perf_counter()
+        np.linalg.svd(np.random.default_rng(0).random((60, 60)))  # some work inside the call
+        inside.append(time.perf_counter() - t0)
+        return 0.2 * W
+
+    run = stochastic.simulate_sampled(policy, X0, dt=0.2, t_max=50.0, rng=3)
+    assert run.n_decisions == len(inside) >= 3
+    assert run.policy_seconds >= sum(inside)  # each call's interval contains the work inside it
+
+
+def test_first_passage_reads_any_sparse_format_and_checks_its_input():
+    import scipy.sparse as sp
+
+    WT = sp.csr_matrix(W.T)
+    a = stochastic.first_passage(WT, [0], rng=4)
+    b = stochastic.first_passage(sp.csc_matrix(W.T), [0], rng=4)
+    np.testing.assert_array_equal(a.times, b.times)
+    np.testing.assert_array_equal(a.predecessors, b.predecessors)
+    with pytest.raises(InputError, match=r"WT must be a square scipy.sparse matrix .*got csr_matrix of shape \(2, 3\)"):
+        stochastic.first_passage(sp.csr_matrix(np.ones((2, 3))), [0], rng=0)
+    with pytest.raises(InputError, match=r"got ndarray of shape \(3, 3\)"):
+        stochastic.first_passage(W.T.copy(), [0], rng=0)
+    explicit_zero = sp.csr_matrix(W.T)
+    explicit_zero.data[0] = 0.0
+    with pytest.raises(InputError, match=r"WT must store only finite rates > 0 .*found values in \[0, "):
+        stochastic.first_passage(explicit_zero, [0], rng=0)
+    with pytest.raises(InputError, match="sources must hold node indices"):
+        stochastic.first_passage(WT, [3], rng=0)
