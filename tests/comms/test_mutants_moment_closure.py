@@ -111,3 +111,21 @@ def test_every_integrator_solves_the_closure_equations_written_out(seed):
         sol = moment_closure.solve(W, x0, t, method=method)
         got = np.hstack([sol.ui, sol.li, sol.un, sol.ln])
         np.testing.assert_allclose(got, np.clip(ref, 0, 1), atol=2e-6, err_msg=method)
+
+
+@pytest.mark.parametrize("W", [np.array([[0.0, 0.0], [1.7, 0.0]]),  # one edge: a one-edge update
+                               np.array([[0.0, 0.4, 0.0], [1.7, 0.0, 0.0], [0.0, 2.2, 0.0]])])
+def test_incremental_update_reproduces_the_full_evaluation(W):
+    """After any state entries move, ``rhs_codes_update`` gives the full ``rhs_codes`` exactly."""
+    cl = moment_closure.Closure(W)
+    n = W.shape[0]
+    rng = np.random.default_rng(9)
+    y = rng.random(4 * n)
+    for changed in ([1], [n + 1], [2 * n + 1, 3 * n], list(range(4 * n))):
+        f, codes = cl.rhs_codes(y)
+        y2 = y.copy()
+        y2[changed] = rng.random(len(changed))
+        cl.rhs_codes_update(y2, f, codes, np.array(changed))
+        f_full, codes_full = cl.rhs_codes(y2)
+        np.testing.assert_array_equal(f, f_full)
+        np.testing.assert_array_equal(codes, codes_full)
