@@ -135,6 +135,8 @@ def test_first_passage_reads_any_sparse_format_and_checks_its_input():
         stochastic.first_passage(sp.csr_matrix(np.ones((2, 3))), [0], rng=0)
     with pytest.raises(InputError, match=r"got ndarray of shape \(3, 3\)"):
         stochastic.first_passage(W.T.copy(), [0], rng=0)
+    with pytest.raises(InputError, match="got list of shape None"):
+        stochastic.first_passage(W.T.tolist(), [0], rng=0)
     explicit_zero = sp.csr_matrix(W.T)
     explicit_zero.data[0] = 0.0
     with pytest.raises(InputError, match=r"WT must store only finite rates > 0 .*found values in \[0, "):
