@@ -282,3 +282,21 @@ def test_pattern_mask_counts_hops_along_the_links_that_may_carry_a_rate():
     want = hop_mask_by_definition(6, bud.rows, bud.cols, 2, act)
     want[:, ~act] = False
     np.testing.assert_array_equal(m, want)
+
+
+def test_steps_with_nothing_to_optimise_say_why_and_report_the_worst_case():
+    x = np.array([1, 0, 0], dtype=bool)
+    b = oracle.targets(x, R, DT, "per-node")
+    # no edges at all, and a topology whose every listed link is capped at 0
+    empty = RecedingHorizonController(np.zeros((3, 3)), mu=MU, r=R, dt=DT, predictor="exact")
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=R, dt=DT, predictor="exact")
+    off = Topology(n=3, rows=np.array([1, 0, 2, 1]), cols=np.array([0, 1, 1, 2]), omega_max=np.zeros(4))
+    for d, note in ((empty.decide(0.0, x), "no edges"), (ctrl.decide(0.0, x, topology=off), "no candidate links")):
+        assert d.message == note and d.iterations == 0 and d.status == "relaxed"
+        assert np.all(d.W == 0.0)
+        np.testing.assert_array_equal(d.q, np.where(x, 0.0, 1.0))  # nobody can be informed
+        assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
+    d = ctrl.decide(0.0, np.ones(3, dtype=bool))
+    assert d.message == "nothing to decide" and d.iterations == 0 and d.status == "optimal"
