@@ -1,0 +1,302 @@
+"""Controller properties that mutation testing found unpinned (docs/testing.md).
+
+Fallback decisions, ``reset`` on a grown superset and Broyden's secant update, each
+checked against a definition written here or in ``tests/control/oracle.py``: the exact
+chain's ``q``, targets from ``x``, ``r`` and ``dt``, a fresh controller's decision, and the
+secant equation ``J_new s = dq``.
+"""
+
+from __future__ import annotations
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from rhcast.control import RecedingHorizonController, Topology
+from rhcast.control._program import hop_mask
+from tests.control import oracle
+
+#: 0 - 1 - 2 - 3 - 4 path plus the chord 0 - 2 (undirected)
+A5 = np.zeros((5, 5))
+for i, j in [(0, 1), (1, 2), (2, 3), (3, 4), (0, 2)]:
+    A5[i, j] = A5[j, i] = 1.0
+R, DT, MU = 0.22, 1.0, 2.0
+
+
+def _fail_solves(monkeypatch):
+    import rhcast.control._qp as qp
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("injected failure")
+
+    monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_solver_failure_decision_is_judged_by_the_predictor_at_the_auxiliary_law(monkeypatch, predictor):
+    _fail_solves(monkeypatch)
+    r = 0.5  # targets e^{-0.5} = 0.61: nodes 3 and 4 miss them under the auxiliary law
+    ctrl = RecedingHorizonController(A5, mu=MU, r=r, dt=DT, predictor=predictor)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.iterations == 1  # the one solve that failed
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    # q, slack and target of the auxiliary rates, recomputed from their definitions
+    oracle.check_decision(d, x, A=A5, mu=MU, r=r, dt=DT, omega_min=0.0, predictor=predictor, kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol)
+    assert d.slack > 0.1
+
+
+def test_predictor_failure_falls_back_with_the_worst_case_q(monkeypatch):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+
+    def broken(*args, **kwargs):
+        raise FloatingPointError("injected")
+
+    monkeypatch.setattr(ctrl._fixed, "predict", broken)
+    x = np.array([1, 1, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.iterations == 0 and "injected" in d.message
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    # no prediction: every uninformed node counts as staying uninformed (q = 1)
+    np.testing.assert_array_equal(d.q, np.where(x, 0.0, 1.0))
+    b = oracle.targets(x, R, DT, "per-node")
+    assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
+
+
+def _topology(n, links, cap):
+    rows = [i for i, j in links] + [j for i, j in links]
+    cols = [j for i, j in links] + [i for i, j in links]
+    return Topology(n=n, rows=np.array(rows), cols=np.array(cols), omega_max=np.full(len(rows), cap))
+
+
+def test_reset_returns_to_the_initial_superset_and_reproduces_a_fresh_controller():
+    path = np.zeros((5, 5))
+    for k in range(4):
+        path[k, k + 1] = path[k + 1, k] = 1.0
+    kwargs = dict(mu=MU, r=R, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    T_path = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4)], 1.5)
+    T_grow = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4), (0, 3)], 1.5)  # 0 - 3 is outside the superset
+
+    used = RecedingHorizonController(path, **kwargs)
+    initial = used.superset_edges.copy()
+    used.decide(0.0, x, topology=T_path)
+    used.decide(1.0, x, topology=T_grow)
+    assert len(used.superset_edges) > len(initial)
+    used.reset()
+    np.testing.assert_array_equal(used.superset_edges, initial)
+
+    fresh = RecedingHorizonController(path, **kwargs)
+    for t, T in ((0.0, T_path), (1.0, T_grow), (2.0, T_path)):
+        a, b = used.decide(t, x, topology=T), fresh.decide(t, x, topology=T)
+        np.testing.assert_array_equal(a.edges, b.edges)
+        np.testing.assert_array_equal(a.omega, b.omega)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+    # the fixed graph too: reset forgets its warm start
+    used.reset()
+    fresh = RecedingHorizonController(path, **kwargs)
+    used.decide(0.0, x)
+    used.reset()
+    np.testing.assert_array_equal(used.decide(0.0, x).omega, fresh.decide(0.0, x).omega)
+
+
+@pytest.mark.parametrize("constraint", ["per-node", "network"])
+def test_broyden_update_meets_the_secant_equation_on_its_pattern(constraint):
+    """Schubert's update: ``J_new s = dq`` on every modelled row, zero stays zero off the pattern,
+    and the change of each row is a multiple of ``s`` restricted to the row's pattern."""
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", constraint=constraint,
+                                     jacobian_hops=1)
+    prog, bud = ctrl._fixed, ctrl.budget
+    x = np.array([1, 0, 0, 1, 0], dtype=bool)
+    mask, rows = ctrl._model_rows(prog, bud, x)
+    rng = np.random.default_rng(0)
+    E = bud.n_edges
+    Jm = np.where(mask, rng.normal(size=(rows.size, E)), 0.0)
+    s = rng.normal(size=E)
+    dq = rng.normal(size=5)
+    new = ctrl._broyden(Jm, mask, rows, s, dq, x)
+    target = dq[rows] if constraint == "per-node" else np.array([dq[~x].sum()])
+    np.testing.assert_allclose(new @ s, target, rtol=1e-12, atol=1e-12)
+    assert np.all(new[~mask] == 0.0)
+    for k in range(rows.size):
+        S = np.where(mask[k], s, 0.0)
+        change = new[k] - Jm[k]
+        c = change @ S / (S @ S)
+        np.testing.assert_allclose(change, c * S, atol=1e-12)
+    # a step that moves no edge of a row leaves that row alone
+    s0 = np.where(mask[0], 0.0, s)
+    new0 = ctrl._broyden(Jm, mask, rows, s0, dq, x)
+    np.testing.assert_array_equal(new0[0], Jm[0])
+
+
+def _fd_jacobian(bud, omega, x, dt, h=1e-6):
+    """Finite differences of the exact chain's ``q`` over every edge rate (forward at 0)."""
+    J = np.zeros((bud.n, bud.n_edges))
+    for e in range(bud.n_edges):
+        up, down = omega.copy(), omega.copy()
+        up[e] += h
+        down[e] = max(omega[e] - h, 0.0)
+        J[:, e] = (oracle.exact_q(bud.to_matrix(up), x, dt) - oracle.exact_q(bud.to_matrix(down), x, dt)) / (
+            up[e] - down[e])
+    return J
+
+
+@pytest.mark.parametrize("constraint", ["per-node", "network"])
+@pytest.mark.parametrize("zeros", [False, True])
+def test_linearisation_is_the_exact_chain_and_its_derivative_at_the_centre(constraint, zeros):
+    """``q`` and ``J`` of the exact predictor against the chain and its finite differences; the
+    model rows reproduce ``q - b`` at their centre and the model violation is ``sum max(row, 0)``.
+
+    With ``zeros`` some rates are 0, so only part of the network can be informed within the
+    horizon and the predictor computes the Jacobian on the reachable part only."""
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", constraint=constraint,
+                                     jacobian_hops=None)
+    prog, bud = ctrl._fixed, ctrl.budget
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    omega = bud.even_split()
+    if zeros:
+        W = bud.to_matrix(omega)
+        W[3, 2] = 0.0  # 2 -> 3 off: nodes 3 and 4 cannot be informed at these rates
+        W[1, 0] = 0.0
+        omega = W[bud.rows, bud.cols]
+    q, J = prog.predict(bud, omega, x)
+    np.testing.assert_allclose(q, oracle.exact_q(bud.to_matrix(omega), x, DT), atol=oracle.Q_TOL)
+    np.testing.assert_allclose(J, _fd_jacobian(bud, omega, x, DT), atol=1e-6)
+    if zeros:  # edges out of nodes that cannot be informed within the horizon: exactly 0
+        assert np.all(J[:, np.isin(bud.cols, [3, 4])] == 0.0)
+
+    b = oracle.targets(x, R, DT, constraint)
+    mask, rows = ctrl._model_rows(prog, bud, x)
+    Jm = ctrl._model_jacobian(J, x, mask, rows)
+    lin = ctrl._linearization(omega, q, Jm, x, b, rows)
+    q_ex = oracle.exact_q(bud.to_matrix(omega), x, DT)
+    want = (q_ex - b)[~x] if constraint == "per-node" else np.array([q_ex.sum() - b[0]])
+    np.testing.assert_allclose(lin.value(omega), want, atol=oracle.Q_TOL)
+    np.testing.assert_allclose(ctrl._row_values(q, b, x, rows), want, atol=oracle.Q_TOL)
+    want_J = J[~x] if constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
+    np.testing.assert_allclose(Jm, want_J, atol=1e-15)
+    w = omega + np.random.default_rng(1).normal(scale=0.3, size=omega.size)
+    rows_at_w = want + want_J @ (w - omega)
+    np.testing.assert_allclose(lin.value(w), rows_at_w, atol=1e-12)
+    assert ctrl._model_violation(lin, w) == pytest.approx(np.maximum(rows_at_w, 0.0).sum(), abs=1e-12)
+
+
+def test_a_repeated_step_is_reused_only_under_the_same_caps():
+    """A step that SCP left at its first solve is reused for the same state and warm start,
+    but not once the topology's caps change: a looser cap on the source's link lets its rate
+    grow past the old cap (the old rates stay feasible, so the warm start is the same)."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=1.0, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    rows, cols = np.array([1, 0, 2, 1]), np.array([0, 1, 1, 2])  # 0 -> 1, 1 -> 0, 1 -> 2, 2 -> 1
+
+    def caps(c01):
+        return Topology(n=3, rows=rows, cols=cols, omega_max=np.array([c01, MU, MU, MU]))
+
+    ctrl.decide(0.0, x, topology=caps(0.3))
+    d_tight = ctrl.decide(1.0, x, topology=caps(0.3))  # from its own result: converges at once
+    assert d_tight.iterations == 1 and d_tight.message == "converged"
+    assert d_tight.W[1, 0] == pytest.approx(0.3)
+    d_loose = ctrl.decide(2.0, x, topology=caps(MU))
+    assert d_loose.W[1, 0] > 0.3 + 0.1
+    assert d_loose.slack < d_tight.slack - 0.01
+
+
+def test_optimal_means_violation_at_most_feas_tol_even_when_it_is_zero():
+    # complete graph, every node adjacent to the source: the even split meets every target,
+    # so the violation is exactly 0 and feas_tol = 0 still calls the step optimal
+    n = 4
+    A = np.ones((n, n)) - np.eye(n)
+    ctrl = RecedingHorizonController(A, mu=MU, r=R, dt=DT, predictor="exact", feas_tol=0.0)
+    x = np.eye(n, dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert d.slack == 0.0 and d.status == "optimal"
+    assert isinstance(d.solve_time, float) and d.solve_time >= 0.0
+    done = ctrl.decide(1.0, np.ones(n, dtype=bool))
+    assert done.status == "optimal" and done.slack == 0.0 and np.all(done.q == 0.0)
+
+
+def test_unreachable_nodes_follow_the_links_that_may_carry_a_rate():
+    """On a topology, a node whose every candidate link is capped at 0 cannot be informed."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=R, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    T = Topology(n=3, rows=np.array([1, 0, 2, 1]), cols=np.array([0, 1, 1, 2]),
+                 omega_max=np.array([MU, MU, 0.0, 0.0]))  # the 1 - 2 link is listed but off
+    d = ctrl.decide(0.0, x, topology=T)
+    assert d.unreachable == (2,)
+    assert d.status == "relaxed" and d.W[2, 1] == 0.0 and d.q[2] == pytest.approx(1.0, abs=1e-12)
+    assert ctrl.decide(0.0, x).unreachable == ()  # the fixed graph links 1 - 2
+
+
+def hop_mask_by_definition(n, rows, cols, hops, on):
+    """``(i, e)`` kept when the receiver of ``e`` reaches ``i`` in at most ``hops - 1`` hops along ``on``."""
+    G = nx.DiGraph()
+    G.add_nodes_from(range(n))
+    G.add_edges_from((int(cols[e]), int(rows[e])) for e in np.flatnonzero(on))  # j -> i
+    dist = dict(nx.all_pairs_shortest_path_length(G))
+    out = np.zeros((n, rows.size), dtype=bool)
+    for e in range(rows.size):
+        for i, d in dist[int(rows[e])].items():
+            out[i, e] = d <= hops - 1
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_hop_mask_is_the_hop_distance_along_the_given_edges(seed):
+    rng = np.random.default_rng(seed)
+    n = 7
+    A = rng.random((n, n)) < 0.35
+    np.fill_diagonal(A, False)
+    rows, cols = np.nonzero(A)
+    on = rng.random(rows.size) < 0.7
+    for hops in (1, 2, 3):
+        m = hop_mask(n, rows, cols, hops, on)
+        assert m.dtype == bool
+        np.testing.assert_array_equal(m, hop_mask_by_definition(n, rows, cols, hops, on))
+        np.testing.assert_array_equal(hop_mask(n, rows, cols, hops),
+                                      hop_mask_by_definition(n, rows, cols, hops, np.ones(rows.size, bool)))
+    dense = hop_mask(n, rows, cols, None)
+    assert dense.dtype == bool and dense.shape == (n, rows.size) and dense.all()
+
+
+def test_pattern_mask_counts_hops_along_the_links_that_may_carry_a_rate():
+    """On a topology, edges capped at 0 neither enter the pattern nor shorten hop distances."""
+    ring = np.zeros((6, 6))
+    for k in range(6):
+        ring[k, (k + 1) % 6] = ring[(k + 1) % 6, k] = 1.0
+    ctrl = RecedingHorizonController(ring, mu=MU, r=R, dt=DT, predictor="exact", jacobian_hops=2)
+    links = [(k, (k + 1) % 6) for k in range(6)]
+    T = _topology(6, links, 1.0)
+    caps = T.omega_max.copy()
+    caps[(T.rows == 0) & (T.cols == 1)] = 0.0  # 1 -> 0 off
+    caps[(T.rows == 1) & (T.cols == 0)] = 0.0  # 0 -> 1 off
+    T = Topology(n=6, rows=T.rows, cols=T.cols, omega_max=caps)
+    prog, bud = ctrl._topology_program(T)
+    m = prog.pattern_mask(bud)
+    act = bud.active
+    assert not act.all()
+    want = hop_mask_by_definition(6, bud.rows, bud.cols, 2, act)
+    want[:, ~act] = False
+    np.testing.assert_array_equal(m, want)
+
+
+def test_steps_with_nothing_to_optimise_say_why_and_report_the_worst_case():
+    x = np.array([1, 0, 0], dtype=bool)
+    b = oracle.targets(x, R, DT, "per-node")
+    # no edges at all, and a topology whose every listed link is capped at 0
+    empty = RecedingHorizonController(np.zeros((3, 3)), mu=MU, r=R, dt=DT, predictor="exact")
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=R, dt=DT, predictor="exact")
+    off = Topology(n=3, rows=np.array([1, 0, 2, 1]), cols=np.array([0, 1, 1, 2]), omega_max=np.zeros(4))
+    for d, note in ((empty.decide(0.0, x), "no edges"), (ctrl.decide(0.0, x, topology=off), "no candidate links")):
+        assert d.message == note and d.iterations == 0 and d.status == "relaxed"
+        assert np.all(d.W == 0.0)
+        np.testing.assert_array_equal(d.q, np.where(x, 0.0, 1.0))  # nobody can be informed
+        assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
+    d = ctrl.decide(0.0, np.ones(3, dtype=bool))
+    assert d.message == "nothing to decide" and d.iterations == 0 and d.status == "optimal"
