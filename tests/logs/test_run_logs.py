@@ -7,6 +7,7 @@ short; they are real co-simulations (and one network trial), not synthetic recor
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -381,7 +382,10 @@ def test_ctrl_c_of_rhcast_run_finishes_the_log_with_its_summary(tmp_path):
     _prefix_of_fresh_run(got, s.t)
     res = runner.invoke(app, ["verify", str(log)])
     assert res.exit_code == 0, res.output
-    assert f"compared the events up to t = {s.t:g} s" in res.stderr
+    # verify compares up to where the log ends: the last sample of the summary or, when the
+    # interrupt fell between samples, the last physics records after it
+    m = re.search(r"compared the events up to t = ([0-9.e+-]+) s", res.stderr)
+    assert m and s.t <= float(m.group(1)) <= s.t + 1.0, res.stderr
 
 
 def test_verify_of_a_log_with_a_corrupted_chunk_leaves_its_events_out(logged, tmp_path):
