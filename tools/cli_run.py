@@ -196,6 +196,17 @@ def default_log_path(scenario: str, seed: int, *, now: datetime.datetime | None 
     return Path(folder) / f"{safe}-{int(seed)}-{stamp}.mcap"
 
 
+def _rerun_command() -> str:
+    """How to start the rerun viewer from here: ``rerun`` when it is on PATH, else the one
+    installed beside this Python (a virtual environment that is not activated)."""
+    import shutil
+
+    if shutil.which("rerun"):
+        return "rerun"
+    beside = Path(sys.executable).parent / "rerun"
+    return shlex.quote(str(beside)) if beside.exists() else "rerun"
+
+
 def run(
     name: Annotated[str, typer.Argument(help="Scenario: forest-formation, forest-patrol, forest-large, or a .toml file.")],
     seed: Annotated[Optional[int], typer.Option(callback=in_range(ge=0),
@@ -305,7 +316,8 @@ def run(
         say(f"wrote the log {log} ({size / 1e6:.2f} MB): open it in Foxglove, or with "
             f"rhcast inspect|replay|verify {log}", err=err)
     if rrd is not None:
-        say(f"wrote the recording {rrd} ({len(rrd_stats.rows)} entities): open it with rerun {rrd}", err=err)
+        say(f"wrote the recording {rrd} ({len(rrd_stats.rows)} entities): open it with {_rerun_command()} {rrd}",
+            err=err)
 
 
 def compare(

@@ -210,7 +210,7 @@ def test_run_writes_the_rerun_recording_from_its_log(tiny, tmp_path):
     rrd, log = tmp_path / "out.rrd", tmp_path / "run.mcap"
     res = runner.invoke(app, ["run", str(tiny), "--log", str(log), "--rrd", str(rrd)])
     assert res.exit_code == 0, res.output
-    assert f"open it with rerun {rrd}" in res.stdout
+    assert f"rerun {rrd}" in res.stdout and "open it with " in res.stdout
     from rerun.chunk import RrdReader
 
     from rhcast.logs import read_log
