@@ -29,7 +29,7 @@ from rhcast.tools.clikit import (check_out_file, in_range, interruptible, one_of
 from rhcast.tools.io import dumps
 
 __all__ = ["load_config", "summary_table", "compare_summary", "pooled_reliability", "compare_table",
-           "default_log_path", "RUNS_DIR", "run", "compare", "bench_cosim", "bench_logs", "BENCH_LOGS_HELP",
+           "default_log_path", "RUNS_DIR", "script_main", "run", "compare", "bench_cosim", "bench_logs", "BENCH_LOGS_HELP",
            "RUN_HELP", "COMPARE_HELP", "BENCH_HELP"]
 
 RUN_HELP = ("Run a forest co-simulation scenario, log it to MCAP (runs/ unless --log or --no-log) and print its "
@@ -194,6 +194,43 @@ def default_log_path(scenario: str, seed: int, *, now: datetime.datetime | None 
     stamp = now.astimezone(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", scenario).strip("._") or "run"
     return Path(folder) / f"{safe}-{int(seed)}-{stamp}.mcap"
+
+
+def script_main(cfg, argv: list[str] | None = None, *, description: str = "") -> int:
+    """The command line of the copyable scenario scripts in ``tools/scenarios/``.
+
+    Runs ``cfg`` once (``--seed`` and ``--policy`` override it) and prints the summary and
+    reliability tables; ``--plot PATH`` also writes the PNG of the run.
+
+    Args:
+        cfg: the script's :class:`~rhcast.sim.scenario.ScenarioConfig`.
+        argv: the arguments (``sys.argv[1:]`` when ``None``).
+        description: the ``--help`` text.
+
+    Returns:
+        0 (the exit code).
+    """
+    import argparse
+
+    from rhcast.sim.cosim import CoSimulation, Recorder
+    from rhcast.sim.scenario import POLICIES
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
+    parser.add_argument("--policy", choices=POLICIES, default=None)
+    parser.add_argument("--plot", default=None, help="write a PNG of the run here")
+    args = parser.parse_args(argv)
+    cfg = cfg.with_overrides(seed=args.seed, policy=args.policy)
+    recorder = Recorder() if args.plot else None
+    result = CoSimulation(cfg).run(observers=[recorder] if recorder else [])
+    print_table(summary_table(result))
+    if result.reliability.total:
+        print_table(reliability_table_rich(result.reliability))
+    if args.plot:
+        from rhcast.tools.cosim_plot import plot_run
+
+        print("wrote", plot_run(recorder.records, args.plot, title=f"{cfg.name} ({result.policy})"))
+    return 0
 
 
 def _rerun_command() -> str:

@@ -245,3 +245,18 @@ def test_scenario_scripts_build_the_builtin_scenarios(name):
     spec.loader.exec_module(mod)
     assert isinstance(mod.config(), ScenarioConfig)
     assert mod.config() == load_scenario(name)
+
+
+def test_scenario_script_runs_the_scenario_and_plots(tmp_path, capsys):
+    path = ROOT / "tools" / "scenarios" / "forest_formation.py"
+    spec = importlib.util.spec_from_file_location("script_run_formation", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    png = tmp_path / "run.png"
+    assert mod.main(["--seed", "1", "--policy", "open-loop", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    from rhcast.sim.cosim import run_cosim
+
+    ref = run_cosim(load_scenario("forest-formation").with_overrides(seed=1, policy="open-loop"))
+    assert f"{ref.t_inform[-1]:.2f} s" in out and "time to inform 100 %" in out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -13,10 +13,8 @@ TOML scenario files, see docs/cosim.md), and run it::
 
 from __future__ import annotations
 
-import argparse
-
-from rhcast.sim.cosim import CoSimulation, Recorder
 from rhcast.sim.scenario import ScenarioConfig
+from rhcast.tools.cli_run import script_main
 
 CONFIG = {
     "name": "forest-patrol",
@@ -42,28 +40,10 @@ def config() -> ScenarioConfig:
     return ScenarioConfig.from_dict(CONFIG)
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Run the scenario once and print its summary."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=None, help="root seed (default: run.seed)")
-    parser.add_argument("--policy", choices=("rhc", "open-loop", "coverage"), default=None)
-    parser.add_argument("--plot", default=None, help="write a PNG of the run here")
-    args = parser.parse_args(argv)
-    cfg = config().with_overrides(seed=args.seed, policy=args.policy)
-    recorder = Recorder() if args.plot else None
-    result = CoSimulation(cfg).run(observers=[recorder] if recorder else [])
-
-    from rhcast.tools.cli_run import reliability_table_rich, summary_table
-    from rhcast.tools.clikit import print_table
-
-    print_table(summary_table(result))
-    if result.reliability.total:
-        print_table(reliability_table_rich(result.reliability))
-    if args.plot:
-        from rhcast.tools.cosim_plot import plot_run
-
-        print("wrote", plot_run(recorder.records, args.plot, title=f"{cfg.name} ({result.policy})"))
+def main(argv: list[str] | None = None) -> int:
+    """Run the scenario once and print its summary (``--seed``, ``--policy``, ``--plot PATH``)."""
+    return script_main(config(), argv, description=__doc__.splitlines()[0])
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
