@@ -591,3 +591,12 @@ def test_link_violation_reads_bounds_symmetry_and_rows():
         assert bud.violation(np.array([-0.3, -0.3, 0.2, 0.2])) == pytest.approx(0.3 + lo)  # bounds only
         assert bud.violation(np.array([0.5, 0.2, 0.2, 0.2])) == pytest.approx(0.3)  # symmetry only
     assert cb.violation(np.array([0.3, 0.3, 0.95, 0.95])) == pytest.approx(0.25)  # row 1 only
+
+
+def test_capped_auxiliary_water_fills_what_the_useful_links_leave():
+    # receiver 3 (budget 3 = mu_max) hears 0 (informed, cap 0.2), 1 (cap inf) and 2 (cap 2.5):
+    # the useful link takes 0.2, the other two share the 2.8 left evenly (both below their caps)
+    P = np.zeros((4, 4), dtype=bool)
+    P[3, [0, 1, 2]] = True
+    cb = Budget.build(P, mu=np.array([1.0, 1.0, 1.0, 3.0])).capped(np.array([0.2, np.inf, 2.5]))
+    np.testing.assert_allclose(cb.auxiliary(np.array([1, 0, 0, 0], bool)), [0.2, 1.4, 1.4], rtol=1e-13)
