@@ -594,9 +594,9 @@ def test_link_violation_reads_bounds_symmetry_and_rows():
 
 
 def test_capped_auxiliary_water_fills_what_the_useful_links_leave():
-    # receiver 3 (budget 3 = mu_max) hears 0 (informed, cap 0.2), 1 (cap inf) and 2 (cap 2.5):
-    # the useful link takes 0.2, the other two share the 2.8 left evenly (both below their caps)
+    # receiver 3 (budget 5 = mu_max) hears 0 (informed, cap 0.2), 1 (cap inf) and 2 (cap 4.5):
+    # the useful link takes 0.2, the other two share the 4.8 left evenly (both below their caps)
     P = np.zeros((4, 4), dtype=bool)
     P[3, [0, 1, 2]] = True
-    cb = Budget.build(P, mu=np.array([1.0, 1.0, 1.0, 3.0])).capped(np.array([0.2, np.inf, 2.5]))
-    np.testing.assert_allclose(cb.auxiliary(np.array([1, 0, 0, 0], bool)), [0.2, 1.4, 1.4], rtol=1e-13)
+    cb = Budget.build(P, mu=np.array([1.0, 1.0, 1.0, 5.0])).capped(np.array([0.2, np.inf, 4.5]))
+    np.testing.assert_allclose(cb.auxiliary(np.array([1, 0, 0, 0], bool)), [0.2, 2.4, 2.4], rtol=1e-13)
