@@ -300,3 +300,29 @@ def test_steps_with_nothing_to_optimise_say_why_and_report_the_worst_case():
         assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
     d = ctrl.decide(0.0, np.ones(3, dtype=bool))
     assert d.message == "nothing to decide" and d.iterations == 0 and d.status == "optimal"
+
+
+@pytest.mark.parametrize("topology", [False, True])
+def test_a_reused_step_is_a_fresh_copy_at_the_new_time_without_a_solve(topology):
+    """The memoised step comes back at the new sample time, with arrays of its own (editing
+    one decision's arrays never changes another's), and spends no solve or Jacobian."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=1.0, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    T = Topology.from_adjacency(path) if topology else None
+    ctrl.decide(0.0, x, topology=T)
+    d2 = ctrl.decide(1.0, x, topology=T)
+    assert d2.iterations == 1 and d2.message == "converged"
+    d3 = ctrl.decide(2.5, x, topology=T)
+    assert d3.t == 2.5 and d2.t == 1.0
+    assert isinstance(d3.solve_time, float) and d3.solve_time >= 0.0
+    assert isinstance(d3.timings, dict) and not {"solve", "jacobian"} & set(d3.timings)
+    for name in ("W", "omega", "q", "target"):
+        a, b = getattr(d2, name), getattr(d3, name)
+        np.testing.assert_array_equal(a, b)
+        assert not np.shares_memory(a, b), name
+    assert (d3.status, d3.iterations, d3.message, d3.slack) == (d2.status, d2.iterations, d2.message, d2.slack)
+    # and it is a decision the independent checks accept (targets, budget, status)
+    oracle.check_decision(d3, x, A=path, mu=MU, r=1.0, dt=DT, omega_min=0.0, predictor="exact",
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
