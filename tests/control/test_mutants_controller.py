@@ -326,3 +326,24 @@ def test_a_reused_step_is_a_fresh_copy_at_the_new_time_without_a_solve(topology)
     # and it is a decision the independent checks accept (targets, budget, status)
     oracle.check_decision(d3, x, A=path, mu=MU, r=1.0, dt=DT, omega_min=0.0, predictor="exact",
                           kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("bad", ["q", "J"])
+def test_a_non_finite_q_or_jacobian_alone_makes_the_step_fall_back(monkeypatch, bad):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+    real = ctrl._fixed.predict
+
+    def poisoned(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if kwargs.get("jacobian", True) is False:
+            return out
+        q, J = out[0].copy(), out[1].copy()
+        (q if bad == "q" else J)[-1] = np.nan
+        return (q, J, *out[2:])
+
+    monkeypatch.setattr(ctrl._fixed, "predict", poisoned)
+    x = np.array([1, 1, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.message == "predictor returned non-finite values"
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=1e-10)  # judged by the predictor itself
