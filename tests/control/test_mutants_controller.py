@@ -347,3 +347,13 @@ def test_a_non_finite_q_or_jacobian_alone_makes_the_step_fall_back(monkeypatch, 
     assert d.status == "fallback" and d.message == "predictor returned non-finite values"
     np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
     np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=1e-10)  # judged by the predictor itself
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_scp_cut_short_by_max_iter_says_so_and_is_still_a_valid_decision(predictor):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor=predictor, max_iter=1)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.iterations == 1 and d.message.startswith("max_iter reached")
+    oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor=predictor,
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
