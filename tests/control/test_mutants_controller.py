@@ -349,11 +349,47 @@ def test_a_non_finite_q_or_jacobian_alone_makes_the_step_fall_back(monkeypatch, 
     np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=1e-10)  # judged by the predictor itself
 
 
+@pytest.mark.parametrize("max_iter", [1, 2])
 @pytest.mark.parametrize("predictor", ["exact", "rmc"])
-def test_scp_cut_short_by_max_iter_says_so_and_is_still_a_valid_decision(predictor):
-    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor=predictor, max_iter=1)
+def test_scp_cut_short_by_max_iter_says_so_and_is_still_a_valid_decision(predictor, max_iter):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor=predictor, max_iter=max_iter)
     x = np.array([1, 0, 0, 0, 0], dtype=bool)
     d = ctrl.decide(0.0, x)
-    assert d.iterations == 1 and d.message.startswith("max_iter reached")
+    assert d.iterations == max_iter and d.message.startswith("max_iter reached")
     oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor=predictor,
                           kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+def test_a_solver_failure_after_a_solve_stops_scp_at_its_last_iterate(monkeypatch):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+    real, calls = ctrl._fixed.solve_linearized, []
+
+    def second_fails(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs) if len(calls) == 1 else (None, "injected")
+
+    monkeypatch.setattr(ctrl._fixed, "solve_linearized", second_fails)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert len(calls) >= 2 and d.status != "fallback" and d.message.startswith("stopped: injected")
+    oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor="exact",
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("updates", ["broyden", "exact"])
+def test_broyden_updates_compute_the_jacobian_once_per_step(monkeypatch, updates):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", jacobian_updates=updates)
+    real, jac_calls = ctrl._fixed.predict, []
+
+    def counted(*args, **kwargs):
+        if kwargs.get("jacobian", True) is not False:
+            jac_calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ctrl._fixed, "predict", counted)
+    d = ctrl.decide(0.0, np.array([1, 0, 0, 0, 0], dtype=bool))
+    assert d.iterations >= 2
+    if updates == "broyden":
+        assert len(jac_calls) == 1
+    else:
+        assert len(jac_calls) >= 2  # recomputed after every accepted step
