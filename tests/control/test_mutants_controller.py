@@ -300,3 +300,96 @@ def test_steps_with_nothing_to_optimise_say_why_and_report_the_worst_case():
         assert d.slack == pytest.approx(oracle.violation(d.q, b, "per-node"), abs=1e-15)
     d = ctrl.decide(0.0, np.ones(3, dtype=bool))
     assert d.message == "nothing to decide" and d.iterations == 0 and d.status == "optimal"
+
+
+@pytest.mark.parametrize("topology", [False, True])
+def test_a_reused_step_is_a_fresh_copy_at_the_new_time_without_a_solve(topology):
+    """The memoised step comes back at the new sample time, with arrays of its own (editing
+    one decision's arrays never changes another's), and spends no solve or Jacobian."""
+    path = np.zeros((3, 3))
+    path[0, 1] = path[1, 0] = path[1, 2] = path[2, 1] = 1.0
+    ctrl = RecedingHorizonController(path, mu=MU, r=1.0, dt=DT, predictor="exact")
+    x = np.array([1, 0, 0], dtype=bool)
+    T = Topology.from_adjacency(path) if topology else None
+    ctrl.decide(0.0, x, topology=T)
+    d2 = ctrl.decide(1.0, x, topology=T)
+    assert d2.iterations == 1 and d2.message == "converged"
+    d3 = ctrl.decide(2.5, x, topology=T)
+    assert d3.t == 2.5 and d2.t == 1.0
+    assert isinstance(d3.solve_time, float) and d3.solve_time >= 0.0
+    assert isinstance(d3.timings, dict) and not {"solve", "jacobian"} & set(d3.timings)
+    for name in ("W", "omega", "q", "target"):
+        a, b = getattr(d2, name), getattr(d3, name)
+        np.testing.assert_array_equal(a, b)
+        assert not np.shares_memory(a, b), name
+    assert (d3.status, d3.iterations, d3.message, d3.slack) == (d2.status, d2.iterations, d2.message, d2.slack)
+    # and it is a decision the independent checks accept (targets, budget, status)
+    oracle.check_decision(d3, x, A=path, mu=MU, r=1.0, dt=DT, omega_min=0.0, predictor="exact",
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("bad", ["q", "J"])
+def test_a_non_finite_q_or_jacobian_alone_makes_the_step_fall_back(monkeypatch, bad):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+    real = ctrl._fixed.predict
+
+    def poisoned(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if kwargs.get("jacobian", True) is False:
+            return out
+        q, J = out[0].copy(), out[1].copy()
+        (q if bad == "q" else J)[-1] = np.nan
+        return (q, J, *out[2:])
+
+    monkeypatch.setattr(ctrl._fixed, "predict", poisoned)
+    x = np.array([1, 1, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and d.message == "predictor returned non-finite values"
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=1e-10)  # judged by the predictor itself
+
+
+@pytest.mark.parametrize("max_iter", [1, 2])
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_scp_cut_short_by_max_iter_says_so_and_is_still_a_valid_decision(predictor, max_iter):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor=predictor, max_iter=max_iter)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.iterations == max_iter and d.message.startswith("max_iter reached")
+    oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor=predictor,
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+def test_a_solver_failure_after_a_solve_stops_scp_at_its_last_iterate(monkeypatch):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact")
+    real, calls = ctrl._fixed.solve_linearized, []
+
+    def second_fails(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs) if len(calls) == 1 else (None, "injected")
+
+    monkeypatch.setattr(ctrl._fixed, "solve_linearized", second_fails)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert len(calls) >= 2 and d.status != "fallback" and d.message.startswith("stopped: injected")
+    oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor="exact",
+                          kind="receiver", constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("updates", ["broyden", "exact"])
+def test_broyden_updates_compute_the_jacobian_once_per_step(monkeypatch, updates):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", jacobian_updates=updates)
+    real, jac_calls = ctrl._fixed.predict, []
+
+    def counted(*args, **kwargs):
+        if kwargs.get("jacobian", True) is not False:
+            jac_calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ctrl._fixed, "predict", counted)
+    d = ctrl.decide(0.0, np.array([1, 0, 0, 0, 0], dtype=bool))
+    assert d.iterations >= 2
+    if updates == "broyden":
+        assert len(jac_calls) == 1
+    else:
+        assert len(jac_calls) >= 2  # recomputed after every accepted step
