@@ -26,7 +26,7 @@ from typing import IO, Any, Iterator
 
 import numpy as np
 
-__all__ = ["to_plain", "dumps", "write_json", "write_text", "digest", "Journal"]
+__all__ = ["to_plain", "dumps", "write_json", "write_text", "digest", "atomic_path", "Journal"]
 
 #: Version of the journal layout (first line ``{"journal": JOURNAL_FORMAT, "header": {...}}``).
 JOURNAL_FORMAT = 1
@@ -72,20 +72,28 @@ def dumps(obj: Any, *, indent: int | None = None, sort_keys: bool = False) -> st
 
 
 @contextlib.contextmanager
-def _atomic(path: Path, mode: str) -> Iterator[IO[Any]]:
-    """Open a temporary file beside ``path``; on success rename it onto ``path``."""
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` (parents created), fsynced and renamed onto ``path``
+    when the block succeeds and removed when it fails: readers never see a partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-            f.flush()
+        yield Path(tmp)
+        with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def _atomic(path: Path, mode: str) -> Iterator[IO[Any]]:
+    """Open a temporary file beside ``path``; on success rename it onto ``path``."""
+    with atomic_path(path) as tmp, open(tmp, mode) as f:
+        yield f
 
 
 def write_text(text: str, path: Path | str) -> Path:

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from rhcast.errors import ConfigError, InputError
-from rhcast.records import Record, RunInfo, Transmission
+from rhcast.records import Record, RunInfo, Summary, Transmission
 
 __all__ = ["VerifyResult", "verify_log", "rerun_records", "VERIFIABLE_KINDS"]
 
@@ -70,17 +70,6 @@ class VerifyResult:
                     "rerun": None if d.actual is None else d.actual.to_dict()}}
 
 
-class _Keep:
-    """Observer keeping the transmissions and the summary of a re-run."""
-
-    def __init__(self) -> None:
-        self.records: list[Record] = []
-
-    def __call__(self, record: Record) -> None:
-        if isinstance(record, Transmission) or record.TOPIC == "/rhcast/summary":
-            self.records.append(record)
-
-
 def rerun_records(info: RunInfo, *, until: float | None = None) -> list[Record]:
     """Re-run what ``info`` describes; its transmissions (and summary), in order.
 
@@ -94,7 +83,9 @@ def rerun_records(info: RunInfo, *, until: float | None = None) -> list[Record]:
             configuration does not name (a custom policy object).
         ConfigError: the stored configuration is not valid for this rhcast.
     """
-    keep = _Keep()
+    from rhcast.sim.cosim import Recorder
+
+    keep = Recorder(types=(Transmission, Summary))
     if info.kind == "cosim":
         from rhcast.sim.cosim import run_cosim
         from rhcast.sim.scenario import ScenarioConfig

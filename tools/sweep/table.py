@@ -27,13 +27,11 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
-import os
-import tempfile
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 from rhcast.errors import ConfigError
-from rhcast.tools.io import Journal
+from rhcast.tools.io import Journal, atomic_path
 from rhcast.tools.sweep.kinds import Column, TrialKind, get_kind, table_columns
 
 __all__ = ["TABLE_FORMATS", "pyarrow_available", "default_suffix", "table_format", "journal_path",
@@ -86,23 +84,6 @@ def journal_path(path: Path | str) -> Path:
 # ---------------------------------------------------------------------- writing and reading
 
 
-@contextlib.contextmanager
-def _atomic(path: Path) -> Iterator[Path]:
-    """A temporary path beside ``path``, renamed onto it when the block succeeds."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
 def _arrow_type(type_: str):
     import pyarrow as pa
 
@@ -153,7 +134,7 @@ def write_table(rows: Iterable[Mapping[str, Any]], path: Path | str, kind: Trial
     fmt = table_format(path)
     columns = table_columns(kind)
     rows = list(rows)
-    with _atomic(path) as tmp:
+    with atomic_path(path) as tmp:
         if fmt == "parquet":
             import pyarrow as pa
             import pyarrow.parquet as pq
