@@ -54,8 +54,10 @@ def check_rates(W, *, name: str = "W", sparse: bool = False):
         raise InputError(f"{name} must hold non-negative rates (W[i, j] >= 0); found min {data.min():g}")
     if sparse:
         if not sp.issparse(M):
+            np.fill_diagonal(M, 0.0)  # on the dense copy: CSR's setdiag costs ~0.5 ms
             M = sp.csr_matrix(M)
-        M.setdiag(0.0)
+        else:
+            M.setdiag(0.0)
         M.eliminate_zeros()
         M.sort_indices()
         return M, n

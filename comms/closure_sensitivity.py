@@ -74,10 +74,12 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 
+from rhcast.comms import _jit
 from rhcast.comms._kernels import spmm_into
 from rhcast.comms._validate import check_edges, check_index, check_positive, check_rates, check_x0
 from rhcast.comms.moment_closure import Closure, assemble_rhs, edge_terms, rk4_step
@@ -158,7 +160,34 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
     if dt == 0.0 or x.all():
         return q, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
     steps = _default_steps(Ws, x, dt) if step is None else max(1, int(math.ceil(dt / step - 1e-12)))
+    if er.size == 0 or (out_nodes is not None and out_nodes.size == 0):
+        qc = _q_only(Ws, x, dt, steps)
+        if qc is not None:
+            return qc, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
     return _Propagator(Ws, x, er, ec).run(dt, steps, out_nodes)
+
+
+def _q_only(Ws: sp.csr_matrix, x: np.ndarray, dt: float, steps: int) -> np.ndarray | None:
+    """``q`` without the Jacobian by the compiled RK4 (:mod:`rhcast.comms._jit`), or None.
+
+    The edges and rates are those :class:`_Propagator` integrates (every stored entry of
+    ``Ws`` into an uninformed node, in CSR order), so ``q`` is the one ``run`` computes, bit
+    for bit.
+    """
+    if not Ws.has_canonical_format:  # pragma: no cover - check_rates sorts; duplicates are rare
+        return None
+    n = Ws.shape[0]
+    coo = Ws.tocoo()
+    keep = ~x[coo.row]
+    y = _jit.closure_rk4(Closure.initial(x.astype(np.float64)), n, coo.row[keep], coo.col[keep],
+                         coo.data[keep], dt / steps, steps)
+    if y is None:
+        return None
+    yc = np.clip(y, 0.0, 1.0)
+    q = np.zeros(n)
+    unin = np.flatnonzero(~x)
+    q[unin] = np.minimum(yc[2 * n + unin], 1.0 - yc[n + unin])
+    return q
 
 
 # --------------------------------------------------------------------------------------
@@ -237,6 +266,17 @@ class _Stage:
     clip_out: np.ndarray
     clip_lo: np.ndarray
     clip_hi: np.ndarray
+    any_nz: bool
+
+
+class _PackedStage(NamedTuple):
+    """A :class:`_Stage` as the compiled kernels write it (:func:`rhcast.comms._jit_kernels.stage_record`):
+    its integer, float and boolean arrays each packed into one, with the segment lengths."""
+
+    ints: np.ndarray
+    floats: np.ndarray
+    bools: np.ndarray
+    counts: np.ndarray
     any_nz: bool
 
 
@@ -416,6 +456,14 @@ class _Propagator:
         """One right-hand-side evaluation ``f(y)``, the record its tangent needs, and the
         (conservative) support of that tangent given the support ``nz`` of the input's."""
         n, m, r, c, w, D = self.n, self.m, self.r, self.c, self.w, self.D
+        if record:
+            kern = _jit.kernel("stage_record")
+            if kern is not None:
+                f = np.empty(4 * n)
+                out = kern(y, nz, n, m, r, c, w, self.lr, self.UIr, self.LIr, self.UNr, self.LNr, self.UIc,
+                           self.LIc, self.unin, self.full_of_local, self.slot, self.nnz, self.pat_row,
+                           self.pat_col, self.wcoef, self.col_edge, self.dir_rows, TIE_TOL, f)
+                return f, _PackedStage(*out[:5]), out[5]
         yc = np.clip(y, 0.0, 1.0)
         un, ln = yc[2 * n : 3 * n], yc[3 * n :]
 
@@ -519,6 +567,8 @@ class _Propagator:
     def _dep(self, st: _Stage, need: np.ndarray) -> np.ndarray:
         """Rows of a stage input that the tangent rows ``need`` of its output depend on."""
         m, D = self.m, self.D
+        if isinstance(st, _PackedStage):
+            return _jit.kernel("packed_dep")(st.ints, st.floats, st.bools, st.counts, need, m)
         out = np.zeros(D + 1, dtype=bool)
         out[st.kcol[need[st.krow]]] = True
         # Inner ties: both operands (ui and un, li and ln rows of the node).
@@ -641,6 +691,10 @@ class _Propagator:
         input when that differs.
         """
         m = self.m
+        if isinstance(st, _PackedStage):
+            _jit.kernel("packed_tangent")(st.ints, st.floats, st.bools, st.counts, st.any_nz, Sin, pos, direct[0],
+                                          direct[1], scale, Kt, scratch, scratch is Sin, m)
+            return
         dummy = Sin.shape[0] - 1
         Sc = self._clip_tangent((st.clip_out, st.clip_lo, st.clip_hi), Sin, pos, scratch)
 

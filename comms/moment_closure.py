@@ -45,6 +45,7 @@ rows back.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from functools import cached_property
 from typing import NamedTuple
@@ -53,6 +54,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from rhcast.comms import _closure_kinks as _kinks
+from rhcast.comms import _jit
 from rhcast.comms._validate import check_positive, check_rates, check_times, check_x0, unique_times
 from rhcast.errors import InputError
 
@@ -259,7 +261,8 @@ class Closure:
         times, inverse = unique_times(t)
         if method == "rk4":
             h = DEFAULT_RK4_STEP if step is None else check_positive(step, "step")
-            Y, nfev = _rk4(lambda y: self.rhs(0.0, y), y0, times, h)
+            kernel = functools.partial(_jit.closure_rk4, n=self.n, rows=self.rows, cols=self.cols, w=self._w)
+            Y, nfev = _rk4(lambda y: self.rhs(0.0, y), y0, times, h, kernel=kernel)
             return Y[inverse], nfev, 0
         d_rtol, d_atol = DEFAULT_TOLERANCES[method]
         rtol = d_rtol if rtol is None else check_positive(rtol, "rtol")
@@ -282,8 +285,12 @@ class Closure:
 MAX_STEP_RATE = 1.0
 
 
-def _rk4(f, y0, t, h):
-    """Classical RK4 with steps of at most ``h`` that land exactly on every (distinct) output time."""
+def _rk4(f, y0, t, h, kernel=None):
+    """Classical RK4 with steps of at most ``h`` that land exactly on every (distinct) output time.
+
+    ``kernel(y, hh=..., steps=...)``: the same steps compiled (:func:`rhcast.comms._jit.closure_rk4`),
+    or ``None`` where it is unavailable; the numpy loop over ``rk4_step`` otherwise.
+    """
     Y = np.empty((t.size, y0.size))
     y, tc, nfev = y0.copy(), 0.0, 0
     for k, tk in enumerate(t):
@@ -291,10 +298,15 @@ def _rk4(f, y0, t, h):
         if span > 0:
             steps = int(np.ceil(span / h - 1e-12))
             hh = span / steps
-            for _ in range(steps):
-                y = rk4_step(f, y, hh)
-                tc += hh
-                nfev += 4
+            fast = None if kernel is None else kernel(y, hh=hh, steps=steps)
+            if fast is not None:
+                y = fast
+                nfev += 4 * steps
+            else:
+                for _ in range(steps):
+                    y = rk4_step(f, y, hh)
+                    tc += hh
+                    nfev += 4
             tc = tk
         Y[k] = y
     return np.clip(Y, 0.0, 1.0), nfev

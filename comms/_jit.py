@@ -1,0 +1,98 @@
+"""Compiled kernels (numba) for loops that numpy runs as many small array operations.
+
+At the sizes the controller sees (a few to a few hundred nodes), one right-hand-side
+evaluation of the moment closure is some twenty numpy calls on arrays of a few dozen
+entries, so a fixed-step RK4 over ``dt`` costs microseconds of interpreter overhead per
+stage and almost nothing in arithmetic. The kernels here run the same arithmetic in one
+compiled loop.
+
+**Same numbers.** Every kernel performs the operations of its numpy counterpart in the same
+order (elementwise ``min``/``max``/``clip``, the per-receiver sums in edge order as
+``np.bincount`` adds them, the RK4 combination ``y + (h / 6) * (((k1 + 2 k2) + 2 k3) + k4)``),
+with numba's default strict IEEE semantics (no ``fastmath``, no fused multiply-add), so the
+results are equal bit for bit (the tests check it on random closures). They are the same
+computation, only faster.
+
+**Fallback.** numba is a dependency, but it is imported only when a kernel is first called
+(it costs a few tenths of a second to import), and if it cannot be imported or a kernel
+cannot be compiled, the numpy path is used and :func:`jit_available` says so. Compiled code
+is cached on disk (numba's ``cache=True``), so only the first process on a machine pays the
+compile (about a second). :func:`use_jit` ``(False)`` forces the numpy path (the tests use
+it to compare both).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+__all__ = ["jit_available", "use_jit", "closure_rk4", "kernel"]
+
+_STATE = {"enabled": True, "kernels": None, "failed": False}
+_LOCK = threading.Lock()
+
+
+def use_jit(enabled: bool) -> None:
+    """Use the compiled kernels (``True``, the default) or the numpy path (``False``)."""
+    _STATE["enabled"] = bool(enabled)
+
+
+def jit_available() -> bool:
+    """Whether the compiled kernels load (compiling them on first use)."""
+    return _kernels() is not None
+
+
+def _kernels():
+    if _STATE["kernels"] is not None or _STATE["failed"]:
+        return _STATE["kernels"]
+    with _LOCK:
+        if _STATE["kernels"] is None and not _STATE["failed"]:
+            try:
+                _STATE["kernels"] = _compile()
+            except Exception:  # noqa: BLE001 - no numba, or it cannot compile here: numpy path
+                _STATE["failed"] = True
+    return _STATE["kernels"]
+
+
+def _compile() -> dict:
+    from rhcast.comms import _jit_kernels
+
+    return {"rk4": _jit_kernels.closure_rk4, "stage_record": _jit_kernels.stage_record,
+            "packed_tangent": _jit_kernels.packed_tangent, "packed_dep": _jit_kernels.packed_dep}
+
+
+def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,
+                hh: float, steps: int) -> np.ndarray | None:
+    """``steps`` classical RK4 steps of length ``hh`` of the moment closure, compiled.
+
+    The same map as ``steps`` calls of :func:`rhcast.comms.moment_closure.rk4_step` on
+    ``Closure.rhs`` with the edges ``rows``/``cols`` (receiver, sender; sorted by receiver as
+    the closure sums them) and rates ``w`` (``None``: unit rates), equal bit for bit.
+
+    Returns:
+        The state after the steps (unclipped, like ``rk4_step``), or ``None`` when the
+        compiled kernels are off or unavailable (the caller runs its numpy loop).
+    """
+    if not _STATE["enabled"]:
+        return None
+    k = _kernels()
+    if k is None:
+        return None
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    cols = np.ascontiguousarray(cols, dtype=np.int64)
+    w = np.ones(rows.size) if w is None else np.ascontiguousarray(w, dtype=np.float64)
+    return k["rk4"](np.ascontiguousarray(y0, dtype=np.float64), int(n), rows, cols, w, float(hh), int(steps))
+
+
+
+def kernel(name: str):
+    """The compiled kernel ``name`` of :mod:`rhcast.comms._jit_kernels`, or ``None`` (numpy path).
+
+    For callers that pass their own arrays (the closure's tangent pass: ``stage_record``,
+    ``packed_tangent``, ``packed_dep``).
+    """
+    if not _STATE["enabled"]:
+        return None
+    k = _kernels()
+    return None if k is None else k[name]

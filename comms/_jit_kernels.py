@@ -1,0 +1,612 @@
+"""The numba kernels behind :mod:`rhcast.comms._jit` (imported only when first needed).
+
+Module-level functions so that numba can cache their machine code on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+_njit = numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
+
+
+@_njit
+def closure_rhs(y, n, rows, cols, w, yc, f):
+    """``f = Closure.rhs(y)`` (``edge_terms`` and ``assemble_rhs``) into ``f``."""
+    for i in range(4 * n):
+        v = y[i]
+        yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+        f[i] = 0.0
+    for e in range(rows.size):
+        i = rows[e]
+        j = cols[e]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        a_in = omu if omu < un_i else un_i
+        a3 = yc[j]
+        ga = a_in if a_in < a3 else a3
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        lic = yc[n + j]
+        xb = (oml if oml > ln_i else ln_i) + lic - 1.0
+        gb = xb if xb > 0.0 else 0.0
+        xc = un_i + lic - 1.0
+        gc = xc if xc > 0.0 else 0.0
+        gd = ln_i if ln_i < a3 else a3
+        we = w[e]
+        f[i] += we * ga
+        f[n + i] += we * gb
+        f[2 * n + i] += we * gc
+        f[3 * n + i] += we * gd
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+@_njit
+def closure_rk4(y0, n, rows, cols, w, hh, steps):
+    """``steps`` RK4 steps of length ``hh`` from ``y0`` (the map of ``rk4_step``)."""
+    D = 4 * n
+    y = y0.copy()
+    k1 = np.empty(D)
+    k2 = np.empty(D)
+    k3 = np.empty(D)
+    k4 = np.empty(D)
+    tmp = np.empty(D)
+    yc = np.empty(D)
+    half = hh / 2
+    sixth = hh / 6
+    for _ in range(steps):
+        closure_rhs(y, n, rows, cols, w, yc, k1)
+        for i in range(D):
+            tmp[i] = y[i] + half * k1[i]
+        closure_rhs(tmp, n, rows, cols, w, yc, k2)
+        for i in range(D):
+            tmp[i] = y[i] + half * k2[i]
+        closure_rhs(tmp, n, rows, cols, w, yc, k3)
+        for i in range(D):
+            tmp[i] = y[i] + hh * k3[i]
+        closure_rhs(tmp, n, rows, cols, w, yc, k4)
+        for i in range(D):
+            y[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return y
+
+
+@_njit
+def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz,
+                 pat_row, pat_col, wcoef, col_edge, dir_rows, tol, f):
+    """One recorded stage of :meth:`rhcast.comms.closure_sensitivity._Propagator._stage`.
+
+    Writes ``f(y)`` into ``f`` and returns the arrays of the stage's record and the support
+    of its tangent, computed with the numpy code's operations in its order (equal bit for
+    bit; the tests compare both).
+    """
+    D = 4 * m
+    M = r.size
+    # values: the closure's right-hand side (closure_rhs), keeping the edge terms
+    yc = np.empty(4 * n)
+    for i in range(4 * n):
+        v = y[i]
+        yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+        f[i] = 0.0
+    omu = np.empty(n)
+    oml = np.empty(n)
+    for i in range(n):
+        omu[i] = 1.0 - yc[i]
+        oml[i] = 1.0 - yc[n + i]
+    a_in = np.empty(M)
+    a3 = np.empty(M)
+    ga = np.empty(M)
+    xb = np.empty(M)
+    gb = np.empty(M)
+    xc = np.empty(M)
+    gc = np.empty(M)
+    d1 = np.empty(M)
+    gd = np.empty(M)
+    for e in range(M):
+        i = r[e]
+        j = c[e]
+        un_i = yc[2 * n + i]
+        a_in[e] = omu[i] if omu[i] < un_i else un_i
+        a3[e] = yc[j]
+        ga[e] = a_in[e] if a_in[e] < a3[e] else a3[e]
+        ln_i = yc[3 * n + i]
+        lic = yc[n + j]
+        xb[e] = (oml[i] if oml[i] > ln_i else ln_i) + lic - 1.0
+        gb[e] = xb[e] if xb[e] > 0.0 else 0.0
+        xc[e] = un_i + lic - 1.0
+        gc[e] = xc[e] if xc[e] > 0.0 else 0.0
+        d1[e] = ln_i
+        gd[e] = ln_i if ln_i < a3[e] else a3[e]
+        we = w[e]
+        f[i] += we * ga[e]
+        f[n + i] += we * gb[e]
+        f[2 * n + i] += we * gc[e]
+        f[3 * n + i] += we * gd[e]
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+    # clip status of the local rows (unclipped y), restricted to the input support
+    nz = nz_in.copy()
+    clip_out = np.empty(D, dtype=np.int64)
+    clip_lo = np.empty(D, dtype=np.int64)
+    clip_hi = np.empty(D, dtype=np.int64)
+    no = nl = nh = 0
+    for k in range(D):
+        if not nz_in[k]:
+            continue
+        v = y[full_of_local[k]]
+        if v < -tol or v > 1.0 + tol:
+            clip_out[no] = k
+            no += 1
+        if abs(v) <= tol:
+            clip_lo[nl] = k
+            nl += 1
+        if abs(v - 1.0) <= tol:
+            clip_hi[nh] = k
+            nh += 1
+    for k in range(no):
+        nz[clip_out[k]] = False
+
+    # inner ties per receiver node
+    ta_node = np.empty(m, dtype=np.bool_)
+    tb_node = np.empty(m, dtype=np.bool_)
+    for k in range(m):
+        u = unin[k]
+        ta_node[k] = abs(omu[u] - yc[2 * n + u]) <= tol and (nz[k] or nz[2 * m + k])
+        tb_node[k] = abs(oml[u] - yc[3 * n + u]) <= tol and (nz[m + k] or nz[3 * m + k])
+
+    # branch selections, edge-level ties, and the linear part's masks (10, M) times the rates
+    sel_a2 = np.empty(M, dtype=np.bool_)
+    sel_b2 = np.empty(M, dtype=np.bool_)
+    ia = np.empty(M, dtype=np.int64)
+    ib = np.empty(M, dtype=np.int64)
+    ic = np.empty(M, dtype=np.int64)
+    id_ = np.empty(M, dtype=np.int64)
+    na = nb = ncc = nd = 0
+    mask = np.empty((10, M))
+    for e in range(M):
+        i = r[e]
+        k = lr[e]
+        a1 = omu[i]
+        a2 = yc[2 * n + i]
+        b1 = oml[i]
+        b2 = yc[3 * n + i]
+        s_a2 = (a2 < a1) and not ta_node[k]
+        s_b2 = (b2 > b1) and not tb_node[k]
+        sel_a2[e] = s_a2
+        sel_b2[e] = s_b2
+        s_a3 = a3[e] < a_in[e]
+        act_b = xb[e] > 0.0
+        act_c = xc[e] > 0.0
+        s_d2 = a3[e] < d1[e]
+        nz_ui = nz[k]
+        nz_li = nz[m + k]
+        nz_un = nz[2 * m + k]
+        nz_ln = nz[3 * m + k]
+        a_nz = (nz_un if s_a2 else nz_ui) or (ta_node[k] and nz_un)
+        b_nz = (nz_ln if s_b2 else nz_li) or (tb_node[k] and nz_ln)
+        tie_a = abs(a3[e] - a_in[e]) <= tol and (a_nz or nz[UIc[e]])
+        tie_b = abs(xb[e]) <= tol and (b_nz or nz[LIc[e]])
+        tie_c = abs(xc[e]) <= tol and (nz_un or nz[LIc[e]])
+        tie_d = abs(d1[e] - a3[e]) <= tol and (nz_ln or nz[UIc[e]])
+        if tie_a:
+            ia[na] = e
+            na += 1
+        if tie_b:
+            ib[nb] = e
+            nb += 1
+        if tie_c:
+            ic[ncc] = e
+            ncc += 1
+        if tie_d:
+            id_[nd] = e
+            nd += 1
+        a_not3 = not s_a3
+        mask[0, e] = 0.0 if tie_a else (1.0 if (a_not3 and not s_a2) else 0.0)
+        mask[1, e] = 0.0 if tie_a else (1.0 if (a_not3 and s_a2) else 0.0)
+        mask[2, e] = 0.0 if tie_a else (1.0 if s_a3 else 0.0)
+        mask[3, e] = 0.0 if tie_b else (1.0 if (act_b and not s_b2) else 0.0)
+        mask[4, e] = 0.0 if tie_b else (1.0 if (act_b and s_b2) else 0.0)
+        mask[5, e] = 0.0 if tie_b else (1.0 if act_b else 0.0)
+        mask[6, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
+        mask[7, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
+        mask[8, e] = 0.0 if tie_d else (1.0 if not s_d2 else 0.0)
+        mask[9, e] = 0.0 if tie_d else (1.0 if s_d2 else 0.0)
+    for g in range(10):
+        for e in range(M):
+            mask[g, e] = mask[g, e] * wcoef[g, e]
+    acc = np.zeros(nnz)
+    for g in range(10):
+        for e in range(M):
+            acc[slot[g * M + e]] += mask[g, e]
+    nkeep = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            nkeep += 1
+    krow = np.empty(nkeep, dtype=np.int64)
+    kcol = np.empty(nkeep, dtype=np.int64)
+    data = np.empty(nkeep)
+    p = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            krow[p] = pat_row[s]
+            kcol[p] = pat_col[s]
+            data[p] = acc[s]
+            p += 1
+
+    # node ties and the rate of the edges that use the tied inner value
+    suma = np.zeros(m)
+    sumb = np.zeros(m)
+    for e in range(M):
+        suma[lr[e]] += mask[0, e]
+        sumb[lr[e]] += mask[3, e]
+    nta = 0
+    ntb = 0
+    for k in range(m):
+        if ta_node[k]:
+            nta += 1
+        if tb_node[k]:
+            ntb += 1
+    ta_n = np.empty(nta, dtype=np.int64)
+    ta_w = np.empty(nta)
+    tb_n = np.empty(ntb, dtype=np.int64)
+    tb_w = np.empty(ntb)
+    pa = pb = 0
+    for k in range(m):
+        if ta_node[k]:
+            ta_n[pa] = k
+            ta_w[pa] = -suma[k]
+            pa += 1
+        if tb_node[k]:
+            tb_n[pb] = k
+            tb_w[pb] = -sumb[k]
+            pb += 1
+
+    ia = ia[:na]
+    ib = ib[:nb]
+    ic = ic[:ncc]
+    id_ = id_[:nd]
+    ea0 = UIr[ia]
+    eb0 = LIr[ib]
+    ec0 = UNr[ic]
+    ed0 = LNr[id_]
+    ea_t = np.empty(na, dtype=np.bool_)
+    for q in range(na):
+        ea_t[q] = ta_node[lr[ia[q]]]
+    eb_t = np.empty(nb, dtype=np.bool_)
+    for q in range(nb):
+        eb_t[q] = tb_node[lr[ib[q]]]
+
+    K = col_edge.size
+    dvals = np.empty(4 * K)
+    for q in range(K):
+        e = col_edge[q]
+        dvals[q] = ga[e]
+        dvals[K + q] = gb[e]
+        dvals[2 * K + q] = -gc[e]
+        dvals[3 * K + q] = -gd[e]
+
+    nzK = np.zeros(D + 1, dtype=np.bool_)
+    for p in range(nkeep):
+        if nz[kcol[p]]:
+            nzK[krow[p]] = True
+    for q in range(4 * K):
+        if dvals[q] != 0.0:
+            nzK[dir_rows[q]] = True
+    for q in range(nta):
+        nzK[ta_n[q]] = True
+    for q in range(ntb):
+        nzK[m + tb_n[q]] = True
+    for q in range(na):
+        nzK[ea0[q]] = True
+    for q in range(nb):
+        nzK[eb0[q]] = True
+    for q in range(ncc):
+        nzK[ec0[q]] = True
+    for q in range(nd):
+        nzK[ed0[q]] = True
+    nzK[D] = False
+    any_nz = False
+    for k in range(D + 1):
+        if nz[k]:
+            any_nz = True
+            break
+    # packed record (see _unpack): one array per dtype, the segment lengths in ``counts``
+    counts = np.array([nkeep, nta, ntb, na, nb, ncc, nd, no, nl, nh, K], dtype=np.int64)
+    ints = np.concatenate((krow, kcol, ta_n, tb_n, ea0, UNr[ia], UIc[ia], eb0, LNr[ib], LIc[ib],
+                           ec0, LIc[ic], ed0, UIc[id_], clip_out[:no], clip_lo[:nl], clip_hi[:nh]))
+    floats = np.concatenate((data, dvals, ta_w, tb_w, w[ia], w[ib], w[ic], w[id_]))
+    bools = np.concatenate((sel_a2[ia], ea_t, sel_b2[ib], eb_t))
+    return ints, floats, bools, counts, any_nz, nzK
+
+
+@_njit
+def _unpack(ints, floats, bools, counts):
+    """The record arrays of :func:`stage_record`'s packed output, as views."""
+    nkeep, nta, ntb, na, nb, ncc, nd, no, nl, nh, K = (counts[0], counts[1], counts[2], counts[3], counts[4],
+                                                        counts[5], counts[6], counts[7], counts[8], counts[9],
+                                                        counts[10])
+    o = 0
+    krow = ints[o:o + nkeep]
+    o += nkeep
+    kcol = ints[o:o + nkeep]
+    o += nkeep
+    ta_n = ints[o:o + nta]
+    o += nta
+    tb_n = ints[o:o + ntb]
+    o += ntb
+    ea_rows = ints[o:o + na]
+    o += na
+    ea_r2 = ints[o:o + na]
+    o += na
+    ea_r3 = ints[o:o + na]
+    o += na
+    eb_rows = ints[o:o + nb]
+    o += nb
+    eb_r2 = ints[o:o + nb]
+    o += nb
+    eb_r3 = ints[o:o + nb]
+    o += nb
+    ec_rows = ints[o:o + ncc]
+    o += ncc
+    ec_r2 = ints[o:o + ncc]
+    o += ncc
+    ed_rows = ints[o:o + nd]
+    o += nd
+    ed_r2 = ints[o:o + nd]
+    o += nd
+    clip_out = ints[o:o + no]
+    o += no
+    clip_lo = ints[o:o + nl]
+    o += nl
+    clip_hi = ints[o:o + nh]
+    f = 0
+    data = floats[f:f + nkeep]
+    f += nkeep
+    dvals = floats[f:f + 4 * K]
+    f += 4 * K
+    ta_w = floats[f:f + nta]
+    f += nta
+    tb_w = floats[f:f + ntb]
+    f += ntb
+    ea_w = floats[f:f + na]
+    f += na
+    eb_w = floats[f:f + nb]
+    f += nb
+    ec_w = floats[f:f + ncc]
+    f += ncc
+    ed_w = floats[f:f + nd]
+    ea_sel2 = bools[0:na]
+    ea_ntie = bools[na:2 * na]
+    eb_sel2 = bools[2 * na:2 * na + nb]
+    eb_ntie = bools[2 * na + nb:2 * na + 2 * nb]
+    return (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w,
+            ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
+            eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w,
+            ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w, clip_out, clip_lo, clip_hi)
+
+
+@_njit
+def _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace):
+    """The clipped input tangent (``_Propagator._clip_tangent``): ``Sin`` itself, or ``scratch``."""
+    dummy = Sin.shape[0] - 1
+    K = Sin.shape[1]
+    change = False
+    for q in range(clip_out.size):
+        if pos[clip_out[q]] != dummy:
+            change = True
+            break
+    if not change:
+        for q in range(clip_lo.size):
+            p = pos[clip_lo[q]]
+            if p != dummy:
+                for k in range(K):
+                    if Sin[p, k] < 0.0:
+                        change = True
+                        break
+            if change:
+                break
+    if not change:
+        for q in range(clip_hi.size):
+            p = pos[clip_hi[q]]
+            if p != dummy:
+                for k in range(K):
+                    if Sin[p, k] > 0.0:
+                        change = True
+                        break
+            if change:
+                break
+    if not change:
+        return Sin
+    S = Sin
+    if not inplace:
+        scratch[:, :] = Sin
+        S = scratch
+    for q in range(clip_out.size):
+        p = pos[clip_out[q]]
+        if p != dummy:
+            for k in range(K):
+                S[p, k] = 0.0
+    for q in range(clip_lo.size):
+        p = pos[clip_lo[q]]
+        if p != dummy:
+            for k in range(K):
+                if S[p, k] < 0.0:
+                    S[p, k] = 0.0
+    for q in range(clip_hi.size):
+        p = pos[clip_hi[q]]
+        if p != dummy:
+            for k in range(K):
+                if S[p, k] > 0.0:
+                    S[p, k] = 0.0
+    return S
+
+
+@_njit
+def stage_tangent(krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w,
+                  ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
+                  eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w,
+                  ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
+                  clip_out, clip_lo, clip_hi, any_nz,
+                  Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
+    """``Kt = scale * (tangent of one right-hand-side evaluation)`` (``_Propagator._stage_tangent``).
+
+    The operations of the numpy code in its order: the linear part row by row in entry
+    order (as scipy's ``csr_matvecs``), then the inner-tie, edge-tie and direct corrections.
+    """
+    dummy = Sin.shape[0] - 1
+    K = Sin.shape[1]
+    Sc = _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace)
+    Kt[:, :] = 0.0
+    Kf = Kt.reshape(-1)
+    if not any_nz:
+        for q in range(dsel.size):
+            Kf[flat[q]] += dvals[dsel[q]] * scale
+        return
+    for p in range(krow.size):
+        pr = pos[krow[p]]
+        pc = pos[kcol[p]]
+        if pr != dummy and pc != dummy:
+            a = data[p] * scale
+            for k in range(K):
+                Kt[pr, k] += a * Sc[pc, k]
+    for q in range(ta_n.size):
+        pu = pos[ta_n[q]]
+        if pu != dummy:
+            pn = pos[2 * m + ta_n[q]]
+            c = ta_w[q] * scale
+            for k in range(K):
+                v = Sc[pn, k] + Sc[pu, k]
+                if not (v <= 0.0):
+                    v = 0.0
+                Kt[pu, k] += v * c
+    for q in range(tb_n.size):
+        pl = pos[m + tb_n[q]]
+        if pl != dummy:
+            pn = pos[3 * m + tb_n[q]]
+            c = tb_w[q] * scale
+            for k in range(K):
+                v = Sc[pn, k] + Sc[pl, k]
+                if not (v >= 0.0):
+                    v = 0.0
+                Kt[pl, k] += v * c
+    for q in range(ea_rows.size):
+        o = pos[ea_rows[q]]
+        if o != dummy:
+            p2 = pos[ea_r2[q]]
+            p3 = pos[ea_r3[q]]
+            c = ea_w[q] * scale
+            for k in range(K):
+                t1 = -Sc[o, k]
+                t2 = Sc[p2, k]
+                tin = t2 if ea_sel2[q] else t1
+                if ea_ntie[q]:
+                    tin = t1 if t1 <= t2 else t2
+                t3 = Sc[p3, k]
+                ta = tin if tin <= t3 else t3
+                Kt[o, k] += ta * c
+    for q in range(eb_rows.size):
+        o = pos[eb_rows[q]]
+        if o != dummy:
+            p2 = pos[eb_r2[q]]
+            p3 = pos[eb_r3[q]]
+            c = eb_w[q] * scale
+            for k in range(K):
+                t1 = -Sc[o, k]
+                t2 = Sc[p2, k]
+                tin = t2 if eb_sel2[q] else t1
+                if eb_ntie[q]:
+                    tin = t1 if t1 >= t2 else t2
+                tb = tin + Sc[p3, k]
+                if not (tb >= 0.0):
+                    tb = 0.0
+                Kt[o, k] += tb * c
+    for q in range(ec_rows.size):
+        o = pos[ec_rows[q]]
+        if o != dummy:
+            p2 = pos[ec_r2[q]]
+            c = -ec_w[q] * scale
+            for k in range(K):
+                tc = Sc[o, k] + Sc[p2, k]
+                if not (tc >= 0.0):
+                    tc = 0.0
+                Kt[o, k] += tc * c
+    for q in range(ed_rows.size):
+        o = pos[ed_rows[q]]
+        if o != dummy:
+            p2 = pos[ed_r2[q]]
+            c = -ed_w[q] * scale
+            for k in range(K):
+                t1 = Sc[o, k]
+                t2 = Sc[p2, k]
+                td = t1 if t1 <= t2 else t2
+                Kt[o, k] += td * c
+    for q in range(dsel.size):
+        Kf[flat[q]] += dvals[dsel[q]] * scale
+
+
+@_njit
+def stage_dep(krow, kcol, ta_n, tb_n, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie,
+              eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, ec_rows, ec_r2, ed_rows, ed_r2, need, m):
+    """Rows of a stage input that the tangent rows ``need`` of its output depend on (``_dep``)."""
+    D = 4 * m
+    out = np.zeros(D + 1, dtype=np.bool_)
+    for p in range(krow.size):
+        if need[krow[p]]:
+            out[kcol[p]] = True
+    for q in range(ta_n.size):
+        k = ta_n[q]
+        if need[k]:
+            out[k] = True
+            out[2 * m + k] = True
+    for q in range(tb_n.size):
+        k = tb_n[q]
+        if need[m + k]:
+            out[m + k] = True
+            out[3 * m + k] = True
+    for q in range(ea_rows.size):
+        if need[ea_rows[q]]:
+            if (not ea_sel2[q]) or ea_ntie[q]:
+                out[ea_rows[q]] = True
+            if ea_sel2[q] or ea_ntie[q]:
+                out[ea_r2[q]] = True
+            out[ea_r3[q]] = True
+    for q in range(eb_rows.size):
+        if need[eb_rows[q]]:
+            if (not eb_sel2[q]) or eb_ntie[q]:
+                out[eb_rows[q]] = True
+            if eb_sel2[q] or eb_ntie[q]:
+                out[eb_r2[q]] = True
+            out[eb_r3[q]] = True
+    for q in range(ec_rows.size):
+        if need[ec_rows[q]]:
+            out[ec_rows[q]] = True
+            out[ec_r2[q]] = True
+    for q in range(ed_rows.size):
+        if need[ed_rows[q]]:
+            out[ed_rows[q]] = True
+            out[ed_r2[q]] = True
+    out[D] = False
+    return out
+
+
+
+@_njit
+def packed_tangent(ints, floats, bools, counts, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
+    """:func:`stage_tangent` on a packed record of :func:`stage_record`."""
+    (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
+     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
+     clip_out, clip_lo, clip_hi) = _unpack(ints, floats, bools, counts)
+    stage_tangent(krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
+                  eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
+                  clip_out, clip_lo, clip_hi, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m)
+
+
+@_njit
+def packed_dep(ints, floats, bools, counts, need, m):
+    """:func:`stage_dep` on a packed record of :func:`stage_record`."""
+    (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
+     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
+     clip_out, clip_lo, clip_hi) = _unpack(ints, floats, bools, counts)
+    return stage_dep(krow, kcol, ta_n, tb_n, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie,
+                     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, ec_rows, ec_r2, ed_rows, ed_r2, need, m)

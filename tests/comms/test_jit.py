@@ -1,0 +1,122 @@
+"""The compiled RK4 of the moment closure computes the numpy map bit for bit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rhcast.comms import _jit
+from rhcast.comms import moment_closure as mc
+from rhcast.comms.closure_sensitivity import q_upper_jacobian
+from tests.conftest import random_rates
+
+
+@pytest.fixture
+def numpy_path():
+    _jit.use_jit(False)
+    yield
+    _jit.use_jit(True)
+
+
+def _numpy_rk4(W, x0, hh, steps):
+    """The reference: ``steps`` calls of ``rk4_step`` on ``Closure.rhs``, written out here."""
+    cl = mc.Closure(W)
+    y = mc.Closure.initial(np.asarray(x0, dtype=np.float64))
+    for _ in range(steps):
+        y = mc.rk4_step(lambda v: cl.rhs(0.0, v), y, hh)
+    return y
+
+
+def test_numba_is_available():
+    # numba is a dependency: the fast path must be the one users get
+    assert _jit.jit_available()
+
+
+@pytest.mark.parametrize("n, p, unit", [(2, 1.0, False), (9, 0.4, False), (30, 0.15, False), (12, 0.3, True)])
+def test_compiled_rk4_equals_the_numpy_steps(n, p, unit):
+    rng = np.random.default_rng(n)
+    W = random_rates(rng, n, p)
+    if unit:
+        W = (W > 0).astype(float)
+    x0 = np.zeros(n)
+    x0[rng.choice(n, size=max(1, n // 4), replace=False)] = 1
+    cl = mc.Closure(W)
+    for hh, steps in ((0.05, 1), (0.1, 13), (0.7, 4)):
+        ref = _numpy_rk4(W, x0, hh, steps)
+        got = _jit.closure_rk4(mc.Closure.initial(x0), n, cl.rows, cl.cols, cl._w, hh, steps)
+        np.testing.assert_array_equal(got, ref)
+
+
+def test_compiled_rk4_leaves_its_input_alone():
+    rng = np.random.default_rng(3)
+    W = random_rates(rng, 6, 0.5)
+    cl = mc.Closure(W)
+    y0 = mc.Closure.initial(np.eye(6)[0])
+    before = y0.copy()
+    _jit.closure_rk4(y0, 6, cl.rows, cl.cols, cl.w, 0.1, 5)
+    np.testing.assert_array_equal(y0, before)
+
+
+def test_off_returns_none_and_the_callers_fall_back(numpy_path):
+    cl = mc.Closure(np.array([[0.0, 0.0], [1.0, 0.0]]))
+    assert _jit.closure_rk4(mc.Closure.initial(np.array([1.0, 0.0])), 2, cl.rows, cl.cols, cl.w, 0.1, 3) is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_q_alone_equals_the_q_of_the_jacobian_pass(seed):
+    # q alone goes through the compiled RK4; with decision edges the numpy pass that records
+    # the stages for the tangent computes it: both must agree exactly
+    rng = np.random.default_rng(seed)
+    n = 20
+    W = random_rates(rng, n, 0.2)
+    x0 = np.zeros(n, dtype=int)
+    x0[rng.choice(n, 3, replace=False)] = 1
+    rows, cols = np.nonzero(W)
+    none = np.zeros(0, dtype=np.int64)
+    q_alone, J0 = q_upper_jacobian(W, x0, 0.8, none, none)
+    q_full, _ = q_upper_jacobian(W, x0, 0.8, rows, cols)
+    q_rows, _ = q_upper_jacobian(W, x0, 0.8, rows, cols, nodes=[])
+    assert J0.shape == (n, 0)
+    np.testing.assert_array_equal(q_alone, q_full)
+    np.testing.assert_array_equal(q_rows, q_full)
+    assert np.all(q_alone[x0 == 1] == 0.0) and np.all((q_alone >= 0) & (q_alone <= 1))
+
+
+def test_rk4_method_is_the_same_with_and_without_the_kernel():
+    rng = np.random.default_rng(7)
+    W = random_rates(rng, 15, 0.3)
+    x0 = np.eye(15)[2]
+    t = np.array([0.0, 0.13, 0.5, 0.5, 1.7])
+    fast = mc.solve(W, x0, t, method="rk4")
+    _jit.use_jit(False)
+    try:
+        slow = mc.solve(W, x0, t, method="rk4")
+    finally:
+        _jit.use_jit(True)
+    for field in ("ui", "li", "un", "ln", "lower", "upper"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+    assert fast.nfev == slow.nfev
+
+
+def test_tangent_pass_equals_the_numpy_pass_bit_for_bit():
+    # random closures with decision edges at rate 0 (ties in every term downstream of an
+    # unreached node), nodes subsets and horizons: q and J exactly those of the numpy pass
+    rng = np.random.default_rng(11)
+    for trial in range(25):
+        n = int(rng.integers(2, 26))
+        W = random_rates(rng, n, rng.uniform(0.1, 0.5))
+        A = rng.random((n, n)) < 0.3
+        np.fill_diagonal(A, False)
+        rows, cols = np.nonzero(A | (W > 0))
+        x0 = np.zeros(n, dtype=int)
+        x0[rng.choice(n, int(rng.integers(1, max(2, n // 3))), replace=False)] = 1
+        dt = float(rng.uniform(0.1, 2.0))
+        nodes = None if trial % 3 else rng.choice(n, size=max(1, n // 2), replace=False)
+        q1, J1 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        _jit.use_jit(False)
+        try:
+            q0, J0 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        finally:
+            _jit.use_jit(True)
+        np.testing.assert_array_equal(q1, q0)
+        np.testing.assert_array_equal(J1, J0)
