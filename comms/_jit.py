@@ -27,7 +27,7 @@ import threading
 
 import numpy as np
 
-__all__ = ["jit_available", "use_jit", "closure_rk4", "kernel"]
+__all__ = ["jit_available", "use_jit", "closure_rk4", "kernel", "warm_up"]
 
 _STATE = {"enabled": True, "kernels": None, "failed": False}
 _LOCK = threading.Lock()
@@ -96,3 +96,20 @@ def kernel(name: str):
         return None
     k = _kernels()
     return None if k is None else k[name]
+
+
+def warm_up() -> bool:
+    """Load (compiling on a machine's first use) every kernel now, not at the first call.
+
+    A controller with the ``rmc`` predictor calls this when it is built, so the time of
+    loading numba (~0.4 s, or ~3 s the first time on a machine) is set-up, not the first
+    decision's. Returns :func:`jit_available`.
+    """
+    if not _STATE["enabled"] or _kernels() is None:
+        return False
+    from rhcast.comms.closure_sensitivity import q_upper_jacobian
+
+    W = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    q_upper_jacobian(W, [1, 0, 0], 0.5, [1, 2, 0], [0, 1, 2])
+    q_upper_jacobian(W, [1, 0, 0], 0.5, [], [])
+    return True

@@ -190,6 +190,38 @@ def _q_only(Ws: sp.csr_matrix, x: np.ndarray, dt: float, steps: int) -> np.ndarr
     return q
 
 
+def q_upper_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray, x: np.ndarray,
+                     dt: float) -> np.ndarray | None:
+    """``q`` of :func:`q_upper_jacobian` (no Jacobian, default step) from an edge list, or None.
+
+    For callers that hold the rates as edges (the controller): ``rows``/``cols`` sorted by
+    ``(row, col)`` without repeats or self-loops, ``w >= 0``, ``x`` boolean, ``dt >= 0``, all
+    trusted (not validated). The result equals ``q_upper_jacobian(W, x, dt, [], [])[0]`` for
+    the matrix ``W`` of these edges bit for bit: the same edges (non-zero rates into
+    uninformed nodes, in CSR order), the same row sums for the step count (as scipy's
+    ``csr_matrix.sum(axis=1)`` forms them) and the same compiled RK4. ``None`` when the
+    compiled kernels are off or unavailable (use :func:`q_upper_jacobian`).
+    """
+    if dt == 0.0 or x.all():
+        return np.where(x, 0.0, 1.0)
+    keep = (w != 0.0) & ~x[rows]
+    r, c, wk = rows[keep], cols[keep], w[keep]
+    if r.size:
+        starts = np.flatnonzero(np.concatenate(([True], r[1:] != r[:-1])))
+        lam = float(np.add.reduceat(wk, starts).max())
+    else:
+        lam = 0.0
+    steps = max(MIN_STEPS, int(math.ceil(dt * lam / DEFAULT_RATE_STEP - 1e-12)))
+    y = _jit.closure_rk4(Closure.initial(x.astype(np.float64)), n, r, c, wk, dt / steps, steps)
+    if y is None:
+        return None
+    yc = np.clip(y, 0.0, 1.0)
+    q = np.zeros(n)
+    unin = np.flatnonzero(~x)
+    q[unin] = np.minimum(yc[2 * n + unin], 1.0 - yc[n + unin])
+    return q
+
+
 # --------------------------------------------------------------------------------------
 # input checks
 

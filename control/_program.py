@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
+from rhcast.comms.closure_sensitivity import q_upper_on_edges
 from rhcast.control._qp import solve_qp
 from rhcast.control.budget import Budget
 from rhcast.control.predictors import PREDICTORS, onehop_q, predict_q
@@ -156,6 +157,11 @@ class _Base:
         On a capped budget the predictor only sees the edges that may carry a rate; the
         Jacobian columns of the others are 0 (their rates are pinned to 0).
         """
+        if not jacobian and self.predictor == "rmc":
+            # straight from the edge list (the same q as through W, bit for bit)
+            q = q_upper_on_edges(self.n, bud.rows, bud.cols, omega, x, self.dt)
+            if q is not None:
+                return q, None
         W = bud.to_matrix(omega)
         if self.predictor == "onehop":
             return onehop_q(W, x, self.dt), None

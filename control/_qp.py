@@ -42,12 +42,15 @@ _ACCEPT = ("Solved", "AlmostSolved")
 
 
 def _settings() -> clarabel.DefaultSettings:
-    """Clarabel's defaults without iterative refinement of the KKT solves: a third less time
-    per QP at n = 100, solutions within ~1e-4 of the refined ones (SCP judges every candidate
-    by the predictor, and maps it onto U, so this accuracy is ample)."""
+    """Clarabel's defaults without iterative refinement of the KKT solves (a third less time
+    per QP at n = 100, solutions within ~1e-4 of the refined ones: SCP judges every candidate
+    by the predictor, and maps it onto U, so this accuracy is ample) and without presolve."""
     s = clarabel.DefaultSettings()
     s.verbose = False
     s.iterative_refinement_enable = False
+    # presolve only drops constraints with infinite bounds, which these QPs never have:
+    # the same solutions bit for bit, a quarter less time per QP
+    s.presolve_enable = False
     return s
 
 

@@ -44,6 +44,7 @@ from typing import Callable
 import cvxpy as cp
 import numpy as np
 
+from rhcast.comms import _jit
 from rhcast.comms._validate import check_positive
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
@@ -187,6 +188,8 @@ class RecedingHorizonController:
         self._cost_fn = cost if cost is not None else cp.sum_squares
         # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
         self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
+        if predictor == "rmc":  # load the compiled closure kernels now: set-up, not the first step
+            _jit.warm_up()
         self._clock: dict[str, float] = {}
         self._memo: tuple | None = None  # (program, step key, decision) of a step that converged at once
         self.compiles = 0

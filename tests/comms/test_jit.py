@@ -120,3 +120,22 @@ def test_tangent_pass_equals_the_numpy_pass_bit_for_bit():
             _jit.use_jit(True)
         np.testing.assert_array_equal(q1, q0)
         np.testing.assert_array_equal(J1, J0)
+
+
+def test_q_from_an_edge_list_equals_q_from_the_matrix():
+    from rhcast.comms.closure_sensitivity import q_upper_on_edges
+
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        n = int(rng.integers(1, 30))
+        W = random_rates(rng, n, rng.uniform(0.05, 0.6), scale=float(rng.uniform(0.1, 30.0)))
+        A = (rng.random((n, n)) < 0.2) | (W > 0)  # some listed edges at rate 0
+        np.fill_diagonal(A, False)
+        rows, cols = np.nonzero(A)
+        x = rng.random(n) < 0.3
+        x[rng.integers(n)] = True
+        dt = [0.0, 0.05, 1.0, 3.0][trial % 4]
+        none = np.zeros(0, dtype=np.int64)
+        expected = q_upper_jacobian(W, x.astype(int), dt, none, none)[0]
+        got = q_upper_on_edges(n, rows, cols, W[rows, cols], x, dt)
+        np.testing.assert_array_equal(got, expected)
