@@ -5,6 +5,8 @@ Module-level functions so that numba can cache their machine code on disk (``cac
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -610,3 +612,96 @@ def packed_dep(ints, floats, bools, counts, need, m):
      clip_out, clip_lo, clip_hi) = _unpack(ints, floats, bools, counts)
     return stage_dep(krow, kcol, ta_n, tb_n, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie,
                      eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, ec_rows, ec_r2, ed_rows, ed_r2, need, m)
+
+
+@_njit
+def moved_beyond(P, ref, m2):
+    """Whether some robot moved at least ``sqrt(m2)`` from ``ref`` (``LinkLayer``'s rebuild test)."""
+    for k in range(P.shape[0]):
+        dx = P[k, 0] - ref[k, 0]
+        dy = P[k, 1] - ref[k, 1]
+        if dx ** 2 + dy ** 2 >= m2:
+            return True
+    return False
+
+
+@_njit
+def _seg_dist2(ax, ay, bx, by, cx, cy):
+    abx = bx - ax
+    aby = by - ay
+    acx = cx - ax
+    acy = cy - ay
+    L2 = abx * abx + aby * aby
+    t = (acx * abx + acy * aby) / (L2 if L2 > 0 else 1.0)
+    t = t if t >= 0.0 else 0.0
+    t = t if t <= 1.0 else 1.0
+    ex = acx - t * abx
+    ey = acy - t * aby
+    return ex * ex + ey * ey
+
+
+@_njit
+def pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2):
+    """Per listed pair, whether a candidate tree meets its segment (``LinkLayer``'s test)."""
+    blocked = np.zeros(vi.size, dtype=np.bool_)
+    for c in range(cand_row.size):
+        k = cand_row[c]
+        if blocked[k]:
+            continue
+        a = vi[k]
+        b = vj[k]
+        if _seg_dist2(P[a, 0], P[a, 1], P[b, 0], P[b, 1], cand_cx[c], cand_cy[c]) <= cand_r2[c]:
+            blocked[k] = True
+    return blocked
+
+
+@_njit
+def pair_state(P, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2, R, planning_range, m2):
+    """Distances, range flags and refresh needs of the listed pairs, and (when nothing
+    needs a refresh) which are blocked: ``LinkLayer._update``'s arithmetic in its order.
+
+    Returns ``(d, in_range, need, any_need, blocked, out, n_in)``; ``blocked`` is only
+    meaningful when ``any_need`` is False (otherwise the caller refreshes the candidates
+    and calls :func:`pairs_blocked`).
+    """
+    V = vi.size
+    d = np.empty(V)
+    in_range = np.empty(V, dtype=np.bool_)
+    need = np.zeros(V, dtype=np.bool_)
+    drift = np.empty(V)
+    any_need = False
+    n_in = 0
+    n_out = 0
+    for k in range(V):
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        d[k] = math.hypot(bx - ax, by - ay)
+        ir = d[k] <= R
+        in_range[k] = ir
+        if ir:
+            n_in += 1
+        if d[k] <= planning_range:
+            n_out += 1
+        d1 = (ax - anc[k, 0]) ** 2 + (ay - anc[k, 1]) ** 2
+        d2 = (bx - anc[k, 2]) ** 2 + (by - anc[k, 3]) ** 2
+        drift[k] = d1 if d1 >= d2 else d2
+        if ir and ((not has[k]) or drift[k] >= m2):
+            need[k] = True
+            any_need = True
+    if any_need:  # batch: pairs half-way to a refresh are refreshed with it
+        q = 0.25 * m2
+        for k in range(V):
+            if in_range[k] and drift[k] >= q:
+                need[k] = True
+        blocked = np.zeros(0, dtype=np.bool_)
+    else:
+        blocked = pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2)
+    out = np.empty(n_out, dtype=np.int64)
+    p = 0
+    for k in range(V):
+        if d[k] <= planning_range:
+            out[p] = k
+            p += 1
+    return d, in_range, need, any_need, blocked, out, n_in

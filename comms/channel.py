@@ -43,6 +43,7 @@ import pymunk
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from rhcast.comms import _jit
 from rhcast.comms._validate import as_rng
 from rhcast.comms.stochastic import first_passage
 from rhcast.errors import InputError
@@ -814,6 +815,9 @@ class LinkLayer:
             self._clear()
             self._n = n
         m2 = self.margin * self.margin
+        kern = _jit.kernel("pair_state")
+        if kern is not None:
+            return self._update_compiled(P, m2, kern)
         if self._ref is None or np.max(np.sum((P - self._ref) ** 2, axis=1), initial=0.0) >= m2:
             self._rebuild(P)
         X, Y = P[:, 0], P[:, 1]
@@ -849,6 +853,11 @@ class LinkLayer:
         st[2] += n_in
         st[3] += int(fresh.size)
         st[4] += int(row.size)
+        return self._state(P, d, in_range, blocked, out, n_in)
+
+    def _state(self, P, d, in_range, blocked, out, n_in) -> LinkState:
+        """The reported state of the pairs ``out`` (and the cache of the last update)."""
+        vi, vj = self._vi, self._vj
         pc = self._pairs_out
         if pc is not None and pc[0] is vi and np.array_equal(pc[1], out):
             pairs = pc[2]  # the same pair list: the same (read-only) array, so callers can cache by it
@@ -859,8 +868,37 @@ class LinkLayer:
         state = _finish(pairs, d[out], in_range[out], (in_range & ~blocked)[out], self.beta)
         for a in (state.distance, state.in_range, state.los, state.rate):
             a.setflags(write=False)  # the state may be handed out again (nobody moved)
-        self._last = (P.copy(), state, n_in, int(row.size))
+        self._last = (P.copy(), state, n_in, int(self._cand_row.size))
         return state
+
+    def _update_compiled(self, P: np.ndarray, m2: float, kern) -> LinkState:
+        """:meth:`_update` with the per-pair loops compiled (:mod:`rhcast.comms._jit_kernels`):
+        the same arithmetic in the same order, so the same state bit for bit."""
+        if self._ref is None or _jit.kernel("moved_beyond")(P, self._ref, m2):
+            self._rebuild(P)
+        d, in_range, need, any_need, blocked, out, n_in = kern(
+            P, self._vi, self._vj, self._anc, self._has, self._cand_row, self._cand_cx, self._cand_cy,
+            self._cand_r2, self.R, self.planning_range, m2)
+        fresh = np.flatnonzero(need) if any_need else np.zeros(0, dtype=np.int64)
+        if fresh.size:
+            X, Y = P[:, 0], P[:, 1]
+            ax, ay = X[self._vi[fresh]], Y[self._vi[fresh]]
+            bx, by = X[self._vj[fresh]], Y[self._vj[fresh]]
+            keep = ~need[self._cand_row]
+            rows_new, trees_new = self._gather(ax, ay, bx, by)
+            self._cand_row = np.concatenate([self._cand_row[keep], fresh[rows_new]])
+            self._cand_tree = np.concatenate([self._cand_tree[keep], trees_new])
+            self._set_cand_trees()
+            self._anc[fresh] = np.column_stack([ax, ay, bx, by])
+            self._has[fresh] = True
+            blocked = _jit.kernel("pairs_blocked")(P, self._vi, self._vj, self._cand_row, self._cand_cx,
+                                                   self._cand_cy, self._cand_r2)
+        st = self._stats
+        st[0] += 1
+        st[2] += int(n_in)
+        st[3] += int(fresh.size)
+        st[4] += int(self._cand_row.size)
+        return self._state(P, d, in_range, blocked, out, int(n_in))
 
 
 # --------------------------------------------------------------------------- transmissions

@@ -139,3 +139,31 @@ def test_q_from_an_edge_list_equals_q_from_the_matrix():
         expected = q_upper_jacobian(W, x.astype(int), dt, none, none)[0]
         got = q_upper_on_edges(n, rows, cols, W[rows, cols], x, dt)
         np.testing.assert_array_equal(got, expected)
+
+
+def test_link_layer_states_equal_the_numpy_updates():
+    # robots wandering in a forest: every update's pairs, distances, range and line-of-sight
+    # flags and rates, and the cache counters, exactly those of the numpy path
+    from rhcast.comms.channel import LinkLayer
+
+    rng = np.random.default_rng(2)
+    trees = rng.uniform(0.0, 40.0, (300, 2))
+    layers = {flag: LinkLayer(trees, 0.4, R=12.0, beta=1.0, planning_range=15.0, margin=0.5)
+              for flag in (True, False)}
+    P = rng.uniform(0.0, 40.0, (10, 2))
+    V = rng.normal(0.0, 0.1, (10, 2))
+    for step in range(300):
+        if step % 40 == 0:
+            V = rng.normal(0.0, 0.1, (10, 2))
+        P = np.clip(P + V, 0.0, 40.0)
+        states = {}
+        for flag, layer in layers.items():
+            _jit.use_jit(flag)
+            try:
+                states[flag] = layer.update(P.copy())
+            finally:
+                _jit.use_jit(True)
+        for name in ("pairs", "distance", "in_range", "los", "rate"):
+            np.testing.assert_array_equal(getattr(states[True], name), getattr(states[False], name))
+    assert layers[True].stats == layers[False].stats
+    assert layers[True].stats.refreshes > 0 and layers[True].stats.rebuilds > 1
