@@ -705,3 +705,30 @@ def pair_state(P, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2, R, plan
             out[p] = k
             p += 1
     return d, in_range, need, any_need, blocked, out, n_in
+
+
+@_njit
+def min_disc_gap(points, table, inv, nx, ny, cx, cy, rr):
+    """Per point, the smallest ``hypot(p - c_t) - rr_t`` over the grid candidates ``t`` of its
+    cell (``sim.forest.NeighbourGrid.candidates``; the robots' smallest gap to a tree)."""
+    n = points.shape[0]
+    out = np.empty(n)
+    K = table.shape[1]
+    for k in range(n):
+        px = points[k, 0]
+        py = points[k, 1]
+        a = np.int64(px * inv)
+        b = np.int64(py * inv)
+        a = a if a >= 0 else 0
+        a = a if a <= nx - 1 else nx - 1
+        b = b if b >= 0 else 0
+        b = b if b <= ny - 1 else ny - 1
+        row = a * ny + b
+        g = np.inf
+        for s in range(K):
+            t = table[row, s]
+            v = math.hypot(px - cx[t], py - cy[t]) - rr[t]
+            if v < g:
+                g = v
+        out[k] = g
+    return out

@@ -36,6 +36,7 @@ import numpy as np
 import pymunk
 from scipy.spatial import cKDTree
 
+from rhcast.comms import _jit
 from rhcast.errors import InputError
 from rhcast.sim.config import RobotConfig
 from rhcast.sim.forest import ROBOT_CATEGORY, TREE_CATEGORY, Forest, NeighbourGrid
@@ -539,6 +540,15 @@ class RobotTeam:
         dist = np.hypot(dx, dy)
         return cand, dx, dy, dist, dist - self._rr[cand]
 
+    def _min_gap(self, p: np.ndarray) -> np.ndarray:
+        """``(k,)`` smallest surface gap of discs at ``p`` to their candidate trees
+        (``_geometry(p)[4].min(axis=1)``, compiled when the kernels are available)."""
+        kern = _jit.kernel("min_disc_gap")
+        if kern is None:
+            return self._geometry(p)[4].min(axis=1)
+        g = self.grid
+        return kern(np.ascontiguousarray(p), g._table, g._inv, g._nx, g._ny, self._cx, self._cy, self._rr)
+
     def _project_out(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Move discs at ``p`` into the box and out of trees, to the nearest free point.
 
@@ -558,7 +568,7 @@ class RobotTeam:
         bad = np.zeros(len(q), bool)
         if not self._trees:
             return q, moved, bad, np.full(len(q), self._A_reach)
-        gmin = np.minimum(self._geometry(q)[4].min(axis=1), self._A_reach)
+        gmin = np.minimum(self._min_gap(q), self._A_reach)
         rows = np.nonzero(gmin < 0)[0]
         for attempt in range(2):
             if rows.size == 0:
@@ -593,7 +603,7 @@ class RobotTeam:
                 pick = np.where((np.hypot(*(ca - x0).T) <= np.hypot(*(cb - x0).T))[:, None], ca, cb)
                 qq = np.where(ok[:, None], pick, qq)
             q[rows] = np.minimum(np.maximum(qq, self._lo), self._hi)
-            gmin[rows] = np.minimum(self._geometry(q[rows])[4].min(axis=1), self._A_reach)
+            gmin[rows] = np.minimum(self._min_gap(q[rows]), self._A_reach)
             rows = rows[gmin[rows] < 0]
         for i in rows.tolist():
             x = self._nearest_free_point(p[i])
