@@ -167,3 +167,25 @@ def test_link_layer_states_equal_the_numpy_updates():
             np.testing.assert_array_equal(getattr(states[True], name), getattr(states[False], name))
     assert layers[True].stats == layers[False].stats
     assert layers[True].stats.refreshes > 0 and layers[True].stats.rebuilds > 1
+
+
+def test_without_numba_the_numpy_path_runs(monkeypatch):
+    # a machine where numba cannot be imported or compile: the kernels report unavailable,
+    # and every caller computes the same numbers with numpy
+    rng = np.random.default_rng(9)
+    W = random_rates(rng, 12, 0.3)
+    x0 = np.eye(12, dtype=int)[0]
+    rows, cols = np.nonzero(W)
+    q_ref, J_ref = q_upper_jacobian(W, x0, 0.7, rows, cols)
+
+    def broken():
+        raise ImportError("no numba here")
+
+    monkeypatch.setattr(_jit, "_compile", broken)
+    monkeypatch.setitem(_jit._STATE, "kernels", None)
+    monkeypatch.setitem(_jit._STATE, "failed", False)
+    assert not _jit.jit_available()
+    assert _jit.kernel("packed_tangent") is None and not _jit.warm_up()
+    q, J = q_upper_jacobian(W, x0, 0.7, rows, cols)
+    np.testing.assert_array_equal(q, q_ref)
+    np.testing.assert_array_equal(J, J_ref)
