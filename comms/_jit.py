@@ -61,7 +61,8 @@ def _compile() -> dict:
     return {"rk4": _jit_kernels.closure_rk4, "stage_record": _jit_kernels.stage_record,
             "packed_tangent": _jit_kernels.packed_tangent, "packed_dep": _jit_kernels.packed_dep,
             "pair_state": _jit_kernels.pair_state, "pairs_blocked": _jit_kernels.pairs_blocked,
-            "moved_beyond": _jit_kernels.moved_beyond, "min_disc_gap": _jit_kernels.min_disc_gap}
+            "moved_beyond": _jit_kernels.moved_beyond, "min_disc_gap": _jit_kernels.min_disc_gap,
+            "arrival_velocity": _jit_kernels.arrival_velocity}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

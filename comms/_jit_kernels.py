@@ -732,3 +732,36 @@ def min_disc_gap(points, table, inv, nx, ny, cx, cy, rr):
                 g = v
         out[k] = g
     return out
+
+
+@_njit
+def _scale_rows(v, cap):
+    """``sim.robots._scale_to``: rows of ``v`` scaled in place to ``|v_i| <= cap_i``."""
+    for k in range(v.shape[0]):
+        s = math.hypot(v[k, 0], v[k, 1])
+        if s > cap[k]:
+            f = cap[k] / s
+            v[k, 0] *= f
+            v[k, 1] *= f
+
+
+@_njit
+def arrival_velocity(p, goal, beyond, vd0, v, a, h, dv_max):
+    """The per-step velocity update of ``sim.robots.RobotTeam.step`` (its operations in order).
+
+    Returns the new velocities: the held command ``vd0`` capped by the braking profile to
+    the goal (distance ``|goal - p| + beyond``), reached from ``v`` with at most ``dv_max``.
+    """
+    n = p.shape[0]
+    ah2 = 0.5 * a * h
+    cap = np.empty(n)
+    for k in range(n):
+        d = math.hypot(goal[k, 0] - p[k, 0], goal[k, 1] - p[k, 1]) + beyond[k]
+        c1 = math.sqrt(ah2 * ah2 + 2.0 * a * d) - ah2
+        c2 = d / h
+        cap[k] = c1 if c1 <= c2 else c2
+    vd = vd0.copy()
+    _scale_rows(vd, cap)
+    dv = vd - v
+    _scale_rows(dv, dv_max)
+    return v + dv

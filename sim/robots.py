@@ -344,13 +344,17 @@ class RobotTeam:
         # The arrival profile at every step: never faster than what can still stop at the
         # goal braking at a_max in steps of h (the held command would overshoot).
         p, a, h = self._p, self._amax, self.h
-        d = np.hypot(self._goal[:, 0] - p[:, 0], self._goal[:, 1] - p[:, 1]) + self._beyond
-        ah2 = 0.5 * a * h
-        vd = self._vd.copy()
-        _scale_to(vd, np.minimum(np.sqrt(ah2 * ah2 + 2.0 * a * d) - ah2, d / h))
-        dv = vd - self._v
-        _scale_to(dv, self._dv_max)
-        self._v = self._v + dv
+        kern = _jit.kernel("arrival_velocity")
+        if kern is not None:
+            self._v = kern(p, self._goal, self._beyond, self._vd, self._v, a, h, self._dv_max)
+        else:
+            d = np.hypot(self._goal[:, 0] - p[:, 0], self._goal[:, 1] - p[:, 1]) + self._beyond
+            ah2 = 0.5 * a * h
+            vd = self._vd.copy()
+            _scale_to(vd, np.minimum(np.sqrt(ah2 * ah2 + 2.0 * a * d) - ah2, d / h))
+            dv = vd - self._v
+            _scale_to(dv, self._dv_max)
+            self._v = self._v + dv
         self._push_velocities(self._v)
         dt = self.h / self.substeps
         for _ in range(self.substeps):
