@@ -40,12 +40,11 @@ from typing import Any, ClassVar, Mapping
 
 import numpy as np
 import pymunk
-import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from rhcast.comms import _jit
 from rhcast.comms._validate import as_rng
-from rhcast.comms.stochastic import first_passage
+from rhcast.comms.stochastic import _first_passage
 from rhcast.errors import InputError
 from rhcast.records import Links, Transmission
 
@@ -1019,8 +1018,9 @@ def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen:
     order = np.argsort(snd * n + rcv)
     indptr = np.zeros(n + 1, dtype=np.int32)  # int32 indices: scipy takes them without a copy
     np.cumsum(np.bincount(snd, minlength=n), out=indptr[1:])
-    WT = sp.csr_matrix((w[order], rcv[order].astype(np.int32), indptr), shape=(n, n))
-    fp = first_passage(WT, np.flatnonzero(x), rng=gen, limit=h)
+    # first_passage on the CSR arrays of WT (WT[j, i] = rate j -> i), already checked here
+    fp = _first_passage(indptr, rcv[order].astype(np.int32), w[order], n, np.flatnonzero(x), gen, float(h),
+                        senders=snd[order])
     new = np.flatnonzero(~x & (fp.times < h))
     new = new[np.argsort(fp.times[new], kind="stable")]
     return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])

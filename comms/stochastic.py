@@ -88,10 +88,21 @@ def first_passage(WT: sp.csr_matrix, sources, *, rng, limit: float = np.inf) -> 
     src = check_index(sources, "sources", n)
     if not (limit > 0):
         raise InputError(f"limit must be > 0 (inf for no limit); got {limit!r}")
-    gen = as_rng(rng)
+    return _first_passage(WT.indptr, WT.indices, WT.data, n, src, as_rng(rng), float(limit))
+
+
+_TINY = np.finfo(float).tiny
+
+
+def _first_passage(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, n: int, src: np.ndarray,
+                   gen: np.random.Generator, limit: float, senders: np.ndarray | None = None) -> FirstPassage:
+    """:func:`first_passage` on checked CSR arrays (``WT = (data, indices, indptr)``), sources
+    ``src`` and a Generator; ``senders`` (optional) is the row of every stored entry, which
+    callers that built the CSR arrays have at hand. The CSR matrix is only formed when the
+    search runs."""
     # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
     # (csgraph would read a weight of exactly 0 as a missing edge).
-    delay = np.maximum(gen.standard_exponential(WT.data.size) / WT.data, np.finfo(float).tiny)
+    delay = np.maximum(gen.standard_exponential(data.size) / data, _TINY)
     if src.size == 0:
         return FirstPassage(np.full(n, np.inf), np.full(n, -1, dtype=np.int64))
     if np.isfinite(limit):
@@ -99,11 +110,12 @@ def first_passage(WT: sp.csr_matrix, sources, *, rng, limit: float = np.inf) -> 
         # limit nothing does, and the search is not needed (the common case for short steps)
         is_src = np.zeros(n, dtype=bool)
         is_src[src] = True
-        if not np.any(delay[np.repeat(is_src, np.diff(WT.indptr))] <= limit):
+        out_of_src = is_src[senders] if senders is not None else np.repeat(is_src, np.diff(indptr))
+        if not np.any(delay[out_of_src] <= limit):
             times = np.full(n, np.inf)
             times[src] = 0.0
             return FirstPassage(times, np.full(n, -1, dtype=np.int64))
-    G = sp.csr_matrix((delay, WT.indices, WT.indptr), shape=WT.shape)
+    G = sp.csr_matrix((delay, indices, indptr), shape=(n, n))
     dist, pred, _ = dijkstra(G, directed=True, indices=src, min_only=True, limit=limit,
                              return_predecessors=True)
     pred = pred.astype(np.int64)
