@@ -264,143 +264,146 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
             tb_w[pb] = -sumb[k]
             pb += 1
 
-    ia = ia[:na]
-    ib = ib[:nb]
-    ic = ic[:ncc]
-    id_ = id_[:nd]
-    ea0 = UIr[ia]
-    eb0 = LIr[ib]
-    ec0 = UNr[ic]
-    ed0 = LNr[id_]
-    ea_t = np.empty(na, dtype=np.bool_)
-    for q in range(na):
-        ea_t[q] = ta_node[lr[ia[q]]]
-    eb_t = np.empty(nb, dtype=np.bool_)
-    for q in range(nb):
-        eb_t[q] = tb_node[lr[ib[q]]]
-
     K = col_edge.size
-    dvals = np.empty(4 * K)
-    for q in range(K):
-        e = col_edge[q]
-        dvals[q] = ga[e]
-        dvals[K + q] = gb[e]
-        dvals[2 * K + q] = -gc[e]
-        dvals[3 * K + q] = -gd[e]
-
     nzK = np.zeros(D + 1, dtype=np.bool_)
     for p in range(nkeep):
         if nz[kcol[p]]:
             nzK[krow[p]] = True
-    for q in range(4 * K):
-        if dvals[q] != 0.0:
+    for q in range(K):
+        e = col_edge[q]
+        if ga[e] != 0.0:
             nzK[dir_rows[q]] = True
+        if gb[e] != 0.0:
+            nzK[dir_rows[K + q]] = True
+        if -gc[e] != 0.0:
+            nzK[dir_rows[2 * K + q]] = True
+        if -gd[e] != 0.0:
+            nzK[dir_rows[3 * K + q]] = True
     for q in range(nta):
         nzK[ta_n[q]] = True
     for q in range(ntb):
         nzK[m + tb_n[q]] = True
     for q in range(na):
-        nzK[ea0[q]] = True
+        nzK[UIr[ia[q]]] = True
     for q in range(nb):
-        nzK[eb0[q]] = True
+        nzK[LIr[ib[q]]] = True
     for q in range(ncc):
-        nzK[ec0[q]] = True
+        nzK[UNr[ic[q]]] = True
     for q in range(nd):
-        nzK[ed0[q]] = True
+        nzK[LNr[id_[q]]] = True
     nzK[D] = False
     any_nz = False
     for k in range(D + 1):
         if nz[k]:
             any_nz = True
             break
-    # packed record (see _unpack): one array per dtype, the segment lengths in ``counts``
-    counts = np.array([nkeep, nta, ntb, na, nb, ncc, nd, no, nl, nh, K], dtype=np.int64)
-    ints = np.concatenate((krow, kcol, ta_n, tb_n, ea0, UNr[ia], UIc[ia], eb0, LNr[ib], LIc[ib],
-                           ec0, LIc[ic], ed0, UIc[id_], clip_out[:no], clip_lo[:nl], clip_hi[:nh]))
-    floats = np.concatenate((data, dvals, ta_w, tb_w, w[ia], w[ib], w[ic], w[id_]))
-    bools = np.concatenate((sel_a2[ia], ea_t, sel_b2[ib], eb_t))
+
+    # the packed record: one array per dtype, segments in the order of _offsets
+    counts = np.empty(11, dtype=np.int64)
+    counts[0] = nkeep
+    counts[1] = nta
+    counts[2] = ntb
+    counts[3] = na
+    counts[4] = nb
+    counts[5] = ncc
+    counts[6] = nd
+    counts[7] = no
+    counts[8] = nl
+    counts[9] = nh
+    counts[10] = K
+    io, fo, bo = _offsets(counts)
+    ints = np.empty(io[17], dtype=np.int64)
+    floats = np.empty(fo[8])
+    bools = np.empty(bo[4], dtype=np.bool_)
+    for p in range(nkeep):
+        ints[io[0] + p] = krow[p]
+        ints[io[1] + p] = kcol[p]
+        floats[fo[0] + p] = data[p]
+    for q in range(nta):
+        ints[io[2] + q] = ta_n[q]
+        floats[fo[2] + q] = ta_w[q]
+    for q in range(ntb):
+        ints[io[3] + q] = tb_n[q]
+        floats[fo[3] + q] = tb_w[q]
+    for q in range(na):
+        e = ia[q]
+        ints[io[4] + q] = UIr[e]
+        ints[io[5] + q] = UNr[e]
+        ints[io[6] + q] = UIc[e]
+        floats[fo[4] + q] = w[e]
+        bools[bo[0] + q] = sel_a2[e]
+        bools[bo[1] + q] = ta_node[lr[e]]
+    for q in range(nb):
+        e = ib[q]
+        ints[io[7] + q] = LIr[e]
+        ints[io[8] + q] = LNr[e]
+        ints[io[9] + q] = LIc[e]
+        floats[fo[5] + q] = w[e]
+        bools[bo[2] + q] = sel_b2[e]
+        bools[bo[3] + q] = tb_node[lr[e]]
+    for q in range(ncc):
+        e = ic[q]
+        ints[io[10] + q] = UNr[e]
+        ints[io[11] + q] = LIc[e]
+        floats[fo[6] + q] = w[e]
+    for q in range(nd):
+        e = id_[q]
+        ints[io[12] + q] = LNr[e]
+        ints[io[13] + q] = UIc[e]
+        floats[fo[7] + q] = w[e]
+    for q in range(no):
+        ints[io[14] + q] = clip_out[q]
+    for q in range(nl):
+        ints[io[15] + q] = clip_lo[q]
+    for q in range(nh):
+        ints[io[16] + q] = clip_hi[q]
+    for q in range(K):
+        e = col_edge[q]
+        floats[fo[1] + q] = ga[e]
+        floats[fo[1] + K + q] = gb[e]
+        floats[fo[1] + 2 * K + q] = -gc[e]
+        floats[fo[1] + 3 * K + q] = -gd[e]
     return ints, floats, bools, counts, any_nz, nzK
 
 
 @_njit
-def _unpack(ints, floats, bools, counts):
-    """The record arrays of :func:`stage_record`'s packed output, as views."""
-    nkeep, nta, ntb, na, nb, ncc, nd, no, nl, nh, K = (counts[0], counts[1], counts[2], counts[3], counts[4],
-                                                        counts[5], counts[6], counts[7], counts[8], counts[9],
-                                                        counts[10])
-    o = 0
-    krow = ints[o:o + nkeep]
-    o += nkeep
-    kcol = ints[o:o + nkeep]
-    o += nkeep
-    ta_n = ints[o:o + nta]
-    o += nta
-    tb_n = ints[o:o + ntb]
-    o += ntb
-    ea_rows = ints[o:o + na]
-    o += na
-    ea_r2 = ints[o:o + na]
-    o += na
-    ea_r3 = ints[o:o + na]
-    o += na
-    eb_rows = ints[o:o + nb]
-    o += nb
-    eb_r2 = ints[o:o + nb]
-    o += nb
-    eb_r3 = ints[o:o + nb]
-    o += nb
-    ec_rows = ints[o:o + ncc]
-    o += ncc
-    ec_r2 = ints[o:o + ncc]
-    o += ncc
-    ed_rows = ints[o:o + nd]
-    o += nd
-    ed_r2 = ints[o:o + nd]
-    o += nd
-    clip_out = ints[o:o + no]
-    o += no
-    clip_lo = ints[o:o + nl]
-    o += nl
-    clip_hi = ints[o:o + nh]
-    f = 0
-    data = floats[f:f + nkeep]
-    f += nkeep
-    dvals = floats[f:f + 4 * K]
-    f += 4 * K
-    ta_w = floats[f:f + nta]
-    f += nta
-    tb_w = floats[f:f + ntb]
-    f += ntb
-    ea_w = floats[f:f + na]
-    f += na
-    eb_w = floats[f:f + nb]
-    f += nb
-    ec_w = floats[f:f + ncc]
-    f += ncc
-    ed_w = floats[f:f + nd]
-    ea_sel2 = bools[0:na]
-    ea_ntie = bools[na:2 * na]
-    eb_sel2 = bools[2 * na:2 * na + nb]
-    eb_ntie = bools[2 * na + nb:2 * na + 2 * nb]
-    return (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w,
-            ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
-            eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w,
-            ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w, clip_out, clip_lo, clip_hi)
+def _offsets(counts):
+    """Segment starts of a packed record: ``(ints, floats, bools)`` offsets, each with its end.
+
+    ints: krow, kcol, ta_n, tb_n, ea rows / r2 / r3, eb rows / r2 / r3, ec rows / r2, ed rows /
+    r2, clip out / lo / hi; floats: data, dvals (4K), ta_w, tb_w, ea_w, eb_w, ec_w, ed_w;
+    bools: ea sel2 / ntie, eb sel2 / ntie.
+    """
+    nkeep, nta, ntb, na, nb, ncc, nd = counts[0], counts[1], counts[2], counts[3], counts[4], counts[5], counts[6]
+    no, nl, nh, K = counts[7], counts[8], counts[9], counts[10]
+    il = (nkeep, nkeep, nta, ntb, na, na, na, nb, nb, nb, ncc, ncc, nd, nd, no, nl, nh)
+    fl = (nkeep, 4 * K, nta, ntb, na, nb, ncc, nd)
+    bl = (na, na, nb, nb)
+    io = np.zeros(18, dtype=np.int64)
+    for k in range(17):
+        io[k + 1] = io[k] + il[k]
+    fo = np.zeros(9, dtype=np.int64)
+    for k in range(8):
+        fo[k + 1] = fo[k] + fl[k]
+    bo = np.zeros(5, dtype=np.int64)
+    for k in range(4):
+        bo[k + 1] = bo[k] + bl[k]
+    return io, fo, bo
 
 
 @_njit
-def _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace):
+def _clip_tangent(ints, io, Sin, pos, scratch, inplace):
     """The clipped input tangent (``_Propagator._clip_tangent``): ``Sin`` itself, or ``scratch``."""
     dummy = Sin.shape[0] - 1
     K = Sin.shape[1]
     change = False
-    for q in range(clip_out.size):
-        if pos[clip_out[q]] != dummy:
+    for q in range(io[14], io[15]):
+        if pos[ints[q]] != dummy:
             change = True
             break
     if not change:
-        for q in range(clip_lo.size):
-            p = pos[clip_lo[q]]
+        for q in range(io[15], io[16]):
+            p = pos[ints[q]]
             if p != dummy:
                 for k in range(K):
                     if Sin[p, k] < 0.0:
@@ -409,8 +412,8 @@ def _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace):
             if change:
                 break
     if not change:
-        for q in range(clip_hi.size):
-            p = pos[clip_hi[q]]
+        for q in range(io[16], io[17]):
+            p = pos[ints[q]]
             if p != dummy:
                 for k in range(K):
                     if Sin[p, k] > 0.0:
@@ -422,21 +425,23 @@ def _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace):
         return Sin
     S = Sin
     if not inplace:
-        scratch[:, :] = Sin
+        for p in range(Sin.shape[0]):
+            for k in range(K):
+                scratch[p, k] = Sin[p, k]
         S = scratch
-    for q in range(clip_out.size):
-        p = pos[clip_out[q]]
+    for q in range(io[14], io[15]):
+        p = pos[ints[q]]
         if p != dummy:
             for k in range(K):
                 S[p, k] = 0.0
-    for q in range(clip_lo.size):
-        p = pos[clip_lo[q]]
+    for q in range(io[15], io[16]):
+        p = pos[ints[q]]
         if p != dummy:
             for k in range(K):
                 if S[p, k] < 0.0:
                     S[p, k] = 0.0
-    for q in range(clip_hi.size):
-        p = pos[clip_hi[q]]
+    for q in range(io[16], io[17]):
+        p = pos[ints[q]]
         if p != dummy:
             for k in range(K):
                 if S[p, k] > 0.0:
@@ -445,173 +450,155 @@ def _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace):
 
 
 @_njit
-def stage_tangent(krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w,
-                  ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
-                  eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w,
-                  ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
-                  clip_out, clip_lo, clip_hi, any_nz,
-                  Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
-    """``Kt = scale * (tangent of one right-hand-side evaluation)`` (``_Propagator._stage_tangent``).
+def packed_tangent(ints, floats, bools, counts, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
+    """``Kt = scale * (tangent of one right-hand-side evaluation)`` (``_Propagator._stage_tangent``)
+    from a packed record of :func:`stage_record`.
 
     The operations of the numpy code in its order: the linear part row by row in entry
     order (as scipy's ``csr_matvecs``), then the inner-tie, edge-tie and direct corrections.
     """
+    io, fo, bo = _offsets(counts)
     dummy = Sin.shape[0] - 1
     K = Sin.shape[1]
-    Sc = _clip_tangent(clip_out, clip_lo, clip_hi, Sin, pos, scratch, inplace)
-    Kt[:, :] = 0.0
-    Kf = Kt.reshape(-1)
-    if not any_nz:
-        for q in range(dsel.size):
-            Kf[flat[q]] += dvals[dsel[q]] * scale
-        return
-    for p in range(krow.size):
-        pr = pos[krow[p]]
-        pc = pos[kcol[p]]
-        if pr != dummy and pc != dummy:
-            a = data[p] * scale
-            for k in range(K):
-                Kt[pr, k] += a * Sc[pc, k]
-    for q in range(ta_n.size):
-        pu = pos[ta_n[q]]
-        if pu != dummy:
-            pn = pos[2 * m + ta_n[q]]
-            c = ta_w[q] * scale
-            for k in range(K):
-                v = Sc[pn, k] + Sc[pu, k]
-                if not (v <= 0.0):
-                    v = 0.0
-                Kt[pu, k] += v * c
-    for q in range(tb_n.size):
-        pl = pos[m + tb_n[q]]
-        if pl != dummy:
-            pn = pos[3 * m + tb_n[q]]
-            c = tb_w[q] * scale
-            for k in range(K):
-                v = Sc[pn, k] + Sc[pl, k]
-                if not (v >= 0.0):
-                    v = 0.0
-                Kt[pl, k] += v * c
-    for q in range(ea_rows.size):
-        o = pos[ea_rows[q]]
-        if o != dummy:
-            p2 = pos[ea_r2[q]]
-            p3 = pos[ea_r3[q]]
-            c = ea_w[q] * scale
-            for k in range(K):
-                t1 = -Sc[o, k]
-                t2 = Sc[p2, k]
-                tin = t2 if ea_sel2[q] else t1
-                if ea_ntie[q]:
-                    tin = t1 if t1 <= t2 else t2
-                t3 = Sc[p3, k]
-                ta = tin if tin <= t3 else t3
-                Kt[o, k] += ta * c
-    for q in range(eb_rows.size):
-        o = pos[eb_rows[q]]
-        if o != dummy:
-            p2 = pos[eb_r2[q]]
-            p3 = pos[eb_r3[q]]
-            c = eb_w[q] * scale
-            for k in range(K):
-                t1 = -Sc[o, k]
-                t2 = Sc[p2, k]
-                tin = t2 if eb_sel2[q] else t1
-                if eb_ntie[q]:
-                    tin = t1 if t1 >= t2 else t2
-                tb = tin + Sc[p3, k]
-                if not (tb >= 0.0):
-                    tb = 0.0
-                Kt[o, k] += tb * c
-    for q in range(ec_rows.size):
-        o = pos[ec_rows[q]]
-        if o != dummy:
-            p2 = pos[ec_r2[q]]
-            c = -ec_w[q] * scale
-            for k in range(K):
-                tc = Sc[o, k] + Sc[p2, k]
-                if not (tc >= 0.0):
-                    tc = 0.0
-                Kt[o, k] += tc * c
-    for q in range(ed_rows.size):
-        o = pos[ed_rows[q]]
-        if o != dummy:
-            p2 = pos[ed_r2[q]]
-            c = -ed_w[q] * scale
-            for k in range(K):
-                t1 = Sc[o, k]
-                t2 = Sc[p2, k]
-                td = t1 if t1 <= t2 else t2
-                Kt[o, k] += td * c
+    Sc = _clip_tangent(ints, io, Sin, pos, scratch, inplace)
+    for p in range(Kt.shape[0]):
+        for k in range(K):
+            Kt[p, k] = 0.0
+    if any_nz:
+        for p in range(io[1] - io[0]):
+            pr = pos[ints[io[0] + p]]
+            pc = pos[ints[io[1] + p]]
+            if pr != dummy and pc != dummy:
+                a = floats[fo[0] + p] * scale
+                for k in range(K):
+                    Kt[pr, k] += a * Sc[pc, k]
+        for q in range(io[3] - io[2]):
+            node = ints[io[2] + q]
+            pu = pos[node]
+            if pu != dummy:
+                pn = pos[2 * m + node]
+                c = floats[fo[2] + q] * scale
+                for k in range(K):
+                    v = Sc[pn, k] + Sc[pu, k]
+                    if not (v <= 0.0):
+                        v = 0.0
+                    Kt[pu, k] += v * c
+        for q in range(io[4] - io[3]):
+            node = ints[io[3] + q]
+            pl = pos[m + node]
+            if pl != dummy:
+                pn = pos[3 * m + node]
+                c = floats[fo[3] + q] * scale
+                for k in range(K):
+                    v = Sc[pn, k] + Sc[pl, k]
+                    if not (v >= 0.0):
+                        v = 0.0
+                    Kt[pl, k] += v * c
+        for q in range(io[5] - io[4]):
+            o = pos[ints[io[4] + q]]
+            if o != dummy:
+                p2 = pos[ints[io[5] + q]]
+                p3 = pos[ints[io[6] + q]]
+                sel2 = bools[bo[0] + q]
+                ntie = bools[bo[1] + q]
+                c = floats[fo[4] + q] * scale
+                for k in range(K):
+                    t1 = -Sc[o, k]
+                    t2 = Sc[p2, k]
+                    tin = t2 if sel2 else t1
+                    if ntie:
+                        tin = t1 if t1 <= t2 else t2
+                    t3 = Sc[p3, k]
+                    ta = tin if tin <= t3 else t3
+                    Kt[o, k] += ta * c
+        for q in range(io[8] - io[7]):
+            o = pos[ints[io[7] + q]]
+            if o != dummy:
+                p2 = pos[ints[io[8] + q]]
+                p3 = pos[ints[io[9] + q]]
+                sel2 = bools[bo[2] + q]
+                ntie = bools[bo[3] + q]
+                c = floats[fo[5] + q] * scale
+                for k in range(K):
+                    t1 = -Sc[o, k]
+                    t2 = Sc[p2, k]
+                    tin = t2 if sel2 else t1
+                    if ntie:
+                        tin = t1 if t1 >= t2 else t2
+                    tb = tin + Sc[p3, k]
+                    if not (tb >= 0.0):
+                        tb = 0.0
+                    Kt[o, k] += tb * c
+        for q in range(io[11] - io[10]):
+            o = pos[ints[io[10] + q]]
+            if o != dummy:
+                p2 = pos[ints[io[11] + q]]
+                c = -floats[fo[6] + q] * scale
+                for k in range(K):
+                    tc = Sc[o, k] + Sc[p2, k]
+                    if not (tc >= 0.0):
+                        tc = 0.0
+                    Kt[o, k] += tc * c
+        for q in range(io[13] - io[12]):
+            o = pos[ints[io[12] + q]]
+            if o != dummy:
+                p2 = pos[ints[io[13] + q]]
+                c = -floats[fo[7] + q] * scale
+                for k in range(K):
+                    t1 = Sc[o, k]
+                    t2 = Sc[p2, k]
+                    td = t1 if t1 <= t2 else t2
+                    Kt[o, k] += td * c
+    # the direct part: distinct entries, flat index into Kt
     for q in range(dsel.size):
-        Kf[flat[q]] += dvals[dsel[q]] * scale
-
-
-@_njit
-def stage_dep(krow, kcol, ta_n, tb_n, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie,
-              eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, ec_rows, ec_r2, ed_rows, ed_r2, need, m):
-    """Rows of a stage input that the tangent rows ``need`` of its output depend on (``_dep``)."""
-    D = 4 * m
-    out = np.zeros(D + 1, dtype=np.bool_)
-    for p in range(krow.size):
-        if need[krow[p]]:
-            out[kcol[p]] = True
-    for q in range(ta_n.size):
-        k = ta_n[q]
-        if need[k]:
-            out[k] = True
-            out[2 * m + k] = True
-    for q in range(tb_n.size):
-        k = tb_n[q]
-        if need[m + k]:
-            out[m + k] = True
-            out[3 * m + k] = True
-    for q in range(ea_rows.size):
-        if need[ea_rows[q]]:
-            if (not ea_sel2[q]) or ea_ntie[q]:
-                out[ea_rows[q]] = True
-            if ea_sel2[q] or ea_ntie[q]:
-                out[ea_r2[q]] = True
-            out[ea_r3[q]] = True
-    for q in range(eb_rows.size):
-        if need[eb_rows[q]]:
-            if (not eb_sel2[q]) or eb_ntie[q]:
-                out[eb_rows[q]] = True
-            if eb_sel2[q] or eb_ntie[q]:
-                out[eb_r2[q]] = True
-            out[eb_r3[q]] = True
-    for q in range(ec_rows.size):
-        if need[ec_rows[q]]:
-            out[ec_rows[q]] = True
-            out[ec_r2[q]] = True
-    for q in range(ed_rows.size):
-        if need[ed_rows[q]]:
-            out[ed_rows[q]] = True
-            out[ed_r2[q]] = True
-    out[D] = False
-    return out
-
-
-
-@_njit
-def packed_tangent(ints, floats, bools, counts, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
-    """:func:`stage_tangent` on a packed record of :func:`stage_record`."""
-    (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
-     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
-     clip_out, clip_lo, clip_hi) = _unpack(ints, floats, bools, counts)
-    stage_tangent(krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
-                  eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
-                  clip_out, clip_lo, clip_hi, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m)
+        f = flat[q]
+        Kt[f // K, f % K] += floats[fo[1] + dsel[q]] * scale
 
 
 @_njit
 def packed_dep(ints, floats, bools, counts, need, m):
-    """:func:`stage_dep` on a packed record of :func:`stage_record`."""
-    (krow, kcol, data, dvals, ta_n, ta_w, tb_n, tb_w, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie, ea_w,
-     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, eb_w, ec_rows, ec_r2, ec_w, ed_rows, ed_r2, ed_w,
-     clip_out, clip_lo, clip_hi) = _unpack(ints, floats, bools, counts)
-    return stage_dep(krow, kcol, ta_n, tb_n, ea_rows, ea_r2, ea_r3, ea_sel2, ea_ntie,
-                     eb_rows, eb_r2, eb_r3, eb_sel2, eb_ntie, ec_rows, ec_r2, ed_rows, ed_r2, need, m)
+    """Rows of a stage input that the tangent rows ``need`` of its output depend on
+    (``_Propagator._dep``), from a packed record of :func:`stage_record`."""
+    io, fo, bo = _offsets(counts)
+    D = 4 * m
+    out = np.zeros(D + 1, dtype=np.bool_)
+    for p in range(io[1] - io[0]):
+        if need[ints[io[0] + p]]:
+            out[ints[io[1] + p]] = True
+    for q in range(io[2], io[3]):
+        k = ints[q]
+        if need[k]:
+            out[k] = True
+            out[2 * m + k] = True
+    for q in range(io[3], io[4]):
+        k = ints[q]
+        if need[m + k]:
+            out[m + k] = True
+            out[3 * m + k] = True
+    for g in range(2):  # the a and b edge ties
+        r0 = io[4] if g == 0 else io[7]
+        cnt = (io[5] - io[4]) if g == 0 else (io[8] - io[7])
+        b0 = bo[0] if g == 0 else bo[2]
+        for q in range(cnt):
+            row = ints[r0 + q]
+            if need[row]:
+                sel2 = bools[b0 + q]
+                ntie = bools[b0 + cnt + q]
+                if (not sel2) or ntie:
+                    out[row] = True
+                if sel2 or ntie:
+                    out[ints[r0 + cnt + q]] = True
+                out[ints[r0 + 2 * cnt + q]] = True
+    for g in range(2):  # the c and d edge ties
+        r0 = io[10] if g == 0 else io[12]
+        cnt = (io[11] - io[10]) if g == 0 else (io[13] - io[12])
+        for q in range(cnt):
+            row = ints[r0 + q]
+            if need[row]:
+                out[row] = True
+                out[ints[r0 + cnt + q]] = True
+    out[D] = False
+    return out
 
 
 @_njit
@@ -735,17 +722,6 @@ def min_disc_gap(points, table, inv, nx, ny, cx, cy, rr):
 
 
 @_njit
-def _scale_rows(v, cap):
-    """``sim.robots._scale_to``: rows of ``v`` scaled in place to ``|v_i| <= cap_i``."""
-    for k in range(v.shape[0]):
-        s = math.hypot(v[k, 0], v[k, 1])
-        if s > cap[k]:
-            f = cap[k] / s
-            v[k, 0] *= f
-            v[k, 1] *= f
-
-
-@_njit
 def arrival_velocity(p, goal, beyond, vd0, v, a, h, dv_max):
     """The per-step velocity update of ``sim.robots.RobotTeam.step`` (its operations in order).
 
@@ -754,14 +730,26 @@ def arrival_velocity(p, goal, beyond, vd0, v, a, h, dv_max):
     """
     n = p.shape[0]
     ah2 = 0.5 * a * h
-    cap = np.empty(n)
+    out = np.empty((n, 2))
     for k in range(n):
         d = math.hypot(goal[k, 0] - p[k, 0], goal[k, 1] - p[k, 1]) + beyond[k]
         c1 = math.sqrt(ah2 * ah2 + 2.0 * a * d) - ah2
         c2 = d / h
-        cap[k] = c1 if c1 <= c2 else c2
-    vd = vd0.copy()
-    _scale_rows(vd, cap)
-    dv = vd - v
-    _scale_rows(dv, dv_max)
-    return v + dv
+        cap = c1 if c1 <= c2 else c2
+        vx = vd0[k, 0]
+        vy = vd0[k, 1]
+        s = math.hypot(vx, vy)
+        if s > cap:
+            f = cap / s
+            vx *= f
+            vy *= f
+        dx = vx - v[k, 0]
+        dy = vy - v[k, 1]
+        s = math.hypot(dx, dy)
+        if s > dv_max[k]:
+            f = dv_max[k] / s
+            dx *= f
+            dy *= f
+        out[k, 0] = v[k, 0] + dx
+        out[k, 1] = v[k, 1] + dy
+    return out
