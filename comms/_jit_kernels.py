@@ -753,3 +753,43 @@ def arrival_velocity(p, goal, beyond, vd0, v, a, h, dv_max):
         out[k, 0] = v[k, 0] + dx
         out[k, 1] = v[k, 1] + dy
     return out
+
+
+@_njit
+def closure_rhs_codes(y, n, rows, cols, w, tol, want_codes, f, codes):
+    """``Closure.rhs_codes``: ``f(y)`` into ``f`` and, if ``want_codes``, the branch code of
+    every edge term into ``codes`` (``(4, E)`` int8), with the numpy code's operations."""
+    yc = np.empty(4 * n)
+    for i in range(4 * n):
+        v = y[i]
+        yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+        f[i] = 0.0
+    for e in range(rows.size):
+        i = rows[e]
+        j = cols[e]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        a_in = omu if omu < un_i else un_i
+        a3 = yc[j]
+        ga = a_in if a_in < a3 else a3
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        lic = yc[n + j]
+        xb = (oml if oml > ln_i else ln_i) + lic - 1.0
+        gb = xb if xb > 0.0 else 0.0
+        xc = un_i + lic - 1.0
+        gc = xc if xc > 0.0 else 0.0
+        gd = ln_i if ln_i < a3 else a3
+        we = w[e]
+        f[i] += we * ga
+        f[n + i] += we * gb
+        f[2 * n + i] += we * gc
+        f[3 * n + i] += we * gd
+        if want_codes:
+            lim = ga + tol
+            codes[0, e] = (2 if un_i > lim else 1) if omu > lim else 0
+            codes[1, e] = (2 if lic - yc[n + i] < gb - tol else 1) if gb > tol else 0
+            codes[2, e] = 1 if gc > tol else 0
+            codes[3, e] = 1 if ln_i > gd + tol else 0
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]

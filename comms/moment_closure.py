@@ -169,6 +169,9 @@ def rk4_step(f, y: np.ndarray, hh: float) -> np.ndarray:
     return y + hh / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+_NO_CODES = np.empty((4, 0), dtype=np.int8)
+
+
 class Closure:
     """The RMC vector field for a fixed rate matrix, on the stacked state ``[ui, li, un, ln]``.
 
@@ -184,6 +187,8 @@ class Closure:
         self.cols = coo.col.astype(np.int64)
         self.w = coo.data.astype(np.float64)
         self._w = None if np.all(self.w == 1.0) else self.w  # unit rates: skip the products
+        # the compiled right-hand side always multiplies (by exactly 1.0 for unit rates: the same bits)
+        self._w_or_ones = np.ascontiguousarray(self.w)
 
     @cached_property
     def _incidence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -205,6 +210,11 @@ class Closure:
         # Every variable bounds a probability, so only its value in [0, 1] is meaningful.
         # Clipping here also removes an instability: a lower bound rounded above 1 (or an
         # upper bound below 0) would otherwise feed back on itself and grow exponentially.
+        kern = _jit.kernel("closure_rhs_codes")
+        if kern is not None:
+            f = np.empty(4 * self.n)
+            kern(y, self.n, self.rows, self.cols, self._w_or_ones, 0.0, False, f, _NO_CODES)
+            return f
         yc = np.clip(y, 0.0, 1.0)
         return assemble_rhs(self.n, self.rows, self._w, edge_terms(yc, self.n, self.rows, self.cols))
 
@@ -218,6 +228,12 @@ class Closure:
             ``TIE_TOL`` go to the lower index), or None.
         """
         n, r, c = self.n, self.rows, self.cols
+        kern = _jit.kernel("closure_rhs_codes")
+        if kern is not None:
+            f = np.empty(4 * n)
+            out = np.empty((4, r.size), dtype=np.int8) if codes else np.empty((4, 0), dtype=np.int8)
+            kern(y, n, r, c, self._w_or_ones, _kinks.TIE_TOL, bool(codes), f, out)
+            return f, (out if codes else None)
         yc = np.clip(y, 0.0, 1.0)
         T = edge_terms(yc, n, r, c)
         f = assemble_rhs(n, r, self._w, T)
@@ -237,13 +253,20 @@ class Closure:
         e = _kinks._gather_range(in_indptr, readers)  # every edge into those nodes, in order
         if e.size == 0:
             return
-        yc = np.clip(y, 0.0, 1.0)
         re, ce = r[e], self.cols[e]
-        T = edge_terms(yc, n, re, ce)
-        fs = assemble_rhs(n, re, None if self._w is None else self._w[e], T)
+        kern = _jit.kernel("closure_rhs_codes")
+        if kern is not None:
+            fs = np.empty(4 * n)
+            cs = np.empty((4, e.size), dtype=np.int8)
+            kern(y, n, re, ce, self._w_or_ones[e], _kinks.TIE_TOL, True, fs, cs)
+        else:
+            yc = np.clip(y, 0.0, 1.0)
+            T = edge_terms(yc, n, re, ce)
+            fs = assemble_rhs(n, re, None if self._w is None else self._w[e], T)
+            cs = _branch_codes(T, yc, n, re)
         for k in range(4):
             f[k * n + readers] = fs[k * n + readers]
-        codes[:, e] = _branch_codes(T, yc, n, re)
+        codes[:, e] = cs
 
     def integrate(self, y0: np.ndarray, t: np.ndarray, *, method: str = DEFAULT_METHOD,
                   rtol: float | None = None, atol: float | None = None, step: float | None = None

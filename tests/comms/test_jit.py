@@ -189,3 +189,40 @@ def test_without_numba_the_numpy_path_runs(monkeypatch):
     q, J = q_upper_jacobian(W, x0, 0.7, rows, cols)
     np.testing.assert_array_equal(q, q_ref)
     np.testing.assert_array_equal(J, J_ref)
+
+
+@pytest.mark.parametrize("method", ["RK45-kinks", "DOP853", "RK45"])
+def test_adaptive_integrators_are_the_same_with_and_without_the_kernel(method):
+    # the compiled right-hand side (and branch codes, and the incremental update of
+    # RK45-kinks) changes nothing: the same steps, evaluations and bounds bit for bit
+    rng = np.random.default_rng(13)
+    W = random_rates(rng, 40, 0.08)
+    x0 = np.zeros(40)
+    x0[[0, 5]] = 1
+    t = np.linspace(0.0, 2.0, 7)
+    fast = mc.solve(W, x0, t, method=method)
+    _jit.use_jit(False)
+    try:
+        slow = mc.solve(W, x0, t, method=method)
+    finally:
+        _jit.use_jit(True)
+    for field in ("ui", "li", "un", "ln"):
+        np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+    assert (fast.nfev, fast.nlocal) == (slow.nfev, slow.nlocal)
+
+
+def test_unit_rate_closure_codes_equal_the_numpy_codes():
+    rng = np.random.default_rng(17)
+    W = (random_rates(rng, 30, 0.15) > 0).astype(float)
+    cl = mc.Closure(W)
+    y = rng.uniform(-0.1, 1.1, 4 * 30)
+    f1, c1 = cl.rhs_codes(y)
+    _jit.use_jit(False)
+    try:
+        f0, c0 = cl.rhs_codes(y)
+        r0 = cl.rhs(0.0, y)
+    finally:
+        _jit.use_jit(True)
+    np.testing.assert_array_equal(f1, f0)
+    np.testing.assert_array_equal(c1, c0)
+    np.testing.assert_array_equal(cl.rhs(0.0, y), r0)
