@@ -793,3 +793,193 @@ def closure_rhs_codes(y, n, rows, cols, w, tol, want_codes, f, codes):
             codes[3, e] = 1 if ln_i > gd + tol else 0
     for i in range(2 * n, 4 * n):
         f[i] = -f[i]
+
+
+@_njit
+def _pairwise_leaf(a, lo, n):
+    """numpy's pairwise summation of a block of at most 128 values (8 partial sums)."""
+    if n < 8:
+        res = 0.0
+        for k in range(n):
+            res += a[lo + k]
+        return res
+    r0 = a[lo]
+    r1 = a[lo + 1]
+    r2 = a[lo + 2]
+    r3 = a[lo + 3]
+    r4 = a[lo + 4]
+    r5 = a[lo + 5]
+    r6 = a[lo + 6]
+    r7 = a[lo + 7]
+    k = 8
+    while k < n - (n % 8):
+        r0 += a[lo + k]
+        r1 += a[lo + k + 1]
+        r2 += a[lo + k + 2]
+        r3 += a[lo + k + 3]
+        r4 += a[lo + k + 4]
+        r5 += a[lo + k + 5]
+        r6 += a[lo + k + 6]
+        r7 += a[lo + k + 7]
+        k += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while k < n:
+        res += a[lo + k]
+        k += 1
+    return res
+
+
+@_njit
+def _pairwise_sum(a, lo, n):
+    """numpy's pairwise summation of ``a[lo:lo + n]`` (``np.sum`` of a contiguous float array):
+    blocks of at most 128 summed with 8 partial sums, longer runs split in halves (rounded
+    down to a multiple of 8) and the halves added, so the same bits as numpy. Iterative (an
+    explicit stack): numba does not cache recursive functions safely."""
+    if n <= 128:
+        return _pairwise_leaf(a, lo, n)
+    st_lo = np.empty(96, dtype=np.int64)
+    st_n = np.empty(96, dtype=np.int64)
+    st_join = np.empty(96, dtype=np.bool_)
+    vals = np.empty(96)
+    sp = 0
+    vp = 0
+    st_lo[0] = lo
+    st_n[0] = n
+    st_join[0] = False
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        l0 = st_lo[sp]
+        m = st_n[sp]
+        if st_join[sp]:
+            right = vals[vp - 1]
+            left = vals[vp - 2]
+            vp -= 2
+            vals[vp] = left + right
+            vp += 1
+        elif m <= 128:
+            vals[vp] = _pairwise_leaf(a, l0, m)
+            vp += 1
+        else:
+            m2 = m // 2
+            m2 -= m2 % 8
+            st_lo[sp] = l0  # combine after both halves
+            st_n[sp] = m
+            st_join[sp] = True
+            st_lo[sp + 1] = l0 + m2  # the right half, summed second
+            st_n[sp + 1] = m - m2
+            st_join[sp + 1] = False
+            st_lo[sp + 2] = l0  # the left half, summed first
+            st_n[sp + 2] = m2
+            st_join[sp + 2] = False
+            sp += 3
+    return vals[0]
+
+
+@_njit
+def formation_parts(P, A, i, j, ds, w_anchor, w_link):
+    """``control.mapping.formation_targets``'s objective parts at ``P``: ``(F, diff, d, r)``."""
+    n = P.shape[0]
+    L = i.size
+    sq = np.empty(2 * n)
+    for k in range(n):
+        a = P[k, 0] - A[k, 0]
+        b = P[k, 1] - A[k, 1]
+        sq[2 * k] = a * a
+        sq[2 * k + 1] = b * b
+    diff = np.empty((L, 2))
+    d = np.empty(L)
+    r = np.empty(L)
+    rr = np.empty(L)
+    for q in range(L):
+        dx = P[i[q], 0] - P[j[q], 0]
+        dy = P[i[q], 1] - P[j[q], 1]
+        diff[q, 0] = dx
+        diff[q, 1] = dy
+        d[q] = math.sqrt(dx * dx + dy * dy)
+        x = d[q] - ds[q]
+        r[q] = x if x > 0.0 else 0.0
+        rr[q] = r[q] * r[q]
+    F = w_anchor * _pairwise_sum(sq, 0, 2 * n) + w_link * _pairwise_sum(rr, 0, L)
+    return F, diff, d, r
+
+
+@_njit
+def formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, dense):
+    """The Newton system of ``formation_targets`` at ``P``: the gradient ``(2n,)`` and either
+    the dense Hessian ``(2n, 2n)`` or its COO triplets (rows, cols, values, in the numpy
+    code's order), summed as ``np.bincount`` does."""
+    n = P.shape[0]
+    m = 2 * n
+    g = np.empty(m)
+    c2 = 2.0 * w_anchor
+    for k in range(n):
+        g[2 * k] = c2 * (P[k, 0] - A[k, 0])
+        g[2 * k + 1] = c2 * (P[k, 1] - A[k, 1])
+    L = i.size
+    na = 0
+    for q in range(L):
+        if r[q] > 0:
+            na += 1
+    act = np.empty(na, dtype=np.int64)
+    p = 0
+    for q in range(L):
+        if r[q] > 0:
+            act[p] = q
+            p += 1
+    bi0 = np.zeros(n)
+    bi1 = np.zeros(n)
+    bj0 = np.zeros(n)
+    bj1 = np.zeros(n)
+    blk = np.empty((na, 4))
+    cl = 2.0 * w_link
+    for t in range(na):
+        q = act[t]
+        dm = d[q] if d[q] > 1e-12 else 1e-12
+        u0 = diff[q, 0] / dm
+        u1 = diff[q, 1] / dm
+        s = cl * r[q]
+        gl0 = s * u0
+        gl1 = s * u1
+        bi0[i[q]] += gl0
+        bi1[i[q]] += gl1
+        bj0[j[q]] += gl0
+        bj1[j[q]] += gl1
+        c = r[q] / dm
+        oc = 1.0 - c
+        blk[t, 0] = cl * (oc * (u0 * u0) + c * 1.0)
+        blk[t, 1] = cl * (oc * (u0 * u1) + c * 0.0)
+        blk[t, 2] = cl * (oc * (u1 * u0) + c * 0.0)
+        blk[t, 3] = cl * (oc * (u1 * u1) + c * 1.0)
+    if na:
+        for k in range(n):
+            g[2 * k] += bi0[k] - bj0[k]
+            g[2 * k + 1] += bi1[k] - bj1[k]
+    T = m + 16 * na
+    rows = np.empty(T, dtype=np.int64)
+    cols = np.empty(T, dtype=np.int64)
+    vals = np.empty(T)
+    for k in range(m):
+        rows[k] = k
+        cols[k] = k
+        vals[k] = c2
+    pq_r = (0, 0, 1, 1)
+    pq_c = (0, 1, 0, 1)
+    o = m
+    for grp in range(4):
+        sg = 1.0 if grp < 2 else -1.0
+        for t in range(na):
+            q = act[t]
+            a = i[q] if (grp == 0 or grp == 2) else j[q]
+            b = i[q] if (grp == 0 or grp == 3) else j[q]
+            for e in range(4):
+                rows[o] = 2 * a + pq_r[e]
+                cols[o] = 2 * b + pq_c[e]
+                vals[o] = sg * blk[t, e]
+                o += 1
+    if dense:
+        H = np.zeros((m, m))
+        for k in range(T):
+            H[rows[k], cols[k]] += vals[k]
+        return g, H, rows[:0], cols[:0], vals[:0]
+    return g, np.zeros((0, 0)), rows, cols, vals

@@ -37,6 +37,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
+from rhcast.comms import _jit
 from rhcast.errors import ConfigError, InputError
 
 __all__ = [
@@ -310,7 +311,13 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
     pq_c = np.array([0, 1, 0, 1])
     eye = np.array([1.0, 0.0, 0.0, 1.0])
 
+    kp, ks = _jit.kernel("formation_parts"), _jit.kernel("formation_system")
+    if kp is not None:
+        i, j, ds = np.ascontiguousarray(i), np.ascontiguousarray(j), np.ascontiguousarray(ds)
+
     def parts(P):
+        if kp is not None:
+            return kp(P, A, i, j, ds, w_anchor, w_link)
         diff = P[i] - P[j]
         d = np.sqrt(np.sum(diff * diff, axis=1))
         r = np.maximum(0.0, d - ds)
@@ -318,30 +325,19 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
 
     F, diff, d, r = parts(P)
     for _ in range(max_iter):
-        act = r > 0
-        g = 2.0 * w_anchor * (P - A)
-        rows, cols, vals = [np.arange(m)], [np.arange(m)], [np.full(m, 2.0 * w_anchor)]
-        if np.any(act):
-            ia, ja, da, ra = i[act], j[act], d[act], r[act]
-            u = diff[act] / np.maximum(da, 1e-12)[:, None]  # d|p_i - p_j| / dp_i
-            gl = 2.0 * w_link * ra[:, None] * u
-            g[:, 0] += np.bincount(ia, gl[:, 0], minlength=n) - np.bincount(ja, gl[:, 0], minlength=n)
-            g[:, 1] += np.bincount(ia, gl[:, 1], minlength=n) - np.bincount(ja, gl[:, 1], minlength=n)
-            c = (ra / np.maximum(da, 1e-12))[:, None]
-            uu = (u[:, :, None] * u[:, None, :]).reshape(-1, 4)
-            blk = 2.0 * w_link * ((1.0 - c) * uu + c * eye)  # (La, 4): rows of the 2x2 blocks
-            a_blk = np.concatenate([ia, ja, ia, ja])
-            b_blk = np.concatenate([ia, ja, ja, ia])
-            sgn = np.repeat([1.0, 1.0, -1.0, -1.0], ia.size)
-            rows.append((2 * a_blk[:, None] + pq_r).reshape(-1))
-            cols.append((2 * b_blk[:, None] + pq_c).reshape(-1))
-            vals.append((sgn[:, None] * np.tile(blk, (4, 1))).reshape(-1))
+        H = None
+        if ks is not None:  # the same gradient and Hessian (or triplets) as below, compiled
+            g, H, rr, cc, vv = ks(P, A, i, j, diff, d, r, w_anchor, w_link, dense)
+            H = H if dense else None
+            g = g.reshape(n, 2)
+        else:
+            g, rr, cc, vv = _formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, n, pq_r, pq_c, eye)
         gv = g.reshape(-1)
         if float(np.max(np.abs(gv))) <= gtol * (1.0 + w_anchor):
             break
-        rr, cc, vv = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
         if dense:
-            H = np.bincount(rr * m + cc, weights=vv, minlength=m * m).reshape(m, m)
+            if H is None:
+                H = np.bincount(rr * m + cc, weights=vv, minlength=m * m).reshape(m, m)
             step = np.linalg.solve(H, -gv)
         else:
             # sparse LU: one 2x2 block per robot and per active link; dense LAPACK on large
@@ -361,6 +357,31 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
         if moved <= 1e-10 * (1.0 + float(np.max(np.abs(A)))):
             break
     return P
+
+
+def _formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, n, pq_r, pq_c, eye):
+    """The gradient ``(n, 2)`` and the Hessian's COO triplets of :func:`formation_targets`
+    at ``P`` (numpy; :mod:`rhcast.comms._jit_kernels` has the same computation compiled)."""
+    m = 2 * n
+    act = r > 0
+    g = 2.0 * w_anchor * (P - A)
+    rows, cols, vals = [np.arange(m)], [np.arange(m)], [np.full(m, 2.0 * w_anchor)]
+    if np.any(act):
+        ia, ja, da, ra = i[act], j[act], d[act], r[act]
+        u = diff[act] / np.maximum(da, 1e-12)[:, None]  # d|p_i - p_j| / dp_i
+        gl = 2.0 * w_link * ra[:, None] * u
+        g[:, 0] += np.bincount(ia, gl[:, 0], minlength=n) - np.bincount(ja, gl[:, 0], minlength=n)
+        g[:, 1] += np.bincount(ia, gl[:, 1], minlength=n) - np.bincount(ja, gl[:, 1], minlength=n)
+        c = (ra / np.maximum(da, 1e-12))[:, None]
+        uu = (u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+        blk = 2.0 * w_link * ((1.0 - c) * uu + c * eye)  # (La, 4): rows of the 2x2 blocks
+        a_blk = np.concatenate([ia, ja, ia, ja])
+        b_blk = np.concatenate([ia, ja, ja, ia])
+        sgn = np.repeat([1.0, 1.0, -1.0, -1.0], ia.size)
+        rows.append((2 * a_blk[:, None] + pq_r).reshape(-1))
+        cols.append((2 * b_blk[:, None] + pq_c).reshape(-1))
+        vals.append((sgn[:, None] * np.tile(blk, (4, 1))).reshape(-1))
+    return g, np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
 
 
 #: Largest system (2n unknowns) solved densely by :func:`formation_targets`.

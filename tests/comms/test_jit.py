@@ -226,3 +226,35 @@ def test_unit_rate_closure_codes_equal_the_numpy_codes():
     np.testing.assert_array_equal(f1, f0)
     np.testing.assert_array_equal(c1, c0)
     np.testing.assert_array_equal(cl.rhs(0.0, y), r0)
+
+
+@pytest.mark.parametrize("n", [4, 15, 60])
+def test_formation_targets_equal_the_numpy_newton(n):
+    # the separation-target solver (dense Newton below 41 robots, sparse above): the same
+    # iterates bit for bit with the compiled objective, gradient and Hessian
+    from rhcast.control.mapping import formation_targets
+
+    rng = np.random.default_rng(n)
+    A = rng.uniform(0.0, 50.0, (n, 2))
+    pairs = np.array([(a, b) for a in range(n) for b in range(a + 1, n) if rng.random() < 0.2] or [(0, 1)])
+    d_star = rng.uniform(0.5, 10.0, len(pairs))
+    start = A + rng.normal(0.0, 1.0, A.shape)
+    fast = formation_targets(A, pairs, d_star, w_anchor=1.0, w_link=100.0, start=start)
+    _jit.use_jit(False)
+    try:
+        slow = formation_targets(A, pairs, d_star, w_anchor=1.0, w_link=100.0, start=start)
+    finally:
+        _jit.use_jit(True)
+    np.testing.assert_array_equal(fast, slow)
+    assert not np.array_equal(fast, A)  # the links pulled
+
+
+def test_numpys_pairwise_sum_is_reproduced():
+    from rhcast.comms import _jit_kernels as K
+
+    rng = np.random.default_rng(0)
+    for size in [0, 1, 7, 8, 9, 30, 127, 128, 129, 200, 1000, 4099]:
+        x = rng.normal(size=size) * 10.0 ** rng.uniform(-3, 3, size=size)
+        assert K._pairwise_sum(x, 0, size) == np.sum(x)
+    P = rng.normal(size=(100, 2))
+    assert K._pairwise_sum(P.reshape(-1), 0, 200) == np.sum(P)
