@@ -287,8 +287,11 @@ def _target(v: float | None) -> str:
 def controller_table(rows: list[ControllerRow]) -> Table:
     """Rich table of :func:`bench_controller` rows (times in ms; phases in % of the step time;
     ``cpu``: median / p90 / max CPU ms)."""
+    from rhcast.comms import _jit
+
     table = Table(title="controller solve time per step (closed loop; fixed: paper graphs, receiver budget; "
-                        "moving: a new topology every step, link budget)")
+                        "moving: a new topology every step, link budget)",
+                  caption=f"compiled kernels: {'on' if _jit.jit_available() else 'off (numpy path)'}")
     for name in ("case", "n", "predictor", "dt", "runs", "steps", "median ms", "p90 ms", "max ms", "cpu ms", "iters",
                  "optimal", "relaxed", "predict", "jacobian", "solve", "compile", "other", "targets ms", "met"):
         table.add_column(name, justify="left" if name in ("case", "predictor") else "right")
