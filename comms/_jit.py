@@ -13,23 +13,32 @@ with numba's default strict IEEE semantics (no ``fastmath``, no fused multiply-a
 results are equal bit for bit (the tests check it on random closures). They are the same
 computation, only faster.
 
+**Switching off.** ``RHCAST_NO_JIT=1`` in the environment (or :func:`use_jit` ``(False)``)
+runs the numpy path, e.g. ``RHCAST_NO_JIT=1 rhcast bench controller`` for the speed-up.
+
 **Fallback.** numba is a dependency, but it is imported only when a kernel is first called
 (it costs a few tenths of a second to import), and if it cannot be imported or a kernel
 cannot be compiled, the numpy path is used and :func:`jit_available` says so. Compiled code
 is cached on disk (numba's ``cache=True``), so only the first process on a machine pays the
-compile (about a second). :func:`use_jit` ``(False)`` forces the numpy path (the tests use
+compile (about 10 s for all of them; later processes load them in ~0.4 s). :func:`use_jit` ``(False)`` forces the numpy path (the tests use
 it to compare both).
 """
 
 from __future__ import annotations
 
+import os
 import threading
 
 import numpy as np
 
-__all__ = ["jit_available", "use_jit", "closure_rk4", "kernel", "warm_up"]
+__all__ = ["jit_available", "jit_active", "use_jit", "closure_rk4", "kernel", "warm_up"]
 
-_STATE = {"enabled": True, "kernels": None, "failed": False}
+#: ``RHCAST_NO_JIT=1`` in the environment starts with the kernels off (the numpy path): an
+#: escape hatch, and the way to time both paths with the same command.
+ENV_FLAG = "RHCAST_NO_JIT"
+
+_STATE = {"enabled": os.environ.get(ENV_FLAG, "").strip().lower() not in ("1", "true", "yes", "on"),
+          "kernels": None, "failed": False}
 _LOCK = threading.Lock()
 
 
@@ -41,6 +50,11 @@ def use_jit(enabled: bool) -> None:
 def jit_available() -> bool:
     """Whether the compiled kernels load (compiling them on first use)."""
     return _kernels() is not None
+
+
+def jit_active() -> bool:
+    """Whether callers get the compiled kernels now: switched on and loadable."""
+    return bool(_STATE["enabled"]) and jit_available()
 
 
 def _kernels():

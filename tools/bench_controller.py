@@ -291,7 +291,7 @@ def controller_table(rows: list[ControllerRow]) -> Table:
 
     table = Table(title="controller solve time per step (closed loop; fixed: paper graphs, receiver budget; "
                         "moving: a new topology every step, link budget)",
-                  caption=f"compiled kernels: {'on' if _jit.jit_available() else 'off (numpy path)'}")
+                  caption=f"compiled kernels: {'on' if _jit.jit_active() else 'off (numpy path)'}")
     for name in ("case", "n", "predictor", "dt", "runs", "steps", "median ms", "p90 ms", "max ms", "cpu ms", "iters",
                  "optimal", "relaxed", "predict", "jacobian", "solve", "compile", "other", "targets ms", "met"):
         table.add_column(name, justify="left" if name in ("case", "predictor") else "right")

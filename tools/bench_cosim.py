@@ -90,7 +90,7 @@ def bench_table(rows: list[dict[str, Any]]) -> Table:
     from rhcast.comms import _jit
 
     t = Table(title="co-simulation speed (median over seeds; headless; simulated s per wall s)",
-              caption=f"compiled kernels: {'on' if _jit.jit_available() else 'off (numpy path)'}")
+              caption=f"compiled kernels: {'on' if _jit.jit_active() else 'off (numpy path)'}")
     for c in ("case", "mode", "sim s", "sim s / wall s", "sim s / CPU s", "target", "physics", "LOS", "channel",
               "controller", "mapping", "other"):
         t.add_column(c, justify="left" if c in ("case", "mode") else "right")

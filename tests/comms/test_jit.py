@@ -258,3 +258,14 @@ def test_numpys_pairwise_sum_is_reproduced():
         assert K._pairwise_sum(x, 0, size) == np.sum(x)
     P = rng.normal(size=(100, 2))
     assert K._pairwise_sum(P.reshape(-1), 0, 200) == np.sum(P)
+
+
+def test_the_environment_switch_selects_the_numpy_path():
+    import subprocess
+    import sys
+
+    code = "from rhcast.comms import _jit; print(_jit.jit_active(), _jit.kernel('rk4') is None)"
+    for value, expected in (("1", "False True"), ("", "True False")):
+        env = dict(__import__("os").environ, RHCAST_NO_JIT=value)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+        assert out.stdout.strip() == expected
