@@ -77,7 +77,8 @@ def _compile() -> dict:
             "pair_state": _jit_kernels.pair_state, "pairs_blocked": _jit_kernels.pairs_blocked,
             "moved_beyond": _jit_kernels.moved_beyond, "min_disc_gap": _jit_kernels.min_disc_gap,
             "arrival_velocity": _jit_kernels.arrival_velocity, "closure_rhs_codes": _jit_kernels.closure_rhs_codes,
-            "formation_parts": _jit_kernels.formation_parts, "formation_system": _jit_kernels.formation_system}
+            "formation_parts": _jit_kernels.formation_parts, "formation_system": _jit_kernels.formation_system,
+            "transmit_edges": _jit_kernels.transmit_edges}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

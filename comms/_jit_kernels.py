@@ -983,3 +983,64 @@ def formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, dense):
             H[rows[k], cols[k]] += vals[k]
         return g, H, rows[:0], cols[:0], vals[:0]
     return g, np.zeros((0, 0)), rows, cols, vals
+
+
+@_njit
+def transmit_edges(x, pairs, rate):
+    """The edges ``channel._transmit`` draws: every up link's direction into an uninformed
+    node, in CSR order of the transposed rate matrix (by sender, then receiver).
+
+    Returns ``(frontier, snd, rcv, w, indptr)``; ``frontier`` is False when no up link joins
+    an informed and an uninformed node (nothing can happen), and the arrays are then empty.
+    """
+    n = x.size
+    L = rate.size
+    frontier = False
+    E = 0
+    for q in range(L):
+        if rate[q] > 0:
+            xi = x[pairs[q, 0]]
+            xj = x[pairs[q, 1]]
+            if xi != xj:
+                frontier = True
+            if not xi:
+                E += 1
+            if not xj:
+                E += 1
+    if not frontier:
+        E = 0
+    snd = np.empty(E, dtype=np.int64)
+    rcv = np.empty(E, dtype=np.int64)
+    w = np.empty(E)
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    if not frontier:
+        return frontier, snd, rcv.astype(np.int32), w, indptr
+    key = np.empty(E, dtype=np.int64)
+    e = 0
+    for q in range(L):  # the numpy code's order: j -> i edges first, then i -> j
+        if rate[q] > 0 and not x[pairs[q, 0]]:
+            snd[e] = pairs[q, 1]
+            rcv[e] = pairs[q, 0]
+            w[e] = rate[q]
+            e += 1
+    for q in range(L):
+        if rate[q] > 0 and not x[pairs[q, 1]]:
+            snd[e] = pairs[q, 0]
+            rcv[e] = pairs[q, 1]
+            w[e] = rate[q]
+            e += 1
+    for e in range(E):
+        key[e] = snd[e] * n + rcv[e]
+    order = np.argsort(key)  # distinct keys: the one sorted order
+    snd_s = np.empty(E, dtype=np.int64)
+    rcv_s = np.empty(E, dtype=np.int32)
+    w_s = np.empty(E)
+    for e in range(E):
+        o = order[e]
+        snd_s[e] = snd[o]
+        rcv_s[e] = rcv[o]
+        w_s[e] = w[o]
+        indptr[snd[o] + 1] += 1
+    for k in range(n):
+        indptr[k + 1] += indptr[k]
+    return frontier, snd_s, rcv_s, w_s, indptr

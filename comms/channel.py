@@ -1005,6 +1005,15 @@ def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen:
     """:func:`transmit` on checked input: ``x`` boolean, ``pairs`` ``(L, 2)`` int64 of valid
     distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator."""
     n = x.size
+    kern = _jit.kernel("transmit_edges")
+    if kern is not None:  # the same edges in the same order, compiled
+        frontier, snd_s, rcv_s, w_s, indptr = kern(x, pairs, rate)
+        if not frontier:
+            return _no_transmissions()
+        fp = _first_passage(indptr, rcv_s, w_s, n, np.flatnonzero(x), gen, float(h), senders=snd_s)
+        new = np.flatnonzero(~x & (fp.times < h))
+        new = new[np.argsort(fp.times[new], kind="stable")]
+        return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])
     up = rate > 0
     i, j, r = pairs[up, 0], pairs[up, 1], rate[up]
     xi, xj = x[i], x[j]

@@ -269,3 +269,33 @@ def test_the_environment_switch_selects_the_numpy_path():
         env = dict(__import__("os").environ, RHCAST_NO_JIT=value)
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
         assert out.stdout.strip() == expected
+
+
+def test_transmissions_equal_the_numpy_draws():
+    # random informed sets and link rates: the same transmissions (times, receivers,
+    # senders) and the same generator state afterwards, with and without the kernels
+    from rhcast.comms.channel import transmit
+
+    rng = np.random.default_rng(21)
+    n = 12
+    pairs = np.array([(a, b) for a in range(n) for b in range(a + 1, n)])
+    informed = 0
+    for trial in range(60):
+        x = rng.random(n) < rng.uniform(0.1, 0.9)
+        rate = np.where(rng.random(len(pairs)) < 0.4, rng.uniform(0.0, 3.0, len(pairs)), 0.0)
+        h = float(rng.choice([0.02, 0.5, 5.0]))
+        out = {}
+        for flag in (True, False):
+            _jit.use_jit(flag)
+            try:
+                g = np.random.default_rng(trial)
+                out[flag] = (transmit(x, pairs, rate, h, rng=g), g.random())
+            finally:
+                _jit.use_jit(True)
+        (a, ga), (b, gb) = out[True], out[False]
+        np.testing.assert_array_equal(a.time, b.time)
+        np.testing.assert_array_equal(a.receiver, b.receiver)
+        np.testing.assert_array_equal(a.sender, b.sender)
+        assert ga == gb
+        informed += a.receiver.size
+    assert informed > 20  # most steps informed someone: the comparison is not vacuous
