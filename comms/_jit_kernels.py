@@ -1044,3 +1044,64 @@ def transmit_edges(x, pairs, rate):
     for k in range(n):
         indptr[k + 1] += indptr[k]
     return frontier, snd_s, rcv_s, w_s, indptr
+
+
+@_njit
+def settle_begin(raw, vel, v, prev, budget, vmax):
+    """The start of ``sim.robots.RobotTeam._settle`` after pymunk's step, in its order.
+
+    Marks the robots whose velocity pymunk changed (a robot-robot contact) and, if any did,
+    caps every row of ``vel`` at ``vmax`` in place; spends the distance moved from each
+    robot's clearance ``budget`` (in place). Returns ``(bumped, any_bumped, check)`` with
+    ``check`` the robots whose budget is used up.
+    """
+    n = raw.shape[0]
+    bumped = np.empty(n, dtype=np.bool_)
+    anyb = False
+    for k in range(n):
+        b = vel[k, 0] != v[k, 0] or vel[k, 1] != v[k, 1]
+        bumped[k] = b
+        if b:
+            anyb = True
+    if anyb:
+        for k in range(n):
+            s = math.hypot(vel[k, 0], vel[k, 1])
+            if s > vmax:
+                f = vmax / s
+                vel[k, 0] *= f
+                vel[k, 1] *= f
+    nc = 0
+    for k in range(n):
+        budget[k] = budget[k] - math.hypot(raw[k, 0] - prev[k, 0], raw[k, 1] - prev[k, 1])
+        if budget[k] <= 0:
+            nc += 1
+    check = np.empty(nc, dtype=np.int64)
+    c = 0
+    for k in range(n):
+        if budget[k] <= 0:
+            check[c] = k
+            c += 1
+    return bumped, anyb, check
+
+
+@_njit
+def project_first(p, lo, hi, table, inv, nx, ny, cx, cy, rr, reach):
+    """The first step of ``sim.robots.RobotTeam._project_out``: discs clipped into the box,
+    which moved, their smallest tree gap (capped at ``reach``), and whether any overlaps."""
+    k = p.shape[0]
+    q = np.empty((k, 2))
+    moved = np.empty(k, dtype=np.bool_)
+    for a in range(k):
+        for c in range(2):
+            v = p[a, c]
+            v = v if v >= lo[c] else lo[c]
+            v = v if v <= hi[c] else hi[c]
+            q[a, c] = v
+        moved[a] = q[a, 0] != p[a, 0] or q[a, 1] != p[a, 1]
+    g = min_disc_gap(q, table, inv, nx, ny, cx, cy, rr)
+    overlap = False
+    for a in range(k):
+        g[a] = g[a] if g[a] <= reach else reach
+        if g[a] < 0:
+            overlap = True
+    return q, moved, g, overlap

@@ -491,16 +491,22 @@ class RobotTeam:
             another robot).
         """
         raw, vel = self._pull_state()
-        # pymunk's robot-robot contacts act on the velocities (inelastic: the approach
-        # component is removed); those velocities are the robots' state from here on.
-        bumped = (vel[:, 0] != self._v[:, 0]) | (vel[:, 1] != self._v[:, 1])
-        if bumped.any():
-            # A push from behind can hand a robot more than v_max; its drive holds it to v_max.
-            _scale_to(vel, np.full(self.n, self._vmax))
-            self._v = vel
         prev = self._p
-        self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
-        check = np.nonzero(self._budget <= 0)[0]
+        kern = _jit.kernel("settle_begin")
+        if kern is not None:  # the same three steps below, compiled
+            bumped, any_bumped, check = kern(raw, vel, self._v, prev, self._budget, self._vmax)
+            if any_bumped:
+                self._v = vel
+        else:
+            # pymunk's robot-robot contacts act on the velocities (inelastic: the approach
+            # component is removed); those velocities are the robots' state from here on.
+            bumped = (vel[:, 0] != self._v[:, 0]) | (vel[:, 1] != self._v[:, 1])
+            if bumped.any():
+                # A push from behind can hand a robot more than v_max; its drive holds it to v_max.
+                _scale_to(vel, np.full(self.n, self._vmax))
+                self._v = vel
+            self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
+            check = np.nonzero(self._budget <= 0)[0]
         moved = np.zeros(self.n, bool)
         p = raw
         if check.size:
@@ -567,12 +573,20 @@ class RobotTeam:
             tree (no free point within ``r_b``), and each disc's smallest gap to a tree
             (capped at the avoidance reach).
         """
-        q = np.minimum(np.maximum(p, self._lo), self._hi)
-        moved = (q[:, 0] != p[:, 0]) | (q[:, 1] != p[:, 1])
-        bad = np.zeros(len(q), bool)
-        if not self._trees:
-            return q, moved, bad, np.full(len(q), self._A_reach)
-        gmin = np.minimum(self._min_gap(q), self._A_reach)
+        bad = np.zeros(len(p), bool)
+        kern = _jit.kernel("project_first") if self._trees else None
+        if kern is not None:  # the first step below, compiled
+            g = self.grid
+            q, moved, gmin, overlap = kern(np.ascontiguousarray(p), self._lo, self._hi, g._table, g._inv, g._nx,
+                                           g._ny, self._cx, self._cy, self._rr, self._A_reach)
+            if not overlap:
+                return q, moved, bad, gmin
+        else:
+            q = np.minimum(np.maximum(p, self._lo), self._hi)
+            moved = (q[:, 0] != p[:, 0]) | (q[:, 1] != p[:, 1])
+            if not self._trees:
+                return q, moved, bad, np.full(len(q), self._A_reach)
+            gmin = np.minimum(self._min_gap(q), self._A_reach)
         rows = np.nonzero(gmin < 0)[0]
         for attempt in range(2):
             if rows.size == 0:

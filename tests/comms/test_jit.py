@@ -299,3 +299,39 @@ def test_transmissions_equal_the_numpy_draws():
         assert ga == gb
         informed += a.receiver.size
     assert informed > 20  # most steps informed someone: the comparison is not vacuous
+
+
+def test_robot_motion_in_a_forest_equals_the_numpy_steps():
+    # two copies of one world, one stepped with the kernels and one without: the same
+    # positions, velocities, contacts and transmissions at every physics step
+    from rhcast.sim.cosim import world_config
+    from rhcast.sim.scenario import load_scenario
+    from rhcast.sim.world import World
+
+    cfg = load_scenario("forest-formation")
+    wcfg, _ = world_config(cfg, 3)
+    worlds = {flag: World(wcfg) for flag in (True, False)}
+    for w in worlds.values():
+        w.reset(seed=3)
+    rng = np.random.default_rng(3)
+    contacts = 0
+    for k in range(400):
+        if k % 80 == 0:  # new targets, some of them inside the forest's thickets
+            T = np.clip(worlds[True].positions + rng.normal(0.0, 10.0, (wcfg.robots.count, 2)), 1.0, 59.0)
+            for w in worlds.values():
+                w.set_targets(T)
+        infos = {}
+        for flag, w in worlds.items():
+            _jit.use_jit(flag)
+            try:
+                infos[flag] = w.step()
+            finally:
+                _jit.use_jit(True)
+        np.testing.assert_array_equal(worlds[True].positions, worlds[False].positions)
+        np.testing.assert_array_equal(worlds[True].velocities, worlds[False].velocities)
+        a, b = infos[True], infos[False]
+        np.testing.assert_array_equal(a.contacts, b.contacts)
+        assert [(t.t, t.receiver, t.sender) for t in a.transmissions] == \
+               [(t.t, t.receiver, t.sender) for t in b.transmissions]
+        contacts += int(np.asarray(a.contacts).sum())
+    assert contacts > 0  # robots touched trees: the contact code ran
