@@ -14,35 +14,65 @@ _njit = numba.njit(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 
 @_njit
-def closure_rhs(y, n, rows, cols, w, yc, f):
-    """``f = Closure.rhs(y)`` (``edge_terms`` and ``assemble_rhs``) into ``f``."""
-    for i in range(4 * n):
+def _clip_state(y, yc):
+    """``yc = clip(y, 0, 1)``."""
+    for i in range(y.size):
         v = y[i]
         yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
+
+
+@_njit
+def _edge_terms(yc, n, i, j):
+    """The edge terms of ``comms.moment_closure.edge_terms`` for the edge ``j -> i`` of the
+    clipped state ``yc``, in its operations: ``(omu, un_i, a_in, a3, ga, oml, ln_i, lic, xb,
+    gb, xc, gc, gd)``."""
+    omu = 1.0 - yc[i]
+    un_i = yc[2 * n + i]
+    a_in = omu if omu < un_i else un_i
+    a3 = yc[j]
+    ga = a_in if a_in < a3 else a3
+    oml = 1.0 - yc[n + i]
+    ln_i = yc[3 * n + i]
+    lic = yc[n + j]
+    xb = (oml if oml > ln_i else ln_i) + lic - 1.0
+    gb = xb if xb > 0.0 else 0.0
+    xc = un_i + lic - 1.0
+    gc = xc if xc > 0.0 else 0.0
+    gd = ln_i if ln_i < a3 else a3
+    return omu, un_i, a_in, a3, ga, oml, ln_i, lic, xb, gb, xc, gc, gd
+
+
+@_njit
+def _rhs_core(y, n, rows, cols, w, tol, want_codes, yc, f, codes):
+    """``f = Closure.rhs(y)`` (``edge_terms`` and ``assemble_rhs``: per-receiver sums in edge
+    order, the ``un``/``ln`` rows negated after summing) and, if ``want_codes``, the branch
+    codes of ``moment_closure._branch_codes`` into ``codes``."""
+    _clip_state(y, yc)
+    for i in range(4 * n):
         f[i] = 0.0
     for e in range(rows.size):
         i = rows[e]
-        j = cols[e]
-        omu = 1.0 - yc[i]
-        un_i = yc[2 * n + i]
-        a_in = omu if omu < un_i else un_i
-        a3 = yc[j]
-        ga = a_in if a_in < a3 else a3
-        oml = 1.0 - yc[n + i]
-        ln_i = yc[3 * n + i]
-        lic = yc[n + j]
-        xb = (oml if oml > ln_i else ln_i) + lic - 1.0
-        gb = xb if xb > 0.0 else 0.0
-        xc = un_i + lic - 1.0
-        gc = xc if xc > 0.0 else 0.0
-        gd = ln_i if ln_i < a3 else a3
+        omu, un_i, a_in, a3, ga, oml, ln_i, lic, xb, gb, xc, gc, gd = _edge_terms(yc, n, i, cols[e])
         we = w[e]
         f[i] += we * ga
         f[n + i] += we * gb
         f[2 * n + i] += we * gc
         f[3 * n + i] += we * gd
+        if want_codes:
+            lim = ga + tol
+            codes[0, e] = (2 if un_i > lim else 1) if omu > lim else 0
+            codes[1, e] = (2 if lic - yc[n + i] < gb - tol else 1) if gb > tol else 0
+            codes[2, e] = 1 if gc > tol else 0
+            codes[3, e] = 1 if ln_i > gd + tol else 0
     for i in range(2 * n, 4 * n):
         f[i] = -f[i]
+
+
+@_njit
+def closure_rhs(y, n, rows, cols, w, yc, f):
+    """``f = Closure.rhs(y)`` into ``f`` (``yc``: a work array of the state's size)."""
+    _rhs_core(y, n, rows, cols, w, 0.0, False, yc, f, np.empty((4, 0), dtype=np.int8))
+
 
 @_njit
 def closure_rk4(y0, n, rows, cols, w, hh, steps):
@@ -86,9 +116,8 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
     M = r.size
     # values: the closure's right-hand side (closure_rhs), keeping the edge terms
     yc = np.empty(4 * n)
+    _clip_state(y, yc)
     for i in range(4 * n):
-        v = y[i]
-        yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
         f[i] = 0.0
     omu = np.empty(n)
     oml = np.empty(n)
@@ -106,19 +135,7 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
     gd = np.empty(M)
     for e in range(M):
         i = r[e]
-        j = c[e]
-        un_i = yc[2 * n + i]
-        a_in[e] = omu[i] if omu[i] < un_i else un_i
-        a3[e] = yc[j]
-        ga[e] = a_in[e] if a_in[e] < a3[e] else a3[e]
-        ln_i = yc[3 * n + i]
-        lic = yc[n + j]
-        xb[e] = (oml[i] if oml[i] > ln_i else ln_i) + lic - 1.0
-        gb[e] = xb[e] if xb[e] > 0.0 else 0.0
-        xc[e] = un_i + lic - 1.0
-        gc[e] = xc[e] if xc[e] > 0.0 else 0.0
-        d1[e] = ln_i
-        gd[e] = ln_i if ln_i < a3[e] else a3[e]
+        _, _, a_in[e], a3[e], ga[e], _, d1[e], _, xb[e], gb[e], xc[e], gc[e], gd[e] = _edge_terms(yc, n, i, c[e])
         we = w[e]
         f[i] += we * ga[e]
         f[n + i] += we * gb[e]
@@ -759,40 +776,7 @@ def arrival_velocity(p, goal, beyond, vd0, v, a, h, dv_max):
 def closure_rhs_codes(y, n, rows, cols, w, tol, want_codes, f, codes):
     """``Closure.rhs_codes``: ``f(y)`` into ``f`` and, if ``want_codes``, the branch code of
     every edge term into ``codes`` (``(4, E)`` int8), with the numpy code's operations."""
-    yc = np.empty(4 * n)
-    for i in range(4 * n):
-        v = y[i]
-        yc[i] = 0.0 if v < 0.0 else (1.0 if v > 1.0 else v)
-        f[i] = 0.0
-    for e in range(rows.size):
-        i = rows[e]
-        j = cols[e]
-        omu = 1.0 - yc[i]
-        un_i = yc[2 * n + i]
-        a_in = omu if omu < un_i else un_i
-        a3 = yc[j]
-        ga = a_in if a_in < a3 else a3
-        oml = 1.0 - yc[n + i]
-        ln_i = yc[3 * n + i]
-        lic = yc[n + j]
-        xb = (oml if oml > ln_i else ln_i) + lic - 1.0
-        gb = xb if xb > 0.0 else 0.0
-        xc = un_i + lic - 1.0
-        gc = xc if xc > 0.0 else 0.0
-        gd = ln_i if ln_i < a3 else a3
-        we = w[e]
-        f[i] += we * ga
-        f[n + i] += we * gb
-        f[2 * n + i] += we * gc
-        f[3 * n + i] += we * gd
-        if want_codes:
-            lim = ga + tol
-            codes[0, e] = (2 if un_i > lim else 1) if omu > lim else 0
-            codes[1, e] = (2 if lic - yc[n + i] < gb - tol else 1) if gb > tol else 0
-            codes[2, e] = 1 if gc > tol else 0
-            codes[3, e] = 1 if ln_i > gd + tol else 0
-    for i in range(2 * n, 4 * n):
-        f[i] = -f[i]
+    _rhs_core(y, n, rows, cols, w, tol, want_codes, np.empty(4 * n), f, codes)
 
 
 @_njit

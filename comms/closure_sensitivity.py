@@ -176,11 +176,16 @@ def _q_only(Ws: sp.csr_matrix, x: np.ndarray, dt: float, steps: int) -> np.ndarr
     """
     if not Ws.has_canonical_format:  # pragma: no cover - check_rates sorts; duplicates are rare
         return None
-    n = Ws.shape[0]
     coo = Ws.tocoo()
     keep = ~x[coo.row]
-    y = _jit.closure_rk4(Closure.initial(x.astype(np.float64)), n, coo.row[keep], coo.col[keep],
-                         coo.data[keep], dt / steps, steps)
+    return _compiled_q(Ws.shape[0], coo.row[keep], coo.col[keep], coo.data[keep], x, dt, steps)
+
+
+def _compiled_q(n: int, r: np.ndarray, c: np.ndarray, w: np.ndarray, x: np.ndarray, dt: float,
+                steps: int) -> np.ndarray | None:
+    """``q = min(un, 1 - li)`` after ``steps`` compiled RK4 steps over ``dt`` on the edges
+    ``c -> r`` with rates ``w`` (into uninformed nodes, CSR order), or None without kernels."""
+    y = _jit.closure_rk4(Closure.initial(x.astype(np.float64)), n, r, c, w, dt / steps, steps)
     if y is None:
         return None
     yc = np.clip(y, 0.0, 1.0)
@@ -212,14 +217,7 @@ def q_upper_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray, 
     else:
         lam = 0.0
     steps = max(MIN_STEPS, int(math.ceil(dt * lam / DEFAULT_RATE_STEP - 1e-12)))
-    y = _jit.closure_rk4(Closure.initial(x.astype(np.float64)), n, r, c, wk, dt / steps, steps)
-    if y is None:
-        return None
-    yc = np.clip(y, 0.0, 1.0)
-    q = np.zeros(n)
-    unin = np.flatnonzero(~x)
-    q[unin] = np.minimum(yc[2 * n + unin], 1.0 - yc[n + unin])
-    return q
+    return _compiled_q(n, r, c, wk, x, dt, steps)
 
 
 # --------------------------------------------------------------------------------------
