@@ -79,7 +79,8 @@ def _compile() -> dict:
             "arrival_velocity": _jit_kernels.arrival_velocity, "closure_rhs_codes": _jit_kernels.closure_rhs_codes,
             "formation_parts": _jit_kernels.formation_parts, "formation_system": _jit_kernels.formation_system,
             "transmit_edges": _jit_kernels.transmit_edges,
-            "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first}
+            "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
+            "qp_assemble": _jit_kernels.qp_assemble}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -1089,3 +1089,255 @@ def project_first(p, lo, hi, table, inv, nx, ny, cx, cy, rr, reach):
         if g[a] < 0:
             overlap = True
     return q, moved, g, overlap
+
+
+@_njit
+def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight, g, tot):
+    """The QP of ``control._qp.solve_qp`` (its variables, rows and classification, in its
+    operations and order) as canonical CSC arrays.
+
+    Returns ``(ok, A_data, A_indices, A_indptr, rhs, qv, V, ks, n_eq, vact)``; ``ok`` is
+    False if two entries of A would share a position (scipy would sum them; the caller then
+    assembles with numpy).
+    """
+    E = lb.size
+    k = jac.shape[0]
+    lo = np.empty(E)
+    hi = np.empty(E)
+    for e in range(E):
+        a = center[e] - radius
+        lo[e] = lb[e] if lb[e] >= a else a
+        b = center[e] + radius
+        hi[e] = ub[e] if ub[e] <= b else b
+    var_of = np.full(E, -1, dtype=np.int64)
+    if link:
+        V = 0
+        for t in range(act.size):
+            if act[t] < pair[act[t]]:
+                V += 1
+        lead = np.empty(V, dtype=np.int64)
+        v = 0
+        for t in range(act.size):
+            if act[t] < pair[act[t]]:
+                lead[v] = act[t]
+                v += 1
+        lo_v = np.empty(V)
+        hi_v = np.empty(V)
+        Jv = np.empty((k, V))
+        for v in range(V):
+            e1 = lead[v]
+            e2 = pair[e1]
+            var_of[e1] = v
+            var_of[e2] = v
+            lo_v[v] = lo[e1] if lo[e1] >= lo[e2] else lo[e2]
+            hi_v[v] = hi[e1] if hi[e1] <= hi[e2] else hi[e2]
+            for r in range(k):
+                Jv[r, v] = jac[r, e1] + jac[r, e2]
+        mult = 2.0
+    else:
+        V = act.size
+        lo_v = np.empty(V)
+        hi_v = np.empty(V)
+        Jv = np.empty((k, V))
+        for v in range(V):
+            e1 = act[v]
+            var_of[e1] = v
+            lo_v[v] = lo[e1]
+            hi_v[v] = hi[e1]
+            for r in range(k):
+                Jv[r, v] = jac[r, e1]
+        mult = 1.0
+    # rows by the range of their value over the box (np.where(...).sum(axis=1): pairwise)
+    tmp_up = np.empty(V)
+    tmp_dn = np.empty(V)
+    always = np.empty(k, dtype=np.bool_)
+    keep = np.empty(k, dtype=np.int64)
+    ks = 0
+    for r in range(k):
+        for v in range(V):
+            x = Jv[r, v]
+            if x > 0:
+                tmp_up[v] = x * hi_v[v]
+                tmp_dn[v] = x * lo_v[v]
+            else:
+                tmp_up[v] = x * lo_v[v]
+                tmp_dn[v] = x * hi_v[v]
+        up = _pairwise_sum(tmp_up, 0, V)
+        down = _pairwise_sum(tmp_dn, 0, V)
+        always[r] = off[r] + down >= 0.0
+        if (not always[r]) and off[r] + up > 0.0:
+            keep[ks] = r
+            ks += 1
+    # linear cost of the always-positive rows (a column sum over rows, in row order)
+    c = np.zeros(V)
+    first = True
+    for r in range(k):
+        if always[r]:
+            if first:
+                for v in range(V):
+                    c[v] = Jv[r, v]
+                first = False
+            else:
+                for v in range(V):
+                    c[v] = c[v] + Jv[r, v]
+    for v in range(V):
+        c[v] = slack_weight * c[v]
+    # budget groups: np.unique(g[act], return_inverse=True)
+    na = act.size
+    ga = np.empty(na, dtype=np.int64)
+    for t in range(na):
+        ga[t] = g[act[t]]
+    order = np.argsort(ga, kind="mergesort")
+    grp = np.empty(na, dtype=np.int64)
+    nodes = np.empty(na, dtype=np.int64)
+    nb = 0
+    for p in range(na):
+        t = order[p]
+        if nb == 0 or ga[t] != nodes[nb - 1]:
+            nodes[nb] = ga[t]
+            nb += 1
+        grp[t] = nb - 1
+    vact = np.empty(na, dtype=np.int64)
+    for t in range(na):
+        vact[t] = var_of[act[t]]
+    b_budget = np.empty(nb)
+    for q in range(nb):
+        b_budget[q] = tot[nodes[q]]
+    sums = np.zeros(nb)
+    for t in range(na):
+        sums[grp[t]] += lo_v[vact[t]]
+    room = np.empty(nb)
+    for q in range(nb):
+        room[q] = b_budget[q] - sums[q]
+    implied = np.full(V, np.inf)
+    for t in range(na):
+        val = room[grp[t]] + lo_v[vact[t]]
+        if val < implied[vact[t]]:
+            implied[vact[t]] = val
+    nu = 0
+    for v in range(V):
+        if hi_v[v] < implied[v]:
+            nu += 1
+    upper = np.empty(nu, dtype=np.int64)
+    u = 0
+    for v in range(V):
+        if hi_v[v] < implied[v]:
+            upper[u] = v
+            u += 1
+    n_eq = 0 if link else nb
+    r_up = n_eq
+    r_lo = r_up + nu
+    r_lin = r_lo + V
+    r_pos = r_lin + ks
+    r_link = r_pos + ks
+    n_rows = r_link + (nb if link else 0)
+    ncols = V + ks
+    # the COO entries of the numpy code, then a counting sort by column and rows sorted
+    # within each column: scipy's canonical CSC
+    nlin = 0
+    for q in range(ks):
+        for v in range(V):
+            if Jv[keep[q], v] != 0.0:
+                nlin += 1
+    T = na + nu + V + nlin + 2 * ks
+    er = np.empty(T, dtype=np.int64)
+    ec = np.empty(T, dtype=np.int64)
+    ev = np.empty(T)
+    o = 0
+    for t in range(na):
+        er[o] = (r_link + grp[t]) if link else grp[t]
+        ec[o] = vact[t]
+        ev[o] = 1.0
+        o += 1
+    for q in range(nu):
+        er[o] = r_up + q
+        ec[o] = upper[q]
+        ev[o] = 1.0
+        o += 1
+    for v in range(V):
+        er[o] = r_lo + v
+        ec[o] = v
+        ev[o] = -1.0
+        o += 1
+    for q in range(ks):
+        for v in range(V):
+            x = Jv[keep[q], v]
+            if x != 0.0:
+                er[o] = r_lin + q
+                ec[o] = v
+                ev[o] = x
+                o += 1
+    for q in range(ks):
+        er[o] = r_lin + q
+        ec[o] = V + q
+        ev[o] = -1.0
+        o += 1
+    for q in range(ks):
+        er[o] = r_pos + q
+        ec[o] = V + q
+        ev[o] = -1.0
+        o += 1
+    indptr = np.zeros(ncols + 1, dtype=np.int32)
+    for t in range(T):
+        indptr[ec[t] + 1] += 1
+    for col in range(ncols):
+        indptr[col + 1] += indptr[col]
+    fill = np.empty(ncols, dtype=np.int64)
+    for col in range(ncols):
+        fill[col] = indptr[col]
+    rows_s = np.empty(T, dtype=np.int64)
+    vals_s = np.empty(T)
+    for t in range(T):
+        p = fill[ec[t]]
+        rows_s[p] = er[t]
+        vals_s[p] = ev[t]
+        fill[ec[t]] += 1
+    ok = True
+    for col in range(ncols):  # insertion sort of the (few) rows of each column
+        a0 = indptr[col]
+        a1 = indptr[col + 1]
+        for p in range(a0 + 1, a1):
+            rr = rows_s[p]
+            vv = vals_s[p]
+            q = p - 1
+            while q >= a0 and rows_s[q] > rr:
+                rows_s[q + 1] = rows_s[q]
+                vals_s[q + 1] = vals_s[q]
+                q -= 1
+            rows_s[q + 1] = rr
+            vals_s[q + 1] = vv
+        for p in range(a0 + 1, a1):
+            if rows_s[p] == rows_s[p - 1]:
+                ok = False
+    indices = np.empty(T, dtype=np.int32)
+    for t in range(T):
+        indices[t] = rows_s[t]
+    # right-hand side and linear cost
+    rhs = np.empty(n_rows)
+    o = 0
+    if not link:
+        for q in range(nb):
+            rhs[o] = b_budget[q]
+            o += 1
+    for q in range(nu):
+        rhs[o] = hi_v[upper[q]]
+        o += 1
+    for v in range(V):
+        rhs[o] = -lo_v[v]
+        o += 1
+    for q in range(ks):
+        rhs[o] = -off[keep[q]]
+        o += 1
+    for q in range(ks):
+        rhs[o] = 0.0
+        o += 1
+    if link:
+        for q in range(nb):
+            rhs[o] = b_budget[q]
+            o += 1
+    qv = np.empty(ncols)
+    for v in range(V):
+        qv[v] = c[v]
+    for q in range(ks):
+        qv[V + q] = slack_weight
+    return ok, vals_s, indices, indptr, rhs, qv, V, ks, n_eq, vact, mult

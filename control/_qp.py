@@ -33,6 +33,7 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
+from rhcast.comms import _jit
 from rhcast.control.budget import Budget
 
 __all__ = ["solve_qp"]
@@ -74,6 +75,60 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     act = np.flatnonzero(bud.active)
     lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
     ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
+    off = np.asarray(offset, dtype=np.float64)
+    built = _assemble_compiled(bud, act, lb, ub, center, radius, jac, off, slack_weight)
+    if built is None:
+        built = _assemble(bud, act, lb, ub, center, radius, jac, off, slack_weight)
+    P, qv, A, rhs, cones, V, vact = built
+    try:
+        solver = clarabel.DefaultSolver(P, qv, A, rhs, cones, _settings())
+        sol = solver.solve()
+    except Exception as exc:  # noqa: BLE001 - a solver failure is a status
+        return None, f"solver error: {exc}"
+    status = str(sol.status)
+    y = np.asarray(sol.x[:V], dtype=np.float64)
+    if status not in _ACCEPT or not np.all(np.isfinite(y)):
+        return None, f"solver status {status}"
+    w = np.zeros(E)
+    w[act] = y[vact]
+    return bud.repair(w), "optimal" if status == "Solved" else "optimal_inaccurate"
+
+
+def _cones(n_eq: int, n_rows: int) -> list:
+    return ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(n_rows - n_eq)]
+
+
+def _diag_P(V: int, ks: int, mult: float) -> sp.csc_matrix:
+    """``2 mult I`` on the rate variables, 0 on the slacks (canonical CSC, as scipy builds it)."""
+    return sp.csc_matrix((np.full(V, 2.0 * mult), np.arange(V, dtype=np.int32),
+                          np.concatenate([np.arange(V, dtype=np.int32), np.full(ks + 1, V, dtype=np.int32)])),
+                         shape=(V + ks, V + ks))
+
+
+def _assemble_compiled(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight):
+    """The QP of :func:`_assemble`, built by a compiled kernel (the same matrices, bit for bit;
+    ``tests/comms/test_jit.py``), or None when the kernels are off."""
+    kern = _jit.kernel("qp_assemble")
+    if kern is None:
+        return None
+    link = bud.kind == "link"
+    g = bud.cols if bud.kind == "sender" else bud.rows
+    tot = bud.mu if (link or bud.total is None) else bud.total
+    pair = bud.pair if link else np.zeros(0, dtype=np.int64)
+    ok, data, indices, indptr, rhs, qv, V, ks, n_eq, vact, mult = kern(
+        act, np.asarray(lb, dtype=np.float64), np.asarray(ub, dtype=np.float64), np.asarray(center, dtype=np.float64),
+        float(radius), link, np.asarray(pair, dtype=np.int64), np.asarray(jac, dtype=np.float64), off,
+        float(slack_weight), np.asarray(g, dtype=np.int64), np.asarray(tot, dtype=np.float64))
+    if not ok:  # pragma: no cover - no two entries share a position in these QPs
+        return None
+    A = sp.csc_matrix((data, indices, indptr), shape=(rhs.size, V + ks))
+    return _diag_P(V, ks, mult), qv, A, rhs, _cones(n_eq, rhs.size), V, vact
+
+
+def _assemble(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight):
+    """The QP in Clarabel's form ``(P, q, A, b, cones)``, the number of rate variables and
+    the variable of every active edge (see the module docstring)."""
+    E = bud.n_edges
     lo = np.maximum(lb, center - radius)
     hi = np.minimum(ub, center + radius)
     # variables: one per active edge, or one per active pair for ``link``
@@ -94,7 +149,6 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
         mult = 1.0
         lo_v, hi_v = lo[act], hi[act]
         Jv = jac[:, act]
-    off = np.asarray(offset, dtype=np.float64)
     # classify the rows by the range of their value over the box
     pos = Jv > 0
     up = np.where(pos, Jv * hi_v, Jv * lo_v).sum(axis=1)
@@ -136,18 +190,6 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     A = sp.csc_matrix((vals, (rows, cols)), shape=(n_rows, V + ks))
     rhs = np.concatenate([b_budget if bud.kind != "link" else np.zeros(0), hi_v[upper], -lo_v, -off[keep],
                           np.zeros(ks), b_budget if bud.kind == "link" else np.zeros(0)])
-    cones = ([clarabel.ZeroConeT(n_eq)] if n_eq else []) + [clarabel.NonnegativeConeT(n_rows - n_eq)]
     P = sp.csc_matrix((np.full(V, 2.0 * mult), (vr, vr)), shape=(V + ks, V + ks))
     qv = np.concatenate([c, np.full(ks, slack_weight)])
-    try:
-        solver = clarabel.DefaultSolver(P, qv, A, rhs, cones, _settings())
-        sol = solver.solve()
-    except Exception as exc:  # noqa: BLE001 - a solver failure is a status
-        return None, f"solver error: {exc}"
-    status = str(sol.status)
-    y = np.asarray(sol.x[:V], dtype=np.float64)
-    if status not in _ACCEPT or not np.all(np.isfinite(y)):
-        return None, f"solver status {status}"
-    w = np.zeros(E)
-    w[act] = y[vact]
-    return bud.repair(w), "optimal" if status == "Solved" else "optimal_inaccurate"
+    return P, qv, A, rhs, _cones(n_eq, n_rows), V, vact

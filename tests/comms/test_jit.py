@@ -335,3 +335,55 @@ def test_robot_motion_in_a_forest_equals_the_numpy_steps():
                [(t.t, t.receiver, t.sender) for t in b.transmissions]
         contacts += int(np.asarray(a.contacts).sum())
     assert contacts > 0  # robots touched trees: the contact code ran
+
+
+@pytest.mark.parametrize("kind", ["receiver", "sender", "link"])
+def test_qp_assembly_equals_the_numpy_assembly(kind):
+    # random SCP subproblems on every budget kind, capped and not, with rows of every class
+    # (always positive, never positive, in between): the same CSC matrices, vectors and
+    # cones, and the same Clarabel solutions
+    from rhcast.control import _qp
+    from rhcast.control.budget import Budget
+
+    rng = np.random.default_rng({"receiver": 1, "sender": 2, "link": 3}[kind])
+    for trial in range(25):
+        n = int(rng.integers(3, 14))
+        A = rng.random((n, n)) < 0.4
+        np.fill_diagonal(A, False)
+        A[1, 0] = True
+        if kind == "link":  # symmetric links
+            A = A | A.T
+        bud = Budget.build(A.astype(float), mu=float(rng.uniform(0.5, 3.0)), kind=kind,
+                           omega_min=float(rng.choice([0.0, 0.01])))
+        if trial % 2:
+            caps = np.where(rng.random(bud.n_edges) < 0.3, 0.0, rng.uniform(0.1, 2.0, bud.n_edges))
+            bud = bud.capped(caps)
+        E = bud.n_edges
+        center = bud.even_split()
+        k = int(rng.integers(1, n + 1))
+        jac = np.where(rng.random((k, E)) < 0.5, -rng.uniform(0.0, 1.0, (k, E)), 0.0)
+        off = rng.uniform(-0.5, 1.5, k)
+        radius = float(rng.uniform(0.05, 2.0))
+        act = np.flatnonzero(bud.active)
+        lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
+        ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
+        fast = _qp._assemble_compiled(bud, act, lb, ub, center, radius, jac, off, 1e3)
+        slow = _qp._assemble(bud, act, lb, ub, center, radius, jac, off, 1e3)
+        for a, b in ((fast[0], slow[0]), (fast[2], slow[2])):
+            assert a.shape == b.shape
+            np.testing.assert_array_equal(a.indptr, b.indptr)
+            np.testing.assert_array_equal(a.indices, b.indices)
+            np.testing.assert_array_equal(a.data, b.data)
+        np.testing.assert_array_equal(fast[1], slow[1])
+        np.testing.assert_array_equal(fast[3], slow[3])
+        np.testing.assert_array_equal(fast[6], slow[6])
+        assert fast[5] == slow[5] and [str(c) for c in fast[4]] == [str(c) for c in slow[4]]
+        w1, s1 = _qp.solve_qp(bud, center, radius, jac, off, 1e3)
+        _jit.use_jit(False)
+        try:
+            w0, s0 = _qp.solve_qp(bud, center, radius, jac, off, 1e3)
+        finally:
+            _jit.use_jit(True)
+        assert s1 == s0
+        if w0 is not None:
+            np.testing.assert_array_equal(w1, w0)
