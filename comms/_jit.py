@@ -80,7 +80,8 @@ def _compile() -> dict:
             "formation_parts": _jit_kernels.formation_parts, "formation_system": _jit_kernels.formation_system,
             "transmit_edges": _jit_kernels.transmit_edges,
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
-            "qp_assemble": _jit_kernels.qp_assemble}
+            "qp_assemble": _jit_kernels.qp_assemble,
+            "rk4_tangent_step": _jit_kernels.rk4_tangent_step}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -1341,3 +1341,35 @@ def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight,
     for q in range(ks):
         qv[V + q] = slack_weight
     return ok, vals_s, indices, indptr, rhs, qv, V, ks, n_eq, vact, mult
+
+
+@_njit
+def rk4_tangent_step(r1, f1, b1, c1, z1, r2, f2, b2, c2, z2, r3, f3, b3, c3, z3, r4, f4, b4, c4, z4,
+                     S, pos, dsel, flat, hh, acc, buf, P, S_alt, m):
+    """One RK4 step of the forward tangent (``_Propagator._tangent``'s loop body) from the
+    packed records of its four stages: ``S += (P1 + 2 P2 + 2 P3) / 3 + P4`` with
+    ``P_i = c_i K_i``, elementwise in the numpy code's order (fewer passes over memory)."""
+    R = S.shape[0]
+    K = S.shape[1]
+    packed_tangent(r1, f1, b1, c1, z1, S, pos, dsel, flat, hh / 2, acc, S_alt, False, m)
+    for p in range(R):
+        for k in range(K):
+            buf[p, k] = S[p, k] + acc[p, k]
+    packed_tangent(r2, f2, b2, c2, z2, buf, pos, dsel, flat, hh / 2, P, buf, True, m)
+    for p in range(R):
+        for k in range(K):
+            acc[p, k] += P[p, k]
+            acc[p, k] += P[p, k]
+            buf[p, k] = S[p, k] + P[p, k]
+    packed_tangent(r3, f3, b3, c3, z3, buf, pos, dsel, flat, hh, P, buf, True, m)
+    for p in range(R):
+        for k in range(K):
+            acc[p, k] += P[p, k]
+            buf[p, k] = S[p, k] + P[p, k]
+    packed_tangent(r4, f4, b4, c4, z4, buf, pos, dsel, flat, hh / 6, P, buf, True, m)
+    third = 1.0 / 3.0
+    for p in range(R):
+        for k in range(K):
+            acc[p, k] *= third
+            acc[p, k] += P[p, k]
+            S[p, k] += acc[p, k]

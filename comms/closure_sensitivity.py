@@ -664,6 +664,10 @@ class _Propagator:
                 S = S_new
             S_alt, buf, acc, P = (b[:size].reshape(dummy + 1, K) for b in pool[1:])
             pos_prev = pos
+            if isinstance(s1, _PackedStage):  # the same step compiled (the same numbers)
+                _jit.kernel("rk4_tangent_step")(*s1, *s2, *s3, *s4, S, pos, direct[0], direct[1], hh, acc, buf, P,
+                                                S_alt, self.m)
+                continue
             # Stage i gives P_i = c_i K_i (c = h/2, h/2, h, h/6): stage inputs are S + P_i and
             # S_next = S + (P1 + 2 P2 + P3) / 3 + P4.
             self._stage_tangent(s1, S, pos, direct, hh / 2, acc, S_alt)
