@@ -440,6 +440,7 @@ class CoSimulation:
                 o(record)
             clock.s["observers"] += tick() - t_obs
 
+        prime_kernels()  # set-up: numba's compile or load is not the run's time
         start = tick()
         wcfg, anchors = world_config(cfg, seed)
         world = World(wcfg)
@@ -635,6 +636,37 @@ class CoSimulation:
         if interrupted:
             raise KeyboardInterrupt
         return result
+
+
+_PRIMED = {"done": False}
+
+
+def prime_kernels() -> float:
+    """Compile (once per machine) or load the compiled kernels now, by a tiny co-simulation.
+
+    A run calls this in its set-up, so that numba's work is not in the timed span (the
+    first run on a machine would otherwise report a real-time factor of about 1). The tiny
+    run goes through the code paths of the scenarios (link layer, transmissions, robot
+    motion, separation targets, the rmc controller and its QPs), so the kernels get the
+    argument types they will see. Once per process; nothing when the kernels are off.
+
+    Returns:
+        The seconds it took (0 when there was nothing to do).
+    """
+    from rhcast.comms import _jit
+    from rhcast.sim.scenario import load_scenario
+
+    if _PRIMED["done"] or not _jit.jit_active():
+        return 0.0
+    start = time.perf_counter()
+    _PRIMED["done"] = True
+    _jit.warm_up()
+    tiny = load_scenario("forest-formation", overrides={
+        "forest": {"width": 16.0, "height": 16.0, "density": 0.3},
+        "robots": {"count": 4}, "channel": {"range": 8.0},
+        "run": {"duration": 3.0, "stop_when_informed": False, "informed_bounds": False}})
+    CoSimulation(tiny).run(seed=0)
+    return time.perf_counter() - start
 
 
 def run_cosim(config: ScenarioConfig, *, seed: int | None = None, observers: Iterable[Observer] = (),

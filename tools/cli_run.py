@@ -319,6 +319,7 @@ def run(
 
     status = None
     with interruptible(kept):
+        _prime(json_out)
         try:
             result = CoSimulation(cfg).run(observers=observers, progress=bar)
         except BaseException as exc:
@@ -545,3 +546,18 @@ def bench_logs(
     if out is not None:
         write_json([r.as_dict() for r in rows], out)
         say(f"wrote {out}")
+
+
+def _prime(quiet: bool) -> None:
+    """Load the compiled kernels before the run, saying so on a terminal while it takes
+    (the first run on a machine compiles them: 10-20 s, once)."""
+    from rhcast.sim.cosim import prime_kernels
+
+    if quiet or not sys.stderr.isatty():
+        prime_kernels()
+        return
+    from rich.console import Console
+
+    with Console(stderr=True).status("loading the compiled kernels (the first run on a machine compiles them, "
+                                     "10-20 s once)", spinner="dots"):
+        prime_kernels()

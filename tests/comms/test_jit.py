@@ -387,3 +387,19 @@ def test_qp_assembly_equals_the_numpy_assembly(kind):
         assert s1 == s0
         if w0 is not None:
             np.testing.assert_array_equal(w1, w0)
+
+
+def test_priming_the_kernels_changes_no_result():
+    # the co-simulation primes the kernels by a tiny run before its own: a run is the same
+    # whether or not the priming happened in this process
+    from rhcast.sim import cosim
+    from rhcast.sim.scenario import load_scenario
+
+    cfg = load_scenario("forest-formation", overrides={"run": {"duration": 4.0}})
+    first = cosim.run_cosim(cfg, seed=2)
+    assert cosim._PRIMED["done"]
+    cosim._PRIMED["done"] = False  # prime again inside the next run
+    again = cosim.run_cosim(cfg, seed=2)
+    assert first.t_inform == again.t_inform and first.coverage == again.coverage
+    np.testing.assert_array_equal(first.informed_times, again.informed_times)
+    np.testing.assert_array_equal(first.coverage_trace, again.coverage_trace)
