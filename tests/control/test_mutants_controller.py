@@ -8,6 +8,7 @@ secant equation ``J_new s = dq``.
 
 from __future__ import annotations
 
+import cvxpy as cp
 import networkx as nx
 import numpy as np
 import pytest
@@ -393,3 +394,237 @@ def test_broyden_updates_compute_the_jacobian_once_per_step(monkeypatch, updates
         assert len(jac_calls) == 1
     else:
         assert len(jac_calls) >= 2  # recomputed after every accepted step
+
+
+def _undirected(n, links):
+    A = np.zeros((n, n))
+    for i, j in links:
+        A[i, j] = A[j, i] = 1.0
+    return A
+
+
+#: Steps on which SCP's second-order correction re-solves around the same centre (found by
+#: search over small random graphs): a 4-node path from its end node, a 6-node graph with
+#: nine links, a 5-node graph under the network constraint.
+SOC_CASES = {
+    "path4": (_undirected(4, [(0, 1), (1, 2), (2, 3)]), "per-node", 0.2),
+    "six": (_undirected(6, [(0, 2), (0, 5), (1, 2), (1, 4), (1, 5), (2, 3), (2, 4), (3, 4), (3, 5)]),
+            "per-node", 0.7),
+    "network5": (_undirected(5, [(0, 1), (1, 2), (1, 4), (2, 3), (2, 4)]), "network", 0.7),
+}
+
+
+def _count_solves(monkeypatch, ctrl, fail_at=None):
+    """Count the convex solves of ``ctrl``'s fixed program; make the ``fail_at``-th one fail."""
+    real, calls = ctrl._fixed.solve_linearized, []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        if fail_at is not None and len(calls) == fail_at:
+            return None, "injected"
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ctrl._fixed, "solve_linearized", counted)
+    return calls
+
+
+@pytest.mark.parametrize("case", sorted(SOC_CASES))
+@pytest.mark.parametrize("max_iter", [1, 2, 3, 4, 15])
+def test_iterations_count_every_convex_solve_and_never_exceed_max_iter(monkeypatch, case, max_iter):
+    """``Decision.iterations`` is the number of convex solves of the step (second-order
+    corrections included) and ``max_iter`` caps it; the decision stays valid whatever the cap."""
+    A, constraint, r = SOC_CASES[case]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint,
+                                     max_iter=max_iter)
+    calls = _count_solves(monkeypatch, ctrl)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert d.iterations == len(calls) and 1 <= len(calls) <= max_iter
+    if len(calls) < max_iter:
+        assert not d.message.startswith("max_iter reached")
+    if "meets the constraint" in d.message:
+        assert d.status == "optimal"
+    oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("fail_at", range(2, 10))
+def test_a_failed_solve_at_any_point_of_scp_still_gives_a_valid_decision(monkeypatch, fail_at):
+    """The k-th convex solve fails (a trial step, or a second-order correction): ``decide``
+    does not raise, keeps the rates of a solve that succeeded (no fallback) and counts the
+    failed solve."""
+    A, constraint, r = SOC_CASES["six"]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint)
+    calls = _count_solves(monkeypatch, ctrl, fail_at=fail_at)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert d.status != "fallback" and d.iterations == len(calls)
+    oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
+
+
+def _onehop_receiver_optimum(A, x, mu, r):
+    """The per-node ``onehop`` step under the receiver budget, solved by hand.
+
+    ``exp(-dt s_i) <= e^{-r dt}`` is ``s_i >= r`` for the informed in-rate ``s_i`` of an
+    uninformed node, so rows decouple: each row spends ``mu`` at least cost ``sum W_ij^2``,
+    which is the even split when it already gives ``s_i >= r``, and otherwise ``r`` spread
+    evenly over the informed in-neighbours and ``mu - r`` over the others (requires ``mu >= r``).
+    """
+    n = A.shape[0]
+    W = np.zeros((n, n))
+    for i in range(n):
+        nbrs = np.flatnonzero(A[i])
+        if nbrs.size == 0:
+            continue
+        W[i, nbrs] = mu / nbrs.size
+        inf = nbrs[x[nbrs]]
+        if x[i] or inf.size == 0 or mu * inf.size / nbrs.size >= r:
+            continue
+        W[i, inf] = r / inf.size
+        rest = nbrs[~x[nbrs]]
+        W[i, rest] = (mu - r) / rest.size
+    return W
+
+
+@pytest.mark.parametrize("informed", [(0,), (0, 1), (0, 3)])
+@pytest.mark.parametrize("r", [0.3, 1.5])
+def test_onehop_per_node_step_is_the_hand_solved_optimum(informed, r):
+    x = np.zeros(5, dtype=bool)
+    x[list(informed)] = True
+    ctrl = RecedingHorizonController(A5, mu=MU, r=r, dt=DT, predictor="onehop")
+    d = ctrl.decide(0.0, x)
+    W = _onehop_receiver_optimum(A5, x, MU, r)
+    np.testing.assert_allclose(d.W, W, atol=1e-5)  # the interior-point solver's accuracy
+    assert d.cost == pytest.approx(float((W ** 2).sum()), rel=1e-5)
+    oracle.check_decision(d, x, A=A5, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="onehop", kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol)
+    # nodes with an informed in-neighbour meet their target; the others cannot (q = 1)
+    reach = ~x & (A5[:, x].sum(axis=1) > 0)
+    assert d.iterations == 1  # convex: one solve
+    assert d.status == ("optimal" if reach.sum() == (~x).sum() else "relaxed")
+    assert {"solve"} <= set(d.timings) <= {"predict", "jacobian", "solve", "compile"}
+
+
+@pytest.mark.parametrize(("informed", "r"), [((0,), 0.4), ((0, 2), 0.8)])
+def test_onehop_network_step_is_the_optimum_of_the_convex_problem(informed, r):
+    """``sum_i exp(-dt s_i) <= (n - S) e^{-r dt}`` with receiver rows: convex, so scipy's SLSQP
+    from the even split finds the same optimum (both cases are feasible, and bind)."""
+    from scipy.optimize import minimize
+
+    x = np.zeros(5, dtype=bool)
+    x[list(informed)] = True
+    rows, cols = np.nonzero(A5)
+    unin = ~x
+
+    def informed_in(w):
+        return np.bincount(rows, weights=w * x[cols], minlength=5)
+
+    cons = [{"type": "eq", "fun": (lambda w, i=i: w[rows == i].sum() - MU)} for i in range(5)]
+    b = oracle.targets(x, r, DT, "network")[0]
+    cons.append({"type": "ineq", "fun": lambda w: b - np.exp(-DT * informed_in(w))[unin].sum()})
+    w0 = MU / np.bincount(rows, minlength=5)[rows]
+    ref = minimize(lambda w: w @ w, w0, jac=lambda w: 2 * w, bounds=[(0, MU)] * rows.size, constraints=cons,
+                   method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
+    assert ref.success
+    ctrl = RecedingHorizonController(A5, mu=MU, r=r, dt=DT, predictor="onehop", constraint="network")
+    d = ctrl.decide(0.0, x)
+    assert d.status == "optimal"
+    assert d.cost == pytest.approx(ref.fun, rel=1e-5)
+    np.testing.assert_allclose(d.W[rows, cols], ref.x, atol=1e-4)
+    oracle.check_decision(d, x, A=A5, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="onehop", kind="receiver",
+                          constraint="network", feas_tol=ctrl.feas_tol)
+    # the constraint binds: the even split alone would not meet it
+    q_even = oracle.onehop_q(ctrl.budget.to_matrix(ctrl.budget.even_split()), x, DT)
+    assert q_even.sum() > b + 1e-3
+
+
+def test_onehop_solver_failure_falls_back_and_says_why(monkeypatch):
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="onehop")
+
+    def broken(*args, **kwargs):
+        raise cp.SolverError("injected")
+
+    monkeypatch.setattr(ctrl._fixed.problem, "solve", broken)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.status == "fallback" and isinstance(d.message, str) and "injected" in d.message
+    np.testing.assert_allclose(d.omega, ctrl.budget.auxiliary(x))
+    oracle.check_decision(d, x, A=A5, mu=MU, r=R, dt=DT, omega_min=0.0, predictor="onehop", kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize(("case", "r", "newly", "max_iter"), [
+    ("A5", 0.22, 1, 1), ("six", 0.7, 5, 1), ("six", 0.8, 1, 2), ("six", 0.8, 3, 3), ("six", 0.8, 3, 15)])
+def test_a_step_from_a_feasible_warm_start_stays_feasible_and_no_dearer(case, r, newly, max_iter):
+    """The warm start is the previous step's rates; when they already meet the new step's
+    constraint, the step is ``optimal`` and costs no more than them, however soon SCP is cut."""
+    A, constraint = (A5 if case == "A5" else SOC_CASES[case][0]), "per-node"
+    n = A.shape[0]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint,
+                                     max_iter=max_iter)
+    x1 = np.eye(n, dtype=bool)[0]
+    d1 = ctrl.decide(0.0, x1)
+    x2 = x1.copy()
+    x2[newly] = True
+    b2 = oracle.targets(x2, r, DT, constraint)
+    assert oracle.violation(oracle.exact_q(d1.W, x2, DT), b2, constraint) <= ctrl.feas_tol  # the premise
+    d2 = ctrl.decide(1.0, x2)
+    assert d2.status == "optimal"
+    assert d2.cost <= float(d1.omega @ d1.omega) + 1e-12
+    oracle.check_decision(d2, x2, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("predictor", ["exact", "rmc"])
+def test_a_recompile_for_a_new_link_keeps_the_warm_start(predictor):
+    """A candidate link outside the superset costs a recompile, not a different decision: the
+    next step is taken from the previous rates exactly as by a controller whose superset held
+    the link from the start (the same edge list, no recompile). Starting that step from the
+    even split instead ends at other rates (by ~0.03 here)."""
+    path = np.zeros((5, 5))
+    for k in range(4):
+        path[k, k + 1] = path[k + 1, k] = 1.0
+    grown = path.copy()
+    grown[0, 3] = grown[3, 0] = 1.0
+    kwargs = dict(mu=MU, r=0.5, dt=DT, predictor=predictor)
+    T_path = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4)], 1.5)
+    T_grow = _topology(5, [(0, 1), (1, 2), (2, 3), (3, 4), (0, 3)], 1.5)
+    x1, x2 = np.array([1, 0, 0, 0, 0], dtype=bool), np.array([1, 1, 0, 0, 0], dtype=bool)
+    recompiled = RecedingHorizonController(path, **kwargs)
+    ready = RecedingHorizonController(path, superset=grown, **kwargs)
+    for ctrl in (recompiled, ready):
+        ctrl.decide(0.0, x1, topology=T_path)
+    small = len(recompiled.superset_edges)
+    a, b = recompiled.decide(1.0, x2, topology=T_grow), ready.decide(1.0, x2, topology=T_grow)
+    assert len(recompiled.superset_edges) > small  # it did grow
+    np.testing.assert_array_equal(a.edges, b.edges)
+    np.testing.assert_allclose(a.W, b.W, atol=1e-9)
+    assert (a.status, a.iterations) == (b.status, b.iterations)
+    oracle.check_decision(a, x2, A=grown, mu=MU, r=0.5, dt=DT, omega_min=0.0, predictor=predictor,
+                          kind="receiver", constraint="per-node", feas_tol=recompiled.feas_tol,
+                          caps=np.where(grown > 0, 1.5, 0.0))
+
+
+@pytest.mark.parametrize("case", sorted(SOC_CASES))
+def test_a_non_finite_q_at_a_trial_point_does_not_end_scp(monkeypatch, case):
+    """The predictor fails (NaN) at the first trial point only: SCP retries with a smaller step
+    and still reaches an ``optimal`` step (each case is feasible, its even split is not)."""
+    A, constraint, r = SOC_CASES[case]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint)
+    real, trials = ctrl._fixed.predict, []
+
+    def first_trial_fails(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if kwargs.get("jacobian", True) is False:
+            trials.append(1)
+            if len(trials) == 1:
+                return (np.full_like(out[0], np.nan), *out[1:])
+        return out
+
+    monkeypatch.setattr(ctrl._fixed, "predict", first_trial_fails)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert len(trials) >= 2 and d.status == "optimal"
+    oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
