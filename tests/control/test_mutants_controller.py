@@ -15,6 +15,7 @@ import pytest
 
 from rhcast.control import RecedingHorizonController, Topology
 from rhcast.control._program import hop_mask
+from rhcast.errors import ConfigError
 from tests.control import oracle
 
 #: 0 - 1 - 2 - 3 - 4 path plus the chord 0 - 2 (undirected)
@@ -628,3 +629,43 @@ def test_a_non_finite_q_at_a_trial_point_does_not_end_scp(monkeypatch, case):
     assert len(trials) >= 2 and d.status == "optimal"
     oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
                           constraint=constraint, feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    (dict(r=0.0), r"r must be a finite number > 0; got 0"),
+    (dict(dt=-1.0), r"dt must be a finite number > 0; got -1"),
+    (dict(slack_weight=0.0), r"slack_weight must be a finite number > 0; got 0"),
+    (dict(max_iter=0), r"max_iter must be an integer >= 1; got 0"),
+    (dict(max_iter=2.0), r"max_iter must be an integer >= 1; got 2\.0"),
+    (dict(jacobian_hops=0), r"jacobian_hops must be None \(dense\), 'auto' or an integer >= 1; got 0"),
+    (dict(jacobian_hops="dense"), r"jacobian_hops must be .*; got 'dense'"),
+    (dict(jacobian_updates="newton"), r"jacobian_updates must be one of broyden, exact; got 'newton'"),
+    (dict(predictor="mean"), r"predictor must be one of exact, rmc, onehop; got 'mean'"),
+    (dict(constraint="sum"), r"constraint must be one of per-node, network; got 'sum'"),
+    (dict(superset=np.ones((4, 4))), r"superset must be 5 x 5 like adjacency; got shape \(4, 4\)"),
+])
+def test_bad_controller_settings_name_the_setting_and_the_value(kwargs, match):
+    base = dict(mu=MU, r=R, dt=DT)
+    with pytest.raises(ConfigError, match=match):
+        RecedingHorizonController(A5, **{**base, **kwargs})
+
+
+def test_the_exact_predictor_accepts_n_up_to_its_limit_and_the_settings_are_kept():
+    from rhcast.comms.exact import EXACT_MAX_UNINFORMED
+
+    n = EXACT_MAX_UNINFORMED + 1
+    ring = np.roll(np.eye(n), 1, axis=1) + np.roll(np.eye(n), -1, axis=1)
+    RecedingHorizonController(ring, mu=MU, r=R, dt=DT, predictor="exact")  # 2^(n-1) states: allowed
+    big = np.roll(np.eye(n + 1), 1, axis=1) + np.roll(np.eye(n + 1), -1, axis=1)
+    with pytest.raises(ConfigError, match=rf"predictor 'exact' needs n <= {n} .*got n = {n + 1}.*'rmc'"):
+        RecedingHorizonController(big, mu=MU, r=R, dt=DT, predictor="exact")
+    ctrl = RecedingHorizonController(A5, mu=[1.0, 2.0, 3.0, 2.0, 1.0], r=R, dt=DT, max_iter=np.int64(3),
+                                     jacobian_hops=np.int64(2), omega_min=0.1, tol=1e-6, rel_stop=1e-2,
+                                     feas_tol=1e-6)
+    assert (ctrl.r, ctrl.dt, ctrl.max_iter, ctrl.omega_min) == (R, DT, 3, 0.1)
+    assert (ctrl.tol, ctrl.rel_stop, ctrl.feas_tol) == (1e-6, 1e-2, 1e-6)
+    assert ctrl.trust_radius == 0.5 * 3.0  # half the largest budget by default
+    assert RecedingHorizonController(A5, mu=MU, r=R, dt=DT, trust_radius=0.3).trust_radius == 0.3
+    # the fixed graph's edges: every link of the adjacency, both directions, rate j -> i
+    want = {(i, j) for i, j in zip(*np.nonzero(A5))}
+    assert {tuple(e) for e in ctrl.edges.tolist()} == want and len(ctrl.edges) == len(want)
