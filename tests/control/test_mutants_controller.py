@@ -669,3 +669,28 @@ def test_the_exact_predictor_accepts_n_up_to_its_limit_and_the_settings_are_kept
     # the fixed graph's edges: every link of the adjacency, both directions, rate j -> i
     want = {(i, j) for i, j in zip(*np.nonzero(A5))}
     assert {tuple(e) for e in ctrl.edges.tolist()} == want and len(ctrl.edges) == len(want)
+
+
+#: The stopping reasons docs/controller.md lists for an SCP step (section 5).
+STOPS = ("converged", "converged (relative decrease)", "max_iter reached", "trust region collapsed")
+
+
+@pytest.mark.parametrize("updates", ["broyden", "exact"])
+@pytest.mark.parametrize("case", sorted(SOC_CASES))
+@pytest.mark.parametrize("max_iter", [2, 15])
+def test_scp_says_why_it_stopped_and_reaches_an_optimal_step_when_one_exists(case, updates, max_iter):
+    """The message is one of the documented stopping reasons (with the note that the cheapest
+    feasible iterate was returned); given enough solves, each case (feasible) ends ``optimal``
+    whichever Jacobian updates are used."""
+    A, constraint, r = SOC_CASES[case]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint,
+                                     max_iter=max_iter, jacobian_updates=updates)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    reason, _, note = d.message.partition("; ")
+    assert reason in STOPS and note in ("", "returned the cheapest iterate that meets the constraint")
+    if max_iter == 15:
+        assert d.status == "optimal"
+    oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
+
