@@ -694,3 +694,39 @@ def test_scp_says_why_it_stopped_and_reaches_an_optimal_step_when_one_exists(cas
     oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
                           constraint=constraint, feas_tol=ctrl.feas_tol)
 
+
+
+@pytest.mark.parametrize("predictor", ["exact", "onehop"])
+def test_timings_add_up_the_time_spent_in_each_phase(monkeypatch, predictor):
+    """A fake clock that advances only inside the predictor and the solver: each phase of
+    ``Decision.timings`` is then exactly the (fake) time spent in it, summed over its calls,
+    and ``solve_time`` is their total (nothing else takes time)."""
+    import rhcast.control.receding_horizon as rh
+
+    clock = [100.0]
+    monkeypatch.setattr(rh.time, "perf_counter", lambda: clock[0])
+    A, constraint, r = SOC_CASES["six"]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor=predictor, constraint=constraint)
+    prog, spent = ctrl._fixed, {"predict": 0.0, "jacobian": 0.0, "solve": 0.0}
+    real_predict = prog.predict
+    solver_name = "solve" if predictor == "onehop" else "solve_linearized"
+    real_solve = getattr(prog, solver_name)
+
+    def predict(*args, **kwargs):
+        phase = "predict" if kwargs.get("jacobian", True) is False or predictor == "onehop" else "jacobian"
+        cost = 1.0 if phase == "predict" else 10.0
+        clock[0] += cost
+        spent[phase] += cost
+        return real_predict(*args, **kwargs)
+
+    def solve(*args, **kwargs):
+        clock[0] += 100.0
+        spent["solve"] += 100.0
+        return real_solve(*args, **kwargs)
+
+    monkeypatch.setattr(prog, "predict", predict)
+    monkeypatch.setattr(prog, solver_name, solve)
+    d = ctrl.decide(0.0, np.eye(A.shape[0], dtype=bool)[0])
+    assert spent["solve"] > 0 and spent["predict"] > 0
+    assert d.timings == {k: v for k, v in spent.items() if v > 0}
+    assert d.solve_time == pytest.approx(sum(spent.values()), abs=1e-9)
