@@ -730,3 +730,26 @@ def test_timings_add_up_the_time_spent_in_each_phase(monkeypatch, predictor):
     assert spent["solve"] > 0 and spent["predict"] > 0
     assert d.timings == {k: v for k, v in spent.items() if v > 0}
     assert d.solve_time == pytest.approx(sum(spent.values()), abs=1e-9)
+
+
+def test_the_defaults_are_the_documented_ones():
+    """docs/controller.md, section 9."""
+    ctrl = RecedingHorizonController(A5, mu=[1.0, 2.0, 3.0, 2.0, 1.0], r=R, dt=DT)
+    assert (ctrl.budget.kind, ctrl.predictor, ctrl.constraint, ctrl.omega_min) == ("receiver", "exact", "per-node", 0.0)
+    assert (ctrl.slack_weight, ctrl.max_iter, ctrl.tol, ctrl.rel_stop, ctrl.feas_tol) == (1e3, 15, 1e-7, 1e-3, 1e-7)
+    assert (ctrl.solver, ctrl.jacobian_hops, ctrl.jacobian_updates) == ("CLARABEL", "auto", "broyden")
+    assert ctrl.trust_radius == 1.5 and ctrl.compiles == 0  # mu_max / 2; the default cost compiles nothing
+
+
+def test_a_recompile_inside_a_step_is_timed_as_its_compile_phase():
+    """With a cost callable the first topology step compiles the superset program: that step's
+    timings have a ``compile`` phase, the next step (no recompile) none."""
+    ctrl = RecedingHorizonController(A5, mu=MU, r=R, dt=DT, predictor="exact", cost=cp.sum_squares)
+    assert ctrl.compiles == 1  # the fixed graph's, at construction
+    T = Topology.from_adjacency(A5)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    first = ctrl.decide(0.0, x, topology=T)
+    assert ctrl.compiles == 2 and "compile" in first.timings and first.timings["compile"] >= 0.0
+    second = ctrl.decide(1.0, np.array([1, 1, 0, 0, 0], dtype=bool), topology=T)
+    assert ctrl.compiles == 2 and "compile" not in second.timings
+    assert set(first.timings) <= {"predict", "jacobian", "solve", "compile"}
