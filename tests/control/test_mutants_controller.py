@@ -502,7 +502,7 @@ def test_onehop_per_node_step_is_the_hand_solved_optimum(informed, r):
                           constraint="per-node", feas_tol=ctrl.feas_tol)
     # nodes with an informed in-neighbour meet their target; the others cannot (q = 1)
     reach = ~x & (A5[:, x].sum(axis=1) > 0)
-    assert d.iterations == 1  # convex: one solve
+    assert d.iterations == 1 and isinstance(d.message, str) and d.message  # convex: one solve
     assert d.status == ("optimal" if reach.sum() == (~x).sum() else "relaxed")
     assert {"solve"} <= set(d.timings) <= {"predict", "jacobian", "solve", "compile"}
 
@@ -753,3 +753,27 @@ def test_a_recompile_inside_a_step_is_timed_as_its_compile_phase():
     second = ctrl.decide(1.0, np.array([1, 1, 0, 0, 0], dtype=bool), topology=T)
     assert ctrl.compiles == 2 and "compile" not in second.timings
     assert set(first.timings) <= {"predict", "jacobian", "solve", "compile"}
+
+
+def test_scp_whose_every_trial_point_is_worse_stops_when_the_trust_region_collapses(monkeypatch):
+    """A predictor that is worse at every trial point than its linearisation says: every step
+    is rejected, the radius shrinks below ``1e-9 mu_max`` and SCP says so, returning the warm
+    start (the even split), judged by the predictor there."""
+    A, constraint, r = SOC_CASES["path4"]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint, tol=0.0,
+                                     max_iter=40)
+    real = ctrl._fixed.predict
+
+    def worse_off_centre(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if kwargs.get("jacobian", True) is False:
+            return (np.minimum(out[0] + 0.5 * (out[0] > 0), 1.0), *out[1:])
+        return out
+
+    monkeypatch.setattr(ctrl._fixed, "predict", worse_off_centre)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert d.message == "trust region collapsed" and d.iterations < 40
+    np.testing.assert_allclose(d.omega, ctrl.budget.even_split(), atol=1e-15)
+    np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=oracle.Q_TOL)
+    assert d.status == "relaxed"
