@@ -509,30 +509,25 @@ def test_onehop_per_node_step_is_the_hand_solved_optimum(informed, r):
 
 @pytest.mark.parametrize(("informed", "r"), [((0,), 0.4), ((0, 2), 0.8)])
 def test_onehop_network_step_is_the_optimum_of_the_convex_problem(informed, r):
-    """``sum_i exp(-dt s_i) <= (n - S) e^{-r dt}`` with receiver rows: convex, so scipy's SLSQP
-    from the even split finds the same optimum (both cases are feasible, and bind)."""
-    from scipy.optimize import minimize
-
+    """``sum_i exp(-dt s_i) <= (n - S) e^{-r dt}`` with receiver rows ``sum_j W_ij = mu``: a
+    convex problem, written out here link by link and solved by cvxpy (both cases are
+    feasible, and the constraint binds)."""
     x = np.zeros(5, dtype=bool)
     x[list(informed)] = True
     rows, cols = np.nonzero(A5)
-    unin = ~x
-
-    def informed_in(w):
-        return np.bincount(rows, weights=w * x[cols], minlength=5)
-
-    cons = [{"type": "eq", "fun": (lambda w, i=i: w[rows == i].sum() - MU)} for i in range(5)]
+    w = cp.Variable(rows.size, nonneg=True)
+    informed_in = [cp.sum(w[np.flatnonzero((rows == i) & x[cols])]) for i in range(5)]
     b = oracle.targets(x, r, DT, "network")[0]
-    cons.append({"type": "ineq", "fun": lambda w: b - np.exp(-DT * informed_in(w))[unin].sum()})
-    w0 = MU / np.bincount(rows, minlength=5)[rows]
-    ref = minimize(lambda w: w @ w, w0, jac=lambda w: 2 * w, bounds=[(0, MU)] * rows.size, constraints=cons,
-                   method="SLSQP", options={"ftol": 1e-14, "maxiter": 500})
-    assert ref.success
+    cons = [cp.sum(w[np.flatnonzero(rows == i)]) == MU for i in range(5)]
+    cons.append(sum(cp.exp(-DT * informed_in[i]) for i in np.flatnonzero(~x)) <= b)
+    ref = cp.Problem(cp.Minimize(cp.sum_squares(w)), cons)
+    ref.solve(solver="CLARABEL")
+    assert ref.status == cp.OPTIMAL
     ctrl = RecedingHorizonController(A5, mu=MU, r=r, dt=DT, predictor="onehop", constraint="network")
     d = ctrl.decide(0.0, x)
     assert d.status == "optimal"
-    assert d.cost == pytest.approx(ref.fun, rel=1e-5)
-    np.testing.assert_allclose(d.W[rows, cols], ref.x, atol=1e-4)
+    assert d.cost == pytest.approx(ref.value, rel=1e-5)
+    np.testing.assert_allclose(d.W[rows, cols], w.value, atol=1e-4)
     oracle.check_decision(d, x, A=A5, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="onehop", kind="receiver",
                           constraint="network", feas_tol=ctrl.feas_tol)
     # the constraint binds: the even split alone would not meet it
