@@ -483,10 +483,13 @@ class RecedingHorizonController:
                     message = "converged (relative decrease)"
                     break
                 if not broyden:
-                    q, J = self._qJ(prog, bud, omega, x)
-                    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
+                    # keep the iterate's finite q if the recomputation fails: the step
+                    # then ends at the accepted rates, judged by that q
+                    q_exact, J = self._qJ(prog, bud, omega, x)
+                    if not (np.all(np.isfinite(q_exact)) and np.all(np.isfinite(J))):
                         message = "stopped: predictor returned non-finite values"
                         break
+                    q = q_exact
                     Jm = self._model_jacobian(J, x, mask, rows)
             else:
                 radius *= 0.25

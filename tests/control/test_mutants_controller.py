@@ -772,3 +772,34 @@ def test_scp_whose_every_trial_point_is_worse_stops_when_the_trust_region_collap
     np.testing.assert_allclose(d.omega, ctrl.budget.even_split(), atol=1e-15)
     np.testing.assert_allclose(d.q, oracle.exact_q(d.W, x, DT), atol=oracle.Q_TOL)
     assert d.status == "relaxed"
+
+
+@pytest.mark.parametrize("bad", ["q", "J"])
+def test_a_non_finite_exact_update_stops_scp_at_the_accepted_iterate(monkeypatch, bad):
+    """With ``jacobian_updates='exact'`` the Jacobian is recomputed at every accepted iterate;
+    if that fails (a non-finite ``q`` or ``J``) SCP stops there and says so, with the accepted
+    rates (not a fallback) judged by the predictor."""
+    A, constraint, r = SOC_CASES["six"]
+    ctrl = RecedingHorizonController(A, mu=MU, r=r, dt=DT, predictor="exact", constraint=constraint,
+                                     jacobian_updates="exact")
+    real, jac_calls = ctrl._fixed.predict, []
+
+    def second_jacobian_fails(*args, **kwargs):
+        out = real(*args, **kwargs)
+        if kwargs.get("jacobian", True) is False:
+            return out
+        jac_calls.append(1)
+        if len(jac_calls) < 2:
+            return out
+        q, J = out[0].copy(), out[1].copy()
+        (q if bad == "q" else J)[-1] = np.nan
+        return (q, J, *out[2:])
+
+    monkeypatch.setattr(ctrl._fixed, "predict", second_jacobian_fails)
+    x = np.eye(A.shape[0], dtype=bool)[0]
+    d = ctrl.decide(0.0, x)
+    assert len(jac_calls) == 2
+    assert d.status != "fallback" and d.message.startswith("stopped: predictor returned non-finite values")
+    assert d.iterations >= 1
+    oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint=constraint, feas_tol=ctrl.feas_tol)
