@@ -803,3 +803,30 @@ def test_a_non_finite_exact_update_stops_scp_at_the_accepted_iterate(monkeypatch
     assert d.iterations >= 1
     oracle.check_decision(d, x, A=A, mu=MU, r=r, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
                           constraint=constraint, feas_tol=ctrl.feas_tol)
+
+
+def test_the_superset_holds_the_adjacency_and_the_given_links_in_both_directions():
+    """docs/controller.md, section 10: the initial superset is ``adjacency`` plus ``superset``,
+    made symmetric (links come in pairs), even for a one-way adjacency."""
+    one_way = np.zeros((4, 4))
+    one_way[1, 0] = one_way[2, 1] = 1.0  # 0 -> 1 -> 2 only
+    extra = np.zeros((4, 4))
+    extra[3, 2] = 1.0
+    ctrl = RecedingHorizonController(one_way, mu=MU, r=R, dt=DT, superset=extra)
+    want = {(1, 0), (0, 1), (2, 1), (1, 2), (3, 2), (2, 3)}
+    got = {tuple(e) for e in ctrl.superset_edges.tolist()}
+    assert got == want and len(ctrl.superset_edges) == len(want)
+    assert {tuple(e) for e in ctrl.edges.tolist()} == {(1, 0), (2, 1)}  # the fixed graph stays one-way
+    bad = extra.copy()
+    bad[0, 3] = -1.0
+    with pytest.raises(ConfigError, match=r"^superset must hold finite, non-negative entries .*superset\[0, 3\] = -1"):
+        RecedingHorizonController(one_way, mu=MU, r=R, dt=DT, superset=bad)
+
+
+def test_a_network_too_large_for_the_exact_chain_is_pointed_to_the_moment_closure():
+    from rhcast.comms.exact import EXACT_MAX_UNINFORMED
+
+    n = EXACT_MAX_UNINFORMED + 2
+    ring = np.roll(np.eye(n), 1, axis=1) + np.roll(np.eye(n), -1, axis=1)
+    with pytest.raises(ConfigError, match=r"Use predictor='rmc' \(moment closure\) for larger networks\.$"):
+        RecedingHorizonController(ring, mu=MU, r=R, dt=DT, predictor="exact")
