@@ -151,3 +151,54 @@ def test_scp_with_a_user_cost_reports_that_cost_and_lowers_it_below_the_warm_sta
     np.testing.assert_allclose(d.W, W, atol=1e-4)
     oracle.check_decision(d, x, A=A5, mu=MU, r=0.05, dt=DT, omega_min=0.0, predictor=predictor, kind="receiver",
                           constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+@pytest.mark.parametrize("n, blocks", [(8, 2), (14, 5)])
+def test_a_long_parametric_pattern_is_compiled_in_blocks_that_pose_the_same_subproblem(n, blocks):
+    """A superset whose Jacobian pattern exceeds one block (256 entries) is compiled as a sum of
+    blocks; the subproblem must stay the one the direct QP solves (itself checked against its
+    definition in test_mutants_qp.py): two blocks, and five with a partial last one. Every
+    pattern entry is non-zero and every row near its bound, so each entry shapes the optimum."""
+    from rhcast.control import Budget
+    from rhcast.control._program import DirectProgram, Linearization, Program
+
+    rng = np.random.default_rng(n)
+    A = (rng.random((n, n)) < 0.28) if n > 8 else np.ones((n, n), dtype=bool)
+    np.fill_diagonal(A, False)
+    ring = np.roll(np.eye(n, dtype=bool), 1, axis=0)
+    A = A | ring | ring.T
+    bud = Budget.build(A.astype(float), mu=rng.uniform(1.0, 2.0, n))
+    kw = dict(predictor="rmc", constraint="per-node", dt=1.0, slack_weight=30.0, jacobian_hops=None)
+    cvx = Program(bud, parametric=True, cost_fn=cp.sum_squares, solver="CLARABEL", trust_radius=1.0, **kw)
+    cvx.compile()
+    P = cvx.pat_rows.size
+    assert (blocks - 1) * 256 < P <= blocks * 256
+    direct = DirectProgram(bud, **kw)
+    for trial in range(3):
+        use = bud.capped(rng.uniform(0.3, 2.0, bud.n_edges), omega_min=0.0)
+        cvx.set_bounds(use)
+        center = use.repair(rng.uniform(0.0, 1.5, bud.n_edges))
+        rows = np.arange(n)
+        jac = -rng.uniform(0.2, 1.0, (n, bud.n_edges))
+        offset = rng.uniform(-0.05, 0.05, n) - jac @ center
+        lin = Linearization(center=center, rows=rows, jac=jac, offset=offset)
+        w_d, _ = direct.solve_linearized(use, lin, 0.5)
+        w_c, _ = cvx.solve_linearized(use, lin, 0.5)
+
+        def objective(w):
+            return float(w @ w + 30.0 * np.maximum(lin.value(w), 0.0).sum())
+
+        assert objective(w_c) == pytest.approx(objective(w_d), rel=1e-6, abs=1e-6)
+        np.testing.assert_allclose(w_c, w_d, atol=2e-3)
+
+
+def test_the_cost_of_no_edges_is_zero_and_of_one_edge_its_square():
+    empty = RecedingHorizonController(np.zeros((3, 3)), mu=MU, r=0.3, dt=DT, cost=cp.sum_squares)
+    d = empty.decide(0.0, np.array([1, 0, 0], dtype=bool))
+    assert d.message == "no edges" and d.cost == 0.0 and d.omega.size == 0
+    one = np.zeros((2, 2))
+    one[1, 0] = 1.0  # 0 -> 1 only: the receiver budget puts all of mu on it
+    ctrl = RecedingHorizonController(one, mu=1.5, r=0.3, dt=DT, cost=lambda w: 2.0 * cp.sum_squares(w))
+    d = ctrl.decide(0.0, np.array([1, 0], dtype=bool))
+    np.testing.assert_allclose(d.omega, [1.5])
+    assert d.cost == pytest.approx(2.0 * 1.5 ** 2, rel=1e-12)
