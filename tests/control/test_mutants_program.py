@@ -202,3 +202,20 @@ def test_the_cost_of_no_edges_is_zero_and_of_one_edge_its_square():
     d = ctrl.decide(0.0, np.array([1, 0], dtype=bool))
     np.testing.assert_allclose(d.omega, [1.5])
     assert d.cost == pytest.approx(2.0 * 1.5 ** 2, rel=1e-12)
+
+
+@pytest.mark.parametrize("hops", [1, 2])
+def test_a_truncated_jacobian_pattern_poses_the_same_steps_in_the_cvxpy_program(hops):
+    """``jacobian_hops`` keeps only the entries within ``hops - 1`` hops in the compiled
+    pattern: the cvxpy program then takes the steps of the direct QP with the same pattern
+    (the same subproblems), and they are valid decisions."""
+    kw = dict(mu=MU, r=0.3, dt=DT, predictor="exact", jacobian_hops=hops, jacobian_updates="exact",
+              max_iter=40, tol=1e-10, rel_stop=1e-10)
+    cvx, direct = RecedingHorizonController(A5, cost=cp.sum_squares, **kw), RecedingHorizonController(A5, **kw)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d, e = cvx.decide(0.0, x), direct.decide(0.0, x)
+    assert d.status == e.status
+    assert d.cost + 1e3 * d.slack == pytest.approx(e.cost + 1e3 * e.slack, rel=1e-5)
+    np.testing.assert_allclose(d.omega, e.omega, atol=2e-3)
+    oracle.check_decision(d, x, A=A5, mu=MU, r=0.3, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
+                          constraint="per-node", feas_tol=cvx.feas_tol)
