@@ -219,3 +219,50 @@ def test_a_truncated_jacobian_pattern_poses_the_same_steps_in_the_cvxpy_program(
     np.testing.assert_allclose(d.omega, e.omega, atol=2e-3)
     oracle.check_decision(d, x, A=A5, mu=MU, r=0.3, dt=DT, omega_min=0.0, predictor="exact", kind="receiver",
                           constraint="per-node", feas_tol=cvx.feas_tol)
+
+
+def test_onehop_on_a_superset_longer_than_a_block_is_the_hand_solved_optimum():
+    """The one-hop program on a superset of more than 256 edges (17 nodes, complete) is
+    compiled in blocks; each step is still the optimum of its own capped problem."""
+    n = 17
+    A = np.ones((n, n)) - np.eye(n)
+    ctrl = RecedingHorizonController(np.zeros((n, n)), mu=MU, r=0.9, dt=DT, predictor="onehop", superset=A)
+    assert len(ctrl.superset_edges) == n * (n - 1) > 256
+    rng = np.random.default_rng(5)
+    rows, cols = np.nonzero(A)
+    caps = rng.uniform(0.35, 1.0, rows.size)  # three informed in-links carry r = 0.9: feasible
+    T = Topology(n=n, rows=rows, cols=cols, omega_max=caps)
+    C = np.zeros((n, n))
+    C[rows, cols] = caps
+    x = np.zeros(n, dtype=bool)
+    x[[0, 5, 11]] = True
+    d = ctrl.decide(0.0, x, topology=T)
+    W = onehop_weighted_optimum(A, x, MU, 0.9, np.ones((n, n)), caps=C)
+    np.testing.assert_allclose(d.W, W, atol=1e-3)
+    assert d.status == "optimal"
+    oracle.check_decision(d, x, A=A, mu=MU, r=0.9, dt=DT, omega_min=0.0, predictor="onehop", kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol, caps=C)
+
+
+@pytest.mark.parametrize("predictor", ["onehop", "exact"])
+def test_a_last_node_without_links_is_unreachable_through_the_cvxpy_program(predictor):
+    """The highest-numbered node has no link: the program's rows still cover every node."""
+    A = np.zeros((5, 5))
+    A[:4, :4] = A5[:4, :4]
+    ctrl = RecedingHorizonController(A, mu=MU, r=0.3, dt=DT, predictor=predictor, cost=cp.sum_squares,
+                                     jacobian_hops=1)
+    x = np.array([1, 0, 0, 0, 0], dtype=bool)
+    d = ctrl.decide(0.0, x)
+    assert d.unreachable == (4,) and d.status == "relaxed" and d.q[4] == pytest.approx(1.0, abs=1e-12)
+    oracle.check_decision(d, x, A=A, mu=MU, r=0.3, dt=DT, omega_min=0.0, predictor=predictor, kind="receiver",
+                          constraint="per-node", feas_tol=ctrl.feas_tol)
+
+
+def test_a_non_convex_cost_or_a_missing_solver_is_a_config_error_that_says_so():
+    from rhcast.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"^cost must be convex in omega \(a DCP cvxpy expression\)$"):
+        RecedingHorizonController(A5, mu=MU, r=0.3, dt=DT, cost=lambda w: -cp.sum_squares(w))
+    missing = next(s for s in ("GUROBI", "MOSEK", "CPLEX", "XPRESS", "COPT") if s not in cp.installed_solvers())
+    with pytest.raises(ConfigError, match=rf"^solver '{missing}' is not available: .*not installed"):
+        RecedingHorizonController(A5, mu=MU, r=0.3, dt=DT, cost=cp.sum_squares, solver=missing)
