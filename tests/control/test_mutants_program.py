@@ -235,7 +235,7 @@ def test_onehop_on_a_superset_longer_than_a_block_is_the_hand_solved_optimum():
     C = np.zeros((n, n))
     C[rows, cols] = caps
     x = np.zeros(n, dtype=bool)
-    x[[0, 5, 11]] = True
+    x[[1, 5, 11]] = True  # edge 0 (1 -> 0) feeds an uninformed node
     d = ctrl.decide(0.0, x, topology=T)
     W = onehop_weighted_optimum(A, x, MU, 0.9, np.ones((n, n)), caps=C)
     np.testing.assert_allclose(d.W, W, atol=1e-3)
