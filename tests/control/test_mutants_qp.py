@@ -78,7 +78,9 @@ def test_solve_qp_is_the_minimiser_of_the_subproblem(kind, capped):
         E = bud.n_edges
         center = bud.repair(rng.uniform(0.0, 2.0, E))
         k = int(rng.integers(1, 4))
-        jac = -rng.uniform(0.0, 1.0, (k, E)) * (rng.random((k, E)) < 0.7)
+        # slopes of either sign: the predictor's are <= 0, but Broyden's updates can flip them
+        sign = -1.0 if trial % 3 else rng.choice([-1.0, 1.0], size=(k, E))
+        jac = sign * rng.uniform(0.0, 1.0, (k, E)) * (rng.random((k, E)) < 0.7)
         # rows that never bind, always bind, or bind in part of the box
         offset = np.array([-5.0, 5.0, 0.3][:k]) - jac @ center + rng.uniform(-0.2, 0.2, k)
         radius = float(rng.choice([0.1, 0.6, 5.0]))
@@ -98,6 +100,15 @@ def test_solve_qp_is_the_minimiser_of_the_subproblem(kind, capped):
         assert np.max(np.abs(w - center)) <= radius + 1e-7
         checked += 1
     assert checked >= 5
+
+
+def test_solve_qp_prints_nothing(capfd):
+    bud = Budget.build(np.ones((4, 4)) - np.eye(4), mu=1.0)
+    jac = -np.ones((1, bud.n_edges))
+    w, status = solve_qp(bud, bud.even_split(), 0.5, jac, np.array([2.0]) + jac @ bud.even_split(), 10.0)
+    assert w is not None
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
 
 
 def test_solve_qp_reports_a_solver_failure_instead_of_raising(monkeypatch):
