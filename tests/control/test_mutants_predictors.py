@@ -1,0 +1,37 @@
+"""The one-hop predictor (:mod:`rhcast.control.predictors`) against its formula.
+
+Prompted by mutation testing (docs/testing.md): ``onehop_q`` with a 0/1 integer state, its
+value at informed nodes, ``predict_q('onehop', ...)``, and the open-loop baseline, which
+reports it as its ``q``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rhcast.control import OpenLoop
+from rhcast.control.predictors import onehop_q, predict_q
+
+
+def _formula(W, x, dt):
+    """``q_i = exp(-dt sum_{j informed} W_ij)`` for uninformed ``i``, 0 for informed ``i``."""
+    n = len(x)
+    return np.array([0.0 if x[i] else np.exp(-dt * sum(W[i, j] for j in range(n) if x[j])) for i in range(n)])
+
+
+@pytest.mark.parametrize("x", [[1, 0, 0, 1], np.array([True, False, False, True]), np.array([1.0, 0.0, 0.0, 1.0])])
+def test_onehop_q_is_its_formula_for_any_0_1_state(x):
+    W = np.array([[0, 1.0, 0, 0.5], [2.0, 0, 0.3, 0], [0, 0.7, 0, 1.1], [0.4, 0, 0.9, 0]])
+    want = _formula(W, np.asarray(x, dtype=bool), 0.8)
+    np.testing.assert_allclose(onehop_q(W, x, 0.8), want, rtol=1e-15)
+    np.testing.assert_allclose(predict_q("onehop", W, np.asarray(x, dtype=bool), 0.8), want, rtol=1e-15)
+
+
+def test_the_open_loop_baseline_reports_the_onehop_q_of_its_rates():
+    A = np.ones((4, 4)) - np.eye(4)
+    ol = OpenLoop(A, mu=1.5, dt=0.5)
+    x = np.array([1, 0, 1, 0], dtype=bool)
+    d = ol.decide(0.0, x)
+    np.testing.assert_allclose(d.q, _formula(d.W, x, 0.5), rtol=1e-15)
+    assert np.all(d.q[x] == 0.0)
