@@ -35,3 +35,28 @@ def test_the_open_loop_baseline_reports_the_onehop_q_of_its_rates():
     d = ol.decide(0.0, x)
     np.testing.assert_allclose(d.q, _formula(d.W, x, 0.5), rtol=1e-15)
     assert np.all(d.q[x] == 0.0)
+
+
+def test_the_onehop_jacobian_is_the_derivative_of_its_formula():
+    from rhcast.control.predictors import PREDICTORS
+
+    rng = np.random.default_rng(2)
+    A = rng.random((5, 5)) < 0.6
+    np.fill_diagonal(A, False)
+    rows, cols = np.nonzero(A)
+    omega = rng.uniform(0.1, 1.0, rows.size)
+    x = np.array([1, 0, 1, 0, 0], dtype=bool)
+
+    def W_of(w):
+        W = np.zeros((5, 5))
+        W[rows, cols] = w
+        return W
+
+    q, J = PREDICTORS["onehop"](W_of(omega), x, 0.7, rows, cols)
+    np.testing.assert_allclose(q, _formula(W_of(omega), x, 0.7), rtol=1e-15)
+    h = 1e-6
+    fd = np.column_stack([(_formula(W_of(omega + h * e), x, 0.7) - _formula(W_of(omega - h * e), x, 0.7)) / (2 * h)
+                          for e in np.eye(rows.size)])
+    np.testing.assert_allclose(J, fd, atol=1e-8)
+    _, J2 = PREDICTORS["onehop"](W_of(omega), x, 0.7, rows, cols, nodes=[3, 1])
+    np.testing.assert_array_equal(J2, J[[3, 1]])
