@@ -111,3 +111,23 @@ def test_unreachable_nodes_are_those_no_directed_path_reaches(seed):
     path_rows, path_cols = np.arange(1, n), np.arange(n - 1)
     assert unreachable(path_rows, path_cols, np.eye(n, dtype=bool)[0]) == ()
     assert unreachable(path_rows, path_cols, np.eye(n, dtype=bool)[3]) == (0, 1, 2)
+
+
+def test_the_edge_cases_of_the_state_and_adjacency_messages():
+    six = np.arange(6)
+    assert entries("v", six, six >= 0).endswith("v[4] = 4 and 1 more")
+    with pytest.raises(InputError, match=r"^x must be a 0/1 vector of length n = 2 \(1 = informed\); got \[\[1\], \[0, 1\]\]$"):
+        check_state([[1], [0, 1]], 2)  # ragged
+    with pytest.raises(InputError, match=r"got shape \(10,\): \[1\.0, 1\.0, 1\.0, 1\.0, 1\.0, 1\.0, 1\.0, 1\.0, 1\.0, 1\.0\]$"):
+        check_state(np.ones(10), 3)  # ten entries are still printed
+    with pytest.raises(InputError, match=r"^x must have at least one informed node \(a 1\), the source of the broadcast; "
+                                         r"got all zeros$"):
+        check_state([0, 0, 0], 3)
+    with pytest.raises(InputError, match=r"^x must hold only 0 and 1 \(1 = informed\); got dtype <U1: \['1', '0'\]$"):
+        check_state(np.array(["1", "0"]), 2)
+    P = adjacency_pattern(np.array([[0, 1], [1, 0]], dtype=np.int64))  # an integer matrix is a pattern too
+    np.testing.assert_array_equal(P, [[False, True], [True, False]])
+    with pytest.warns(PatternWarning) as rec:
+        adjacency_pattern(np.array([[0, 2.0], [1, 0]]))
+    assert str(rec[0].message) == ("adjacency is a link pattern: entries other than 0 and 1 (adjacency[0, 1] = 2) "
+                                   "are read as links and their values dropped (the policy decides the rates)")
