@@ -1,0 +1,58 @@
+"""The RMC sensitivity's step count on exact products, and its per-thread work buffers.
+
+Written for the survivors of a mutation run (docs/testing.md, "Mutation testing").
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from rhcast.comms.closure_sensitivity import default_steps, q_upper_jacobian
+from tests.conftest import random_rates
+
+
+@pytest.mark.parametrize("lam, dt", [("1", "1"), ("2", "0.5"), ("5", "0.3"), ("3", "0.7"), ("7", "0.3"),
+                                     ("4", "0.1"), ("0.5", "0.9"), ("6", "0.25"), ("3", "0.2"),
+                                     ("1.5", "1.6"), ("3", "1.6")])
+def test_default_steps_is_the_exact_ceiling_on_decimal_inputs(lam, dt):
+    # max(4, ceil(dt * lam / 0.1)) in exact arithmetic: products that are integers in decimal
+    # (and a few ulps off in binary, either side: 3 * 0.2 / 0.1 = 6.000000000000001) take
+    # exactly that many steps, not one more
+    W = np.array([[0.0, 0.0], [float(lam), 0.0]])
+    expected = max(4, math.ceil(Fraction(dt) * Fraction(lam) / Fraction("0.1")))
+    assert default_steps(W, [1, 0], float(dt)) == expected
+
+
+def _case(seed: int, n: int):
+    rng = np.random.default_rng(seed)
+    W = random_rates(rng, n, 0.3)
+    x0 = np.zeros(n, dtype=int)
+    x0[0] = 1
+    rows, cols = np.nonzero(W)
+    return W, x0, rows, cols
+
+
+def test_results_do_not_depend_on_the_thread_or_on_earlier_calls():
+    # the tangent buffers are kept per thread and grown on demand: a fresh thread (no buffers
+    # yet), a larger problem after a smaller one, and the smaller one again must all give the
+    # values computed in the main thread
+    cases = [_case(1, 6), _case(2, 40), _case(1, 6)]
+    expected = [q_upper_jacobian(W, x0, 0.5, r, c) for W, x0, r, c in cases]
+    got: list = []
+
+    def work():
+        for W, x0, r, c in cases:
+            got.append(q_upper_jacobian(W, x0, 0.5, r, c))
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    worker.join()
+    assert len(got) == len(cases)
+    for (q, J), (qe, Je) in zip(got, expected):
+        np.testing.assert_array_equal(q, qe)
+        np.testing.assert_array_equal(J, Je)
