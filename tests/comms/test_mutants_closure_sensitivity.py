@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from rhcast.comms.closure_sensitivity import default_steps, q_upper_jacobian
+from tests.comms.test_closure_sensitivity import _check_against_fd, _decision_edges, _random_x0
 from tests.conftest import random_rates
 
 
@@ -56,3 +57,25 @@ def test_results_do_not_depend_on_the_thread_or_on_earlier_calls():
     for (q, J), (qe, Je) in zip(got, expected):
         np.testing.assert_array_equal(q, qe)
         np.testing.assert_array_equal(J, Je)
+
+
+def _random_network(seed: int):
+    """A small random network, decision edges at rate 0 among them, a coarse or default step."""
+    rng = np.random.default_rng(5000 + seed)
+    n = int(rng.integers(2, 10))
+    W = random_rates(rng, n, float(rng.uniform(0.2, 0.8)), scale=float(rng.uniform(0.5, 6)))
+    W, rows, cols = _decision_edges(rng, W, n_extra=int(rng.integers(0, 6)), n_zeroed=int(rng.integers(0, 4)))
+    x0 = _random_x0(rng, n, int(rng.integers(1, max(2, n // 2))))
+    dt = float(rng.choice([0.05, 0.3, 1.0, 2.0, 4.0]))
+    step = dt / int(rng.integers(1, 6)) if rng.random() < 0.7 else dt / default_steps(W, x0, dt)
+    return W, x0, dt, rows, cols, step
+
+
+@pytest.mark.parametrize("seed", [80, 205, 254, 284])
+def test_coarse_steps_on_random_networks_match_finite_differences(seed):
+    # one to five RK4 steps over dt up to 4 (the state leaves [0, 1]): every entry of J is the
+    # (right) derivative finite differences of the same discrete map see; these networks
+    # need tangent rows that only a later stage of a step reads
+    W, x0, dt, rows, cols, step = _random_network(seed)
+    checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
+    assert checked == total
