@@ -60,7 +60,8 @@ def test_results_do_not_depend_on_the_thread_or_on_earlier_calls():
 
 
 def _random_network(seed: int):
-    """A small random network, decision edges at rate 0 among them, a coarse or default step."""
+    """A small random network, decision edges at rate 0 among them, a coarse or default step,
+    and one or two nodes whose rows of ``J`` are asked for."""
     rng = np.random.default_rng(5000 + seed)
     n = int(rng.integers(2, 10))
     W = random_rates(rng, n, float(rng.uniform(0.2, 0.8)), scale=float(rng.uniform(0.5, 6)))
@@ -68,14 +69,29 @@ def _random_network(seed: int):
     x0 = _random_x0(rng, n, int(rng.integers(1, max(2, n // 2))))
     dt = float(rng.choice([0.05, 0.3, 1.0, 2.0, 4.0]))
     step = dt / int(rng.integers(1, 6)) if rng.random() < 0.7 else dt / default_steps(W, x0, dt)
-    return W, x0, dt, rows, cols, step
+    nodes = rng.choice(n, size=int(rng.integers(1, 3)))
+    return W, x0, dt, rows, cols, step, nodes
 
 
-@pytest.mark.parametrize("seed", [80, 205, 254, 284])
+@pytest.mark.parametrize("seed", [15, 80, 205, 216, 254, 284])
 def test_coarse_steps_on_random_networks_match_finite_differences(seed):
-    # one to five RK4 steps over dt up to 4 (the state leaves [0, 1]): every entry of J is the
-    # (right) derivative finite differences of the same discrete map see; these networks
-    # need tangent rows that only a later stage of a step reads
-    W, x0, dt, rows, cols, step = _random_network(seed)
+    # one to five RK4 steps over dt up to 4 (the state leaves [0, 1] and is clipped): every
+    # entry of J is the (right) derivative finite differences of the same discrete map see;
+    # these networks need tangent rows that only a later stage of a step reads, and clip
+    # rows at every position of the tangent
+    W, x0, dt, rows, cols, step, _ = _random_network(seed)
     checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
     assert checked == total
+
+
+@pytest.mark.parametrize("seed", [50, 158, 249])
+def test_rows_asked_for_on_random_networks_are_those_of_the_full_jacobian(seed):
+    # with nodes=, only the tangent rows that can reach those rows are propagated (and they
+    # drop out step by step): the rows must still be those of the full J, itself checked
+    # against finite differences
+    W, x0, dt, rows, cols, step, nodes = _random_network(seed)
+    checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
+    assert checked == total
+    _, J = q_upper_jacobian(W, x0, dt, rows, cols, step=step)
+    _, Jn = q_upper_jacobian(W, x0, dt, rows, cols, step=step, nodes=nodes)
+    np.testing.assert_allclose(Jn, J[nodes], rtol=1e-12, atol=1e-15)
