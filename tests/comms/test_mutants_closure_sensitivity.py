@@ -12,6 +12,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+from rhcast.comms import closure_sensitivity
 from rhcast.comms.closure_sensitivity import default_steps, q_upper_jacobian
 from tests.comms.test_closure_sensitivity import _check_against_fd, _decision_edges, _random_x0
 from tests.conftest import random_rates
@@ -95,3 +96,21 @@ def test_rows_asked_for_on_random_networks_are_those_of_the_full_jacobian(seed):
     _, J = q_upper_jacobian(W, x0, dt, rows, cols, step=step)
     _, Jn = q_upper_jacobian(W, x0, dt, rows, cols, step=step, nodes=nodes)
     np.testing.assert_allclose(Jn, J[nodes], rtol=1e-12, atol=1e-15)
+
+
+def test_buffers_too_large_to_keep_give_the_same_results(monkeypatch):
+    # above the size limit the work buffers are allocated afresh on every call, not kept
+    cases = [_case(1, 6), _case(2, 40)]
+    expected = [q_upper_jacobian(W, x0, 0.5, r, c) for W, x0, r, c in cases]
+    monkeypatch.setattr(closure_sensitivity, "_WORKSPACE_CACHE_BYTES", 0, raising=False)
+    for (W, x0, r, c), (qe, Je) in zip(cases, expected):
+        q, J = q_upper_jacobian(W, x0, 0.5, r, c)
+        np.testing.assert_array_equal(q, qe)
+        np.testing.assert_array_equal(J, Je)
+
+
+def test_default_steps_with_every_node_informed_is_the_minimum():
+    # no uninformed node, no in-rate to resolve: MIN_STEPS (q_upper_jacobian returns q = 0
+    # without stepping, but default_steps is public)
+    W = np.array([[0.0, 3.0], [2.0, 0.0]])
+    assert default_steps(W, [1, 1], 5.0) == closure_sensitivity.MIN_STEPS == 4
