@@ -1,6 +1,9 @@
-"""The RMC sensitivity's step count on exact products, and its per-thread work buffers.
+"""The RMC sensitivity: its step count on exact products, its work buffers, random coarse steps.
 
-Written for the survivors of a mutation run (docs/testing.md, "Mutation testing").
+Written for the survivors of a mutation run (docs/testing.md, "Mutation testing"): the
+documented step count in exact arithmetic, results that do not depend on the thread or on
+earlier calls (the work buffers are kept per thread), and random small networks with
+coarse RK4 steps against finite differences of the same discrete map.
 """
 
 from __future__ import annotations
