@@ -77,12 +77,13 @@ def _random_network(seed: int):
     return W, x0, dt, rows, cols, step, nodes
 
 
-@pytest.mark.parametrize("seed", [15, 80, 94, 159, 205, 206, 216, 218, 254, 284, 322, 368])
+@pytest.mark.parametrize("seed", [15, 80, 94, 159, 205, 206, 216, 218, 254, 260, 284, 288, 322, 368])
 def test_coarse_steps_on_random_networks_match_finite_differences(seed):
     # one to five RK4 steps over dt up to 4 (the state leaves [0, 1] and is clipped): every
     # entry of J is the (right) derivative finite differences of the same discrete map see;
     # these networks need tangent rows that only a later stage of a step reads, clip rows
-    # at every position of the tangent, and the tie corrections of the inner min / max
+    # at every position of the tangent, and the tie corrections of the inner and outer
+    # min / max
     W, x0, dt, rows, cols, step, _ = _random_network(seed)
     checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
     assert checked == total
