@@ -1,0 +1,120 @@
+"""The RMC sensitivity: its step count on exact products, its work buffers, random coarse steps.
+
+Written for the survivors of a mutation run (docs/testing.md, "Mutation testing"): the
+documented step count in exact arithmetic, results that do not depend on the thread or on
+earlier calls (the work buffers are kept per thread), and random small networks with
+coarse RK4 steps against finite differences of the same discrete map.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from rhcast.comms import closure_sensitivity
+from rhcast.comms.closure_sensitivity import default_steps, q_upper_jacobian
+from tests.comms.test_closure_sensitivity import _check_against_fd, _decision_edges, _random_x0
+from tests.conftest import random_rates
+
+
+@pytest.mark.parametrize("lam, dt", [("1", "1"), ("2", "0.5"), ("5", "0.3"), ("3", "0.7"), ("7", "0.3"),
+                                     ("4", "0.1"), ("0.5", "0.9"), ("6", "0.25"), ("3", "0.2"),
+                                     ("1.5", "1.6"), ("3", "1.6")])
+def test_default_steps_is_the_exact_ceiling_on_decimal_inputs(lam, dt):
+    # max(4, ceil(dt * lam / 0.1)) in exact arithmetic: products that are integers in decimal
+    # (and a few ulps off in binary, either side: 3 * 0.2 / 0.1 = 6.000000000000001) take
+    # exactly that many steps, not one more
+    W = np.array([[0.0, 0.0], [float(lam), 0.0]])
+    expected = max(4, math.ceil(Fraction(dt) * Fraction(lam) / Fraction("0.1")))
+    assert default_steps(W, [1, 0], float(dt)) == expected
+
+
+def _case(seed: int, n: int):
+    rng = np.random.default_rng(seed)
+    W = random_rates(rng, n, 0.3)
+    x0 = np.zeros(n, dtype=int)
+    x0[0] = 1
+    rows, cols = np.nonzero(W)
+    return W, x0, rows, cols
+
+
+def test_results_do_not_depend_on_the_thread_or_on_earlier_calls():
+    # the tangent buffers are kept per thread and grown on demand: a fresh thread (no buffers
+    # yet), a larger problem after a smaller one, and the smaller one again must all give the
+    # values computed in the main thread
+    cases = [_case(1, 6), _case(2, 40), _case(1, 6)]
+    expected = [q_upper_jacobian(W, x0, 0.5, r, c) for W, x0, r, c in cases]
+    got: list = []
+
+    def work():
+        for W, x0, r, c in cases:
+            got.append(q_upper_jacobian(W, x0, 0.5, r, c))
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    worker.join()
+    assert len(got) == len(cases)
+    for (q, J), (qe, Je) in zip(got, expected):
+        np.testing.assert_array_equal(q, qe)
+        np.testing.assert_array_equal(J, Je)
+
+
+def _random_network(seed: int):
+    """A small random network, decision edges at rate 0 among them, a coarse or default step,
+    and one or two nodes whose rows of ``J`` are asked for."""
+    rng = np.random.default_rng(5000 + seed)
+    n = int(rng.integers(2, 10))
+    W = random_rates(rng, n, float(rng.uniform(0.2, 0.8)), scale=float(rng.uniform(0.5, 6)))
+    W, rows, cols = _decision_edges(rng, W, n_extra=int(rng.integers(0, 6)), n_zeroed=int(rng.integers(0, 4)))
+    x0 = _random_x0(rng, n, int(rng.integers(1, max(2, n // 2))))
+    dt = float(rng.choice([0.05, 0.3, 1.0, 2.0, 4.0]))
+    step = dt / int(rng.integers(1, 6)) if rng.random() < 0.7 else dt / default_steps(W, x0, dt)
+    nodes = rng.choice(n, size=int(rng.integers(1, 3)))
+    return W, x0, dt, rows, cols, step, nodes
+
+
+@pytest.mark.parametrize("seed", [15, 80, 94, 159, 205, 206, 216, 218, 254, 260, 284, 288, 322, 368])
+def test_coarse_steps_on_random_networks_match_finite_differences(seed):
+    # one to five RK4 steps over dt up to 4 (the state leaves [0, 1] and is clipped): every
+    # entry of J is the (right) derivative finite differences of the same discrete map see;
+    # these networks need tangent rows that only a later stage of a step reads, clip rows
+    # at every position of the tangent, and the tie corrections of the inner and outer
+    # min / max
+    W, x0, dt, rows, cols, step, _ = _random_network(seed)
+    checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
+    assert checked == total
+
+
+@pytest.mark.parametrize("seed", [50, 158, 249])
+def test_rows_asked_for_on_random_networks_are_those_of_the_full_jacobian(seed):
+    # with nodes=, only the tangent rows that can reach those rows are propagated (and they
+    # drop out step by step): the rows must still be those of the full J, itself checked
+    # against finite differences
+    W, x0, dt, rows, cols, step, nodes = _random_network(seed)
+    checked, total = _check_against_fd(W, x0, dt, rows, cols, step)
+    assert checked == total
+    _, J = q_upper_jacobian(W, x0, dt, rows, cols, step=step)
+    _, Jn = q_upper_jacobian(W, x0, dt, rows, cols, step=step, nodes=nodes)
+    np.testing.assert_allclose(Jn, J[nodes], rtol=1e-12, atol=1e-15)
+
+
+def test_buffers_too_large_to_keep_give_the_same_results(monkeypatch):
+    # above the size limit the work buffers are allocated afresh on every call, not kept
+    cases = [_case(1, 6), _case(2, 40)]
+    expected = [q_upper_jacobian(W, x0, 0.5, r, c) for W, x0, r, c in cases]
+    monkeypatch.setattr(closure_sensitivity, "_WORKSPACE_CACHE_BYTES", 0, raising=False)
+    for (W, x0, r, c), (qe, Je) in zip(cases, expected):
+        q, J = q_upper_jacobian(W, x0, 0.5, r, c)
+        np.testing.assert_array_equal(q, qe)
+        np.testing.assert_array_equal(J, Je)
+
+
+def test_default_steps_with_every_node_informed_is_the_minimum():
+    # no uninformed node, no in-rate to resolve: MIN_STEPS (q_upper_jacobian returns q = 0
+    # without stepping, but default_steps is public)
+    W = np.array([[0.0, 3.0], [2.0, 0.0]])
+    assert default_steps(W, [1, 1], 5.0) == closure_sensitivity.MIN_STEPS == 4
