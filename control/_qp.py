@@ -115,10 +115,11 @@ def _assemble_compiled(bud: Budget, act, lb, ub, center, radius, jac, off, slack
     g = bud.cols if bud.kind == "sender" else bud.rows
     tot = bud.mu if (link or bud.total is None) else bud.total
     pair = bud.pair if link else np.zeros(0, dtype=np.int64)
+    c = np.ascontiguousarray  # one argument layout: one compiled specialization to load
     ok, data, indices, indptr, rhs, qv, V, ks, n_eq, vact, mult = kern(
-        act, np.asarray(lb, dtype=np.float64), np.asarray(ub, dtype=np.float64), np.asarray(center, dtype=np.float64),
-        float(radius), link, np.asarray(pair, dtype=np.int64), np.asarray(jac, dtype=np.float64), off,
-        float(slack_weight), np.asarray(g, dtype=np.int64), np.asarray(tot, dtype=np.float64))
+        c(act, dtype=np.int64), c(lb, dtype=np.float64), c(ub, dtype=np.float64), c(center, dtype=np.float64),
+        float(radius), link, c(pair, dtype=np.int64), c(jac, dtype=np.float64), c(off, dtype=np.float64),
+        float(slack_weight), c(g, dtype=np.int64), c(tot, dtype=np.float64))
     if not ok:  # pragma: no cover - no two entries share a position in these QPs
         return None
     A = sp.csc_matrix((data, indices, indptr), shape=(rhs.size, V + ks))
@@ -193,3 +194,13 @@ def _assemble(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight):
     P = sp.csc_matrix((np.full(V, 2.0 * mult), (vr, vr)), shape=(V + ks, V + ks))
     qv = np.concatenate([c, np.full(ks, slack_weight)])
     return P, qv, A, rhs, _cones(n_eq, n_rows), V, vact
+
+
+def prime() -> None:
+    """Load the compiled QP assembly now (a tiny QP, not solved): set-up, not a first step."""
+    if not _jit.jit_active():
+        return
+    bud = Budget.build(np.array([[0.0, 0.0], [1.0, 0.0]]), mu=1.0)
+    E = bud.n_edges
+    _assemble_compiled(bud, np.flatnonzero(bud.active), np.zeros(E), np.ones(E), bud.even_split(), 0.5,
+                       np.ones((1, E)), np.zeros(1), 1.0)

@@ -48,6 +48,7 @@ from rhcast.comms import _jit
 from rhcast.comms._validate import check_positive
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
+from rhcast.control._qp import prime as _qp_prime
 from rhcast.control._validate import adjacency_pattern, check_state, check_time, unreachable
 from rhcast.control.budget import Budget
 from rhcast.control.decision import Decision
@@ -188,8 +189,12 @@ class RecedingHorizonController:
         self._cost_fn = cost if cost is not None else cp.sum_squares
         # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
         self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
-        if predictor == "rmc":  # load the compiled closure kernels now: set-up, not the first step
+        # load the compiled kernels now (set-up, not the first step): the closure's for rmc,
+        # the QP assembly for the direct QPs
+        if predictor == "rmc":
             _jit.warm_up()
+        if self._direct:
+            _qp_prime()
         self._clock: dict[str, float] = {}
         self._memo: tuple | None = None  # (program, step key, decision) of a step that converged at once
         self.compiles = 0
