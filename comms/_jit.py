@@ -38,7 +38,7 @@ __all__ = ["jit_available", "jit_active", "use_jit", "closure_rk4", "kernel", "w
 ENV_FLAG = "RHCAST_NO_JIT"
 
 _STATE = {"enabled": os.environ.get(ENV_FLAG, "").strip().lower() not in ("1", "true", "yes", "on"),
-          "kernels": None, "failed": False}
+          "kernels": None, "failed": False, "warm": False}
 _LOCK = threading.Lock()
 
 
@@ -73,7 +73,7 @@ def _compile() -> dict:
     from rhcast.comms import _jit_kernels
 
     return {"rk4": _jit_kernels.closure_rk4, "stage_record": _jit_kernels.stage_record,
-            "packed_tangent": _jit_kernels.packed_tangent, "packed_dep": _jit_kernels.packed_dep,
+            "packed_dep": _jit_kernels.packed_dep,
             "pair_state": _jit_kernels.pair_state, "pairs_blocked": _jit_kernels.pairs_blocked,
             "moved_beyond": _jit_kernels.moved_beyond, "min_disc_gap": _jit_kernels.min_disc_gap,
             "arrival_velocity": _jit_kernels.arrival_velocity, "closure_rhs_codes": _jit_kernels.closure_rhs_codes,
@@ -112,7 +112,7 @@ def kernel(name: str):
     """The compiled kernel ``name`` of :mod:`rhcast.comms._jit_kernels`, or ``None`` (numpy path).
 
     For callers that pass their own arrays (the closure's tangent pass: ``stage_record``,
-    ``packed_tangent``, ``packed_dep``).
+    ``rk4_tangent_step``, ``packed_dep``).
     """
     if not _STATE["enabled"]:
         return None
@@ -124,11 +124,15 @@ def warm_up() -> bool:
     """Load (compiling on a machine's first use) every kernel now, not at the first call.
 
     A controller with the ``rmc`` predictor calls this when it is built, so the time of
-    loading numba (~0.4 s, or ~3 s the first time on a machine) is set-up, not the first
-    decision's. Returns :func:`jit_available`.
+    loading numba (~0.4 s, or 10-30 s to compile the first time on a machine) is set-up,
+    not the first decision's; later calls in the process return at once. Returns
+    :func:`jit_available`.
     """
     if not _STATE["enabled"] or _kernels() is None:
         return False
+    if _STATE["warm"]:  # once per process
+        return True
+    _STATE["warm"] = True
     from rhcast.comms.closure_sensitivity import q_upper_jacobian
 
     W = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])

@@ -725,10 +725,6 @@ class _Propagator:
         input when that differs.
         """
         m = self.m
-        if isinstance(st, _PackedStage):
-            _jit.kernel("packed_tangent")(st.ints, st.floats, st.bools, st.counts, st.any_nz, Sin, pos, direct[0],
-                                          direct[1], scale, Kt, scratch, scratch is Sin, m)
-            return
         dummy = Sin.shape[0] - 1
         Sc = self._clip_tangent((st.clip_out, st.clip_lo, st.clip_hi), Sin, pos, scratch)
 

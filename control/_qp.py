@@ -196,10 +196,15 @@ def _assemble(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight):
     return P, qv, A, rhs, _cones(n_eq, n_rows), V, vact
 
 
+_PRIMED = {"done": False}
+
+
 def prime() -> None:
-    """Load the compiled QP assembly now (a tiny QP, not solved): set-up, not a first step."""
-    if not _jit.jit_active():
+    """Load the compiled QP assembly now (a tiny QP, not solved): set-up, not a first step.
+    Once per process."""
+    if _PRIMED["done"] or not _jit.jit_active():
         return
+    _PRIMED["done"] = True
     bud = Budget.build(np.array([[0.0, 0.0], [1.0, 0.0]]), mu=1.0)
     E = bud.n_edges
     _assemble_compiled(bud, np.flatnonzero(bud.active), np.zeros(E), np.ones(E), bud.even_split(), 0.5,

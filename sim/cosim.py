@@ -660,7 +660,6 @@ def prime_kernels() -> float:
         return 0.0
     start = time.perf_counter()
     _PRIMED["done"] = True
-    _jit.warm_up()
     tiny = load_scenario("forest-formation", overrides={
         "forest": {"width": 16.0, "height": 16.0, "density": 0.3},
         "robots": {"count": 4}, "channel": {"range": 8.0},
