@@ -1373,3 +1373,39 @@ def rk4_tangent_step(r1, f1, b1, c1, z1, r2, f2, b2, c2, z2, r3, f3, b3, c3, z3,
             acc[p, k] *= third
             acc[p, k] += P[p, k]
             S[p, k] += acc[p, k]
+
+
+@_njit
+def jac_accumulate(U, rows, Z, tbits, G, H0):
+    """Terms ``a = rows[0], rows[1], ...`` of the exact Jacobian's contraction, in this order
+    (``comms.sensitivity._accumulate``): with ``u = U[rows[r]]`` and ``z = Z[r]``,
+    ``H0 += u * z`` and, for every target bit ``t = tbits[j]``, ``G[j, c(s)] += u(s) z(s + 2^t)``
+    over the states ``s`` with bit ``t`` clear (``c(s)``: their rank), in its operations.
+
+    States with ``u(s) = 0`` are skipped: their terms are ``+0`` added to sums of
+    non-negative terms, which leaves them as they are.
+    """
+    N = Z.shape[1]
+    k = Z.shape[2]
+    nt = tbits.shape[0]
+    nr = rows.shape[0]
+    for j in range(nt):  # target by target: rows of G and Z in increasing order
+        t = tbits[j]
+        B = 1 << t
+        for x in range(N >> (t + 1)):
+            for b in range(B):
+                s = x * 2 * B + b
+                c = x * B + b
+                for r in range(nr):
+                    w = U[rows[r], s]
+                    if w == 0.0:
+                        continue
+                    for i in range(k):
+                        G[j, c, i] += w * Z[r, s + B, i]
+    for s in range(N):
+        for r in range(nr):
+            w = U[rows[r], s]
+            if w == 0.0:
+                continue
+            for i in range(k):
+                H0[s, i] += w * Z[r, s, i]

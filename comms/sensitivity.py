@@ -55,14 +55,23 @@ last to the first, and the recursion run one step further gives the next adjoint
 per-piece tail is ``tol / p``; with the truncation of the adjoints this bounds the error of
 every ``J`` entry by ``2 dt tol``.
 
-Cost: ``K ~ L dt + O(sqrt(L dt))`` steps, each one product ``P @ z`` (``2^m x m``) and, per
-target node, a batched matrix product of the masked ``u_a`` (``deg x 2^(m-1)``) with the
-shifted ``z_a``; the ``-1`` diagonal of every ``A_e`` is summed once at the end from
-``H = sum_a u_a * z_a``. Memory: ``K 2^m`` for the stored ``u_a`` plus a few ``2^m x m``
-arrays. Every BLAS product is kept small enough that OpenBLAS runs it on the calling thread
-(its thread pool costs far more than it saves here, badly so on a loaded machine), and the
-sparse products go straight to scipy's compiled kernel when it is available (it adds into a
-preallocated output; the public ``P @ z`` is the fallback).
+Cost: ``K ~ L dt + O(sqrt(L dt))`` steps, each one product ``P @ z`` (``2^m x k`` for ``k``
+wanted rows) and one contraction term. The masks of ``A_e`` do not depend on ``a``, so the
+sum over ``a`` is taken first: per target bit ``t``,
+
+    G_t(s, :) = sum_a u_a(s) z_a(s + 2^t, :)     (states s with bit t clear),
+    H(s, :)   = sum_a u_a(s) z_a(s, :),
+
+and at the end ``J[:, e] = sum_s mask_e(s) (G_t(s, :) - H(s, :))``, one small matrix product per
+target. Each term costs ``(m / 2 + 1) 2^m k`` multiply-adds whatever the number of edges (a
+compiled kernel, :mod:`rhcast.comms._jit`, adds a block of terms in one pass over the
+accumulators; the numpy path adds them one by one in the same order, with the same result).
+Memory: ``K 2^m`` for the stored ``u_a``, ``(targets / 2 + 1) 2^m k`` for the accumulators
+(beyond :data:`_ACC_BUDGET_BYTES` the backward pass runs once per group of adjoint columns)
+and a block of ``z_a``. Every BLAS product is kept small enough that OpenBLAS runs it on the
+calling thread (its thread pool costs far more than it saves here, badly so on a loaded
+machine), and the sparse products go straight to scipy's compiled kernel when it is available
+(it adds into a preallocated output; the public ``P @ z`` is the fallback).
 """
 
 from __future__ import annotations
@@ -74,6 +83,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.special import gammaln, pdtrc
 
+from rhcast.comms import _jit
 from rhcast.comms._kernels import spmm_add, spmv_transpose_into
 from rhcast.comms._validate import check_edges, check_index, check_positive, check_real
 from rhcast.comms.exact import ReachableChain
@@ -98,9 +108,13 @@ _GEMM_MNK = 1 << 17
 #: rebuilt on every call.
 _CACHE_MAX_M = 14
 
-#: Size of a chunk of backward vectors ``z_a`` contracted together (bytes; the chunk is a power
-#: of two, at least 2). Chunks save Python overhead and BLAS calls; large ones fall out of cache.
-_CHUNK_BYTES = 1 * 2**20
+#: Size of the block of backward vectors ``z_a`` whose terms are added together (bytes): the
+#: kernel then visits each accumulator row once per block, not once per ``a``.
+_Z_BLOCK_BYTES = 8 * 2**20
+
+#: Memory budget for the contraction's accumulators (bytes): ``(targets N / 2 + N) 8`` per
+#: adjoint column; beyond it the backward pass runs once per group of columns.
+_ACC_BUDGET_BYTES = 256 * 2**20
 
 
 # ---------------------------------------------------------------------------- input checks
@@ -150,61 +164,25 @@ def _PT_dot(P, x: np.ndarray, out: np.ndarray) -> None:
 
 
 # ---------------------------------------------------------------------------- edge structure
-def _pow2_floor(k: int) -> int:
-    """Largest power of two ``<= k`` (``k >= 1``)."""
-    return 1 << (k.bit_length() - 1)
+def _edge_masks(bit: int, m: int, src_bits: tuple[int, ...]) -> np.ndarray:
+    """``M[j, c] = 1`` when source ``src_bits[j]`` is informed in the ``c``-th state with bit ``bit`` clear.
 
-
-def _pow2_divisor(k: int) -> int:
-    """Largest power of two dividing ``k`` (``k >= 1``)."""
-    return k & -k
-
-
-def _chunk_size(K: int, zbytes: int) -> int:
-    """Number of backward vectors ``z_a`` contracted together: a power of two, at least 2."""
-    return min(K, _pow2_floor(max(2, _CHUNK_BYTES // zbytes)))
-
-
-def _target_layout(bit: int, m: int, src_bits: tuple[int, ...], n_cons: int, mnk: int, chunk: int):
-    """Batching mode and source masks of the edges into local node ``bit`` (see :class:`_Target`).
-
-    Cached for small chains (:data:`_CACHE_MAX_M`): the controller asks for the same informed
-    set and edges several times per step.
+    The states with bit ``t`` clear, in increasing order, are ``s = x 2^(t+1) + b`` with
+    ``0 <= b < 2^t``; their rank is ``c = x 2^t + b``. A source informed at 0 (bit ``-1``) is
+    informed in every state. Cached for small chains (:data:`_CACHE_MAX_M`): the controller
+    asks for the same informed set and edges several times per step.
 
     Returns:
-        ``(over_x, outer, inner, cap, masks)`` with ``masks`` read-only, of shape
-        ``(R, outer, deg, inner)`` if ``over_x`` else ``(B, outer, deg, inner)``.
+        Read-only array ``(len(src_bits), 2^(m-1))``.
     """
-    deg = len(src_bits)
     B = 1 << bit
     R = (1 << m) >> (bit + 1)
-    cap = _pow2_floor(max(1, mnk // (deg * n_cons)))  # mnk is an argument so that it keys the cache
-    # number of BLAS calls per chunk in either mode (see _Target.contract for the folding)
-    if R <= cap:
-        items_b = B * (chunk // min(_pow2_divisor(chunk), cap // R))
-    else:
-        items_b = chunk * B * (R // cap)
-    items_x = chunk * R * max(1, B // cap)
-    # batching over b reads rows at stride 2 B m; once that is >= 8 KB it is slower than more,
-    # contiguous products (measured), hence the second condition
-    over_x = items_x < items_b or (16 * B * n_cons >= 8192 and items_x <= 4 * items_b)
-    length = B if over_x else R
-    inner = min(length, cap)
-    outer = length // inner
-    s = np.arange(R, dtype=np.int64)[:, None] * (2 * B) + np.arange(B, dtype=np.int64)[None, :]
-    masks = np.empty((deg, R, B))
+    s = (np.arange(R, dtype=np.int64)[:, None] * (2 * B) + np.arange(B, dtype=np.int64)[None, :]).ravel()
+    masks = np.empty((len(src_bits), R * B))
     for j, kb in enumerate(src_bits):
-        if kb < 0:  # source informed at 0: informed in every reachable state
-            masks[j] = 1.0
-        else:
-            masks[j] = (s >> kb) & 1
-    if over_x:  # (R, outer, deg, inner), b = b1 * inner + b2
-        masks = masks.reshape(deg, R, outer, inner).transpose(1, 2, 0, 3)
-    else:  # (B, outer, deg, inner), x = x1 * inner + x2
-        masks = masks.reshape(deg, outer, inner, B).transpose(3, 1, 0, 2)
-    masks = np.ascontiguousarray(masks)
+        masks[j] = 1.0 if kb < 0 else (s >> kb) & 1
     masks.setflags(write=False)
-    return over_x, outer, inner, cap, masks
+    return masks
 
 
 def _reward_matrix(m: int) -> np.ndarray:
@@ -215,77 +193,52 @@ def _reward_matrix(m: int) -> np.ndarray:
     return C
 
 
-_target_layout_cached = functools.lru_cache(maxsize=64)(_target_layout)
+_edge_masks_cached = functools.lru_cache(maxsize=64)(_edge_masks)
 _reward_matrix_cached = functools.lru_cache(maxsize=4)(_reward_matrix)
 
 
-class _Target:
-    """The decision edges into one uninformed node, with the source masks laid out for matmul.
+def _accumulate(U: np.ndarray, rows: np.ndarray, Z: np.ndarray, tbits: np.ndarray, G: np.ndarray,
+                H0: np.ndarray) -> None:
+    """Add the terms of ``a = rows[0], rows[1], ...`` (in this order) to the contraction sums.
 
-    For local target bit ``t`` the states with bit ``t`` clear are ``s = x 2B + b`` with
-    ``B = 2^t``, ``0 <= x < R = 2^m / (2B)``, ``0 <= b < B``. The contraction over them is a
-    batched matrix product over regularly strided blocks, so nothing is copied: batched over
-    ``(a, x)`` with ``b`` contracted (contiguous rows; "over x") or batched over ``b`` with
-    ``x`` contracted (rows at stride ``2B m``). In the second mode the index ``(a, x)`` has a
-    uniform stride too (``N = 2 B R``), so several ``a`` are contracted in one call
-    ("folding"). The mode with fewer BLAS calls is used, and the contracted length of every
-    call is capped so that ``deg * length * m <= _GEMM_MNK`` (single-threaded OpenBLAS).
+    With ``u = U[rows[r]]`` and ``z = Z[r]``: ``H0 += u * z`` and, for every target bit
+    ``t = tbits[j]``, ``G[j] += u(s) z(s + 2^t)`` over the states with bit ``t`` clear, ranked
+    as in :func:`_edge_masks` (module docstring, "Cost"). The compiled kernel
+    (:mod:`rhcast.comms._jit`) performs the same operations in the same order and is equal
+    bit for bit; it visits each accumulator row once for all the terms, which is where its
+    speed comes from.
+
+    Args:
+        U: ``(Kf, N)`` the forward vectors ``u_a``.
+        rows: the ``a`` of the terms, ``int64``.
+        Z: ``(len(rows), N, k)`` the backward vectors ``z_a``, one column per adjoint.
+        tbits: local bits of the targets, ``int64``.
+        G: ``(len(tbits), N / 2, k)`` accumulators, updated in place.
+        H0: ``(N, k)`` accumulator, updated in place.
     """
+    kern = _jit.kernel("jac_accumulate")
+    if kern is not None:
+        kern(U, rows, Z, tbits, G, H0)
+        return
+    _, N, k = Z.shape
+    for r, a in enumerate(rows):
+        u, z = U[a], Z[r]
+        H0 += u[:, None] * z
+        for j, t in enumerate(tbits):
+            B = 1 << int(t)
+            R = N // (2 * B)
+            Gj = G[j].reshape(R, B, k)
+            Gj += u.reshape(R, 2, B)[:, 0, :, None] * z.reshape(R, 2, B, k)[:, 1]
 
-    __slots__ = ("bit", "edges", "over_x", "outer", "inner", "cap", "masks", "acc", "_mu")
 
-    def __init__(self, bit: int, m: int, edges: np.ndarray, src_bits: np.ndarray, n_cons: int,
-                 chunk: int):
-        self.bit = bit
-        self.edges = edges
-        layout = _target_layout_cached if m <= _CACHE_MAX_M else _target_layout
-        self.over_x, self.outer, self.inner, self.cap, self.masks = layout(
-            bit, m, tuple(int(k) for k in src_bits), n_cons, _GEMM_MNK, chunk
-        )
-        self.acc = np.zeros((edges.size, n_cons))
-        self._mu = np.empty(chunk * self.masks.size)  # masks * u_a, reused
-
-    def contract(self, weights: np.ndarray | None, Z: np.ndarray, half: int) -> np.ndarray:
-        """``sum_{a, s: bit t clear} masks[e, s] weights[a, s] Z[a, s + half * 2^t, :]``.
-
-        Args:
-            weights: ``(c, N)`` state weights (the ``u_a``), or ``None`` for all ones.
-            Z: ``(c, N, m)`` stacked backward vectors (C-contiguous).
-            half: 1 for the shifted term ``z(s + 2^t)``, 0 for ``z(s)``.
-
-        Returns:
-            Array ``(deg, m)``.
-        """
-        c, N, m = Z.shape
-        B = 1 << self.bit
-        R = N // (2 * B)
-        o, i = self.outer, self.inner
-        deg = self.masks.shape[2]
-        if weights is None:  # the diagonal term, once per call: no multiply
-            if self.over_x:
-                Zh = Z.reshape(c, R, 2, o, i, m)[:, :, half]
-            else:
-                Zh = Z.reshape(c, o, i, 2, B, m)[:, :, :, half].transpose(0, 3, 1, 2, 4)
-            return np.matmul(np.broadcast_to(self.masks, (c,) + self.masks.shape), Zh).sum(axis=(0, 1, 2))
-        if self.over_x:
-            Zh = Z.reshape(c, R, 2, o, i, m)[:, :, half]  # (c, R, o, i, m)
-            w = weights.reshape(c, R, 2, o, 1, i)[:, :, 0]  # (c, R, o, 1, i)
-            Mu = self._mu[: c * self.masks.size].reshape(c, R, o, deg, i)
-            np.multiply(self.masks, w, out=Mu)
-            return np.matmul(Mu, Zh).sum(axis=(0, 1, 2))
-        g = min(_pow2_divisor(c), self.cap // R) if o == 1 else 1
-        if g > 1:  # fold g consecutive a into the contracted index: (a, x) has stride 2 B m
-            og = c // g
-            Zh = Z.reshape(c, R, 2, B, m)[:, :, half].transpose(2, 0, 1, 3).reshape(B, og, g * R, m)
-            w = weights.reshape(c, R, 2, B)[:, :, 0].transpose(2, 0, 1).reshape(B, og, 1, g, R)
-            Mu = self._mu[: c * self.masks.size].reshape(B, og, deg, g, R)
-            np.multiply(self.masks.reshape(B, 1, deg, 1, R), w, out=Mu)
-            return np.matmul(Mu.reshape(B, og, deg, g * R), Zh).sum(axis=(0, 1))
-        Zh = Z.reshape(c, o, i, 2, B, m)[:, :, :, half].transpose(0, 3, 1, 2, 4)  # (c, B, o, i, m)
-        w = weights.reshape(c, o, i, 2, B)[:, :, :, 0].transpose(0, 3, 1, 2)[:, :, :, None, :]
-        Mu = self._mu[: c * self.masks.size].reshape(c, B, o, deg, i)
-        np.multiply(self.masks, w, out=Mu)  # w: (c, B, o, 1, i)
-        return np.matmul(Mu, Zh).sum(axis=(0, 1, 2))
+def _masked_sum(masks: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """``masks @ D`` in blocks of rows of ``D`` small enough for single-threaded OpenBLAS."""
+    deg, L = masks.shape
+    step = max(1, _GEMM_MNK // (deg * D.shape[1]))
+    out = masks[:, :step] @ D[:step]
+    for lo in range(step, L, step):
+        out += masks[:, lo : lo + step] @ D[lo : lo + step]
+    return out
 
 
 # ---------------------------------------------------------------------------- main entry point
@@ -405,55 +358,55 @@ def uninformed_jacobian(
     # one adjoint column per wanted uninformed node (duplicates share a column)
     cons, col_of = np.unique(out_loc[want], return_inverse=True)
     k = cons.size
-    zbytes = N * k * 8
-    chunk = _chunk_size(K, zbytes)
-    targets = []
+    masks_of = _edge_masks_cached if m <= _CACHE_MAX_M else _edge_masks
+    targets = []  # (local bit, edge indices, source masks)
     for t in np.unique(tgt[tgt >= 0]):
         idx = np.flatnonzero(tgt == t)
-        targets.append(_Target(int(t), m, idx, src[idx], k, chunk))
+        targets.append((int(t), idx, masks_of(int(t), m, tuple(int(b) for b in src[idx]))))
+    tbits = np.array([t for t, _, _ in targets], dtype=np.int64)
+    half = N // 2
 
-    # ---- backward pass, pieces from last to first
-    # lam starts as C: C[s, i] = 1[bit i of s clear], one column per constraint
+    # ---- backward pass, pieces from last to first, for groups of adjoint columns whose
+    # accumulators fit the budget (columns are independent: any grouping is the same sum)
     C = (_reward_matrix_cached if m <= _CACHE_MAX_M else _reward_matrix)(m)
-    lam = C if k == m else np.ascontiguousarray(C[:, cons])
-    H0 = np.zeros((N, k))  # sum over pieces and a of u_a(s) z_a(s, :) (the -1 diagonal of A_e)
-    Zb = np.empty((chunk + 1, N, k))  # z_a for a in [lo, hi) at Zb[off + a - lo]
-    tmp = np.empty((N, k))
-    for p in range(steps - 1, -1, -1):
-        if p != steps - 1:
-            U = forward(starts[p])
-        hi, off = K, 0
-        while hi > 0:
-            lo = max(0, hi - chunk)
-            # the first row written (a = hi - 1) must not be the row holding z_hi
-            off = 1 if (hi < K and off == hi - lo - 1) else 0
-            blk = Zb[off : off + hi - lo]
-            for a in range(hi - 1, lo - 1, -1):
-                dst = blk[a - lo]
-                if a == K - 1:
-                    np.multiply(lam, beta[K], out=dst)
-                else:  # z_a = beta_{a+1} lam + P z_{a+1}
-                    np.multiply(lam, beta[a + 1], out=dst)
-                    _add_P_dot(P, z, dst)
-                z = dst
-            Uc = U[lo:hi]
-            if hi - lo == 1:
-                np.multiply(blk[0], Uc[0][:, None], out=tmp)
-                H0 += tmp
-            else:
-                H0 += np.einsum("as,asi->si", Uc, blk)
-            for tg in targets:
-                tg.acc += tg.contract(Uc, blk, 1)
-            hi = lo
-        if p > 0:  # next adjoint: expm(Q h) lam = Pois(0; L h) lam + L P z_0  (L > 0 here)
-            lam_next = lam * (pois[0] / L)
-            _add_P_dot(P, z, lam_next)
-            lam_next *= L
-            lam = lam_next
-
+    width = max(1, min(k, _ACC_BUDGET_BYTES // (8 * (len(targets) * half + N))))
+    U_last = U
     Jc = np.zeros((k, E))  # one row per adjoint column
-    for tg in targets:
-        diag = tg.contract(None, H0[None], 0)
-        Jc[:, tg.edges] = (tg.acc - diag).T
+    for g0 in range(0, k, width):
+        gk = min(width, k - g0)
+        lam = C if gk == m else np.ascontiguousarray(C[:, cons[g0 : g0 + gk]])
+        G = np.zeros((len(targets), half, gk))  # sum over pieces and a of u_a(s) z_a(s + 2^t, :)
+        H0 = np.zeros((N, gk))  # ... of u_a(s) z_a(s, :) (the -1 diagonal of A_e)
+        # z_a of the terms not yet added, a decreasing; at least two, so that a block's first
+        # z_a is never written over the previous block's last (which it is computed from)
+        depth = max(2, min(K, _Z_BLOCK_BYTES // (8 * N * gk)))
+        Zb = np.empty((depth, N, gk))
+        ab = np.empty(depth, dtype=np.int64)
+        for p in range(steps - 1, -1, -1):
+            U = U_last if p == steps - 1 else forward(starts[p])
+            r = 0
+            for a in range(K - 1, -1, -1):
+                if a == K - 1:  # z_{K-1} = beta_K lam
+                    np.multiply(lam, beta[K], out=Zb[0])
+                else:  # z_a = beta_{a+1} lam + P z_{a+1}
+                    prev = Zb[r - 1] if r > 0 else Zb[depth - 1]
+                    np.multiply(lam, beta[a + 1], out=Zb[r])
+                    _add_P_dot(P, prev, Zb[r])
+                ab[r] = a
+                r += 1
+                if r == depth or a == 0:
+                    _accumulate(U, ab[:r], Zb[:r], tbits, G, H0)
+                    last = r - 1
+                    r = 0
+            z = Zb[last]
+            if p > 0:  # next adjoint: expm(Q h) lam = Pois(0; L h) lam + L P z_0  (L > 0 here)
+                lam_next = lam * (pois[0] / L)
+                _add_P_dot(P, z, lam_next)
+                lam_next *= L
+                lam = lam_next
+        for j, (t, edges, masks) in enumerate(targets):
+            B = 1 << t
+            D = G[j] - H0.reshape(N // (2 * B), 2, B, gk)[:, 0].reshape(half, gk)
+            Jc[g0 : g0 + gk, edges] = _masked_sum(masks, D).T
     J[want] = Jc[col_of]
     return q, J

@@ -403,3 +403,61 @@ def test_priming_the_kernels_changes_no_result():
     assert first.t_inform == again.t_inform and first.coverage == again.coverage
     np.testing.assert_array_equal(first.informed_times, again.informed_times)
     np.testing.assert_array_equal(first.coverage_trace, again.coverage_trace)
+
+
+def test_exact_jacobian_contraction_equals_the_numpy_sums():
+    # blocks of contraction terms, kernel against the numpy twin, with zero weights (which the
+    # kernel skips) and a subset of target bits; and both against the definition
+    from rhcast.comms import sensitivity
+
+    rng = np.random.default_rng(5)
+    for m, k in ((1, 1), (4, 3), (7, 7), (9, 2)):
+        N = 1 << m
+        tbits = np.sort(rng.choice(m, size=max(1, m - 1), replace=False)).astype(np.int64)
+        U = rng.random((6, N)) * (rng.random((6, N)) < 0.6)
+        blocks = [(np.array([5, 3, 4], dtype=np.int64), rng.random((3, N, k))),
+                  (np.array([0], dtype=np.int64), rng.random((1, N, k)))]
+        out = {}
+        for on in (True, False):
+            G, H0 = np.zeros((tbits.size, N // 2, k)), np.zeros((N, k))
+            _jit.use_jit(on)
+            try:
+                for rows, Z in blocks:
+                    sensitivity._accumulate(U, rows, Z, tbits, G, H0)
+            finally:
+                _jit.use_jit(True)
+            out[on] = (G, H0)
+        np.testing.assert_array_equal(out[True][0], out[False][0])
+        np.testing.assert_array_equal(out[True][1], out[False][1])
+        G_ref, H0_ref = np.zeros_like(out[True][0]), np.zeros_like(out[True][1])
+        for rows, Z in blocks:
+            for a, z in zip(rows, Z):
+                H0_ref += U[a][:, None] * z
+                for j, t in enumerate(tbits):
+                    clear = [s for s in range(N) if not (s >> t) & 1]  # increasing: their rank
+                    for c, s in enumerate(clear):
+                        G_ref[j, c] += U[a, s] * z[s + (1 << t)]
+        np.testing.assert_allclose(out[True][0], G_ref, rtol=1e-14)
+        np.testing.assert_allclose(out[True][1], H0_ref, rtol=1e-14)
+
+
+def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
+    from rhcast.comms.sensitivity import uninformed_jacobian
+
+    rng = np.random.default_rng(12)
+    for trial in range(12):
+        n = int(rng.integers(2, 11))
+        W = random_rates(rng, n, rng.uniform(0.2, 0.6))
+        rows, cols = np.nonzero(W > 0)
+        x0 = np.zeros(n, dtype=int)
+        x0[rng.choice(n, int(rng.integers(1, max(2, n // 3))), replace=False)] = 1
+        dt = float(rng.uniform(0.1, 2.0))
+        nodes = None if trial % 3 else rng.choice(n, size=max(1, n // 2), replace=False)
+        q1, J1 = uninformed_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        _jit.use_jit(False)
+        try:
+            q0, J0 = uninformed_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        finally:
+            _jit.use_jit(True)
+        np.testing.assert_array_equal(q1, q0)
+        np.testing.assert_array_equal(J1, J0)

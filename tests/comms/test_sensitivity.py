@@ -196,23 +196,24 @@ def test_memory_budget_splitting_gives_the_same_jacobian(monkeypatch):
     np.testing.assert_allclose(J1, J0, atol=1e-12)
 
 
-@pytest.mark.parametrize("chunk", [1, 2, 3, 4, 7, 8, "K-1", "all"])
-def test_chunking_and_kernels_do_not_change_the_result(monkeypatch, chunk):
+@pytest.mark.parametrize("width", [1, 2, 4, 5])
+def test_column_groups_and_kernels_do_not_change_the_result(monkeypatch, width):
     W, x0 = random_case(42, 7, 0.5, 1)  # 64 states, 6 constraints
     rows, cols = all_pairs(7)
     q0, J0 = uninformed_jacobian(W, x0, 1.0, rows, cols)
-    chain = exact.ReachableChain.build(W, x0)
-    K = sensitivity._truncation(chain.uniform_rate * 1.0, 1e-12)
-    size = {"K-1": K - 1, "all": K}.get(chunk, chunk)  # K - 1: a last chunk of one z_a
-    monkeypatch.setattr(sensitivity, "_chunk_size", lambda K, zbytes: size)
+    ntargets, N = 6, 64
+    # a budget for `width` adjoint columns per backward pass (the last group may be smaller)
+    monkeypatch.setattr(sensitivity, "_ACC_BUDGET_BYTES", 8 * width * (ntargets * N // 2 + N))
     q1, J1 = uninformed_jacobian(W, x0, 1.0, rows, cols)
-    np.testing.assert_allclose(J1, J0, atol=1e-13)
+    np.testing.assert_array_equal(q1, q0)
+    np.testing.assert_allclose(J1, J0, atol=1e-14)
     monkeypatch.setattr(_kernels, "_CSR_MATVECS", None)  # public scipy products instead
     monkeypatch.setattr(_kernels, "_CSC_MATVEC", None)
-    monkeypatch.setattr(sensitivity, "_GEMM_MNK", 64)  # many small BLAS calls, other layouts
+    monkeypatch.setattr(sensitivity, "_GEMM_MNK", 64)  # many small BLAS blocks
     q2, J2 = uninformed_jacobian(W, x0, 1.0, rows, cols)
     np.testing.assert_allclose(q2, q0, atol=1e-14)
     np.testing.assert_allclose(J2, J0, atol=1e-13)
+    np.testing.assert_allclose(J2, fd_jacobian(W, x0, 1.0, rows, cols), rtol=RTOL, atol=ATOL)
 
 
 def test_zero_rates_first_order_formula():

@@ -3,7 +3,10 @@
 The files in this folder were first produced by this script at commit e17ead0 (before ``rhcast
 paper`` ran on the sweep machinery), with the paper code of that commit, and regenerated with the
 current code when the controller's SCP iterates changed (the speed work: one exact Jacobian per
-step, Broyden updates, a direct Clarabel QP), which changes the decisions and so the trials::
+step, Broyden updates, a direct Clarabel QP; later the exact Jacobian's contraction summed over
+``a`` first, which moves the exact predictor's SCP iterates within its stopping tolerance: the
+15-node CTMC numbers by at most 2.6e-4 relative, the statuses not at all), which changes the
+decisions and so the trials::
 
     .venv/bin/python tests/tools/golden/make_paper_golden.py
 
