@@ -199,6 +199,10 @@ class RecedingHorizonController:
         self._memo: tuple | None = None  # (program, step key, decision) of a step that converged at once
         self.compiles = 0
         self._fixed = self._program(self.budget, parametric=False)
+        if self.predictor != "onehop" and self.constraint == "per-node":
+            # the fixed graph's Jacobian pattern (all-pairs hop distances): set-up, not the
+            # first step's time
+            self._fixed.pattern_mask(self.budget)
         # the superset for topologies: adjacency and superset, symmetric (links come in pairs)
         pattern = np.zeros((n, n), dtype=bool)
         pattern[self.budget.rows, self.budget.cols] = True
