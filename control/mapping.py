@@ -124,7 +124,8 @@ def _anchors_cached(n: int, w: float, h: float, iterations: int, samples_per_rob
     p = np.mod(0.5 + alpha * k, 1.0) * np.array([w, h])
     tol = 1e-6 * max(w, h)
     for _ in range(iterations):
-        _, owner = cKDTree(p).query(grid)
+        # every query is independent, so the owners are the same whatever the threads
+        _, owner = cKDTree(p).query(grid, workers=-1)
         counts = np.bincount(owner, minlength=n)
         sx = np.bincount(owner, weights=grid[:, 0], minlength=n)
         sy = np.bincount(owner, weights=grid[:, 1], minlength=n)
