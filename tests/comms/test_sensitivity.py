@@ -216,6 +216,20 @@ def test_column_groups_and_kernels_do_not_change_the_result(monkeypatch, width):
     np.testing.assert_allclose(J2, fd_jacobian(W, x0, 1.0, rows, cols), rtol=RTOL, atol=ATOL)
 
 
+def test_column_groups_with_a_split_horizon(monkeypatch):
+    # several pieces and several groups of adjoint columns: every group re-runs the pieces
+    # (the last piece's forward vectors are kept, the others recomputed)
+    W, x0 = random_case(43, 7, 0.5, 1)
+    rows, cols = all_pairs(7)
+    q0, J0 = uninformed_jacobian(W, x0, 1.3, rows, cols)
+    monkeypatch.setattr(sensitivity, "_MAX_PIECE_MEAN", 1.0)
+    monkeypatch.setattr(sensitivity, "_ACC_BUDGET_BYTES", 8 * 2 * (6 * 64 // 2 + 64))  # 2 columns
+    q1, J1 = uninformed_jacobian(W, x0, 1.3, rows, cols)
+    np.testing.assert_allclose(q1, q0, atol=1e-13)
+    np.testing.assert_allclose(J1, J0, atol=1e-12)
+    np.testing.assert_allclose(J1, fd_jacobian(W, x0, 1.3, rows, cols), rtol=RTOL, atol=ATOL)
+
+
 def test_zero_rates_first_order_formula():
     # L = 0: q = 1 on the uninformed nodes, dq_i/dw = -dt exactly when the source is informed
     n, dt = 4, 0.7
