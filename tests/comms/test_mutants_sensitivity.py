@@ -120,3 +120,32 @@ def test_a_ten_node_chain_with_one_wanted_row_matches_finite_differences():
     ref = fd_jacobian(W, x0, dt, rows[sel], cols[sel])[nodes]
     np.testing.assert_allclose(J[:, sel], ref, rtol=1e-6, atol=1e-6)
     assert np.abs(ref[0]).max() > 0.1
+
+
+# ---------------------------------------------------------------- the rewritten contraction
+# Written for the survivors of the run over the contraction summed over a first (per-target
+# accumulators, blocks of backward vectors): docs/testing.md, "Run 4".
+
+
+@pytest.mark.parametrize("depth", [2, 3, 7])
+@pytest.mark.parametrize("limit", [None, 2.0])
+def test_blocks_of_backward_vectors_give_the_same_jacobian(monkeypatch, depth, limit):
+    # the backward vectors z_a are added to the sums in blocks of `depth` terms (a ring buffer:
+    # the first z_a of a block is computed from the last one of the previous block); with
+    # ~33 terms per piece (or ~15 with the horizon cut into pieces of mean 2) every block
+    # size below the term count gives the same sums in the same order, hence the same J, and
+    # J is the Van Loan block exponential's within the documented bound
+    n, dt = 6, 2.0
+    W, x0 = random_case(43, n, 0.5, 2)  # 4 uninformed nodes: 16 states, 4 adjoint columns
+    rows, cols = all_pairs(n)
+    ref = van_loan_jacobian(W, x0, dt, rows, cols)
+    if limit is not None:
+        monkeypatch.setattr(sensitivity, "_MAX_PIECE_MEAN", limit)
+    q0, J0 = uninformed_jacobian(W, x0, dt, rows, cols)
+    monkeypatch.setattr(sensitivity, "_Z_BLOCK_BYTES", depth * 8 * 16 * 4)
+    q, J = uninformed_jacobian(W, x0, dt, rows, cols)
+    np.testing.assert_array_equal(q, q0)
+    np.testing.assert_array_equal(J, J0)
+    np.testing.assert_allclose(J, ref, rtol=0, atol=2 * dt * 1e-12)
+    np.testing.assert_allclose(q, q_exact(W, x0, dt), rtol=0, atol=1e-13)
+    assert np.abs(ref).max() > 0.1
