@@ -11,6 +11,15 @@ from rhcast.comms.closure_sensitivity import q_upper_jacobian
 from tests.conftest import random_rates
 
 
+@pytest.fixture(autouse=True)
+def _restore_switch():
+    """Every test leaves the kernel switch as it found it (the tests flip it to compare both
+    paths, and ``RHCAST_NO_JIT=1`` may have started the session with it off)."""
+    before = _jit._STATE["enabled"]
+    yield
+    _jit.use_jit(before)
+
+
 @pytest.fixture
 def numpy_path():
     _jit.use_jit(False)
