@@ -127,3 +127,46 @@ def test_solve_qp_reports_a_solver_failure_instead_of_raising(monkeypatch):
     monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
     w, status = solve_qp(bud, center, 0.5, jac, offset, 10.0)
     assert w is None and status == "solver error: injected"
+
+
+def test_solve_qp_rejects_an_unfinished_solve_and_reports_an_inaccurate_one(monkeypatch):
+    # the statuses solve_qp returns are those of the cvxpy program: a finite point from a
+    # solve that did not finish is no solution, an "AlmostSolved" one is "optimal_inaccurate"
+    import rhcast.control._qp as qp
+
+    bud = Budget.build(np.ones((3, 3)) - np.eye(3), mu=1.0)
+    center = bud.even_split()
+    jac, offset = np.ones((1, bud.n_edges)), np.array([-1.0])  # a row that binds: the solve takes iterations
+    default = qp._settings
+
+    def one_iteration():
+        s = default()
+        s.max_iter = 1
+        return s
+
+    monkeypatch.setattr(qp, "_settings", one_iteration)
+    w, status = solve_qp(bud, center, 0.5, jac, offset, 10.0)
+    assert w is None and status == "solver status MaxIterations"
+    monkeypatch.setattr(qp, "_settings", default)
+
+    real = qp.clarabel.DefaultSolver
+
+    class AlmostSolved:
+        """Clarabel's own solution, reported with the status of a solve that stopped short."""
+
+        def __init__(self, *args):
+            self.sol = real(*args).solve()
+
+        def solve(self):
+            sol = self.sol
+
+            class Solution:
+                status = "AlmostSolved"
+                x = sol.x
+
+            return Solution()
+
+    monkeypatch.setattr(qp.clarabel, "DefaultSolver", AlmostSolved)
+    w, status = solve_qp(bud, center, 0.5, jac, offset, 10.0)
+    assert status == "optimal_inaccurate"
+    assert w is not None and bud.violation(w) <= 1e-9
