@@ -118,3 +118,48 @@ def test_default_steps_with_every_node_informed_is_the_minimum():
     # without stepping, but default_steps is public)
     W = np.array([[0.0, 3.0], [2.0, 0.0]])
     assert default_steps(W, [1, 1], 5.0) == closure_sensitivity.MIN_STEPS == 4
+
+
+@pytest.mark.parametrize("a, dt", [(1.0, 0.5), (3.0, 0.2), (0.4, 2.0)])
+def test_a_step_as_long_as_the_horizon_is_one_rk4_step(a, dt):
+    # steps = ceil(dt / step): one step when step >= dt, q_1 = R(-a dt) with R the degree-4
+    # Taylor polynomial of exp, dq_1/da = R'(-a dt) (-dt)
+    W = np.array([[0.0, 0.0], [a, 0.0]])
+    z = -a * dt
+    for step in (dt, 2.5 * dt):
+        q, J = q_upper_jacobian(W, [1, 0], dt, [1], [0], step=step)
+        assert abs(q[1] - (1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)) < 1e-15
+        assert abs(J[1, 0] - (1 + z + z**2 / 2 + z**3 / 6) * (-dt)) < 1e-15
+
+
+def test_zero_horizon_and_all_informed_with_rows_asked_for():
+    W = np.array([[0.0, 1.0, 0.0], [2.0, 0.0, 1.0], [0.0, 3.0, 0.0]])
+    rows, cols = np.nonzero(W)
+    for x0, dt, nodes in (([1, 0, 0], 0.0, [2, 1]), ([1, 1, 1], 0.7, [0]), ([1, 0, 1], 0.0, [1])):
+        q, J = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        np.testing.assert_array_equal(q, np.where(np.asarray(x0) == 1, 0.0, 1.0))
+        assert J.shape == (len(nodes), rows.size) and not J.any()
+
+
+def test_rows_asked_for_with_a_decision_edge_into_an_informed_node():
+    # the path 0 - 1 - 2 from node 0: the edges into node 0 have zero columns, and the rows
+    # asked for (every uninformed node, or one) are those of the full Jacobian, which meets
+    # finite differences of the same RK4 map
+    W = np.array([[0.0, 1.5, 0.0], [2.0, 0.0, 0.7], [0.0, 1.2, 0.0]])
+    rows, cols = np.array([1, 0, 2, 1]), np.array([0, 1, 1, 2])
+    x0, dt, step = [1, 0, 0], 0.8, 0.2
+    q, J = q_upper_jacobian(W, x0, dt, rows, cols, step=step)
+    h = 1e-6
+    for e, (i, j) in enumerate(zip(rows, cols)):
+        Wp, Wm = W.copy(), W.copy()
+        Wp[i, j] += h
+        Wm[i, j] -= h
+        fd = (q_upper_jacobian(Wp, x0, dt, [], [], step=step)[0] - q_upper_jacobian(Wm, x0, dt, [], [], step=step)[0])
+        np.testing.assert_allclose(J[:, e], fd / (2 * h), atol=1e-8)
+    assert not J[:, 1].any() and not J[0].any()
+    for nodes in ([1, 2], [2, 1], [2]):
+        _, Jn = q_upper_jacobian(W, x0, dt, rows, cols, step=step, nodes=nodes)
+        np.testing.assert_array_equal(Jn, J[nodes])
+    # and with every decision edge into an uninformed node
+    _, Jl = q_upper_jacobian(W, x0, dt, rows[[0, 2, 3]], cols[[0, 2, 3]], step=step, nodes=[1, 2])
+    np.testing.assert_array_equal(Jl, J[1:][:, [0, 2, 3]])
