@@ -60,3 +60,22 @@ def test_the_onehop_jacobian_is_the_derivative_of_its_formula():
     np.testing.assert_allclose(J, fd, atol=1e-8)
     _, J2 = PREDICTORS["onehop"](W_of(omega), x, 0.7, rows, cols, nodes=[3, 1])
     np.testing.assert_array_equal(J2, J[[3, 1]])
+
+
+@pytest.mark.parametrize("name", ["exact", "rmc"])
+def test_q_alone_is_the_predictors_q_bit_for_bit(name):
+    # predict_q (what the controller's fast paths call) and the predictor with its Jacobian
+    # must agree exactly, at the exact predictor's own truncation tolerance
+    from rhcast.control.predictors import exact_predictor, rmc_predictor
+
+    rng = np.random.default_rng(17)
+    n = 6
+    W = rng.uniform(0.1, 2.0, (n, n)) * (rng.random((n, n)) < 0.6)
+    np.fill_diagonal(W, 0.0)
+    rows, cols = np.nonzero(W)
+    predictor = exact_predictor if name == "exact" else rmc_predictor
+    for x, dt in (([1, 0, 0, 0, 0, 0], 0.7), ([1, 0, 1, 0, 0, 1], 2.5), ([0, 0, 0, 1, 0, 0], 0.05)):
+        x = np.asarray(x, dtype=bool)
+        q_full = predictor(W, x, dt, rows, cols)[0]
+        np.testing.assert_array_equal(predict_q(name, W, x, dt), q_full)
+        np.testing.assert_array_equal(predictor(W, x, dt, rows, cols, nodes=np.array([1, 4]))[0], q_full)

@@ -131,3 +131,11 @@ def test_the_edge_cases_of_the_state_and_adjacency_messages():
         adjacency_pattern(np.array([[0, 2.0], [1, 0]]))
     assert str(rec[0].message) == ("adjacency is a link pattern: entries other than 0 and 1 (adjacency[0, 1] = 2) "
                                    "are read as links and their values dropped (the policy decides the rates)")
+
+
+def test_the_message_of_a_long_non_numeric_state_is_cut_at_300_characters():
+    with pytest.raises(InputError) as exc:
+        check_state(np.array(["1"] * 200), 200)
+    msg = str(exc.value)
+    assert len(msg) == 300
+    assert msg.startswith("x must hold only 0 and 1 (1 = informed); got dtype <U1: ['1', '1'")
