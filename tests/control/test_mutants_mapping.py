@@ -56,10 +56,10 @@ def _coverage_by_cells(P, w, h, radius, res):
 @pytest.mark.parametrize("case", range(6))
 def test_coverage_is_the_share_of_covered_cell_centres(case):
     rng = np.random.default_rng(case)
-    w, h = [(40.0, 30.0), (3.0, 40.0), (25.0, 2.0), (10.0, 10.0), (60.0, 45.0), (7.0, 9.0)][case]
+    w, h = [(40.0, 30.0), (3.0, 40.0), (25.0, 2.0), (10.0, 10.0), (60.0, 45.0), (25.0, 2.5)][case]
     radius = float(rng.uniform(0.7, 6.0))
     P = np.column_stack([rng.uniform(-2, w + 2, 6), rng.uniform(-2, h + 2, 6)])
-    res = [None, None, 0.37, 1.3 * w, None, 0.9][case]
+    res = [None, None, 0.37, 1.3 * w, None, None][case]
     got = coverage_fraction(P, w, h, radius, resolution=res)
     default = max(min(radius, w, h) / 20.0, 1e-9 * max(w, h))
     assert got == _coverage_by_cells(P, w, h, radius, default if res is None else res)
@@ -163,8 +163,8 @@ def test_pair_rates_of_nothing_and_its_types():
     assert pairs.dtype == np.int64 and rate.dtype == np.float64
     np.testing.assert_array_equal(pairs, [[1, 3]])
     np.testing.assert_array_equal(rate, [2.0])
-    with pytest.raises(InputError, match=r"^edges and omega must have the same length; got 2 and 3$"):
-        pair_rates(4, [[0, 1], [1, 0]], [1.0, 2.0, 3.0])
+    with pytest.raises(InputError, match=r"^edges and omega must have the same length; got 3 and 2$"):
+        pair_rates(4, [[0, 1], [1, 0], [2, 3]], [1.0, 2.0])
 
 
 # ------------------------------------------------------------------------------ formation mapping
@@ -207,7 +207,7 @@ def test_the_bound_at_the_edge_of_the_range_and_the_average_bound_from_beyond_it
     assert wmax[0] == pytest.approx(float(exp_rate(R)), rel=1e-6)
     # no pair in planning range: no candidates
     pairs, wmax = m.candidates(np.array([[0.0, 0.0], [30.0, 0.0]]), 2.0)
-    assert pairs.shape == (0, 2) and wmax.shape == (0,)
+    assert pairs.shape == (0, 2) and pairs.dtype == np.int64 and wmax.shape == (0,)
     # average bound of a pair starting beyond R: 0 until it comes in range
     avg = _mapping(np.zeros((2, 2)), bound="average")
     P = np.array([[0.0, 0.0], [14.0, 0.0]])
@@ -305,6 +305,9 @@ def test_a_single_blocked_pair_is_replanned_and_pairs_not_asked_keep_their_targe
     one.plan(0.0, A[:2], edges[:2], omega[:2], dt=1.0)
     one.observe(0.0, 0.5, edges[:2], omega[:2] * 0.5, np.zeros(2))
     np.testing.assert_allclose(one.replan(0.5, A[:2]).d_star, [exp_inverse(0.6 * math.exp(1.0))], rtol=1e-12)
+    # the next sample's plan: the same gains (none for the pair not asked)
+    plan = m.plan(1.0, A, edges, omega, dt=1.0)
+    np.testing.assert_allclose(plan.d_star, [exp_inverse(0.6 * math.exp(1.0)), d0[1]], rtol=1e-12)
 
 
 def test_a_weak_pair_that_is_asked_counts_and_gains_decay_by_halves():
@@ -455,3 +458,93 @@ def test_a_stuck_visitor_gives_up_frees_its_host_and_goes_home():
     P[0] = [5.0, 0.0]
     assert m.targets(2 * give_up + 1.0, P)[1] == ["return", "home", "home"]
     assert m.hosting[1] == 0
+
+
+def test_the_table_inverse_interpolates_and_takes_the_far_end_of_a_plateau():
+    m = _mapping(np.zeros((2, 2)), exact=False)
+    # linear interpolation between table points: far inside one table step (~2.7e-3 m)
+    w = np.concatenate([np.linspace(exp_rate(R) * 1.0001, exp_rate(1.0) * 0.9999, 300), [exp_rate(1.001)]])
+    np.testing.assert_allclose(m.separations(w), exp_inverse(w), atol=1e-5)
+
+    def plateau(d):  # decreasing, flat at 1.0 between 5 and 7 m
+        d = np.asarray(d, dtype=float)
+        return np.where(d <= 5, 1.0 + 0.2 * (5 - d), np.where(d <= 7, 1.0, 1.0 - 0.1 * (d - 7)))
+
+    p = FormationMapping(np.zeros((2, 2)), expected_rate=plateau, R=R, v_max=1.0, d_min=1.0)
+    # the farthest separation that still delivers the rate: robots need not come closer
+    assert p.separations([1.0])[0] == pytest.approx(7.0, abs=(R - 1.0) / 4096)
+
+
+def test_patrol_settings_defaults_and_messages():
+    m = PatrolMapping(np.asarray(LINE), expected_rate=const_rate, R=8.0, speed=2.0, tau_c=2.0, contact_distance=1.5,
+                      visit_range=25.0)
+    assert (m.detour, m.utilisation, m.credit_cap, m.arrive_tol, m.success) == (1.3, 0.5, 2.0, 0.75, "hazard")
+    _patrol(LINE, utilisation=1.0, credit_cap=1.0)  # the ends of the ranges
+    base = dict(expected_rate=const_rate, R=8.0, speed=2.0, tau_c=2.0, contact_distance=1.5, visit_range=25.0)
+    for name in ("R", "speed", "tau_c", "contact_distance", "visit_range", "arrive_tol"):
+        for bad in (0.0, math.inf):
+            with pytest.raises(ConfigError, match=rf"^{name} must be a finite number > 0; got "):
+                PatrolMapping(np.asarray(LINE), **(base | {name: bad}))
+    for kw, match in ((dict(detour=math.inf), r"^detour must be a finite number >= 1; got inf$"),
+                      (dict(detour=0.9), r"^detour must be a finite number >= 1; got 0.9$"),
+                      (dict(utilisation=0.0), r"^utilisation must be in \(0, 1\]; got 0.0$"),
+                      (dict(success="x"), r"^success must be one of hazard, probability; got 'x'$"),
+                      (dict(credit_cap=math.inf), r"^credit_cap must be a finite number >= 1; got inf$"),
+                      (dict(credit_cap=0.5), r"^credit_cap must be a finite number >= 1; got 0.5$"),
+                      (dict(contact_distance=8.0), r"^contact_distance must be below R; got 8.0 >= R = 8.0$")):
+        with pytest.raises(ConfigError, match=match):
+            PatrolMapping(np.asarray(LINE), **(base | kw))
+    with pytest.raises(InputError, match=r"^homes must be an array of shape \(n, 2\); got shape \(2,\)$"):
+        PatrolMapping(np.zeros(2), **base)
+    with pytest.raises(InputError, match=r"^homes must be finite$"):
+        PatrolMapping(np.array([[0.0, np.nan], [1.0, 1.0]]), **base)
+
+
+def test_patrol_travel_costs_and_a_team_without_candidate_pairs():
+    m = _patrol([[0.0, 0.0], [2.0, 0.0], [0.0, 30.0]], detour=1.5)
+    np.testing.assert_array_equal(m.pairs, [[0, 1]])
+    d = np.linalg.norm(m.homes[m.pairs[:, 0]] - m.homes[m.pairs[:, 1]], axis=1)
+    np.testing.assert_allclose(m.home_distance, d)
+    np.testing.assert_allclose(m.travel, 2.0 * 1.5 * np.maximum(d - 1.5, 0.0) / 2.0)
+    np.testing.assert_allclose(m.cost, m.travel + 2.0)
+    # a visit to a host 2 m away: the give-up time is three times max(one-way time, 1 s) / 2
+    H = m.homes.copy()
+    m.targets(0.0, H)
+    m.credit[0, 1] = 1.0
+    m.targets(0.0, H)
+    assert m.until[0] == pytest.approx(3.0 * max(m._cost[0, 1] - 2.0, 1.0) / 2.0)
+    alone = _patrol([[0.0, 0.0], [100.0, 0.0]])
+    assert alone.pairs.shape == (0, 2) and alone.home_distance.shape == (0,) and alone.omega_max().shape == (0,)
+    plan = alone.frequencies(np.zeros((0, 2)), [])
+    assert plan.scale.shape == (0,) and plan.rate.shape == (0,)
+
+
+def test_frequencies_report_their_inputs_and_warn_nothing_for_idle_pairs():
+    import warnings
+
+    m = _patrol(LINE)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        plan = m.frequencies([[0, 1], [1, 0]], [0.2, 0.05])  # pair (1, 2) idle
+    assert plan.t == 0.0
+    np.testing.assert_array_equal(plan.pairs, m.pairs)
+    np.testing.assert_allclose(plan.rate, [0.2, 0.0])
+    np.testing.assert_allclose(plan.load, np.sum(plan.visits / plan.scale.max() * m._cost, axis=1), rtol=1e-12)
+    assert plan.visits[1, 2] == 0.0 and plan.visits[2, 1] == 0.0
+
+
+def test_a_blocked_due_visit_does_not_hold_up_the_next_one_and_reset_forgets_the_plan():
+    m = _patrol(LINE)
+    H = np.asarray(LINE)
+    m.plan(0.0, H, [[0, 1]], [0.1], dt=1.0)
+    m.targets(0.0, H)
+    # 2 -> 1 (largest deficit) cannot go: robot 1 is away (not at home); 0 -> ... none; 1 is
+    # the only one away, so make 2 -> 0 due as well
+    P = H.copy()
+    P[1] = [20.0, 5.0]
+    m.credit[2, 1], m.credit[2, 0] = 1.8, 1.2
+    T, modes = m.targets(0.0, P)
+    assert modes[2] == "visit:0" and m.peer[2] == 0
+    assert m.completed.dtype == np.int64 and m.mode.dtype == np.int64
+    m.reset()
+    assert m.plan_ is None and m.t_last is None and not m.mode.any()

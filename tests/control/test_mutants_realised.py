@@ -132,6 +132,9 @@ def test_integer_states_and_edges_read_like_booleans_and_int64():
                    r.uninformed_at_end.astype(np.int64), q=rng.uniform(0, 1, 5), t0=r.t0) for r in recs]
     as_bool = [_rec(r.edges, r.desired, r.realised, r.uninformed_at_start, r.uninformed_at_end, q=a.q_pred, t0=r.t0)
                for r, a in zip(recs, as_int)]
+    as_int = [IntervalRates(t0=r.t0, t1=r.t1, edges=r.edges.astype(np.int32), desired=r.desired, realised=r.realised,
+                            q_pred=r.q_pred, uninformed_at_start=r.uninformed_at_start,
+                            uninformed_at_end=r.uninformed_at_end) for r in as_int]
     a, b = rate_ratio(as_int), rate_ratio(as_bool)
     assert a.edges.dtype == np.int64
     np.testing.assert_array_equal(a.edges, b.edges)
@@ -270,3 +273,13 @@ def test_reliability_from_intervals_passes_its_level_on_and_reads_rounded_predic
     assert tab.confidence == 0.8
     for name in ("count", "predicted", "observed", "lo", "hi"):
         np.testing.assert_array_equal(getattr(tab, name), getattr(direct, name))
+
+
+def test_the_default_tables_have_ten_bins():
+    q = np.linspace(0.0, 1.0, 23)
+    y = q > 0.5
+    tab = reliability_table(q, y)
+    assert tab.count.shape == (10,) and tab.confidence == 0.95
+    np.testing.assert_allclose(tab.edges, np.linspace(0.0, 1.0, 11))
+    recs = [_rec([[1, 0]], [1.0], [1.0], [False, True, True], [False, True, False], q=[0.0, 0.55, 0.25])]
+    assert reliability_from_intervals(recs).count.shape == (10,)
