@@ -9,6 +9,8 @@ line, for ``Topology.from_adjacency`` and ``Budget.build``.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -57,10 +59,13 @@ def test_from_adjacency_reads_the_pattern_and_the_bounds_on_it():
     assert np.all(Topology.from_adjacency(A).omega_max == 1e300)
 
 
+@pytest.mark.skipif("MUTANT_UNDER_TEST" in os.environ, reason="mutmut's trampolines add stack frames")
 def test_a_weighted_pattern_warning_points_at_the_callers_line():
     weighted = np.array([[0, 0.5, 0], [1, 0, 2.0], [0, 1, 0]])
-    for build in (lambda: Topology.from_adjacency(weighted), lambda: Budget.build(weighted, mu=1.0)):
-        with pytest.warns(PatternWarning) as rec:
-            build()
-        assert len(rec) == 1
-        assert rec[0].filename == __file__
+    # called directly from here (a lambda would add a frame of this file)
+    with pytest.warns(PatternWarning) as rec:
+        Topology.from_adjacency(weighted)
+    assert len(rec) == 1 and rec[0].filename == __file__
+    with pytest.warns(PatternWarning) as rec:
+        Budget.build(weighted, mu=1.0)
+    assert len(rec) == 1 and rec[0].filename == __file__
