@@ -514,7 +514,8 @@ def test_patrol_travel_costs_and_a_team_without_candidate_pairs():
     m.targets(0.0, H)
     assert m.until[0] == pytest.approx(3.0 * max(m._cost[0, 1] - 2.0, 1.0) / 2.0)
     alone = _patrol([[0.0, 0.0], [100.0, 0.0]])
-    assert alone.pairs.shape == (0, 2) and alone.home_distance.shape == (0,) and alone.omega_max().shape == (0,)
+    assert alone.pairs.shape == (0, 2) and alone.pairs.dtype == np.int64
+    assert alone.home_distance.shape == (0,) and alone.omega_max().shape == (0,)
     plan = alone.frequencies(np.zeros((0, 2)), [])
     assert plan.scale.shape == (0,) and plan.rate.shape == (0,)
 
@@ -548,3 +549,9 @@ def test_a_blocked_due_visit_does_not_hold_up_the_next_one_and_reset_forgets_the
     assert m.completed.dtype == np.int64 and m.mode.dtype == np.int64
     m.reset()
     assert m.plan_ is None and m.t_last is None and not m.mode.any()
+
+
+def test_formation_targets_default_weights_are_one_and_one_hundred():
+    # one link between anchors 10 m apart: it ends (D - d*) / (1 + 2 w_link / w_anchor) longer than d*
+    P = formation_targets(np.array([[0.0, 0.0], [10.0, 0.0]]), [[0, 1]], [4.0])
+    assert P[1, 0] - P[0, 0] == pytest.approx(4.0 + 6.0 / (1 + 2 * 100.0), rel=1e-9)
