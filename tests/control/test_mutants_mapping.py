@@ -555,3 +555,14 @@ def test_formation_targets_default_weights_are_one_and_one_hundred():
     # one link between anchors 10 m apart: it ends (D - d*) / (1 + 2 w_link / w_anchor) longer than d*
     P = formation_targets(np.array([[0.0, 0.0], [10.0, 0.0]]), [[0, 1]], [4.0])
     assert P[1, 0] - P[0, 0] == pytest.approx(4.0 + 6.0 / (1 + 2 * 100.0), rel=1e-9)
+
+
+def test_reset_forgets_the_plan_and_the_gains():
+    m, A, edges, omega = _blocked_run()
+    m.observe(0.0, 0.5, edges, omega * 0.5, np.zeros(4))
+    assert m.gain and m.plan_ is not None
+    m.reset()
+    assert m.plan_ is None and m.gain == {}
+    np.testing.assert_array_equal(m.targets(0.0, A)[0], m.anchors)
+    m.observe(0.0, 0.5, edges, omega * 0.5, np.zeros(4))  # learns again from nothing
+    assert m.gain == {1: pytest.approx(1.0), 11: pytest.approx(1.0)}
