@@ -163,3 +163,23 @@ def test_rows_asked_for_with_a_decision_edge_into_an_informed_node():
     # and with every decision edge into an uninformed node
     _, Jl = q_upper_jacobian(W, x0, dt, rows[[0, 2, 3]], cols[[0, 2, 3]], step=step, nodes=[1, 2])
     np.testing.assert_array_equal(Jl, J[1:][:, [0, 2, 3]])
+
+
+@pytest.mark.skipif(not closure_sensitivity._jit.jit_active(), reason="q_upper_on_edges needs the compiled kernels")
+def test_q_from_an_edge_list_with_round_rates_and_without_rates():
+    # q_upper_on_edges equals q_upper_jacobian's q bit for bit: rates of exactly 1 count, a
+    # step count whose product dt * lam / 0.1 is an integer in decimal is not rounded up, and a
+    # state with no rate into an uninformed node keeps q = 1 there
+    from rhcast.comms.closure_sensitivity import q_upper_on_edges
+
+    none = np.zeros(0, dtype=np.int64)
+    for lam, dt in (("1", "1"), ("2", "0.5"), ("3", "0.2"), ("5", "0.3")):
+        W = np.array([[0.0, 0.0, 0.0], [float(lam), 0.0, 1.0], [0.0, 1.0, 0.0]])
+        rows, cols = np.nonzero(W)
+        x = np.array([True, False, False])
+        want = q_upper_jacobian(W, x.astype(int), float(dt), none, none)[0]
+        np.testing.assert_array_equal(q_upper_on_edges(3, rows, cols, W[rows, cols], x, float(dt)), want)
+    # an edge into the informed node and one at rate 0: no rate into an uninformed node
+    rows, cols = np.array([0, 1]), np.array([1, 2])
+    got = q_upper_on_edges(3, rows, cols, np.array([1.0, 0.0]), np.array([True, False, False]), 0.7)
+    np.testing.assert_array_equal(got, [0.0, 1.0, 1.0])
