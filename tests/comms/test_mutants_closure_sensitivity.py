@@ -183,3 +183,15 @@ def test_q_from_an_edge_list_with_round_rates_and_without_rates():
     rows, cols = np.array([0, 1]), np.array([1, 2])
     got = q_upper_on_edges(3, rows, cols, np.array([1.0, 0.0]), np.array([True, False, False]), 0.7)
     np.testing.assert_array_equal(got, [0.0, 1.0, 1.0])
+
+
+def test_no_rows_or_no_columns_asked_for_give_empty_jacobians_of_the_right_shape():
+    W = np.array([[0.0, 1.0, 0.0], [2.0, 0.0, 1.0], [0.0, 3.0, 0.0]])
+    rows, cols = np.nonzero(W)
+    q_all = q_upper_jacobian(W, [1, 0, 0], 0.6, rows, cols)[0]
+    q, J = q_upper_jacobian(W, [1, 0, 0], 0.6, rows, cols, nodes=np.zeros(0, dtype=int))
+    assert J.shape == (0, rows.size)
+    np.testing.assert_array_equal(q, q_all)
+    q, J = q_upper_jacobian(W, [1, 0, 0], 0.6, [], [], nodes=[2])
+    assert J.shape == (1, 0)
+    np.testing.assert_array_equal(q, q_all)
