@@ -458,6 +458,10 @@ def test_a_stuck_visitor_gives_up_frees_its_host_and_goes_home():
     P[0] = [5.0, 0.0]
     assert m.targets(2 * give_up + 1.0, P)[1] == ["return", "home", "home"]
     assert m.hosting[1] == 0
+    # still on its way home at the next call, with nobody hosting and nothing due
+    T, modes = m.targets(2 * give_up + 1.5, P)
+    assert modes == ["return", "home", "home"] and m.mode[0] == 3
+    np.testing.assert_array_equal(T, H)
 
 
 def test_the_table_inverse_interpolates_and_takes_the_far_end_of_a_plateau():
