@@ -118,3 +118,80 @@ def test_default_steps_with_every_node_informed_is_the_minimum():
     # without stepping, but default_steps is public)
     W = np.array([[0.0, 3.0], [2.0, 0.0]])
     assert default_steps(W, [1, 1], 5.0) == closure_sensitivity.MIN_STEPS == 4
+
+
+@pytest.mark.parametrize("a, dt", [(1.0, 0.5), (3.0, 0.2), (0.4, 2.0)])
+def test_a_step_as_long_as_the_horizon_is_one_rk4_step(a, dt):
+    # steps = ceil(dt / step): one step when step >= dt, q_1 = R(-a dt) with R the degree-4
+    # Taylor polynomial of exp, dq_1/da = R'(-a dt) (-dt)
+    W = np.array([[0.0, 0.0], [a, 0.0]])
+    z = -a * dt
+    for step in (dt, 2.5 * dt):
+        q, J = q_upper_jacobian(W, [1, 0], dt, [1], [0], step=step)
+        assert abs(q[1] - (1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24)) < 1e-15
+        assert abs(J[1, 0] - (1 + z + z**2 / 2 + z**3 / 6) * (-dt)) < 1e-15
+
+
+def test_zero_horizon_and_all_informed_with_rows_asked_for():
+    W = np.array([[0.0, 1.0, 0.0], [2.0, 0.0, 1.0], [0.0, 3.0, 0.0]])
+    rows, cols = np.nonzero(W)
+    for x0, dt, nodes in (([1, 0, 0], 0.0, [2, 1]), ([1, 1, 1], 0.7, [0]), ([1, 0, 1], 0.0, [1])):
+        q, J = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        np.testing.assert_array_equal(q, np.where(np.asarray(x0) == 1, 0.0, 1.0))
+        assert J.shape == (len(nodes), rows.size) and not J.any()
+
+
+def test_rows_asked_for_with_a_decision_edge_into_an_informed_node():
+    # the path 0 - 1 - 2 from node 0: the edges into node 0 have zero columns, and the rows
+    # asked for (every uninformed node, or one) are those of the full Jacobian, which meets
+    # finite differences of the same RK4 map
+    W = np.array([[0.0, 1.5, 0.0], [2.0, 0.0, 0.7], [0.0, 1.2, 0.0]])
+    rows, cols = np.array([1, 0, 2, 1]), np.array([0, 1, 1, 2])
+    x0, dt, step = [1, 0, 0], 0.8, 0.2
+    q, J = q_upper_jacobian(W, x0, dt, rows, cols, step=step)
+    h = 1e-6
+    for e, (i, j) in enumerate(zip(rows, cols)):
+        Wp, Wm = W.copy(), W.copy()
+        Wp[i, j] += h
+        Wm[i, j] -= h
+        fd = (q_upper_jacobian(Wp, x0, dt, [], [], step=step)[0] - q_upper_jacobian(Wm, x0, dt, [], [], step=step)[0])
+        np.testing.assert_allclose(J[:, e], fd / (2 * h), atol=1e-8)
+    assert not J[:, 1].any() and not J[0].any()
+    for nodes in ([1, 2], [2, 1], [2]):
+        _, Jn = q_upper_jacobian(W, x0, dt, rows, cols, step=step, nodes=nodes)
+        np.testing.assert_array_equal(Jn, J[nodes])
+    # and with every decision edge into an uninformed node
+    _, Jl = q_upper_jacobian(W, x0, dt, rows[[0, 2, 3]], cols[[0, 2, 3]], step=step, nodes=[1, 2])
+    np.testing.assert_array_equal(Jl, J[1:][:, [0, 2, 3]])
+
+
+@pytest.mark.skipif(not closure_sensitivity._jit.jit_active(), reason="q_upper_on_edges needs the compiled kernels")
+def test_q_from_an_edge_list_with_round_rates_and_without_rates():
+    # q_upper_on_edges equals q_upper_jacobian's q bit for bit: rates of exactly 1 count, a
+    # step count whose product dt * lam / 0.1 is an integer in decimal is not rounded up, and a
+    # state with no rate into an uninformed node keeps q = 1 there
+    from rhcast.comms.closure_sensitivity import q_upper_on_edges
+
+    none = np.zeros(0, dtype=np.int64)
+    for lam, dt in (("1", "1"), ("2", "0.5"), ("3", "0.2"), ("5", "0.3")):
+        W = np.array([[0.0, 0.0, 0.0], [float(lam), 0.0, 1.0], [0.0, 1.0, 0.0]])
+        rows, cols = np.nonzero(W)
+        x = np.array([True, False, False])
+        want = q_upper_jacobian(W, x.astype(int), float(dt), none, none)[0]
+        np.testing.assert_array_equal(q_upper_on_edges(3, rows, cols, W[rows, cols], x, float(dt)), want)
+    # an edge into the informed node and one at rate 0: no rate into an uninformed node
+    rows, cols = np.array([0, 1]), np.array([1, 2])
+    got = q_upper_on_edges(3, rows, cols, np.array([1.0, 0.0]), np.array([True, False, False]), 0.7)
+    np.testing.assert_array_equal(got, [0.0, 1.0, 1.0])
+
+
+def test_no_rows_or_no_columns_asked_for_give_empty_jacobians_of_the_right_shape():
+    W = np.array([[0.0, 1.0, 0.0], [2.0, 0.0, 1.0], [0.0, 3.0, 0.0]])
+    rows, cols = np.nonzero(W)
+    q_all = q_upper_jacobian(W, [1, 0, 0], 0.6, rows, cols)[0]
+    q, J = q_upper_jacobian(W, [1, 0, 0], 0.6, rows, cols, nodes=np.zeros(0, dtype=int))
+    assert J.shape == (0, rows.size)
+    np.testing.assert_array_equal(q, q_all)
+    q, J = q_upper_jacobian(W, [1, 0, 0], 0.6, [], [], nodes=[2])
+    assert J.shape == (1, 0)
+    np.testing.assert_array_equal(q, q_all)
