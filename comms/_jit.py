@@ -31,6 +31,8 @@ import threading
 
 import numpy as np
 
+from rhcast.errors import is_interrupt
+
 __all__ = ["jit_available", "jit_active", "use_jit", "closure_rk4", "kernel", "warm_up"]
 
 #: ``RHCAST_NO_JIT=1`` in the environment starts with the kernels off (the numpy path): an
@@ -64,7 +66,9 @@ def _kernels():
         if _STATE["kernels"] is None and not _STATE["failed"]:
             try:
                 _STATE["kernels"] = _compile()
-            except Exception:  # noqa: BLE001 - no numba, or it cannot compile here: numpy path
+            except Exception as exc:  # noqa: BLE001 - no numba, or it cannot compile here: numpy path
+                if is_interrupt(exc):  # a Ctrl-C during the load: not a reason to give up on them
+                    raise KeyboardInterrupt from exc
                 _STATE["failed"] = True
     return _STATE["kernels"]
 

@@ -26,3 +26,21 @@ class ExactLimitError(InputError):
 
 class PatternWarning(UserWarning):
     """An adjacency held weights other than 0/1; only its pattern of links was used."""
+
+
+def is_interrupt(exc: BaseException | None) -> bool:
+    """Whether ``exc`` is a Ctrl-C: a ``KeyboardInterrupt``, or an exception raised because of one.
+
+    A Ctrl-C that lands inside compiled code which calls back into Python (numba loading a
+    cached kernel, for example) can surface as a ``SystemError`` "returned a result with an
+    exception set" whose cause is the ``KeyboardInterrupt``; the command line and the
+    co-simulation treat it as the interrupt it is.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        # the explicit cause, else the implicit context unless it was suppressed ("from None")
+        exc = exc.__cause__ if exc.__cause__ is not None else (None if exc.__suppress_context__ else exc.__context__)
+    return False

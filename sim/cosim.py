@@ -35,7 +35,7 @@ from rhcast.control.decision import Decision
 from rhcast.control.mapping import FormationMapping, MotionMapping, PatrolMapping, coverage_anchors, coverage_fraction
 from rhcast.control.policy import Topology
 from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, reliability_from_intervals
-from rhcast.errors import ConfigError, InputError
+from rhcast.errors import ConfigError, InputError, is_interrupt
 from rhcast.sim.scenario import ScenarioConfig
 
 __all__ = ["CoveragePolicy", "CosimResult", "CoSimulation", "run_cosim", "INFORM_LEVELS", "Observer", "Recorder",
@@ -608,6 +608,12 @@ class CoSimulation:
             else:
                 if obs:
                     emit(rec.Informed(t=t_end, informed=informed.copy()))
+        except Exception as exc:  # a Ctrl-C inside compiled code can surface as another error
+            if not is_interrupt(exc):
+                raise
+            if not obs:
+                raise KeyboardInterrupt from exc
+            interrupted = True
         except KeyboardInterrupt:
             if not obs:
                 raise

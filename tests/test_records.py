@@ -29,3 +29,35 @@ def test_array_fields_compare_by_value_and_shape():
     assert Informed(t=1.0, informed=x) == Informed(t=1.0, informed=x.copy())
     assert Informed(t=1.0, informed=x) != Informed(t=1.0, informed=np.array([True, True, False]))
     assert Informed(t=1.0, informed=x) != Informed(t=1.0, informed=np.array([True, False]))
+
+
+def test_is_interrupt_follows_the_exception_chain():
+    from rhcast.errors import is_interrupt
+
+    assert is_interrupt(KeyboardInterrupt())
+    assert not is_interrupt(None) and not is_interrupt(ValueError("x"))
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as ki:
+            raise SystemError("returned a result with an exception set") from ki
+    except SystemError as exc:
+        assert is_interrupt(exc)  # by its cause
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("while handling it")  # noqa: B904 - the implicit context is the point
+    except RuntimeError as exc:
+        assert is_interrupt(exc)  # by its context
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("handled, its context suppressed") from None
+    except RuntimeError as exc:
+        assert not is_interrupt(exc)
+    loop = ValueError("a")
+    other = ValueError("b")
+    loop.__context__, other.__context__ = other, loop  # a cycle ends the walk
+    assert not is_interrupt(loop)

@@ -23,7 +23,7 @@ from typing import Annotated, Any, Optional
 import typer
 from rich.table import Table
 
-from rhcast.errors import ConfigError
+from rhcast.errors import ConfigError, is_interrupt
 from rhcast.tools.clikit import (check_out_file, in_range, interruptible, one_of, print_table, progress, say,
                                  usage_error)
 from rhcast.tools.io import dumps
@@ -323,7 +323,7 @@ def run(
         try:
             result = CoSimulation(cfg).run(observers=observers, progress=bar)
         except BaseException as exc:
-            status = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"failed: {type(exc).__name__}"
+            status = "interrupted" if is_interrupt(exc) else f"failed: {type(exc).__name__}"
             raise
         finally:
             bar.close()

@@ -54,7 +54,7 @@ from rich.table import Table
 from rich.text import Text
 from typer.core import TyperCommand, TyperGroup
 
-from rhcast.errors import InputError, RhcastError
+from rhcast.errors import InputError, RhcastError, is_interrupt
 
 __all__ = [
     "EXIT_OK", "EXIT_FAILURE", "EXIT_USAGE", "EXIT_INTERRUPTED", "App", "Command", "Group",
@@ -169,6 +169,13 @@ class _Contract:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(EXIT_USAGE) from None
         except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except (typer.Exit, typer.Abort):  # the command line's own exits pass through
+            raise
+        except Exception as exc:
+            if not is_interrupt(exc):  # a Ctrl-C that surfaced as another error
+                raise
             typer.echo("interrupted", err=True)
             raise typer.Exit(EXIT_INTERRUPTED) from None
 
@@ -453,7 +460,7 @@ class interruptible(contextlib.ContextDecorator):  # noqa: N801 (used like a fun
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
-        if exc_type is None or not issubclass(exc_type, KeyboardInterrupt):
+        if exc_type is None or not is_interrupt(exc):
             return False
         kept = self.kept() if callable(self.kept) else self.kept
         typer.echo(f"interrupted: {kept}", err=True)

@@ -230,3 +230,46 @@ def test_anchors_in_a_thicket_move_to_the_nearest_free_point():
                               np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))])
     for rad in np.arange(0.25, d - 0.125, 0.25):
         assert np.all(forest.clearance(10.0 + rad * circle, 0.25) < 0.1)
+
+
+def _ctrl_c_in_compiled_code():
+    """What a Ctrl-C inside compiled code that calls back into Python raises."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as exc:
+        raise SystemError("<built-in function x> returned a result with an exception set") from exc
+
+
+class CtrlCAtThirdDecision(HalfCap):
+    """HalfCap, interrupted at its third decision as a wrapped Ctrl-C."""
+
+    def __init__(self, n):
+        super().__init__(n)
+        self.calls = 0
+
+    def decide(self, t, x, *, topology=None):
+        self.calls += 1
+        if self.calls == 3:
+            _ctrl_c_in_compiled_code()
+        return super().decide(t, x, topology=topology)
+
+
+def test_a_ctrl_c_surfacing_as_another_error_is_an_interrupt_with_its_summary():
+    rec = Recorder()
+    with pytest.raises(KeyboardInterrupt):
+        CoSimulation(small(), policy=CtrlCAtThirdDecision(6), policy_name="x").run(seed=1, observers=[rec])
+    summary = rec.records[-1]
+    assert isinstance(summary, records.Summary) and summary.metrics["interrupted"] is True
+    assert summary.t == pytest.approx(2.0)  # the samples at 0 and 1 s ran; the one at 2 s was interrupted
+    # without observers it is a plain KeyboardInterrupt too
+    with pytest.raises(KeyboardInterrupt):
+        CoSimulation(small(), policy=CtrlCAtThirdDecision(6), policy_name="x").run(seed=1)
+
+
+def test_other_errors_of_a_policy_are_not_interrupts():
+    class Broken(HalfCap):
+        def decide(self, t, x, *, topology=None):
+            raise SystemError("a real failure")
+
+    with pytest.raises(SystemError, match="a real failure"):
+        CoSimulation(small(), policy=Broken(6), policy_name="x").run(seed=1, observers=[Recorder()])

@@ -428,3 +428,33 @@ def test_ctrl_c_on_paper_keeps_finished_trials_and_a_rerun_resumes(tmp_path):
     for r in saved:  # read back, not recomputed (same wall-clock seconds)
         assert rows[r["trial_key"]] == r
     assert json.loads((out / "table1.json").read_text())["n_trials"] == {"15": 2}
+
+
+def test_a_ctrl_c_surfacing_as_another_error_exits_130():
+    """A Ctrl-C inside compiled code (numba loading a cached kernel) can surface as a
+    ``SystemError`` caused by the ``KeyboardInterrupt``: still an interrupt, exit code 130."""
+    new = clikit.App(help="test app")
+
+    def wrapped_ctrl_c():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("<built-in function x> returned a result with an exception set") from exc
+
+    @new.command()
+    def go(inside: bool = typer.Option(False, "--inside")) -> None:
+        if inside:
+            with clikit.interruptible("half of it is kept"):
+                wrapped_ctrl_c()
+        wrapped_ctrl_c()
+
+    @new.command()
+    def broken() -> None:
+        raise SystemError("a real failure")
+
+    res = runner.invoke(new, ["go", "--inside"])
+    assert res.exit_code == 130 and res.stderr == "interrupted: half of it is kept\n"
+    res = runner.invoke(new, ["go"])
+    assert res.exit_code == 130 and res.stderr == "interrupted\n"
+    res = runner.invoke(new, ["broken"])
+    assert res.exit_code == 1 and isinstance(res.exception, SystemError)
