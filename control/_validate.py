@@ -7,6 +7,7 @@ Every message names the argument, says what is allowed and reports the offending
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 
 import numpy as np
@@ -85,6 +86,17 @@ def _is_networkx(obj) -> bool:
     return type(obj).__module__.split(".")[0] == "networkx"
 
 
+def _caller_level() -> int:
+    """``stacklevel`` for a warning issued by the function that calls this: the first frame
+    outside the rhcast package, i.e. the user's line (however many rhcast calls lie between)."""
+    frame = sys._getframe(1)
+    level = 1
+    while frame is not None and str(frame.f_globals.get("__name__", "")).split(".")[0] == "rhcast":
+        frame = frame.f_back
+        level += 1
+    return level
+
+
 def adjacency_pattern(adjacency, *, name: str = "adjacency") -> np.ndarray:
     """The boolean link pattern of an adjacency matrix (``[i, j]`` true when j can send to i).
 
@@ -121,7 +133,7 @@ def adjacency_pattern(adjacency, *, name: str = "adjacency") -> np.ndarray:
     if weighted.any():
         warnings.warn(f"{name} is a link pattern: entries other than 0 and 1 ({entries(name, Ad, weighted)}) "
                       "are read as links and their values dropped (the policy decides the rates)",
-                      PatternWarning, stacklevel=3)
+                      PatternWarning, stacklevel=_caller_level())
     P = Ad != 0
     np.fill_diagonal(P, False)
     return P

@@ -4,12 +4,11 @@ Prompted by mutation testing (docs/testing.md, "Mutation testing"): the smallest
 topology (one node), the first index out of range (``n`` itself), non-integer node counts,
 the normalised fields (a Python ``int``, flat int64 and float64 arrays, whatever array-likes
 came in), and the location a :class:`~rhcast.errors.PatternWarning` reports: the caller's
-line, for ``Topology.from_adjacency`` and ``Budget.build``.
+line, for ``Topology.from_adjacency``, ``Budget.build``, the controller and the open loop.
 """
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -59,8 +58,10 @@ def test_from_adjacency_reads_the_pattern_and_the_bounds_on_it():
     assert np.all(Topology.from_adjacency(A).omega_max == 1e300)
 
 
-@pytest.mark.skipif("MUTANT_UNDER_TEST" in os.environ, reason="mutmut's trampolines add stack frames")
 def test_a_weighted_pattern_warning_points_at_the_callers_line():
+    # the first frame outside rhcast, whatever the depth of rhcast calls in between
+    from rhcast.control import OpenLoop, RecedingHorizonController
+
     weighted = np.array([[0, 0.5, 0], [1, 0, 2.0], [0, 1, 0]])
     # called directly from here (a lambda would add a frame of this file)
     with pytest.warns(PatternWarning) as rec:
@@ -68,4 +69,10 @@ def test_a_weighted_pattern_warning_points_at_the_callers_line():
     assert len(rec) == 1 and rec[0].filename == __file__
     with pytest.warns(PatternWarning) as rec:
         Budget.build(weighted, mu=1.0)
+    assert len(rec) == 1 and rec[0].filename == __file__
+    with pytest.warns(PatternWarning) as rec:
+        RecedingHorizonController(weighted, mu=1.0, r=0.3, dt=1.0, predictor="onehop")
+    assert len(rec) == 1 and rec[0].filename == __file__
+    with pytest.warns(PatternWarning) as rec:
+        OpenLoop(weighted, mu=1.0)
     assert len(rec) == 1 and rec[0].filename == __file__
