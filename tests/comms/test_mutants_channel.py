@@ -133,6 +133,8 @@ def test_constant_beta_keeps_the_shape_of_its_input():
     (lambda: LinkLayer(np.zeros((0, 2)), 0.5, R=5.0, beta=1.0, planning_range="far"),
      "planning_range must be a real number; got 'far'"),
     (lambda: ExponentialBeta(beta0=1.0, length=0.0), "ExponentialBeta.length must be > 0; got 0.0"),
+    (lambda: ExponentialBeta(beta0=0.0), "ExponentialBeta.beta0 must be > 0; got 0.0"),
+    (lambda: ConstantBeta(beta0=-1.0), "ConstantBeta.beta0 must be > 0; got -1.0"),
     (lambda: InverseSquareBeta(beta0=1.0, length=0.0), "InverseSquareBeta.length must be > 0; got 0.0"),
     (lambda: InverseSquareBeta(beta0=1.0, length=np.inf), "InverseSquareBeta.length must be a finite number; got inf"),
 ])
@@ -288,8 +290,13 @@ def test_cache_counters_count_from_zero():
     s2 = layer.stats
     assert (s2.updates, s2.rebuilds, s2.los_pairs, s2.refreshes) == (2, 1, 6, 3)
     assert s2.candidates == 2 * s1.candidates > 0
+    layer.update(P + 0.01)  # a small move: computed, nothing re-gathered
+    s3 = layer.stats
+    assert (s3.updates, s3.rebuilds, s3.los_pairs, s3.refreshes) == (3, 1, 9, 3)
+    assert s3.candidates == 3 * s1.candidates
+    P = P + 0.01
     layer.update(P + [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 2.0]])  # robot 3 moves past the margin
-    assert layer.stats.rebuilds == 2 and layer.stats.updates == 3
+    assert layer.stats.rebuilds == 2 and layer.stats.updates == 4
     layer.reset()
     assert layer.stats == ch.CacheStats(0, 0, 0, 0, 0)
 
@@ -316,6 +323,95 @@ def test_pairs_entering_and_leaving_the_pair_list_at_a_rebuild():
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=f"{name} @ {k}")
     assert layer.stats.rebuilds >= 4
     assert not got.los[got.pairs.tolist().index([0, 1])]  # the tree at (20, 0.5) blocks it
+
+
+def free_positions(rng, C, radius, n, lo, hi):
+    """n points uniform in the square [lo, hi]^2, each outside every tree disc."""
+    out = []
+    while len(out) < n:
+        p = rng.uniform(lo, hi, 2)
+        if C.size == 0 or np.hypot(*(C - p).T).min() > radius:
+            out.append(p)
+    return np.array(out)
+
+
+def _walk_matches_reference(layer, space, frames, R, planning_range=None):
+    changes, last = 0, None
+    for k, P in enumerate(frames):
+        got = layer.update(P)
+        want = link_state(space, P, R=R, beta=1.0, planning_range=planning_range)
+        for name in ("pairs", "distance", "in_range", "los", "rate"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=f"{name} @ {k}")
+        if last is not None and last.shape == got.los.shape:
+            changes += int(np.count_nonzero(last != got.los))
+        last = got.los.copy()
+    return changes
+
+
+@pytest.mark.parametrize("mover", [0, 1])
+def test_one_robot_drifting_in_every_direction_keeps_the_layer_exact(mover):
+    # one endpoint of each pair drifts in a straight line (8 directions, 3 m in 5 cm steps)
+    # through a forest, the other stays: candidates must be re-gathered whatever the signs
+    rng = np.random.default_rng(43 + mover)
+    C = rng.uniform(-10, 30, (120, 2))
+    space = tree_space(C, 0.4)
+    changes = 0
+    for ang in np.repeat(np.arange(8) * np.pi / 4, 3):
+        P0 = free_positions(rng, C, 0.4, 1, 5, 15)
+        P0 = np.vstack([P0, P0[0] + 7.0 * np.array([np.cos(ang + 2.0), np.sin(ang + 2.0)])])
+        step = np.zeros((2, 2))
+        step[mover] = 0.05 * np.array([np.cos(ang), np.sin(ang)])
+        frames = [P0 + k * step for k in range(81)]
+        layer = LinkLayer(C, 0.4, R=12.0, beta=1.0, margin=0.5)
+        changes += _walk_matches_reference(layer, space, frames, 12.0)
+    assert changes >= 8  # the drifts do cross trees
+
+
+def test_the_whole_team_drifting_the_negative_way_rebuilds_the_pair_list():
+    # every robot moves by (-0.3, -0.3) per update: pairs come into range only after a rebuild
+    rng = np.random.default_rng(44)
+    C = rng.uniform(-40, 40, (200, 2))
+    space = tree_space(C, 0.4)
+    P0 = rng.uniform(0, 30, (20, 2))
+    v = rng.uniform(-0.4, 0.0, (20, 2))
+    frames = [P0 + k * v for k in range(80)]
+    layer = LinkLayer(C, 0.4, R=8.0, beta=1.0, planning_range=9.0, margin=0.6)
+    _walk_matches_reference(layer, space, frames, 8.0, 9.0)
+    assert layer.stats.rebuilds > 5
+
+
+def test_a_forest_without_trees_and_a_layer_with_a_wide_margin_stay_exact():
+    rng = np.random.default_rng(45)
+    P0 = rng.uniform(0, 20, (12, 2))
+    frames = [P0 + np.cumsum(rng.normal(0, 0.3, (k + 1, 12, 2)), axis=0)[-1] for k in range(60)]
+    _walk_matches_reference(LinkLayer(np.zeros((0, 2)), np.zeros(0), R=7.0, beta=1.0, margin=0.5),
+                            tree_space([]), frames, 7.0)
+    # big trees and a 3 m margin: candidates reach (radius + margin) = 4.5 m from the segment
+    C = rng.uniform(-5, 25, (30, 2))
+    space = tree_space(C, 1.5)
+    changes = _walk_matches_reference(LinkLayer(C, 1.5, R=9.0, beta=1.0, margin=3.0), space, frames, 9.0)
+    assert changes > 0
+
+
+def test_a_short_pair_near_the_origin_is_gathered():
+    # new pairs start with anchors at the origin: a pair there must still get its candidates
+    space = tree_space([[0.0, 0.05]], 0.1)
+    state = LinkLayer.from_space(space, R=5.0, beta=1.0, margin=1.0).update([[-0.2, 0.0], [0.2, 0.0]])
+    assert state.los.tolist() == [False] == link_state(space, [[-0.2, 0.0], [0.2, 0.0]], R=5.0, beta=1.0).los.tolist()
+
+
+def test_an_unmoved_team_gets_the_same_read_only_state():
+    space = tree_space([[5.0, 0.3]], 0.5)
+    layer = LinkLayer.from_space(space, R=12.0, beta=1.5)
+    P = np.array([[0.0, 0.0], [10.0, 0.0], [3.0, 6.0]])
+    a = layer.update(P)
+    b = layer.update(P.copy())
+    assert b is a
+    for name in ("pairs", "distance", "in_range", "los", "rate"):
+        assert not getattr(a, name).flags.writeable, name
+    c = layer.update(P + [[0.0, 0.0], [0.0, 0.0], [0.0, 0.1]])
+    assert c is not a and not c.pairs.flags.writeable and not c.rate.flags.writeable
+    assert c.los.tolist() == [False, True, True]
 
 
 def test_link_record_carries_the_distances():
