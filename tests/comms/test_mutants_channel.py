@@ -109,6 +109,15 @@ def test_validated_parameters_are_python_floats_and_serialise():
         assert type(getattr(cm, name)) is float, name
 
 
+def test_a_number_in_gives_a_numpy_scalar_out():
+    kw = dict(density=0.1, radius=0.5)
+    for value in (ch.los_probability(3.0, **kw), blocking_area(3.0, radius=0.5),
+                  expected_rate(3.0, beta=2.0, R=5.0, **kw), separation_for_rate(0.5, beta=2.0, R=5.0, **kw),
+                  ExponentialBeta()(3.0), InverseSquareBeta()(3.0), ConstantBeta()(3.0)):
+        assert isinstance(value, np.floating) and not isinstance(value, np.ndarray), type(value)
+    assert isinstance(ch.los_probability([3.0], **kw), np.ndarray)
+
+
 def test_constant_beta_keeps_the_shape_of_its_input():
     b = ConstantBeta(beta0=2.5)
     assert b(np.zeros((3, 4))).shape == (3, 4)
@@ -168,6 +177,15 @@ def test_two_robots_make_one_pair_and_fewer_make_none():
             assert state.pairs.shape == (0, 2) and state.pairs.dtype == np.int64
             for a in (state.distance, state.in_range, state.los, state.rate):
                 assert a.shape == (0,)
+
+
+def test_robots_all_out_of_range_make_no_pairs():
+    P = [[0.0, 0.0], [30.0, 0.0], [0.0, 30.0]]
+    for state in (link_state(tree_space([]), P, R=10.0, beta=1.0),
+                  LinkLayer(np.zeros((0, 2)), 0.5, R=10.0, beta=1.0).update(P)):
+        assert state.pairs.shape == (0, 2) and state.pairs.dtype == np.int64
+        for a in (state.distance, state.in_range, state.los, state.rate):
+            assert a.shape == (0,)
 
 
 def test_robots_exactly_at_range_are_in_range_in_both_implementations():
@@ -276,6 +294,18 @@ def test_a_tree_of_radius_zero_blocks_only_a_segment_through_its_centre():
     state = layer.update([[0.0, 0.0], [10.0, 0.0], [0.0, 1.0], [10.0, 1.0]])
     los = dict(zip(map(tuple, state.pairs.tolist()), state.los.tolist()))
     assert los[(0, 1)] is False and los[(2, 3)] is True
+
+
+def test_a_rebuilt_pair_list_reports_its_own_pairs():
+    # before: list (0, 1) reported, (0, 2) listed only; after the rebuild: (0, 2) reported
+    # at the same row of the new list
+    layer = LinkLayer(np.zeros((0, 2)), 0.5, R=5.0, beta=1.0, margin=1.0)
+    a = layer.update([[0.0, 0.0], [4.0, 0.0], [0.0, 6.5]])
+    assert a.pairs.tolist() == [[0, 1]]
+    b = layer.update([[0.0, 0.0], [40.0, 0.0], [0.0, 4.5]])
+    assert b.pairs.tolist() == [[0, 2]] and b.distance.tolist() == [4.5]
+    c = layer.update([[0.0, 0.0], [40.0, 0.0], [0.0, 4.6]])  # the list stands
+    assert c.pairs.tolist() == [[0, 2]]
 
 
 def test_cache_counters_count_from_zero():
@@ -451,6 +481,22 @@ def test_a_repeated_pair_anywhere_in_the_list_is_refused():
         transmit([True, False, False, False], [[0, 1], [2, 3], [1, 2], [3, 2]], [1.0, 1.0, 1.0, 1.0], 1.0, rng=0)
     with pytest.raises(InputError, match=full("pairs must not pair a node with itself")):
         transmit([True, False], [[0, 1], [1, 1]], [1.0, 1.0], 1.0, rng=0)
+
+
+def test_draws_go_to_the_edges_in_sender_receiver_order():
+    # one standard exponential per directed edge into an uninformed node, in the order of
+    # (sender, receiver): (0, 1), (0, 2), (1, 2), (2, 1); the informed times are the shortest
+    # paths over those delays, written out here
+    a, b, c = 0.7, 1.3, 2.1
+    for seed in range(5):
+        E = np.random.default_rng(seed).standard_exponential(4)
+        d01, d02, d12, d21 = E[0] / a, E[1] / b, E[2] / c, E[3] / c
+        t1, t2 = min(d01, d02 + d21), min(d02, d01 + d12)
+        tx = transmit([True, False, False], [[2, 1], [0, 2], [1, 0]], [c, b, a], 1e9, rng=seed)
+        got = dict(zip(tx.receiver.tolist(), tx.time.tolist()))
+        np.testing.assert_allclose([got[1], got[2]], [t1, t2], rtol=1e-15)
+        senders = dict(zip(tx.receiver.tolist(), tx.sender.tolist()))
+        assert senders == {1: 0 if d01 <= d02 + d21 else 2, 2: 0 if d02 <= d01 + d12 else 1}
 
 
 def test_bad_rates_to_transmit_are_named():
