@@ -104,9 +104,10 @@ def test_transposed_product_on_every_input_layout(kernels):
     A = _csr(rng, (6, 4))
     D = A.toarray()
     for x in (rng.random(6), rng.random(12)[::2], rng.random(6).astype(np.float32)):
-        for out in (np.full(4, 3.0), np.full(8, 3.0)[::2]):
+        for out in (np.full(4, 3.0), np.full(8, 3.0)[::2], np.full(4, 3.0, dtype=np.float32)):
             _kernels.spmv_transpose_into(A, x, out)
-            np.testing.assert_allclose(out, D.T @ x.astype(np.float64), rtol=1e-6 if x.dtype == np.float32 else 1e-14)
+            np.testing.assert_allclose(out, D.T @ x.astype(np.float64),
+                                       rtol=1e-6 if np.float32 in (x.dtype, out.dtype) else 1e-14)
     B = sp.csr_matrix((A.data, A.indices.astype(np.int64), A.indptr), shape=A.shape)  # mixed index dtypes
     out = np.full(4, 3.0)
     x = rng.random(6)
