@@ -234,17 +234,25 @@ def _reference(seed, n, p):
     return ref.lower, ref.upper
 
 
+# Largest error over the bounds at TIMES, in units of rtol (atol = rtol / 100), measured at
+# commit 18bc9ca for rtol = 3e-6, 3e-8, 3e-10: 1.26, 0.61, 1.49 and 0.27, 5.56, 3.84. The
+# bounds below allow a factor 2 over them (the integrator, the reference and numpy are
+# deterministic): a step control, error estimate or kink correction made worse shows there
+# (switching off the correction for misplaced switching times gives 1.60, 2.68, 6.39 on the
+# first network), while the errors stay proportional to the tolerance.
+ERROR_BOUNDS = {NETWORKS[0]: (2.5, 1.25, 3.0), NETWORKS[1]: (0.55, 11.0, 7.7)}
+
+
 @pytest.mark.parametrize("net", NETWORKS)
 def test_the_global_error_follows_the_tolerance(net):
     lo, up = _reference(*net)
     W = _network(*net)
     x0 = np.eye(net[1], dtype=int)[0]
     errs = {}
-    for rtol in (3e-6, 3e-8, 3e-10):
+    for rtol, bound in zip((3e-6, 3e-8, 3e-10), ERROR_BOUNDS[net]):
         s = moment_closure.solve(W, x0, TIMES, method="RK45-kinks", rtol=rtol, atol=rtol / 100)
         errs[rtol] = max(np.abs(s.lower - lo).max(), np.abs(s.upper - up).max())
-        # measured 0.3 to 6 times rtol on these networks
-        assert errs[rtol] < 15 * rtol, (rtol, errs[rtol])
+        assert errs[rtol] < bound * rtol, (rtol, errs[rtol] / rtol)
     assert errs[3e-10] < errs[3e-8] < errs[3e-6]
 
 
