@@ -280,6 +280,9 @@ def test_work_counters_count_the_evaluations():
     finally:
         kinks._Local.rhs = local_rhs
     assert st.nfev == calls["full"] > 0
+    # one evaluation at the start, six per attempted step (the pair's stages and the new
+    # point); corrected steps are brought up to date by the partial update instead
+    assert calls["full"] == 1 + 6 * (st.steps + st.rejected) and st.rejected > 0
     assert st.nlocal == calls["local"] > 0
     assert st.steps == len(integ._trace) and st.kinks > 0
     assert st.kinks == sum(p.q.size for _, _, p in integ._trace if p is not None)
