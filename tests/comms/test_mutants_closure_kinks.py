@@ -289,3 +289,26 @@ def test_work_counters_count_the_evaluations():
     assert st.local_rows == sum(p.copy_row.size for _, _, p in integ._trace if p is not None)
     t = np.array([tc for tc, _, _ in integ._trace])
     assert np.all(np.diff(t) > 0) and set(TIMES.tolist()) <= set(t.tolist())
+
+
+def test_without_the_partial_update_each_corrected_step_is_evaluated_in_full():
+    # the partial update equals the full evaluation bit for bit, so both integrations agree
+    # exactly; without it every corrected step costs one more full evaluation
+    W = _network(3, 20, 0.25)
+    cl = moment_closure.Closure(W)
+    y0 = moment_closure.Closure.initial(np.eye(20, dtype=int)[0])
+    calls = {"n": 0}
+
+    def rhs_codes(y, codes=True):
+        calls["n"] += 1
+        return cl.rhs_codes(y, codes)
+
+    with_update = kinks.KinkRK45(cl.n, cl.rows, cl.cols, cl.w, cl.rhs_codes, cl.rhs_codes_update)
+    Y1, st1 = with_update.integrate(y0, TIMES, rtol=3e-8, atol=3e-10)
+    plain = kinks.KinkRK45(cl.n, cl.rows, cl.cols, cl.w, rhs_codes)
+    plain._trace = []
+    Y2, st2 = plain.integrate(y0, TIMES, rtol=3e-8, atol=3e-10)
+    np.testing.assert_array_equal(Y2, Y1)
+    corrected = sum(p is not None for _, _, p in plain._trace)
+    assert corrected > 0 and st2.steps == st1.steps
+    assert st2.nfev == calls["n"] == 1 + 6 * (st2.steps + st2.rejected) + corrected
