@@ -312,3 +312,11 @@ def test_without_the_partial_update_each_corrected_step_is_evaluated_in_full():
     corrected = sum(p is not None for _, _, p in plain._trace)
     assert corrected > 0 and st2.steps == st1.steps
     assert st2.nfev == calls["n"] == 1 + 6 * (st2.steps + st2.rejected) + corrected
+
+
+def test_a_network_without_links_keeps_its_initial_state():
+    # nothing can be transmitted: every bound stays where it starts, at every time
+    x0 = np.array([1, 0, 0, 1])
+    sol = moment_closure.solve(np.zeros((4, 4)), x0, [0.5, 2.0], method="RK45-kinks")
+    np.testing.assert_array_equal(sol.lower, np.tile(x0, (2, 1)))
+    np.testing.assert_array_equal(sol.upper, np.tile(x0, (2, 1)))
