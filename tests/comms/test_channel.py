@@ -8,6 +8,7 @@ require p > 1e-3.
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pymunk
@@ -368,14 +369,15 @@ def test_forest_from_space_rejects_shapes_it_cannot_cache():
     poly = pymunk.Poly.create_box(space.static_body, (1, 1))
     poly.filter = ch.TREE_FILTER
     space.add(poly)
-    with pytest.raises(InputError, match="pymunk.Circle"):
+    with pytest.raises(InputError, match=re.escape("tree shapes must be pymunk.Circle; found Poly "
+                                                   "(use link_state, which queries the space, for other shapes)")):
         ch.forest_from_space(space)
     space = pymunk.Space()
     body = pymunk.Body(1.0, 1.0)
     tree = pymunk.Circle(body, 0.5)
     tree.filter = ch.TREE_FILTER
     space.add(body, tree)
-    with pytest.raises(InputError, match="static"):
+    with pytest.raises(InputError, match=re.escape("tree shapes must be on static bodies (the forest does not move)")):
         ch.forest_from_space(space)
 
 

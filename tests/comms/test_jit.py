@@ -109,28 +109,44 @@ def test_rk4_method_is_the_same_with_and_without_the_kernel():
     assert fast.nfev == slow.nfev
 
 
-def test_tangent_pass_equals_the_numpy_pass_bit_for_bit():
-    # random closures with decision edges at rate 0 (ties in every term downstream of an
-    # unreached node), nodes subsets and horizons: q and J exactly those of the numpy pass
-    rng = np.random.default_rng(11)
-    for trial in range(25):
-        n = int(rng.integers(2, 26))
-        W = random_rates(rng, n, rng.uniform(0.1, 0.5))
-        A = rng.random((n, n)) < 0.3
-        np.fill_diagonal(A, False)
-        rows, cols = np.nonzero(A | (W > 0))
+def _random_jacobian_cases(seed, trials, n_hi, rate_zero_links):
+    """Random ``(W, x0, dt, rows, cols, nodes)``: 2 to ``n_hi - 1`` nodes, a few informed,
+    every third case with a subset of rows; with ``rate_zero_links`` also decision edges at
+    rate 0 (ties in every term downstream of an unreached node)."""
+    rng = np.random.default_rng(seed)
+    for trial in range(trials):
+        n = int(rng.integers(2, n_hi))
+        W = random_rates(rng, n, rng.uniform(0.1, 0.5) if rate_zero_links else rng.uniform(0.2, 0.6))
+        if rate_zero_links:
+            A = rng.random((n, n)) < 0.3
+            np.fill_diagonal(A, False)
+            rows, cols = np.nonzero(A | (W > 0))
+        else:
+            rows, cols = np.nonzero(W > 0)
         x0 = np.zeros(n, dtype=int)
         x0[rng.choice(n, int(rng.integers(1, max(2, n // 3))), replace=False)] = 1
         dt = float(rng.uniform(0.1, 2.0))
         nodes = None if trial % 3 else rng.choice(n, size=max(1, n // 2), replace=False)
-        q1, J1 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+        yield W, x0, dt, rows, cols, nodes
+
+
+def _assert_kernels_match_numpy(fn, cases):
+    """``fn(W, x0, dt, rows, cols, nodes=...)`` gives the same ``(q, J)`` with and without the kernels."""
+    for W, x0, dt, rows, cols, nodes in cases:
+        q1, J1 = fn(W, x0, dt, rows, cols, nodes=nodes)
         _jit.use_jit(False)
         try:
-            q0, J0 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes)
+            q0, J0 = fn(W, x0, dt, rows, cols, nodes=nodes)
         finally:
             _jit.use_jit(True)
         np.testing.assert_array_equal(q1, q0)
         np.testing.assert_array_equal(J1, J0)
+
+
+def test_tangent_pass_equals_the_numpy_pass_bit_for_bit():
+    # random closures with decision edges at rate 0, nodes subsets and horizons: q and J
+    # exactly those of the numpy pass
+    _assert_kernels_match_numpy(q_upper_jacobian, _random_jacobian_cases(11, 25, 26, rate_zero_links=True))
 
 
 def test_q_from_an_edge_list_equals_q_from_the_matrix():
@@ -455,20 +471,4 @@ def test_exact_jacobian_contraction_equals_the_numpy_sums():
 def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
     from rhcast.comms.sensitivity import uninformed_jacobian
 
-    rng = np.random.default_rng(12)
-    for trial in range(12):
-        n = int(rng.integers(2, 11))
-        W = random_rates(rng, n, rng.uniform(0.2, 0.6))
-        rows, cols = np.nonzero(W > 0)
-        x0 = np.zeros(n, dtype=int)
-        x0[rng.choice(n, int(rng.integers(1, max(2, n // 3))), replace=False)] = 1
-        dt = float(rng.uniform(0.1, 2.0))
-        nodes = None if trial % 3 else rng.choice(n, size=max(1, n // 2), replace=False)
-        q1, J1 = uninformed_jacobian(W, x0, dt, rows, cols, nodes=nodes)
-        _jit.use_jit(False)
-        try:
-            q0, J0 = uninformed_jacobian(W, x0, dt, rows, cols, nodes=nodes)
-        finally:
-            _jit.use_jit(True)
-        np.testing.assert_array_equal(q1, q0)
-        np.testing.assert_array_equal(J1, J0)
+    _assert_kernels_match_numpy(uninformed_jacobian, _random_jacobian_cases(12, 12, 11, rate_zero_links=False))

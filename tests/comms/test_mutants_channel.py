@@ -222,23 +222,6 @@ def test_trees_listed_after_other_shapes_are_all_read():
     assert empty[0].shape == (0, 2) and empty[1].shape == (0,)
 
 
-def test_shapes_the_layer_cannot_cache_are_named():
-    space = pymunk.Space()
-    poly = pymunk.Poly.create_box(space.static_body, (1, 1))
-    poly.filter = ch.TREE_FILTER
-    space.add(poly)
-    with pytest.raises(InputError, match=full("tree shapes must be pymunk.Circle; found Poly "
-                                              "(use link_state, which queries the space, for other shapes)")):
-        ch.forest_from_space(space)
-    space = pymunk.Space()
-    body = pymunk.Body(1.0, 1.0)
-    tree = pymunk.Circle(body, 0.5)
-    tree.filter = ch.TREE_FILTER
-    space.add(body, tree)
-    with pytest.raises(InputError, match=full("tree shapes must be on static bodies (the forest does not move)")):
-        ch.forest_from_space(space)
-
-
 def test_from_space_takes_the_constructors_margin():
     space = tree_space([[5.0, 0.0]])
     assert LinkLayer.from_space(space, R=10.0, beta=1.0, margin=0.3).margin == 0.3

@@ -9,23 +9,14 @@ they reproduce the public product.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import scipy.sparse as sp
 
 from rhcast.comms import _kernels
+from tests.comms.test_kernels import _random_csr, kernels  # noqa: F401 - the fixture: both product paths
 
 
-@pytest.fixture(params=[True, False], ids=["compiled", "fallback"])
-def kernels(request):
-    _kernels.use_compiled(request.param)
-    yield request.param
-    _kernels.use_compiled(True)
-
-
-def _csr(rng, shape, density=0.4):
-    A = sp.random(*shape, density=density, random_state=rng, format="csr")
-    A.sort_indices()
-    return A
+def _csr(rng, shape):
+    return _random_csr(rng, shape, density=0.4)
 
 
 def _variants(rng):

@@ -24,17 +24,7 @@ from rhcast.control.mapping import (
     formation_targets, pair_rates, visit_hazard,
 )
 from rhcast.errors import ConfigError, InputError
-
-BETA, A_DECAY, R = 2.0, 0.15, 12.0
-
-
-def exp_rate(d):
-    d = np.asarray(d, dtype=float)
-    return np.where(d <= R, BETA * np.exp(-A_DECAY * d), 0.0)
-
-
-def exp_inverse(w):
-    return -np.log(np.asarray(w, dtype=float) / BETA) / A_DECAY
+from tests.control.test_mapping import R, exp_inverse, exp_rate  # the analytic channel
 
 
 def _mapping(anchors, exact=True, **kw):
