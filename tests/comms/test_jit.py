@@ -472,3 +472,41 @@ def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
     from rhcast.comms.sensitivity import uninformed_jacobian
 
     _assert_kernels_match_numpy(uninformed_jacobian, _random_jacobian_cases(12, 12, 11, rate_zero_links=False))
+
+
+#: Every kernel name its callers ask :func:`rhcast.comms._jit.kernel` for (written out here,
+#: from the call sites in comms/, control/ and sim/).
+KERNEL_NAMES = ("stage_record", "packed_dep", "pair_state", "pairs_blocked", "moved_beyond", "min_disc_gap",
+                "arrival_velocity", "closure_rhs_codes", "formation_parts", "formation_system",
+                "transmit_edges", "settle_begin", "project_first", "qp_assemble", "rk4_tangent_step",
+                "jac_accumulate")
+
+
+def test_a_fresh_process_loads_every_kernel_by_name():
+    # the loader's state is per process, so it is judged in new ones (with this process's
+    # import path, so that they import the same rhcast)
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from rhcast.comms import _jit\n"
+        f"names = {KERNEL_NAMES!r}\n"
+        "print(_jit.jit_active(), _jit.jit_available(), all(callable(_jit.kernel(n)) for n in names))\n"
+        "from rhcast.comms import moment_closure as mc\n"
+        "y0 = mc.Closure.initial(np.array([1.0, 0.0]))\n"
+        "y = _jit.closure_rk4(y0, 2, np.array([1]), np.array([0]), None, 0.1, 3)\n"
+        "print(y is not None and y.shape == y0.shape and bool(np.all(np.isfinite(y))) and y[1] > 0)\n"
+        "print(_jit.warm_up(), _jit.warm_up(), _jit.kernel('rk4') is not None)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RHCAST_NO_JIT="")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True", "True", "True", "True", "True", "True"], out.stdout + out.stderr
+    env["RHCAST_NO_JIT"] = "1"
+    code_off = ("from rhcast.comms import _jit\n"
+                f"names = {KERNEL_NAMES!r}\n"
+                "print(_jit.jit_active(), _jit.jit_available(), any(_jit.kernel(n) is not None for n in names), "
+                "_jit.warm_up())\n")
+    out = subprocess.run([sys.executable, "-c", code_off], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "True", "False", "False"], out.stdout + out.stderr
