@@ -510,3 +510,59 @@ def test_a_fresh_process_loads_every_kernel_by_name():
                 "_jit.warm_up())\n")
     out = subprocess.run([sys.executable, "-c", code_off], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True", "False", "False"], out.stdout + out.stderr
+
+
+def test_the_loader_in_this_process_from_a_fresh_state():
+    # _kernels, _compile and warm_up run here from a cleared state (and the state is put back)
+    saved = dict(_jit._STATE)
+    try:
+        _jit._STATE.update(kernels=None, failed=False, warm=False, enabled=True)
+        assert _jit.jit_available() and _jit.jit_active()
+        loaded = _jit._STATE["kernels"]
+        assert set(KERNEL_NAMES) | {"rk4"} <= set(loaded)
+        assert all(callable(_jit.kernel(n)) for n in KERNEL_NAMES)
+        assert _jit._kernels() is loaded  # loaded once
+        assert _jit.warm_up() and _jit._STATE["warm"] and _jit.warm_up()
+        _jit.use_jit(False)
+        assert not _jit.jit_active() and _jit.jit_available()
+        assert _jit.kernel("rk4_tangent_step") is None and not _jit.warm_up()
+        assert _jit.closure_rk4(np.zeros(8), 2, np.array([1]), np.array([0]), None, 0.1, 1) is None
+        _jit.use_jit(True)
+        # a load that fails leaves the numpy path for the process, and says so
+        _jit._STATE.update(kernels=None, failed=True)
+        assert not _jit.jit_available() and not _jit.jit_active() and _jit.kernel("rk4") is None
+        assert not _jit.warm_up()
+        # a Ctrl-C during the load is an interrupt, not a failure
+        _jit._STATE.update(kernels=None, failed=False)
+        real = _jit._compile
+
+        def interrupted():
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as exc:
+                raise SystemError("returned a result with an exception set") from exc
+
+        _jit._compile = interrupted
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                _jit.jit_available()
+            assert not _jit._STATE["failed"]
+            _jit._compile = lambda: (_ for _ in ()).throw(ImportError("no numba"))
+            assert not _jit.jit_available() and _jit._STATE["failed"]
+        finally:
+            _jit._compile = real
+    finally:
+        _jit._STATE.clear()
+        _jit._STATE.update(saved)
+
+
+def test_compiled_rk4_takes_any_integer_and_float_arrays():
+    # the wrapper converts its arguments to the kernel's one layout (int64 edges, float64
+    # rates and state): int32 edges, integer rates and a list state give the same steps
+    y0 = mc.Closure.initial(np.array([1.0, 0.0, 0.0]))
+    rows, cols = np.array([1, 2]), np.array([0, 1])
+    ref = _jit.closure_rk4(y0, 3, rows, cols, np.array([2.0, 1.0]), 0.05, 4)
+    got = _jit.closure_rk4(list(y0), 3, rows.astype(np.int32), cols.astype(np.int32), np.array([2, 1]), 0.05, 4)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(_jit.closure_rk4(y0, 3, rows, cols, None, 0.05, 4),
+                                  _jit.closure_rk4(y0, 3, rows, cols, np.ones(2), 0.05, 4))
