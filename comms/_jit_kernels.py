@@ -467,6 +467,63 @@ def _clip_tangent(ints, io, Sin, pos, scratch, inplace):
 
 
 @_njit
+def _inner_ties(ints, floats, i0, i1, f0, row_off, pair_off, lower, Sc, pos, scale, Kt):
+    """The inner-tie corrections of :func:`packed_tangent` for the nodes ``ints[i0:i1]``: the
+    row ``row_off + node`` gets ``c (S[pair_off + node] + S[row])`` kept ``<= 0`` (``lower``,
+    the u rows) or ``>= 0`` (the l rows)."""
+    dummy = Sc.shape[0] - 1
+    K = Sc.shape[1]
+    for q in range(i1 - i0):
+        node = ints[i0 + q]
+        pr = pos[row_off + node]
+        if pr != dummy:
+            pn = pos[pair_off + node]
+            c = floats[f0 + q] * scale
+            for k in range(K):
+                v = Sc[pn, k] + Sc[pr, k]
+                if lower:
+                    if not (v <= 0.0):
+                        v = 0.0
+                elif not (v >= 0.0):
+                    v = 0.0
+                Kt[pr, k] += v * c
+
+
+@_njit
+def _edge_ties(ints, floats, bools, i0, i1, i2, b0, b1, f0, lower, Sc, pos, scale, Kt):
+    """The edge-tie corrections of :func:`packed_tangent`: rows ``ints[i0:i1]``, inner
+    operands ``ints[i1:i2]`` and sender rows ``ints[i2:]``; the inner operand is the selected
+    one, or at a tie the smaller (``lower``: the a terms, then ``min`` with the sender's row)
+    or the larger (the b terms, then the hinge of the sum with the sender's row)."""
+    dummy = Sc.shape[0] - 1
+    K = Sc.shape[1]
+    for q in range(i1 - i0):
+        o = pos[ints[i0 + q]]
+        if o != dummy:
+            p2 = pos[ints[i1 + q]]
+            p3 = pos[ints[i2 + q]]
+            sel2 = bools[b0 + q]
+            ntie = bools[b1 + q]
+            c = floats[f0 + q] * scale
+            for k in range(K):
+                t1 = -Sc[o, k]
+                t2 = Sc[p2, k]
+                tin = t2 if sel2 else t1
+                if lower:
+                    if ntie:
+                        tin = t1 if t1 <= t2 else t2
+                    t3 = Sc[p3, k]
+                    v = tin if tin <= t3 else t3
+                else:
+                    if ntie:
+                        tin = t1 if t1 >= t2 else t2
+                    v = tin + Sc[p3, k]
+                    if not (v >= 0.0):
+                        v = 0.0
+                Kt[o, k] += v * c
+
+
+@_njit
 def packed_tangent(ints, floats, bools, counts, any_nz, Sin, pos, dsel, flat, scale, Kt, scratch, inplace, m):
     """``Kt = scale * (tangent of one right-hand-side evaluation)`` (``_Propagator._stage_tangent``)
     from a packed record of :func:`stage_record`.
@@ -489,63 +546,13 @@ def packed_tangent(ints, floats, bools, counts, any_nz, Sin, pos, dsel, flat, sc
                 a = floats[fo[0] + p] * scale
                 for k in range(K):
                     Kt[pr, k] += a * Sc[pc, k]
-        for q in range(io[3] - io[2]):
-            node = ints[io[2] + q]
-            pu = pos[node]
-            if pu != dummy:
-                pn = pos[2 * m + node]
-                c = floats[fo[2] + q] * scale
-                for k in range(K):
-                    v = Sc[pn, k] + Sc[pu, k]
-                    if not (v <= 0.0):
-                        v = 0.0
-                    Kt[pu, k] += v * c
-        for q in range(io[4] - io[3]):
-            node = ints[io[3] + q]
-            pl = pos[m + node]
-            if pl != dummy:
-                pn = pos[3 * m + node]
-                c = floats[fo[3] + q] * scale
-                for k in range(K):
-                    v = Sc[pn, k] + Sc[pl, k]
-                    if not (v >= 0.0):
-                        v = 0.0
-                    Kt[pl, k] += v * c
-        for q in range(io[5] - io[4]):
-            o = pos[ints[io[4] + q]]
-            if o != dummy:
-                p2 = pos[ints[io[5] + q]]
-                p3 = pos[ints[io[6] + q]]
-                sel2 = bools[bo[0] + q]
-                ntie = bools[bo[1] + q]
-                c = floats[fo[4] + q] * scale
-                for k in range(K):
-                    t1 = -Sc[o, k]
-                    t2 = Sc[p2, k]
-                    tin = t2 if sel2 else t1
-                    if ntie:
-                        tin = t1 if t1 <= t2 else t2
-                    t3 = Sc[p3, k]
-                    ta = tin if tin <= t3 else t3
-                    Kt[o, k] += ta * c
-        for q in range(io[8] - io[7]):
-            o = pos[ints[io[7] + q]]
-            if o != dummy:
-                p2 = pos[ints[io[8] + q]]
-                p3 = pos[ints[io[9] + q]]
-                sel2 = bools[bo[2] + q]
-                ntie = bools[bo[3] + q]
-                c = floats[fo[5] + q] * scale
-                for k in range(K):
-                    t1 = -Sc[o, k]
-                    t2 = Sc[p2, k]
-                    tin = t2 if sel2 else t1
-                    if ntie:
-                        tin = t1 if t1 >= t2 else t2
-                    tb = tin + Sc[p3, k]
-                    if not (tb >= 0.0):
-                        tb = 0.0
-                    Kt[o, k] += tb * c
+        # inner ties: the u rows (kept <= 0) at offset 2m, then the l rows (kept >= 0) at 3m
+        _inner_ties(ints, floats, io[2], io[3], fo[2], 0, 2 * m, True, Sc, pos, scale, Kt)
+        _inner_ties(ints, floats, io[3], io[4], fo[3], m, 3 * m, False, Sc, pos, scale, Kt)
+        # edge ties: the a terms (min of the inner operand and the sender's row), then the
+        # b terms (hinge of their sum)
+        _edge_ties(ints, floats, bools, io[4], io[5], io[6], bo[0], bo[1], fo[4], True, Sc, pos, scale, Kt)
+        _edge_ties(ints, floats, bools, io[7], io[8], io[9], bo[2], bo[3], fo[5], False, Sc, pos, scale, Kt)
         for q in range(io[11] - io[10]):
             o = pos[ints[io[10] + q]]
             if o != dummy:

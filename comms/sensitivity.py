@@ -388,10 +388,9 @@ def uninformed_jacobian(
             for a in range(K - 1, -1, -1):
                 if a == K - 1:  # z_{K-1} = beta_K lam
                     np.multiply(lam, beta[K], out=Zb[0])
-                else:  # z_a = beta_{a+1} lam + P z_{a+1}
-                    prev = Zb[r - 1] if r > 0 else Zb[depth - 1]
+                else:  # z_a = beta_{a+1} lam + P z_{a+1} (at r = 0: Zb[-1], the previous block's last)
                     np.multiply(lam, beta[a + 1], out=Zb[r])
-                    _add_P_dot(P, prev, Zb[r])
+                    _add_P_dot(P, Zb[r - 1], Zb[r])
                 ab[r] = a
                 r += 1
                 if r == depth or a == 0:

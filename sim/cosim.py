@@ -608,15 +608,13 @@ class CoSimulation:
             else:
                 if obs:
                     emit(rec.Informed(t=t_end, informed=informed.copy()))
-        except Exception as exc:  # a Ctrl-C inside compiled code can surface as another error
+        except BaseException as exc:  # Ctrl-C, also when compiled code surfaced it as another error
             if not is_interrupt(exc):
                 raise
             if not obs:
+                if isinstance(exc, KeyboardInterrupt):
+                    raise
                 raise KeyboardInterrupt from exc
-            interrupted = True
-        except KeyboardInterrupt:
-            if not obs:
-                raise
             interrupted = True
             t_end = max(t_end, t_now)
             informed = np.asarray(world.informed_times <= t_end, dtype=bool)

@@ -6,11 +6,16 @@ import numpy as np
 import pytest
 
 
-def random_rates(rng: np.random.Generator, n: int, p: float, scale: float = 2.0) -> np.ndarray:
-    """Directed random graph with edge probability ``p`` and uniform(0, scale] rates."""
+def random_pattern(rng: np.random.Generator, n: int, p: float) -> np.ndarray:
+    """Directed random link pattern: each off-diagonal entry with probability ``p``."""
     A = rng.random((n, n)) < p
     np.fill_diagonal(A, False)
-    return A * rng.uniform(1e-3, scale, size=(n, n))
+    return A
+
+
+def random_rates(rng: np.random.Generator, n: int, p: float, scale: float = 2.0) -> np.ndarray:
+    """Directed random graph with edge probability ``p`` and uniform(0, scale] rates."""
+    return random_pattern(rng, n, p) * rng.uniform(1e-3, scale, size=(n, n))
 
 
 @pytest.fixture

@@ -168,13 +168,10 @@ class _Contract:
         except RhcastError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(EXIT_USAGE) from None
-        except KeyboardInterrupt:
-            typer.echo("interrupted", err=True)
-            raise typer.Exit(EXIT_INTERRUPTED) from None
         except (typer.Exit, typer.Abort):  # the command line's own exits pass through
             raise
-        except Exception as exc:
-            if not is_interrupt(exc):  # a Ctrl-C that surfaced as another error
+        except BaseException as exc:  # Ctrl-C, also when compiled code surfaced it as another error
+            if not is_interrupt(exc):
                 raise
             typer.echo("interrupted", err=True)
             raise typer.Exit(EXIT_INTERRUPTED) from None

@@ -16,6 +16,7 @@ import pytest
 from rhcast.control import RecedingHorizonController, Topology
 from rhcast.control._program import hop_mask
 from rhcast.errors import ConfigError
+from tests.conftest import random_pattern
 from tests.control import oracle
 
 #: 0 - 1 - 2 - 3 - 4 path plus the chord 0 - 2 (undirected)
@@ -251,8 +252,7 @@ def hop_mask_by_definition(n, rows, cols, hops, on):
 def test_hop_mask_is_the_hop_distance_along_the_given_edges(seed):
     rng = np.random.default_rng(seed)
     n = 7
-    A = rng.random((n, n)) < 0.35
-    np.fill_diagonal(A, False)
+    A = random_pattern(rng, n, 0.35)
     rows, cols = np.nonzero(A)
     on = rng.random(rows.size) < 0.7
     for hops in (1, 2, 3):

@@ -16,6 +16,7 @@ import scipy.sparse as sp
 
 from rhcast.control._validate import adjacency_pattern, check_state, check_time, entries, unreachable
 from rhcast.errors import ConfigError, InputError, PatternWarning
+from tests.conftest import random_pattern
 
 
 def test_entries_lists_the_first_five_then_counts_the_rest():
@@ -93,8 +94,7 @@ def test_weighted_adjacency_warns_once_with_the_weights_and_keeps_the_pattern():
 def test_unreachable_nodes_are_those_no_directed_path_reaches(seed):
     rng = np.random.default_rng(seed)
     n = 9
-    A = rng.random((n, n)) < 0.15
-    np.fill_diagonal(A, False)
+    A = random_pattern(rng, n, 0.15)
     rows, cols = np.nonzero(A)  # edge cols[e] -> rows[e]
     x = np.zeros(n, dtype=bool)
     x[rng.choice(n, size=2, replace=False)] = True
