@@ -84,7 +84,6 @@ def levels(u, lo, hi, grp, totals):
         free variables (strictly inside their bounds).
     """
     ng = totals.size
-    V = u.size
     s = hi - lo
     a = u - lo
     on = np.flatnonzero(s > 0)
@@ -131,9 +130,9 @@ def levels(u, lo, hi, grp, totals):
     fu = np.bincount(grp, weights=np.where(free, u, 0.0), minlength=ng)
     ok = nf > 0
     tau = np.where(ok, (fu - (totals - fixed)) / np.maximum(nf, 1.0), tau)
+    # the new level moves a free variable by rounding only, but keep it inside its box
     v = u - tau[grp]
-    y = np.where(free, v, y)
-    del V
+    y = np.minimum(np.maximum(np.where(free, v, y), lo), hi)
     return tau, y, free
 
 
@@ -241,7 +240,6 @@ def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_ite
     pb = _Problem(np.asarray(Jv, dtype=np.float64), np.asarray(off, dtype=np.float64), float(rho),
                   np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64),
                   np.asarray(grp, dtype=np.int64), np.asarray(totals, dtype=np.float64))
-    k = pb.k
     fixed = pb.at_rho | pb.at_zero
     z = np.where(pb.at_rho, rho, 0.0)
     D, F, g, y, free = pb.evaluate(z)
@@ -277,5 +275,4 @@ def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_ite
         else:
             break  # no ascent along the arc: the gap is at rounding level or the model is degenerate
         z, D, F, g, y, free = zn, Dn, Fn, gn, yn, fn
-    del k
     return None, it
