@@ -1,4 +1,9 @@
-"""The SCP subproblem for the default cost ``sum omega^2``, assembled directly and solved by Clarabel.
+"""The SCP subproblem for the default cost ``sum omega^2``: through its dual, or assembled for Clarabel.
+
+With ``receiver`` and ``sender`` budgets :func:`solve_qp` solves the subproblem through its
+dual (:mod:`rhcast.control._dual_qp`, a certified projected Newton method); with ``link``
+budgets, or when that solve does not certify, it assembles the QP below and hands it to
+Clarabel.
 
 With the quadratic cost every SCP subproblem (docs/controller.md, section 5) is a convex QP
 with linear constraints::
@@ -34,6 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from rhcast.comms import _jit
+from rhcast.control._dual_qp import solve_groups
 from rhcast.control.budget import Budget
 
 __all__ = ["solve_qp"]
@@ -76,6 +82,10 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
     ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
     off = np.asarray(offset, dtype=np.float64)
+    if bud.kind != "link" and act.size:
+        w = _solve_dual(bud, act, lb, ub, center, radius, jac, off, slack_weight)
+        if w is not None:
+            return bud.repair(w), "optimal"
     built = _assemble_compiled(bud, act, lb, ub, center, radius, jac, off, slack_weight)
     if built is None:
         built = _assemble(bud, act, lb, ub, center, radius, jac, off, slack_weight)
@@ -92,6 +102,24 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     w = np.zeros(E)
     w[act] = y[vact]
     return bud.repair(w), "optimal" if status == "Solved" else "optimal_inaccurate"
+
+
+def _solve_dual(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight) -> np.ndarray | None:
+    """The subproblem with ``receiver`` / ``sender`` budgets through its dual
+    (:mod:`rhcast.control._dual_qp`): the rates on the decision edges, or None when the
+    solve did not certify (the caller then uses Clarabel)."""
+    lo = np.maximum(lb, center - radius)[act]
+    hi = np.minimum(ub, center + radius)[act]
+    g = bud.cols if bud.kind == "sender" else bud.rows
+    nodes, grp = np.unique(g[act], return_inverse=True)
+    totals = bud.mu[nodes] if bud.total is None else bud.total[nodes]
+    y, _ = solve_groups(np.ascontiguousarray(jac[:, act], dtype=np.float64), off, float(slack_weight), lo, hi,
+                        grp.astype(np.int64), np.asarray(totals, dtype=np.float64))
+    if y is None:
+        return None
+    w = np.zeros(bud.n_edges)
+    w[act] = y
+    return w
 
 
 def _cones(n_eq: int, n_rows: int) -> list:

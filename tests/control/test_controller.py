@@ -132,6 +132,8 @@ def test_solver_failure_returns_auxiliary_law_and_fallback(monkeypatch, path):
     if path == "direct":
         import rhcast.control._qp as qp
 
+        # the dual solver does not certify, and Clarabel, which then gets the QP, fails
+        monkeypatch.setattr(qp, "solve_groups", lambda *a, **k: (None, 60))
         monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
     else:
         monkeypatch.setattr(ctrl._problem, "solve", boom)

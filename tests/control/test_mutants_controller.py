@@ -32,6 +32,8 @@ def _fail_solves(monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("injected failure")
 
+    # the dual solver does not certify, and Clarabel, which then gets the QP, fails
+    monkeypatch.setattr(qp, "solve_groups", lambda *a, **k: (None, 60))
     monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
 
 

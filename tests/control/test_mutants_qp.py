@@ -124,6 +124,7 @@ def test_solve_qp_reports_a_solver_failure_instead_of_raising(monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("injected")
 
+    monkeypatch.setattr(qp, "solve_groups", lambda *a, **k: (None, 60))  # Clarabel gets the QP
     monkeypatch.setattr(qp.clarabel, "DefaultSolver", boom)
     w, status = solve_qp(bud, center, 0.5, jac, offset, 10.0)
     assert w is None and status == "solver error: injected"
@@ -138,6 +139,7 @@ def test_solve_qp_rejects_an_unfinished_solve_and_reports_an_inaccurate_one(monk
     center = bud.even_split()
     jac, offset = np.ones((1, bud.n_edges)), np.array([-1.0])  # a row that binds: the solve takes iterations
     default = qp._settings
+    monkeypatch.setattr(qp, "solve_groups", lambda *a, **k: (None, 60))  # Clarabel gets the QP
 
     def one_iteration():
         s = default()

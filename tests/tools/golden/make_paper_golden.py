@@ -5,8 +5,10 @@ paper`` ran on the sweep machinery), with the paper code of that commit, and reg
 current code when the controller's SCP iterates changed (the speed work: one exact Jacobian per
 step, Broyden updates, a direct Clarabel QP; later the exact Jacobian's contraction summed over
 ``a`` first, which moves the exact predictor's SCP iterates within its stopping tolerance: the
-15-node CTMC numbers by at most 2.6e-4 relative, the statuses not at all), which changes the
-decisions and so the trials::
+15-node CTMC numbers by at most 2.6e-4 relative, the statuses not at all; later the dual solver
+of the receiver/sender subproblems, whose solutions differ from Clarabel's within its tolerance,
+~1e-6, which over a closed loop changes some transmissions), which changes the decisions and so
+the trials::
 
     .venv/bin/python tests/tools/golden/make_paper_golden.py
 
