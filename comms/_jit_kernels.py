@@ -1416,3 +1416,499 @@ def jac_accumulate(U, rows, Z, tbits, G, H0):
                 continue
             for i in range(k):
                 H0[s, i] += w * Z[r, s, i]
+
+
+@_njit
+def _qp_before(t, a, b):
+    """Event ``a`` sorts before event ``b``: by time, ties by position (``np.lexsort`` is
+    stable and the positions are the numpy code's event order)."""
+    return t[a] < t[b] or (t[a] == t[b] and a < b)
+
+
+@_njit
+def _qp_sort_group(t, perm, tmp, lo, hi):
+    """Sort ``perm[lo:hi]`` by :func:`_qp_before`: one group's events in the order of
+    ``np.lexsort((t, group))``.
+
+    The order is total, so the result does not depend on where ``perm`` starts: it starts
+    from the previous evaluation's order, which is nearly sorted after a short step, and an
+    insertion sort finishes it in a few moves. A start far from sorted (more than a few moves
+    per event) is finished by a bottom-up merge sort instead.
+    """
+    n = hi - lo
+    budget = 4 * n + 16
+    moves = 0
+    for i in range(lo + 1, hi):
+        e = perm[i]
+        j = i - 1
+        while j >= lo and _qp_before(t, e, perm[j]):
+            perm[j + 1] = perm[j]
+            j -= 1
+            moves += 1
+        perm[j + 1] = e
+        if moves > budget:
+            break
+    if moves <= budget:
+        return
+    width = 1
+    in_tmp = False
+    while width < n:
+        src = tmp if in_tmp else perm
+        dst = perm if in_tmp else tmp
+        for s0 in range(lo, hi, 2 * width):
+            mid = s0 + width if s0 + width < hi else hi
+            s1 = s0 + 2 * width if s0 + 2 * width < hi else hi
+            i = s0
+            j = mid
+            o = s0
+            while i < mid and j < s1:
+                if _qp_before(t, src[j], src[i]):
+                    dst[o] = src[j]
+                    j += 1
+                else:
+                    dst[o] = src[i]
+                    i += 1
+                o += 1
+            while i < mid:
+                dst[o] = src[i]
+                i += 1
+                o += 1
+            while j < s1:
+                dst[o] = src[j]
+                j += 1
+                o += 1
+        in_tmp = not in_tmp
+        width *= 2
+    if in_tmp:
+        for i in range(lo, hi):
+            perm[i] = tmp[i]
+
+
+@_njit
+def _qp_evaluate(z, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
+                 need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, y, free, g):
+    """``_Problem.evaluate`` of ``control._dual_qp`` at ``z`` with ``levels`` inlined: fills
+    ``u``, ``tau``, ``y``, ``free``, ``g`` and returns ``(D, F)``, in the numpy code's order."""
+    k = z.size
+    # u = -A^T z / 2: each variable's entries in row order
+    for v in range(V):
+        acc = 0.0
+        for p in range(vptr[v], vptr[v + 1]):
+            acc += ex[p] * z[er[p]]
+        u[v] = acc * -0.5
+    # levels: every group's events (enter at a - s, leave at a; those of the variables with
+    # s > 0, enters then leaves, each in variable order) sorted by time, stably; nfree counts
+    # from 0 in each group (each group's +-1 sum to 0), but lost/cum run over all groups
+    cum = 0.0
+    for gi in range(ng):
+        m = gon_ptr[gi + 1] - gon_ptr[gi]
+        base = 2 * gon_ptr[gi]
+        tau[gi] = 0.0
+        if m == 0:
+            continue
+        for i in range(m):
+            w = on_var[gon_ptr[gi] + i]
+            av = u[w] - lo[w]
+            ev_t[base + i] = av - s[w]
+            ev_t[base + m + i] = av
+        _qp_sort_group(ev_t, perm, tmp, base, base + 2 * m)
+        nd = need[gi]
+        sp = span[gi]
+        nfree = 0.0
+        cum_start = 0.0
+        t_prev = 0.0
+        val_prev = 0.0
+        nfree_prev = 0.0
+        found = False
+        for j in range(2 * m):
+            e = perm[base + j]
+            te = ev_t[e]
+            if j == 0:
+                cum = cum + 0.0
+                cum_start = cum
+            else:
+                cum = cum + nfree * (te - t_prev)
+            nfree_prev = nfree
+            nfree = nfree + (1.0 if e - base < m else -1.0)
+            val = sp - (cum - cum_start)
+            if not found and val <= nd:
+                found = True
+                if j == 0:
+                    tau[gi] = te
+                else:
+                    tau[gi] = t_prev + (val_prev - nd) / (nfree_prev if nfree_prev > 1.0 else 1.0)
+            t_prev = te
+            val_prev = val
+        if not found:
+            tau[gi] = t_prev  # every value above the need: the group's last event
+    # the projection, then the exact level from the free variables (sums in variable order)
+    for v in range(V):
+        x = u[v] - tau[grp[v]]
+        free[v] = x > lo[v] and x < hi[v]
+        x = x if x > lo[v] else lo[v]
+        y[v] = x if x < hi[v] else hi[v]
+    for gi in range(ng):
+        nf = 0.0
+        fixed = 0.0
+        fu = 0.0
+        for q in range(gvptr[gi], gvptr[gi + 1]):
+            v = gvar[q]
+            if free[v]:
+                nf += 1.0
+                fu += u[v]
+            else:
+                fixed += y[v]
+        if nf > 0:
+            tau[gi] = (fu - (totals[gi] - fixed)) / (nf if nf > 1.0 else 1.0)
+    for v in range(V):  # the new level moves a free variable by rounding only: clip again
+        x = u[v] - tau[grp[v]] if free[v] else y[v]
+        x = x if x > lo[v] else lo[v]
+        y[v] = x if x < hi[v] else hi[v]
+    # g = A y + o: each row's entries in variable order
+    for r in range(k):
+        acc = 0.0
+        for p in range(rptr[r], rptr[r + 1]):
+            acc += rx[p] * y[rv[p]]
+        g[r] = acc + off[r]
+    yy = 0.0
+    for v in range(V):
+        yy += y[v] * y[v]
+    zg = 0.0
+    gp = 0.0
+    for r in range(k):
+        zg += z[r] * g[r]
+        gp += g[r] if g[r] > 0.0 else 0.0
+    return yy + zg, yy + rho * gp
+
+
+@_njit
+def _qp_newton_matrix(free, pos, nfr, V, ng, vptr, er, ex, grp, slot, sup_ptr, sup_row, S, cnt, lst, M1, M2, A):
+    """The free block of ``_Problem.hessian`` (``M1 - M2`` at the rows ``r`` with
+    ``pos[r] >= 0``) into the upper triangle of ``A[:nfr, :nfr]``; returns the largest
+    absolute diagonal entry.
+
+    ``M1`` adds ``ex_a ex_b`` over free variables in ascending order, ``M2`` adds
+    ``S[g, r1] S[g, r2] / max(cnt_g, 1)`` over groups in ascending order: the terms numpy adds
+    for non-free variables, zero sums ``S`` or groups without free variables are signed
+    zeros, which leave a sum unchanged, so they are skipped.
+    """
+    for i in range(nfr):
+        for j in range(i, nfr):
+            M1[i, j] = 0.0
+            M2[i, j] = 0.0
+    for q in range(sup_ptr[ng]):
+        S[q] = 0.0
+    for gi in range(ng):
+        cnt[gi] = 0.0
+    for v in range(V):
+        if not free[v]:
+            continue
+        cnt[grp[v]] += 1.0
+        p0 = vptr[v]
+        p1 = vptr[v + 1]
+        for a in range(p0, p1):
+            ia = pos[er[a]]
+            if ia < 0:
+                continue
+            S[slot[a]] += ex[a]
+            xa = ex[a]
+            for b in range(a, p1):
+                ib = pos[er[b]]
+                if ib >= 0:
+                    M1[ia, ib] += xa * ex[b]
+    for gi in range(ng):
+        c = cnt[gi]
+        if c == 0.0:
+            continue
+        c = c if c > 1.0 else 1.0
+        nl = 0
+        for q in range(sup_ptr[gi], sup_ptr[gi + 1]):
+            if pos[sup_row[q]] >= 0 and S[q] != 0.0:
+                lst[nl] = q
+                nl += 1
+        for i in range(nl):
+            qa = lst[i]
+            ia = pos[sup_row[qa]]
+            sa = S[qa]
+            for j in range(i, nl):
+                qb = lst[j]
+                M2[ia, pos[sup_row[qb]]] += (sa * S[qb]) / c
+    dmax = 0.0
+    for i in range(nfr):
+        for j in range(i, nfr):
+            A[i, j] = M1[i, j] - M2[i, j]
+        dd = abs(A[i, i])
+        if dd > dmax:
+            dmax = dd
+    return dmax
+
+
+@_njit
+def _qp_cholesky_solve(A, n, b, x):
+    """``x = A^-1 b`` for the ``n x n`` matrix whose upper triangle ``A`` holds (overwritten by
+    ``L^T``), as ``control._dual_qp._cholesky_solve``: right-looking, the same subtraction per
+    entry and step, column-oriented solves. Returns False if a pivot is not > 0."""
+    for i in range(n):
+        x[i] = b[i]
+    for j in range(n):
+        piv = A[j, j]
+        if not piv > 0.0:
+            return False
+        d = math.sqrt(piv)
+        A[j, j] = d
+        for a in range(j + 1, n):
+            A[j, a] = A[j, a] / d
+        for c in range(j + 1, n):
+            lc = A[j, c]
+            for a in range(c, n):
+                A[c, a] = A[c, a] - A[j, a] * lc
+    for j in range(n):  # L w = b
+        x[j] = x[j] / A[j, j]
+        xj = x[j]
+        for a in range(j + 1, n):
+            x[a] = x[a] - A[j, a] * xj
+    for j in range(n - 1, -1, -1):  # L^T x = w
+        x[j] = x[j] / A[j, j]
+        xj = x[j]
+        for i in range(j):
+            x[i] = x[i] - A[i, j] * xj
+    return True
+
+
+@_njit
+def _qp_setup(Jv, off, rho, lo, hi, grp, totals):
+    """``_Problem.__init__`` of ``control._dual_qp``: the entries of A by variable and by row,
+    the fixed rows and the starting multipliers, the groups' variables, events and box sums,
+    and each group's support (the rows its variables touch) with every entry's slot in it."""
+    k = Jv.shape[0]
+    V = Jv.shape[1]
+    ng = totals.size
+    # the entries of A by row (variables ascending), then by variable (rows ascending): a
+    # vectorised count, a branch-free compaction of the positions, a counting sort
+    rptr = np.zeros(k + 1, dtype=np.int64)
+    for r in range(k):
+        c = 0
+        for v in range(V):
+            c += Jv[r, v] != 0.0
+        rptr[r + 1] = rptr[r] + c
+    nnz = rptr[k]
+    rv = np.empty(nnz + 1, dtype=np.int64)
+    o = 0
+    for r in range(k):
+        for v in range(V):
+            rv[o] = v
+            o += Jv[r, v] != 0.0
+    rv = rv[:nnz]
+    rx = np.empty(nnz)
+    vptr = np.zeros(V + 1, dtype=np.int64)
+    for r in range(k):
+        for p in range(rptr[r], rptr[r + 1]):
+            rx[p] = Jv[r, rv[p]]
+            vptr[rv[p] + 1] += 1
+    for v in range(V):
+        vptr[v + 1] += vptr[v]
+    er = np.empty(nnz, dtype=np.int64)
+    ex = np.empty(nnz)
+    fill = vptr[:V].copy()
+    for r in range(k):
+        for p in range(rptr[r], rptr[r + 1]):
+            v = rv[p]
+            er[fill[v]] = r
+            ex[fill[v]] = rx[p]
+            fill[v] += 1
+    # rows fixed by their range over the box
+    fixed = np.empty(k, dtype=np.bool_)
+    z = np.empty(k)
+    for r in range(k):
+        up = 0.0
+        down = 0.0
+        for p in range(rptr[r], rptr[r + 1]):
+            v = rv[p]
+            x = rx[p]
+            if x > 0:
+                up += x * hi[v]
+                down += x * lo[v]
+            else:
+                up += x * lo[v]
+                down += x * hi[v]
+        at_rho = off[r] + down >= 0.0
+        fixed[r] = at_rho or off[r] + up <= 0.0
+        z[r] = rho if at_rho else 0.0
+    # groups: their variables, those with room (s > 0), the box sums
+    s = np.empty(V)
+    gvptr = np.zeros(ng + 1, dtype=np.int64)
+    gon_ptr = np.zeros(ng + 1, dtype=np.int64)
+    for v in range(V):
+        s[v] = hi[v] - lo[v]
+        gvptr[grp[v] + 1] += 1
+        if s[v] > 0:
+            gon_ptr[grp[v] + 1] += 1
+    for gi in range(ng):
+        gvptr[gi + 1] += gvptr[gi]
+        gon_ptr[gi + 1] += gon_ptr[gi]
+    gvar = np.empty(V, dtype=np.int64)
+    on_var = np.empty(gon_ptr[ng], dtype=np.int64)
+    gfill = gvptr[:ng].copy()
+    ofill = gon_ptr[:ng].copy()
+    for v in range(V):
+        gvar[gfill[grp[v]]] = v
+        gfill[grp[v]] += 1
+        if s[v] > 0:
+            on_var[ofill[grp[v]]] = v
+            ofill[grp[v]] += 1
+    need = np.empty(ng)
+    span = np.empty(ng)
+    sum_lo = np.zeros(ng)
+    span_acc = np.zeros(ng)
+    for v in range(V):
+        sum_lo[grp[v]] += lo[v]
+        span_acc[grp[v]] += s[v]
+    for gi in range(ng):
+        need[gi] = totals[gi] - sum_lo[gi]
+        span[gi] = span_acc[gi]
+    # each group's support (the rows its variables touch, ascending) and every entry's slot in it
+    mark = np.full(k, -1, dtype=np.int64)
+    sup_ptr = np.zeros(ng + 1, dtype=np.int64)
+    for gi in range(ng):
+        for q in range(gvptr[gi], gvptr[gi + 1]):
+            v = gvar[q]
+            for p in range(vptr[v], vptr[v + 1]):
+                if mark[er[p]] != gi:
+                    mark[er[p]] = gi
+                    sup_ptr[gi + 1] += 1
+    for gi in range(ng):
+        sup_ptr[gi + 1] += sup_ptr[gi]
+    sup_row = np.empty(sup_ptr[ng], dtype=np.int64)
+    slot = np.empty(nnz, dtype=np.int64)
+    row_slot = np.empty(k, dtype=np.int64)
+    mark[:] = -1
+    for gi in range(ng):
+        for q in range(gvptr[gi], gvptr[gi + 1]):
+            v = gvar[q]
+            for p in range(vptr[v], vptr[v + 1]):
+                mark[er[p]] = gi
+        o = sup_ptr[gi]
+        for r in range(k):
+            if mark[r] == gi:
+                sup_row[o] = r
+                row_slot[r] = o
+                o += 1
+        for q in range(gvptr[gi], gvptr[gi + 1]):
+            v = gvar[q]
+            for p in range(vptr[v], vptr[v + 1]):
+                slot[p] = row_slot[er[p]]
+    return (vptr, er, ex, rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span, sup_ptr, sup_row,
+            slot)
+
+
+@_njit
+def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvings):
+    """``control._dual_qp.solve_groups`` (set-up, projected Newton and arc search) in its
+    operations and order.
+
+    Returns ``(ok, y, iterations)``: ``ok`` False where the numpy code returns ``None``.
+    """
+    k = Jv.shape[0]
+    V = Jv.shape[1]
+    ng = totals.size
+    (vptr, er, ex, rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span, sup_ptr, sup_row,
+     slot) = _qp_setup(Jv, off, rho, lo, hi, grp, totals)
+    # work arrays (two evaluation states: the iterate and the trial point)
+    nev = 2 * gon_ptr[ng]
+    ev_t = np.empty(nev)
+    perm = np.arange(nev)  # any start: the sort's order is total (see _qp_sort_group)
+    tmp = np.empty(nev, dtype=np.int64)
+    u = np.empty(V)
+    tau = np.empty(ng)
+    y = np.empty(V)
+    free = np.empty(V, dtype=np.bool_)
+    g = np.empty(k)
+    yn = np.empty(V)
+    fn = np.empty(V, dtype=np.bool_)
+    gn = np.empty(k)
+    zn = np.empty(k)
+    d = np.empty(k)
+    held = np.empty(k, dtype=np.bool_)
+    pos = np.empty(k, dtype=np.int64)
+    fr = np.empty(k, dtype=np.int64)
+    rhs = np.empty(k)
+    sol = np.empty(k)
+    S = np.empty(sup_ptr[ng])
+    cnt = np.empty(ng)
+    lst = np.empty(k, dtype=np.int64)
+    M1 = np.empty((k, k))
+    M2 = np.empty((k, k))
+    A = np.empty((k, k))
+
+    D, F = _qp_evaluate(z, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
+                        need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, y, free, g)
+    it = 0
+    while True:
+        if F - D <= tol * (1.0 + abs(F)):
+            return True, y.copy(), it
+        if it == max_iter:
+            break
+        ss = 0.0
+        for r in range(k):
+            x = z[r] + g[r]
+            x = x if x > 0.0 else 0.0
+            x = x if x < rho else rho
+            st = 0.0 if fixed[r] else x - z[r]
+            ss += st * st
+        res = math.sqrt(ss)
+        e1 = 1e-9 * rho
+        eps = res if res < e1 else e1
+        nfr = 0
+        for r in range(k):
+            h = fixed[r] or (z[r] <= eps and g[r] < 0.0) or (z[r] >= rho - eps and g[r] > 0.0)
+            held[r] = h
+            d[r] = g[r] if (h and not fixed[r]) else 0.0
+            if h:
+                pos[r] = -1
+            else:
+                pos[r] = nfr
+                fr[nfr] = r
+                nfr += 1
+        if nfr > 0:
+            dmax = _qp_newton_matrix(free, pos, nfr, V, ng, vptr, er, ex, grp, slot, sup_ptr, sup_row, S, cnt,
+                                     lst, M1, M2, A)
+            r1 = 1e-12 * (1.0 + dmax)
+            r2 = reg * res
+            lm = r2 if r2 > r1 else r1
+            for i in range(nfr):
+                A[i, i] += lm
+                rhs[i] = g[fr[i]]
+            if _qp_cholesky_solve(A, nfr, rhs, sol):
+                for i in range(nfr):
+                    d[fr[i]] = 2.0 * sol[i]
+            else:
+                for i in range(nfr):
+                    d[fr[i]] = g[fr[i]]
+        a = 1.0
+        accepted = False
+        for _ in range(halvings):
+            for r in range(k):
+                x = z[r] + a * d[r]
+                x = x if x > 0.0 else 0.0
+                zn[r] = x if x < rho else rho
+            Dn, Fn = _qp_evaluate(zn, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar,
+                                  totals, need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, yn, fn, gn)
+            if Fn - Dn <= tol * (1.0 + abs(Fn)):  # a trial point that certifies itself
+                return True, yn.copy(), it + 1
+            ascent = 0.0
+            for r in range(k):
+                ascent += g[r] * (zn[r] - z[r])
+            if Dn >= D + armijo * ascent:
+                accepted = True
+                break
+            a *= 0.5
+        if not accepted:
+            break  # no ascent along the arc
+        z, zn = zn, z
+        y, yn = yn, y
+        free, fn = fn, free
+        g, gn = gn, g
+        D = Dn
+        F = Fn
+        it += 1
+    return False, y.copy(), it

@@ -49,6 +49,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from rhcast.comms import _jit
+from rhcast.errors import InputError
+
 __all__ = ["solve_groups", "levels", "TOL", "MAX_ITER"]
 
 #: Relative duality gap at which a solve is certified optimal.
@@ -223,8 +226,26 @@ def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
     return x
 
 
+def _check_shapes(Jv, off, lo, hi, grp, totals) -> None:
+    """The shapes :func:`solve_groups` needs (the compiled kernel does not check its indices)."""
+    if Jv.ndim != 2:
+        raise InputError(f"Jv must be a (k, V) array; got shape {Jv.shape}")
+    k, V = Jv.shape
+    for name, arr, n in (("off", off, k), ("lo", lo, V), ("hi", hi, V), ("grp", grp, V)):
+        if arr.shape != (n,):
+            raise InputError(f"{name} must have shape ({n},) to match Jv {Jv.shape}; got {arr.shape}")
+    if totals.ndim != 1:
+        raise InputError(f"totals must be a 1-d array, one entry per budget row; got shape {totals.shape}")
+    if V and (grp.min() < 0 or grp.max() >= totals.size):
+        raise InputError(f"grp must hold budget rows 0 .. {totals.size - 1}; got values in "
+                         f"[{grp.min()}, {grp.max()}]")
+
+
 def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_iter: int = MAX_ITER):
     """Solve one subproblem (module docstring) in the variables ``y``.
+
+    Runs the compiled kernel ``qp_dual`` when the kernels are on (the same numbers, see the
+    module docstring), else :func:`_solve_groups_numpy`.
 
     Args:
         Jv: ``(k, V)`` linearised rows; ``off``: ``(k,)`` their offsets.
@@ -237,6 +258,23 @@ def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_ite
     Returns:
         ``(y, iterations)``; ``y`` is None when the gap did not close within ``max_iter``.
     """
+    Jv = np.ascontiguousarray(Jv, dtype=np.float64)
+    off = np.ascontiguousarray(off, dtype=np.float64)
+    lo = np.ascontiguousarray(lo, dtype=np.float64)
+    hi = np.ascontiguousarray(hi, dtype=np.float64)
+    grp = np.ascontiguousarray(grp, dtype=np.int64)
+    totals = np.ascontiguousarray(totals, dtype=np.float64)
+    _check_shapes(Jv, off, lo, hi, grp, totals)
+    kern = _jit.kernel("qp_dual")
+    if kern is not None:
+        ok, y, it = kern(Jv, off, float(rho), lo, hi, grp, totals, float(tol), int(max_iter), REG, ARMIJO,
+                         HALVINGS)
+        return (y if ok else None), int(it)
+    return _solve_groups_numpy(Jv, off, rho, lo, hi, grp, totals, tol=tol, max_iter=max_iter)
+
+
+def _solve_groups_numpy(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_iter: int = MAX_ITER):
+    """:func:`solve_groups` in numpy: the reference of the compiled kernel and its fallback."""
     pb = _Problem(np.asarray(Jv, dtype=np.float64), np.asarray(off, dtype=np.float64), float(rho),
                   np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64),
                   np.asarray(grp, dtype=np.int64), np.asarray(totals, dtype=np.float64))
