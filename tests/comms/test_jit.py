@@ -478,7 +478,7 @@ def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
 #: from the call sites in comms/, control/ and sim/).
 KERNEL_NAMES = ("stage_record", "packed_dep", "pair_state", "pairs_blocked", "moved_beyond", "min_disc_gap",
                 "arrival_velocity", "closure_rhs_codes", "formation_parts", "formation_system",
-                "transmit_edges", "settle_begin", "project_first", "qp_assemble", "rk4_tangent_step",
+                "transmit_edges", "settle_begin", "project_first", "qp_assemble", "qp_dual", "rk4_tangent_step",
                 "jac_accumulate")
 
 
@@ -566,3 +566,254 @@ def test_compiled_rk4_takes_any_integer_and_float_arrays():
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(_jit.closure_rk4(y0, 3, rows, cols, None, 0.05, 4),
                                   _jit.closure_rk4(y0, 3, rows, cols, np.ones(2), 0.05, 4))
+
+
+# ---------------------------------------------------------------- the dual QP solver's kernel
+
+#: Shapes of the random dual-QP instances; each instance has one of them for sure and the
+#: others (except ``k0``) at random.
+DUAL_SHAPES = ("k0", "fixed_rows", "singletons", "flat", "edge_totals", "big_rho", "ties", "few_iter",
+               "big_groups")
+
+
+def _dual_case(rng, shape):
+    """A random ``solve_groups`` instance ``(args, max_iter)`` with the shape ``shape``.
+
+    Rows are linearised-constraint-like (mostly negative entries, offsets that put the zero
+    of most rows inside their range over the box). ``ties`` makes breakpoints coincide at
+    every multiplier: variables of one group with the same column and box (both events
+    tie), with the same column and a box that starts where the other's ends (a leave ties
+    with an enter), and variables without entries (``u = -0``) on quarter-grid boxes.
+    ``big_groups`` has groups of 20-80 variables (more events than the insertion sort
+    finishes, so the merge sort runs).
+    """
+    on = {f: f == shape or (f != "k0" and rng.random() < 0.25) for f in DUAL_SHAPES}
+    ng = int(rng.integers(1, 4 if on["big_groups"] else 7))
+    if on["singletons"]:
+        sizes = np.ones(ng, dtype=np.int64)
+    else:
+        sizes = rng.integers(20, 81, ng) if on["big_groups"] else rng.integers(1, 7, ng)
+    grp = rng.permutation(np.repeat(np.arange(ng), sizes))
+    V = grp.size
+    k = 0 if on["k0"] else int(rng.integers(1, 10))
+    Jv = np.where(rng.random((k, V)) < rng.uniform(0.1, 1.0), rng.uniform(-1.0, 0.25, (k, V)), 0.0)
+    if k:
+        Jv[np.arange(k), rng.integers(0, V, k)] = -rng.uniform(0.1, 1.0, k)  # every row has an entry
+    lo = rng.uniform(0.0, 0.5, V)
+    hi = lo + rng.uniform(0.0, 1.5, V)
+    if on["flat"]:  # lo == hi, and one whole group without room (no events)
+        flat = (rng.random(V) < 0.4) | (grp == rng.integers(ng))
+        hi[flat] = lo[flat]
+    if on["ties"]:
+        lo = np.round(lo * 4) / 4
+        hi = lo + np.round((hi - lo) * 4) / 4
+        for _ in range(int(rng.integers(1, 4))):
+            members = np.flatnonzero(grp == rng.integers(ng))
+            if members.size < 2:
+                continue
+            i, j = rng.choice(members, 2, replace=False)
+            Jv[:, j] = Jv[:, i]
+            if rng.random() < 0.5:
+                lo[j], hi[j] = lo[i], hi[i]
+            else:
+                lo[j], hi[j] = hi[i], 2 * hi[i] - lo[i]
+        Jv[:, rng.random(V) < 0.2] = 0.0
+    slo = np.bincount(grp, weights=lo, minlength=ng)
+    shi = np.bincount(grp, weights=hi, minlength=ng)
+    frac = rng.choice([0.0, 1.0, 0.5], ng) if on["edge_totals"] else rng.uniform(0.0, 1.0, ng)
+    totals = np.where(frac == 0.0, slo, np.where(frac == 1.0, shi, slo + frac * (shi - slo)))
+    half = 0.5 * (np.abs(Jv) @ (hi - lo))
+    off = -(Jv @ (0.5 * (lo + hi))) + rng.uniform(-1.0, 1.0, k) * half
+    if on["fixed_rows"] and k:  # rows whose sign is the same over the whole box (z = rho or 0)
+        big = rng.random(k) < 0.5
+        reach = np.abs(Jv[big]) @ hi + rng.uniform(0.0, 1.0, int(big.sum()))
+        off[big] = np.where(rng.random(int(big.sum())) < 0.5, -1.0, 1.0) * reach
+        for r in np.flatnonzero(rng.random(k) < 0.3):  # one entry, the row's value 0 at an end of its range
+            v = int(rng.integers(V))
+            Jv[r] = 0.0
+            Jv[r, v] = -rng.uniform(0.1, 1.0)
+            off[r] = -Jv[r, v] * (hi[v] if rng.random() < 0.5 else lo[v])
+    rho = 1e4 if on["big_rho"] else float(rng.choice([1.0, 10.0, 1e3]))
+    max_iter = int(rng.integers(0, 3)) if on["few_iter"] else 60
+    return (Jv, off, rho, lo, hi, grp, totals), max_iter
+
+
+def _budget_case(rng, kind):
+    """A ``solve_groups`` instance shaped like the controller's: the active edges of a random
+    budget (capped or not) in the trust box around its even split, the receiver or sender
+    rows as groups, a sparse non-positive Jacobian, offsets in [-0.5, 1.5], rho = 1e3."""
+    from rhcast.control.budget import Budget
+
+    while True:
+        n = int(rng.integers(3, 30))
+        A = rng.random((n, n)) < rng.uniform(0.1, 0.5)
+        np.fill_diagonal(A, False)
+        A[1, 0] = True
+        bud = Budget.build(A.astype(float), mu=float(rng.uniform(0.5, 3.0)), kind=kind,
+                           omega_min=float(rng.choice([0.0, 0.01])))
+        if rng.random() < 0.5:
+            caps = np.where(rng.random(bud.n_edges) < 0.3, 0.0, rng.uniform(0.1, 2.0, bud.n_edges))
+            bud = bud.capped(caps)
+        act = np.flatnonzero(bud.active)
+        if act.size:
+            break
+    E = bud.n_edges
+    center = bud.even_split()
+    radius = float(rng.uniform(0.05, 2.0))
+    lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
+    ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
+    lo = np.maximum(lb, center - radius)[act]
+    hi = np.minimum(ub, center + radius)[act]
+    nodes, grp = np.unique((bud.cols if kind == "sender" else bud.rows)[act], return_inverse=True)
+    totals = (bud.mu if bud.total is None else bud.total)[nodes]
+    k = int(rng.integers(1, n + 1))
+    jac = np.where(rng.random((k, E)) < rng.uniform(0.02, 0.2), -rng.uniform(0.0, 1.0, (k, E)), 0.0)
+    return (jac[:, act], rng.uniform(-0.5, 1.5, k), 1e3, lo, hi, grp, totals)
+
+
+def _dual_both(args, **kw):
+    """``solve_groups`` with the kernel and on the numpy path: ``((y, it), (y, it))``."""
+    from rhcast.control._dual_qp import solve_groups
+
+    assert _jit.kernel("qp_dual") is not None
+    fast = solve_groups(*args, **kw)
+    _jit.use_jit(False)
+    try:
+        slow = solve_groups(*args, **kw)
+    finally:
+        _jit.use_jit(True)
+    return fast, slow
+
+
+def _assert_same_solve(fast, slow):
+    (y1, it1), (y0, it0) = fast, slow
+    assert it1 == it0
+    assert (y1 is None) == (y0 is None)
+    if y0 is not None:
+        np.testing.assert_array_equal(y1, y0)
+
+
+def test_dual_qp_kernel_equals_the_numpy_solver_on_every_shape():
+    # ~40 instances of every shape: the same iterations, outcome and y bit for bit. Every
+    # success after the first step is a trial point of the arc search that certified itself
+    # (the loop's own check at the top repeats a check that point already failed)
+    rng = np.random.default_rng(21)
+    outcomes = {"none_at_max_iter": 0, "solved_at_0": 0, "solved_later": 0}
+    for trial in range(40 * len(DUAL_SHAPES)):
+        args, max_iter = _dual_case(rng, DUAL_SHAPES[trial % len(DUAL_SHAPES)])
+        fast, slow = _dual_both(args, max_iter=max_iter)
+        _assert_same_solve(fast, slow)
+        y, it = slow
+        key = "none_at_max_iter" if y is None else ("solved_at_0" if it == 0 else "solved_later")
+        outcomes[key] += 1
+    assert all(v >= 20 for v in outcomes.values()), outcomes
+
+
+def test_dual_qp_kernel_equals_the_numpy_solver_where_the_arc_search_gives_up(monkeypatch):
+    # with at most 0, 1 or 2 halvings (the module constant both paths read) many arc
+    # searches find no ascent: None before max_iter, in both paths alike
+    from rhcast.control import _dual_qp
+
+    rng = np.random.default_rng(22)
+    gave_up = 0
+    for trial in range(90):
+        monkeypatch.setattr(_dual_qp, "HALVINGS", trial % 3)
+        args, _ = _dual_case(rng, DUAL_SHAPES[1 + trial % (len(DUAL_SHAPES) - 2)])
+        fast, slow = _dual_both(args)
+        _assert_same_solve(fast, slow)
+        gave_up += slow[0] is None and slow[1] < _dual_qp.MAX_ITER
+    assert gave_up >= 20
+
+
+def test_dual_qp_kernel_equals_the_numpy_solver_where_the_cholesky_fails(monkeypatch):
+    # a row constant over a budget row has A Pi A^T = 0 there; with a large constant its
+    # rounded M1 - M2 can be negative by more than the regularisation near the solution, so
+    # the factorisation fails and the step falls back to the gradient (counted on the numpy
+    # path through a wrapper of its Cholesky)
+    from rhcast.control import _dual_qp
+
+    failed = []
+    real = _dual_qp._cholesky_solve
+
+    def counting(A, b):
+        x = real(A, b)
+        failed.append(x is None)
+        return x
+
+    monkeypatch.setattr(_dual_qp, "_cholesky_solve", counting)
+    rng = np.random.default_rng(23)
+    for trial in range(80):
+        V = int(rng.integers(3, 12))
+        c = -rng.uniform(10.0, 100.0)
+        k = int(rng.integers(1, 4))
+        Jv = np.vstack([np.full(V, c), rng.uniform(-1.0, 0.0, (k - 1, V))])
+        totals = np.array([0.5 * V])
+        off = np.concatenate([[-c * totals[0] + rng.choice([1e-12, 1e-9, 1e-7])], rng.uniform(-0.5, 0.5, k - 1)])
+        args = (Jv, off, 1e3, np.zeros(V), np.ones(V), np.zeros(V, dtype=np.int64), totals)
+        _assert_same_solve(*_dual_both(args, tol=[0.0, 1e-10][trial % 2]))
+    assert sum(failed) >= 20 and not all(failed)
+
+
+@pytest.mark.parametrize("kind", ["receiver", "sender"])
+def test_dual_qp_kernel_equals_the_numpy_solver_on_controller_subproblems(kind):
+    # the shapes the controller hands over: budgets from Budget.build on random graphs (most
+    # rows of such instances are fixed by their range over the box: some 40 % need steps)
+    rng = np.random.default_rng({"receiver": 24, "sender": 25}[kind])
+    solved = 0
+    for _ in range(250):
+        fast, slow = _dual_both(_budget_case(rng, kind))
+        _assert_same_solve(fast, slow)
+        solved += slow[0] is not None and slow[1] > 0
+    assert solved >= 60
+
+
+def test_dual_qp_kernel_solutions_are_optimal():
+    # against Clarabel through cvxpy at tight tolerances: the objective within 1e-8
+    # (relative), the box exactly and the budget rows to rounding
+    import cvxpy as cp
+
+    from rhcast.control._dual_qp import solve_groups
+
+    rng = np.random.default_rng(26)
+    stepped = 0
+    for trial in range(30):
+        if trial % 3 == 2:
+            args, _ = _dual_case(rng, DUAL_SHAPES[1 + trial % (len(DUAL_SHAPES) - 1)])
+        else:
+            args = _budget_case(rng, ["receiver", "sender"][trial % 2])
+        Jv, off, rho, lo, hi, grp, totals = args
+        y, it = solve_groups(*args)
+        assert y is not None
+        stepped += it > 0
+
+        def F(w):
+            return float(w @ w + rho * np.maximum(Jv @ w + off, 0.0).sum())
+
+        x = cp.Variable(lo.size)
+        B = np.zeros((totals.size, lo.size))
+        B[grp, np.arange(lo.size)] = 1.0
+        obj = cp.sum_squares(x) + (rho * cp.sum(cp.pos(Jv @ x + off)) if Jv.shape[0] else 0.0)
+        prob = cp.Problem(cp.Minimize(obj), [x >= lo, x <= hi, B @ x == totals])
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+        ref = F(np.clip(x.value, lo, hi))
+        assert abs(F(y) - ref) <= 1e-8 * (1.0 + abs(ref)), (trial, F(y), ref)
+        assert np.all(y >= lo) and np.all(y <= hi)
+        np.testing.assert_allclose(B @ y, totals, rtol=0, atol=1e-10)
+    assert stepped >= 10  # not only instances whose starting multipliers are optimal
+
+
+def test_dual_qp_rejects_arrays_of_the_wrong_shape():
+    # the kernel does not check its indices: the wrapper does, on both paths
+    from rhcast import InputError
+    from rhcast.control._dual_qp import solve_groups
+
+    Jv, off, lo, hi = np.ones((2, 3)), np.zeros(2), np.zeros(3), np.ones(3)
+    grp, totals = np.array([0, 0, 1]), np.array([1.0, 0.5])
+    with pytest.raises(InputError, match="lo must have shape"):
+        solve_groups(Jv, off, 1.0, lo[:2], hi, grp, totals)
+    with pytest.raises(InputError, match="off must have shape"):
+        solve_groups(Jv, off[:1], 1.0, lo, hi, grp, totals)
+    with pytest.raises(InputError, match=r"grp must hold budget rows 0 \.\. 1; got values in \[0, 2\]"):
+        solve_groups(Jv, off, 1.0, lo, hi, np.array([0, 1, 2]), totals)
+    with pytest.raises(InputError, match="Jv must be a"):
+        solve_groups(np.ones(3), off, 1.0, lo, hi, grp, totals)
