@@ -1485,17 +1485,23 @@ def _qp_sort_group(t, perm, tmp, lo, hi):
 
 
 @_njit
-def _qp_evaluate(z, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
+def _qp_evaluate(z, V, ng, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
                  need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, y, free, g):
     """``_Problem.evaluate`` of ``control._dual_qp`` at ``z`` with ``levels`` inlined: fills
     ``u``, ``tau``, ``y``, ``free``, ``g`` and returns ``(D, F)``, in the numpy code's order."""
     k = z.size
-    # u = -A^T z / 2: each variable's entries in row order
+    # u = -A^T z / 2: each variable's sum runs over its entries in row order, as the rows
+    # come; a row at z = 0 adds signed zeros to sums that start at +0 (a no-op): skipped
     for v in range(V):
-        acc = 0.0
-        for p in range(vptr[v], vptr[v + 1]):
-            acc += ex[p] * z[er[p]]
-        u[v] = acc * -0.5
+        u[v] = 0.0
+    for r in range(k):
+        zr = z[r]
+        if zr == 0.0:
+            continue
+        for p in range(rptr[r], rptr[r + 1]):
+            u[rv[p]] += rx[p] * zr
+    for v in range(V):
+        u[v] = u[v] * -0.5
     # levels: every group's events (enter at a - s, leave at a; those of the variables with
     # s > 0, enters then leaves, each in variable order) sorted by time, stably; nfree counts
     # from 0 in each group (each group's +-1 sum to 0), but lost/cum run over all groups
@@ -1677,14 +1683,14 @@ def _qp_cholesky_solve(A, n, b, x):
 
 @_njit
 def _qp_setup(Jv, off, rho, lo, hi, grp, totals):
-    """``_Problem.__init__`` of ``control._dual_qp``: the entries of A by variable and by row,
-    the fixed rows and the starting multipliers, the groups' variables, events and box sums,
-    and each group's support (the rows its variables touch) with every entry's slot in it."""
+    """``_Problem.__init__`` of ``control._dual_qp`` without the Hessian's pair lists (see
+    :func:`_qp_hessian_setup`): the entries of A by row, the fixed rows and the starting
+    multipliers, the groups' variables and events and their box sums."""
     k = Jv.shape[0]
     V = Jv.shape[1]
     ng = totals.size
-    # the entries of A by row (variables ascending), then by variable (rows ascending): a
-    # vectorised count, a branch-free compaction of the positions, a counting sort
+    # the entries of A by row (variables ascending): a vectorised count, then a branch-free
+    # compaction of the positions
     rptr = np.zeros(k + 1, dtype=np.int64)
     for r in range(k):
         c = 0
@@ -1700,22 +1706,9 @@ def _qp_setup(Jv, off, rho, lo, hi, grp, totals):
             o += Jv[r, v] != 0.0
     rv = rv[:nnz]
     rx = np.empty(nnz)
-    vptr = np.zeros(V + 1, dtype=np.int64)
     for r in range(k):
         for p in range(rptr[r], rptr[r + 1]):
             rx[p] = Jv[r, rv[p]]
-            vptr[rv[p] + 1] += 1
-    for v in range(V):
-        vptr[v + 1] += vptr[v]
-    er = np.empty(nnz, dtype=np.int64)
-    ex = np.empty(nnz)
-    fill = vptr[:V].copy()
-    for r in range(k):
-        for p in range(rptr[r], rptr[r + 1]):
-            v = rv[p]
-            er[fill[v]] = r
-            ex[fill[v]] = rx[p]
-            fill[v] += 1
     # rows fixed by their range over the box
     fixed = np.empty(k, dtype=np.bool_)
     z = np.empty(k)
@@ -1756,49 +1749,64 @@ def _qp_setup(Jv, off, rho, lo, hi, grp, totals):
         if s[v] > 0:
             on_var[ofill[grp[v]]] = v
             ofill[grp[v]] += 1
-    need = np.empty(ng)
-    span = np.empty(ng)
-    sum_lo = np.zeros(ng)
-    span_acc = np.zeros(ng)
+    need = np.zeros(ng)  # the sum of lo first
+    span = np.zeros(ng)
     for v in range(V):
-        sum_lo[grp[v]] += lo[v]
-        span_acc[grp[v]] += s[v]
+        need[grp[v]] += lo[v]
+        span[grp[v]] += s[v]
     for gi in range(ng):
-        need[gi] = totals[gi] - sum_lo[gi]
-        span[gi] = span_acc[gi]
-    # each group's support (the rows its variables touch, ascending) and every entry's slot in it
-    mark = np.full(k, -1, dtype=np.int64)
+        need[gi] = totals[gi] - need[gi]
+    return rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span
+
+
+@_njit
+def _qp_hessian_setup(V, ng, rptr, rv, rx, grp):
+    """The rest of ``_Problem.__init__``, built at the first Newton step (many solves certify
+    their starting point): the entries by variable (rows ascending), each group's support
+    (the rows its variables touch, ascending) and the slot of every entry in it."""
+    k = rptr.size - 1
+    nnz = rptr[k]
+    vptr = np.zeros(V + 1, dtype=np.int64)
+    for p in range(nnz):
+        vptr[rv[p] + 1] += 1
+    for v in range(V):
+        vptr[v + 1] += vptr[v]
+    er = np.empty(nnz, dtype=np.int64)
+    ex = np.empty(nnz)
+    col_of = np.empty(nnz, dtype=np.int64)  # row-ordered entry -> variable-ordered entry
+    fill = vptr[:V].copy()
+    for r in range(k):
+        for p in range(rptr[r], rptr[r + 1]):
+            v = rv[p]
+            q = fill[v]
+            er[q] = r
+            ex[q] = rx[p]
+            col_of[p] = q
+            fill[v] += 1
+    # supports: the rows come in ascending order, so each group's list is sorted as it fills
+    last = np.full(ng, -1, dtype=np.int64)
     sup_ptr = np.zeros(ng + 1, dtype=np.int64)
-    for gi in range(ng):
-        for q in range(gvptr[gi], gvptr[gi + 1]):
-            v = gvar[q]
-            for p in range(vptr[v], vptr[v + 1]):
-                if mark[er[p]] != gi:
-                    mark[er[p]] = gi
-                    sup_ptr[gi + 1] += 1
+    for r in range(k):
+        for p in range(rptr[r], rptr[r + 1]):
+            gi = grp[rv[p]]
+            if last[gi] != r:
+                last[gi] = r
+                sup_ptr[gi + 1] += 1
     for gi in range(ng):
         sup_ptr[gi + 1] += sup_ptr[gi]
     sup_row = np.empty(sup_ptr[ng], dtype=np.int64)
     slot = np.empty(nnz, dtype=np.int64)
-    row_slot = np.empty(k, dtype=np.int64)
-    mark[:] = -1
-    for gi in range(ng):
-        for q in range(gvptr[gi], gvptr[gi + 1]):
-            v = gvar[q]
-            for p in range(vptr[v], vptr[v + 1]):
-                mark[er[p]] = gi
-        o = sup_ptr[gi]
-        for r in range(k):
-            if mark[r] == gi:
-                sup_row[o] = r
-                row_slot[r] = o
-                o += 1
-        for q in range(gvptr[gi], gvptr[gi + 1]):
-            v = gvar[q]
-            for p in range(vptr[v], vptr[v + 1]):
-                slot[p] = row_slot[er[p]]
-    return (vptr, er, ex, rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span, sup_ptr, sup_row,
-            slot)
+    cur = sup_ptr[:ng].copy()
+    last[:] = -1
+    for r in range(k):
+        for p in range(rptr[r], rptr[r + 1]):
+            gi = grp[rv[p]]
+            if last[gi] != r:
+                last[gi] = r
+                sup_row[cur[gi]] = r
+                cur[gi] += 1
+            slot[col_of[p]] = cur[gi] - 1
+    return vptr, er, ex, sup_ptr, sup_row, slot
 
 
 @_njit
@@ -1811,8 +1819,8 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
     k = Jv.shape[0]
     V = Jv.shape[1]
     ng = totals.size
-    (vptr, er, ex, rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span, sup_ptr, sup_row,
-     slot) = _qp_setup(Jv, off, rho, lo, hi, grp, totals)
+    rptr, rv, rx, fixed, z, s, gvptr, gvar, gon_ptr, on_var, need, span = _qp_setup(Jv, off, rho, lo, hi, grp,
+                                                                                      totals)
     # work arrays (two evaluation states: the iterate and the trial point)
     nev = 2 * gon_ptr[ng]
     ev_t = np.empty(nev)
@@ -1833,14 +1841,22 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
     fr = np.empty(k, dtype=np.int64)
     rhs = np.empty(k)
     sol = np.empty(k)
-    S = np.empty(sup_ptr[ng])
     cnt = np.empty(ng)
     lst = np.empty(k, dtype=np.int64)
-    M1 = np.empty((k, k))
-    M2 = np.empty((k, k))
-    A = np.empty((k, k))
+    # the Hessian's structures and work arrays, made at the first Newton step
+    hess = False
+    vptr = np.empty(0, dtype=np.int64)
+    er = np.empty(0, dtype=np.int64)
+    ex = np.empty(0)
+    sup_ptr = np.empty(0, dtype=np.int64)
+    sup_row = np.empty(0, dtype=np.int64)
+    slot = np.empty(0, dtype=np.int64)
+    S = np.empty(0)
+    M1 = np.empty((0, 0))
+    M2 = np.empty((0, 0))
+    A = np.empty((0, 0))
 
-    D, F = _qp_evaluate(z, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
+    D, F = _qp_evaluate(z, V, ng, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar, totals,
                         need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, y, free, g)
     it = 0
     while True:
@@ -1870,6 +1886,13 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
                 fr[nfr] = r
                 nfr += 1
         if nfr > 0:
+            if not hess:
+                hess = True
+                vptr, er, ex, sup_ptr, sup_row, slot = _qp_hessian_setup(V, ng, rptr, rv, rx, grp)
+                S = np.empty(sup_ptr[ng])
+                M1 = np.empty((k, k))
+                M2 = np.empty((k, k))
+                A = np.empty((k, k))
             dmax = _qp_newton_matrix(free, pos, nfr, V, ng, vptr, er, ex, grp, slot, sup_ptr, sup_row, S, cnt,
                                      lst, M1, M2, A)
             r1 = 1e-12 * (1.0 + dmax)
@@ -1891,7 +1914,7 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
                 x = z[r] + a * d[r]
                 x = x if x > 0.0 else 0.0
                 zn[r] = x if x < rho else rho
-            Dn, Fn = _qp_evaluate(zn, V, ng, vptr, er, ex, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar,
+            Dn, Fn = _qp_evaluate(zn, V, ng, rptr, rv, rx, off, rho, lo, hi, s, grp, gvptr, gvar,
                                   totals, need, span, gon_ptr, on_var, ev_t, perm, tmp, u, tau, yn, fn, gn)
             if Fn - Dn <= tol * (1.0 + abs(Fn)):  # a trial point that certifies itself
                 return True, yn.copy(), it + 1
