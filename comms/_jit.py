@@ -20,7 +20,7 @@ runs the numpy path, e.g. ``RHCAST_NO_JIT=1 rhcast bench controller`` for the sp
 (it costs a few tenths of a second to import), and if it cannot be imported or a kernel
 cannot be compiled, the numpy path is used and :func:`jit_available` says so. Compiled code
 is cached on disk (numba's ``cache=True``), so only the first process on a machine pays the
-compile (10-20 s for all of them; later processes load them in ~0.4 s). :func:`use_jit`
+compile (15-30 s for all of them; later processes load them in ~0.4 s). :func:`use_jit`
 ``(False)`` forces the numpy path (the tests use it to compare both).
 """
 
