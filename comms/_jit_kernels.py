@@ -1836,7 +1836,6 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
     gn = np.empty(k)
     zn = np.empty(k)
     d = np.empty(k)
-    held = np.empty(k, dtype=np.bool_)
     pos = np.empty(k, dtype=np.int64)
     fr = np.empty(k, dtype=np.int64)
     rhs = np.empty(k)
@@ -1877,7 +1876,6 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         nfr = 0
         for r in range(k):
             h = fixed[r] or (z[r] <= eps and g[r] < 0.0) or (z[r] >= rho - eps and g[r] > 0.0)
-            held[r] = h
             d[r] = g[r] if (h and not fixed[r]) else 0.0
             if h:
                 pos[r] = -1

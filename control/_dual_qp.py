@@ -267,8 +267,8 @@ def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_ite
     _check_shapes(Jv, off, lo, hi, grp, totals)
     kern = _jit.kernel("qp_dual")
     if kern is not None:
-        ok, y, it = kern(Jv, off, float(rho), lo, hi, grp, totals, float(tol), int(max_iter), REG, ARMIJO,
-                         HALVINGS)
+        ok, y, it = kern(Jv, off, float(rho), lo, hi, grp, totals, float(tol), int(max_iter), float(REG),
+                         float(ARMIJO), int(HALVINGS))
         return (y if ok else None), int(it)
     return _solve_groups_numpy(Jv, off, rho, lo, hi, grp, totals, tol=tol, max_iter=max_iter)
 
