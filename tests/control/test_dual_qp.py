@@ -156,3 +156,41 @@ def test_solve_qp_returns_points_of_u_for_both_budget_rows(kind):
         off = rng.uniform(-0.5, 1.5, k)
         w, status = _qp.solve_qp(bud, bud.even_split(), float(rng.uniform(0.05, 2.0)), jac, off, 1e3)
         assert status == "optimal" and bud.violation(w) <= 1e-9
+
+
+@pytest.mark.parametrize("predictor, n, p, dt", [("rmc", 15, 0.3, 1.0), ("exact", 8, 0.5, 1.0), ("rmc", 40, 0.12, 0.1)])
+def test_decisions_from_the_same_states_match_the_clarabel_path(monkeypatch, predictor, n, p, dt):
+    # two controllers in lockstep on one trajectory, one solving its QPs through the dual,
+    # one with Clarabel (the dual solver switched off): the same statuses at every step and
+    # the same merit C + slack_weight * V to a few times SCP's own stopping tolerance
+    # (rel_stop = 1e-3 per iteration: on a relaxed step the merit's valley is flat, so the
+    # cost alone may differ more)
+    import networkx as nx
+
+    from rhcast.comms.stochastic import broadcast_times
+    from rhcast.control import RecedingHorizonController
+    from rhcast.tools.graphs import connected_gnp
+
+    real = _qp.solve_groups
+    steps = 0
+    for k in range(4):
+        A = nx.to_numpy_array(connected_gnp(n, p, 100 + k)[0])
+        dual, clar = (RecedingHorizonController(A, mu=2.0, r=0.3 if dt == 1.0 else 2.8, dt=dt, predictor=predictor)
+                      for _ in range(2))
+        rng = np.random.default_rng(k)
+        x = np.eye(n, dtype=bool)[0]
+        t = 0.0
+        while not x.all() and steps < 200:
+            monkeypatch.setattr(_qp, "solve_groups", real)
+            d1 = dual.decide(t, x)
+            monkeypatch.setattr(_qp, "solve_groups", lambda *a, **kw: (None, 0))
+            d2 = clar.decide(t, x)
+            assert d1.status == d2.status, (k, t)
+            m1, m2 = d1.cost + dual.slack_weight * d1.slack, d2.cost + clar.slack_weight * d2.slack
+            assert abs(m1 - m2) <= 5e-3 * (1 + m2), (k, t, m1, m2)
+            if d2.status == "optimal":
+                assert abs(d1.cost - d2.cost) <= 1e-3 * (1 + d2.cost)
+            x = x | (broadcast_times(d2.W, x, rng=rng) <= dt)
+            t += dt
+            steps += 1
+    assert steps >= 10
