@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rhcast import InputError
-from rhcast.control._dual_qp import TOL, _cholesky_solve, solve_groups
+from rhcast.control._dual_qp import TOL, _cholesky_solve, levels, solve_groups
 
 
 def _reference(J, off, rho, lo, hi, grp, T):
@@ -95,6 +95,38 @@ def test_cholesky_solve_gives_none_without_a_positive_pivot(A):
     assert _cholesky_solve(A.copy(), np.ones(A.shape[0])) is None
 
 
+# ---------------------------------------------------------------- the levels
+
+
+def test_every_level_meets_its_definition_also_where_no_variable_is_free():
+    # tau_g is defined by sum_{e in g} clip(u_e - tau_g, lo_e, hi_e) = T_g; for a row whose
+    # total is at an end of its range (every variable at lo, or at hi) or whose variables
+    # have no room (lo = hi) no variable is free, and the level must still satisfy it
+    rng = np.random.default_rng(61)
+    unfree = 0
+    for trial in range(60):
+        ng = int(rng.integers(1, 6))
+        V = int(rng.integers(ng, 16))
+        grp = np.concatenate([np.arange(ng), rng.integers(0, ng, V - ng)])
+        lo = rng.uniform(0.0, 1.0, V)
+        hi = lo + rng.uniform(0.1, 2.0, V)
+        kind = rng.integers(0, 4, ng)  # 0: at sum lo, 1: at sum hi, 2: no room, 3: inside
+        room = kind[grp] != 2
+        hi = np.where(room, hi, lo)
+        u = rng.normal(0.0, 2.0, V)
+        s_lo = np.bincount(grp, weights=lo, minlength=ng)
+        s_hi = np.bincount(grp, weights=hi, minlength=ng)
+        T = np.select([kind == 0, kind == 1], [s_lo, s_hi], s_lo + rng.uniform(0.1, 0.9, ng) * (s_hi - s_lo))
+        tau, y, free = levels(u, lo, hi, grp, T)
+        for g in range(ng):
+            m = grp == g
+            unfree += not free[m].any()
+            assert np.isfinite(tau[g])
+            assert np.clip(u[m] - tau[g], lo[m], hi[m]).sum() == pytest.approx(T[g], rel=0, abs=1e-12)
+        np.testing.assert_array_equal(y, np.clip(y, lo, hi))
+    assert unfree >= 80
+
+
 # ---------------------------------------------------------------- rows without entries
 
 
@@ -160,7 +192,7 @@ def test_the_solve_stops_exactly_when_the_duality_gap_certifies():
     # with the budget rows. With no Newton step allowed (max_iter = 0) the solve returns y0
     # iff F(y0) - D(z0) <= tol (1 + |F(y0)|), and None otherwise
     rng = np.random.default_rng(47)
-    checked = 0
+    checked = one_step = 0
     for trial in range(40):
         J, off, lo, hi, grp, T = _random_instance(rng)
         rho = float(rng.choice([1.0, 10.0]))
@@ -178,13 +210,17 @@ def test_the_solve_stops_exactly_when_the_duality_gap_certifies():
         assert it == 0 and y is not None
         np.testing.assert_allclose(y, y0, rtol=0, atol=1e-9)
         assert solve_groups(J, off, rho, lo, hi, grp, T, tol=0.95 * ratio, max_iter=0) == (None, 0)
+        # one Newton step allowed: a certified answer reports that step, an uncertified one None
+        y, it = solve_groups(J, off, rho, lo, hi, grp, T, tol=0.95 * ratio, max_iter=1)
+        assert it == 1
+        one_step += y is not None
         # with steps allowed, a loose tolerance still gives a point within it of the optimum
         tol = float(rng.choice([1e-3, 1e-6]))
         y, it = solve_groups(J, off, rho, lo, hi, grp, T, tol=tol)
         _, best = _reference(J, off, rho, lo, hi, grp, T)
         F = _objective(y, J, off, rho)
         assert best - 1e-9 <= F <= best + tol * (1.0 + abs(F)) + 1e-9
-    assert checked >= 20
+    assert checked >= 20 and one_step >= 10
 
 
 def test_without_rows_the_projection_of_zero_certifies_at_once():
