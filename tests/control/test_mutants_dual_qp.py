@@ -127,6 +127,58 @@ def test_every_level_meets_its_definition_also_where_no_variable_is_free():
     assert unfree >= 80
 
 
+def test_levels_of_a_row_without_variables():
+    # a budget row with no variable (total 0, its only point) among the others, last or not:
+    # the others' levels are those computed without it
+    rng = np.random.default_rng(67)
+    for trial in range(20):
+        V = int(rng.integers(2, 10))
+        grp = np.concatenate([[0, 1], rng.integers(0, 2, V - 2)])
+        lo = rng.uniform(0.0, 1.0, V)
+        hi = lo + rng.uniform(0.1, 2.0, V)
+        u = rng.normal(0.0, 2.0, V)
+        T = np.bincount(grp, weights=lo, minlength=2) + rng.uniform(0.0, 1.0, 2) * np.bincount(
+            grp, weights=hi - lo, minlength=2)
+        tau, y, free = levels(u, lo, hi, grp, T)
+        # an empty row appended, or put first (the others' indices shifted)
+        tau_last, y_last, free_last = levels(u, lo, hi, grp, np.append(T, 0.0))
+        tau_first, y_first, free_first = levels(u, lo, hi, grp + 1, np.concatenate([[0.0], T]))
+        for t2, y2, f2 in ((tau_last[:2], y_last, free_last), (tau_first[1:], y_first, free_first)):
+            np.testing.assert_allclose(y2, y, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(f2, free)
+            for g in range(2):
+                m = grp == g
+                assert np.clip(u[m] - t2[g], lo[m], hi[m]).sum() == pytest.approx(T[g], rel=0, abs=1e-12)
+
+
+# ---------------------------------------------------------------- rows of positive slope
+
+
+def test_rows_of_positive_slope_are_priced_where_they_bind():
+    # linearised rows with positive entries (Broyden's updates can flip the predictor's
+    # signs) whose value is positive somewhere in the box and negative elsewhere: the
+    # solve must price them (a multiplier strictly inside [0, rho] at the optimum) and
+    # certify the optimum, here with entries above 1 and offsets below -(number of entries)
+    rng = np.random.default_rng(71)
+    for trial in range(12):
+        ng = int(rng.integers(1, 3))
+        V = int(rng.integers(4, 10))
+        grp = np.concatenate([np.arange(ng), rng.integers(0, ng, V - ng)])
+        lo, hi = np.zeros(V), np.ones(V)
+        T = 0.5 * np.bincount(grp, minlength=ng).astype(float)
+        k = int(rng.integers(1, 4))
+        J = np.zeros((k, V))
+        for r in range(k):
+            cols = rng.choice(V, 2, replace=False)
+            J[r, cols] = rng.uniform(3.0, 4.0, 2)
+        mid = J @ np.full(V, 0.5)  # the rows at the least-norm point, y = 1/2
+        off = -mid + rng.uniform(0.2, 0.5, k)  # positive there: the rows bind
+        assert np.all(off + 2 <= 0) and np.all(off + J.sum(axis=1) > 0)
+        y, it = solve_groups(J, off, 100.0, lo, hi, grp, T)
+        assert y is not None and it > 0
+        _assert_optimal(y, J, off, 100.0, lo, hi, grp, T)
+
+
 # ---------------------------------------------------------------- rows without entries
 
 
