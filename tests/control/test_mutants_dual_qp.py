@@ -319,3 +319,25 @@ def test_with_the_kernels_on_the_solve_runs_compiled(kernels_on, monkeypatch):
         _assert_optimal(y, J, off, 10.0, lo, hi, grp, T)
         y, it = solve_groups(J, off, 10.0, lo, hi, grp, T, tol=0.0, max_iter=0)
         assert y is None and it == 0
+
+
+def test_every_returned_point_is_within_its_tolerance_of_the_optimum():
+    # the certificate's promise, at every tolerance and after any number of steps: a
+    # point returned at tol has F(y) - F* <= F(y) - D(z) <= tol (1 + |F(y)|), F* the
+    # optimum (here from the conic reference); swept over tolerances fine enough that the
+    # first trial points of the arc search are judged at their own gap
+    rng = np.random.default_rng(73)
+    returned = 0
+    for trial in range(20):
+        J, off, lo, hi, grp, T = _random_instance(rng)
+        rho = float(rng.choice([1.0, 10.0, 100.0]))
+        _, best = _reference(J, off, rho, lo, hi, grp, T)
+        for tol in np.geomspace(1e-7, 1.0, 50):
+            for max_iter in (1, 2):
+                y, it = solve_groups(J, off, rho, lo, hi, grp, T, tol=float(tol), max_iter=max_iter)
+                if y is None:
+                    continue
+                returned += 1
+                F = _objective(y, J, off, rho)
+                assert F - best <= tol * (1.0 + abs(F)) + 1e-9, (trial, tol, max_iter, F, best)
+    assert returned >= 500
