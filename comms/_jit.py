@@ -142,7 +142,4 @@ def warm_up() -> bool:
     W = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
     q_upper_jacobian(W, [1, 0, 0], 0.5, [1, 2, 0], [0, 1, 2])
     q_upper_jacobian(W, [1, 0, 0], 0.5, [], [])
-    # the dual QP solver's kernel, with the argument types control._dual_qp.solve_groups passes
-    _kernels()["qp_dual"](np.array([[-1.0, 0.0, -0.5]]), np.array([0.2]), 1e3, np.zeros(3), np.ones(3),
-                          np.array([0, 0, 1], dtype=np.int64), np.array([1.0, 0.5]), 1e-10, 60, 1e-4, 1e-4, 40)
     return True

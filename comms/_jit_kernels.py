@@ -1099,6 +1099,18 @@ def project_first(p, lo, hi, table, inv, nx, ny, cx, cy, rr, reach):
 
 
 @_njit
+def _bucket_ptr(keys, m, n):
+    """``(n + 1,)`` start of every bucket ``0 .. n-1`` among the first ``m`` keys (as a CSR/CSC
+    pointer): the count of each key, then their running sum."""
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    for t in range(m):
+        ptr[keys[t] + 1] += 1
+    for b in range(n):
+        ptr[b + 1] += ptr[b]
+    return ptr
+
+
+@_njit
 def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight, g, tot):
     """The QP of ``control._qp.solve_qp`` (its variables, rows and classification, in its
     operations and order) as canonical CSC arrays.
@@ -1284,11 +1296,7 @@ def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight,
         ec[o] = V + q
         ev[o] = -1.0
         o += 1
-    indptr = np.zeros(ncols + 1, dtype=np.int32)
-    for t in range(T):
-        indptr[ec[t] + 1] += 1
-    for col in range(ncols):
-        indptr[col + 1] += indptr[col]
+    indptr = _bucket_ptr(ec, T, ncols).astype(np.int32)
     fill = np.empty(ncols, dtype=np.int64)
     for col in range(ncols):
         fill[col] = indptr[col]
@@ -1766,11 +1774,7 @@ def _qp_hessian_setup(V, ng, rptr, rv, rx, grp):
     (the rows its variables touch, ascending) and the slot of every entry in it."""
     k = rptr.size - 1
     nnz = rptr[k]
-    vptr = np.zeros(V + 1, dtype=np.int64)
-    for p in range(nnz):
-        vptr[rv[p] + 1] += 1
-    for v in range(V):
-        vptr[v + 1] += vptr[v]
+    vptr = _bucket_ptr(rv, nnz, V)
     er = np.empty(nnz, dtype=np.int64)
     ex = np.empty(nnz)
     col_of = np.empty(nnz, dtype=np.int64)  # row-ordered entry -> variable-ordered entry

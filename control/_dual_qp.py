@@ -139,8 +139,17 @@ def levels(u, lo, hi, grp, totals):
     return tau, y, free
 
 
+def _run_pairs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair of positions ``(a, b)``, ``a <= b``, inside each run of equal values of the
+    sorted ``keys``, by run, then ``a``, then ``b``."""
+    L = np.searchsorted(keys, keys, side="right") - np.arange(keys.size)
+    ia = np.repeat(np.arange(keys.size), L)
+    return ia, ia + (np.arange(ia.size) - np.repeat(np.cumsum(L) - L, L))
+
+
 class _Problem:
-    """The arrays of one solve (sparse entries of ``A``, pair lists of the Hessian)."""
+    """The arrays of one solve (sparse entries of ``A``; the Hessian's pair lists, made at the
+    first Newton step, as many solves certify their starting point)."""
 
     def __init__(self, Jv, off, rho, lo, hi, grp, totals):
         self.k, self.V = Jv.shape
@@ -148,35 +157,28 @@ class _Problem:
         self.ng = totals.size
         ev, er = np.nonzero(Jv.T)  # entries by variable, then row
         self.ev, self.er, self.ex = ev, er, Jv[er, ev]
-        k = self.k
         # rows fixed by their range over the box
         pos = self.ex > 0
-        up = np.bincount(er, weights=np.where(pos, self.ex * hi[ev], self.ex * lo[ev]), minlength=k)
-        down = np.bincount(er, weights=np.where(pos, self.ex * lo[ev], self.ex * hi[ev]), minlength=k)
+        up = np.bincount(er, weights=np.where(pos, self.ex * hi[ev], self.ex * lo[ev]), minlength=self.k)
+        down = np.bincount(er, weights=np.where(pos, self.ex * lo[ev], self.ex * hi[ev]), minlength=self.k)
         self.at_rho = off + down >= 0.0
         self.at_zero = ~self.at_rho & (off + up <= 0.0)
-        # Hessian pairs: for every variable, the pairs (r1 <= r2) of its entries
-        nnz = ev.size
-        end = np.searchsorted(ev, ev, side="right")
-        L = end - np.arange(nnz)
-        ia = np.repeat(np.arange(nnz), L)
-        ib = ia + (np.arange(ia.size) - np.repeat(np.cumsum(L) - L, L))
-        self.p_flat = er[ia] * k + er[ib]
-        self.p_w = self.ex[ia] * self.ex[ib]
-        self.p_v = ev[ia]
-        # group pairs: for every group, the pairs (r1 <= r2) of the rows its variables touch
-        ge = grp[ev] * k + er
+        self._pairs = None
+
+    def _hessian_pairs(self):
+        """For every variable, the pairs (r1 <= r2) of its entries; for every group, the pairs
+        of the rows its variables touch."""
+        k, ev, er = self.k, self.ev, self.er
+        ia, ib = _run_pairs(ev)
+        ge = self.grp[ev] * k + er
         sup = np.unique(ge)  # sorted by group, then row
         sg, sr = sup // k, sup % k
-        gend = np.searchsorted(sg, sg, side="right")
-        Lg = gend - np.arange(sup.size)
-        ja = np.repeat(np.arange(sup.size), Lg)
-        jb = ja + (np.arange(ja.size) - np.repeat(np.cumsum(Lg) - Lg, Lg))
-        self.s_flat = ge
-        self.g_flat = sr[ja] * k + sr[jb]
-        self.g_a = sup[ja]  # index into the (ng * k) flat S of (group, r1)
-        self.g_b = sup[jb]
-        self.g_g = sg[ja]
+        ja, jb = _run_pairs(sg)
+        # (flat M1 index, weight, variable), the flat S of (group, row) of every entry, and
+        # (flat M2 index, S index of (group, r1), of (group, r2), group)
+        self._pairs = (er[ia] * k + er[ib], self.ex[ia] * self.ex[ib], ev[ia], ge,
+                       sr[ja] * k + sr[jb], sup[ja], sup[jb], sg[ja])
+        return self._pairs
 
     def evaluate(self, z):
         """``(D, F, g, y, free)`` at ``z``."""
@@ -191,12 +193,12 @@ class _Problem:
     def hessian(self, free):
         """The upper triangle (with the diagonal) of ``A Pi A^T`` as a ``(k, k)`` array."""
         k = self.k
+        p_flat, p_w, p_v, s_flat, g_flat, g_a, g_b, g_g = self._pairs or self._hessian_pairs()
         fw = free.astype(np.float64)
-        M1 = np.bincount(self.p_flat, weights=self.p_w * fw[self.p_v], minlength=k * k)
-        S = np.bincount(self.s_flat, weights=self.ex * fw[self.ev], minlength=self.ng * k)
+        M1 = np.bincount(p_flat, weights=p_w * fw[p_v], minlength=k * k)
+        S = np.bincount(s_flat, weights=self.ex * fw[self.ev], minlength=self.ng * k)
         cnt = np.bincount(self.grp, weights=fw, minlength=self.ng)
-        M2 = np.bincount(self.g_flat, weights=(S[self.g_a] * S[self.g_b]) / np.maximum(cnt[self.g_g], 1.0),
-                         minlength=k * k)
+        M2 = np.bincount(g_flat, weights=(S[g_a] * S[g_b]) / np.maximum(cnt[g_g], 1.0), minlength=k * k)
         return (M1 - M2).reshape(k, k)
 
 
@@ -274,10 +276,10 @@ def solve_groups(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_ite
 
 
 def _solve_groups_numpy(Jv, off, rho, lo, hi, grp, totals, *, tol: float = TOL, max_iter: int = MAX_ITER):
-    """:func:`solve_groups` in numpy: the reference of the compiled kernel and its fallback."""
-    pb = _Problem(np.asarray(Jv, dtype=np.float64), np.asarray(off, dtype=np.float64), float(rho),
-                  np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64),
-                  np.asarray(grp, dtype=np.int64), np.asarray(totals, dtype=np.float64))
+    """:func:`solve_groups` in numpy: the reference of the compiled kernel and its fallback
+    (the arrays as :func:`solve_groups` converted and checked them)."""
+    rho = float(rho)
+    pb = _Problem(Jv, off, rho, lo, hi, grp, totals)
     fixed = pb.at_rho | pb.at_zero
     z = np.where(pb.at_rho, rho, 0.0)
     D, F, g, y, free = pb.evaluate(z)

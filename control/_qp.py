@@ -110,16 +110,20 @@ def _solve_dual(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight
     solve did not certify (the caller then uses Clarabel)."""
     lo = np.maximum(lb, center - radius)[act]
     hi = np.minimum(ub, center + radius)[act]
-    g = bud.cols if bud.kind == "sender" else bud.rows
+    g, tot = _budget_rows(bud)
     nodes, grp = np.unique(g[act], return_inverse=True)
-    totals = bud.mu[nodes] if bud.total is None else bud.total[nodes]
-    y, _ = solve_groups(np.ascontiguousarray(jac[:, act], dtype=np.float64), off, float(slack_weight), lo, hi,
-                        grp.astype(np.int64), np.asarray(totals, dtype=np.float64))
+    y, _ = solve_groups(jac[:, act], off, slack_weight, lo, hi, grp, tot[nodes])
     if y is None:
         return None
     w = np.zeros(bud.n_edges)
     w[act] = y
     return w
+
+
+def _budget_rows(bud: Budget) -> tuple[np.ndarray, np.ndarray]:
+    """``(g, tot)``: the node whose budget row each edge draws on, and every node's right-hand
+    side (``mu`` for ``link`` and uncapped budgets, a capped budget's totals otherwise)."""
+    return bud._groups(), (bud.mu if (bud.kind == "link" or bud.total is None) else bud.total)
 
 
 def _cones(n_eq: int, n_rows: int) -> list:
@@ -140,8 +144,7 @@ def _assemble_compiled(bud: Budget, act, lb, ub, center, radius, jac, off, slack
     if kern is None:
         return None
     link = bud.kind == "link"
-    g = bud.cols if bud.kind == "sender" else bud.rows
-    tot = bud.mu if (link or bud.total is None) else bud.total
+    g, tot = _budget_rows(bud)
     pair = bud.pair if link else np.zeros(0, dtype=np.int64)
     c = np.ascontiguousarray  # one argument layout: one compiled specialization to load
     ok, data, indices, indptr, rhs, qv, V, ks, n_eq, vact, mult = kern(
@@ -190,11 +193,11 @@ def _assemble(bud: Budget, act, lb, ub, center, radius, jac, off, slack_weight):
     # A x + s = b with s in the cones; x = [y (V), slack (ks)]; rows: budget equalities
     # (receiver/sender), then y <= hi, -y <= -lo, J y - slack <= -off, -slack <= 0, and
     # the link budget rows
-    g = bud.cols if bud.kind == "sender" else bud.rows
+    g, tot = _budget_rows(bud)
     nodes, grp = np.unique(g[act], return_inverse=True)
     nb = nodes.size
     vact = var_of[act]
-    b_budget = bud.mu[nodes] if (bud.kind == "link" or bud.total is None) else bud.total[nodes]
+    b_budget = tot[nodes]
     # an upper bound that the budget rows and the other lower bounds imply is dropped (with
     # the full trust radius that is every one): y_e <= T_v - (lower bounds of v's other edges)
     lo_e = lo_v[vact]
@@ -228,8 +231,9 @@ _PRIMED = {"done": False}
 
 
 def prime() -> None:
-    """Load the compiled QP assembly now (a tiny QP, not solved): set-up, not a first step.
-    Once per process."""
+    """Load the compiled QP kernels now: the assembly (a tiny QP, not solved) and the dual
+    solver (a tiny subproblem, through :func:`solve_groups` and so with the argument types
+    every later call passes). Set-up, not a first step; once per process."""
     if _PRIMED["done"] or not _jit.jit_active():
         return
     _PRIMED["done"] = True
@@ -237,3 +241,5 @@ def prime() -> None:
     E = bud.n_edges
     _assemble_compiled(bud, np.flatnonzero(bud.active), np.zeros(E), np.ones(E), bud.even_split(), 0.5,
                        np.ones((1, E)), np.zeros(1), 1.0)
+    solve_groups(np.array([[-1.0, 0.0, -0.5]]), np.array([0.2]), 1e3, np.zeros(3), np.ones(3),
+                 np.array([0, 0, 1]), np.array([1.0, 0.5]))

@@ -190,7 +190,7 @@ class RecedingHorizonController:
         # the default cost on an SCP predictor: QPs assembled and solved without cvxpy
         self._direct = cost is None and predictor != "onehop" and str(solver).upper() == "CLARABEL"
         # load the compiled kernels now (set-up, not the first step): the closure's for rmc,
-        # the QP assembly for the direct QPs
+        # the QP kernels (assembly, dual solver) for the direct QPs
         if predictor == "rmc":
             _jit.warm_up()
         if self._direct:

@@ -770,9 +770,8 @@ def test_dual_qp_kernel_equals_the_numpy_solver_on_controller_subproblems(kind):
 def test_dual_qp_kernel_solutions_are_optimal():
     # against Clarabel through cvxpy at tight tolerances: the objective within 1e-8
     # (relative), the box exactly and the budget rows to rounding
-    import cvxpy as cp
-
     from rhcast.control._dual_qp import solve_groups
+    from tests.control.dual_reference import objective, reference
 
     rng = np.random.default_rng(26)
     stepped = 0
@@ -786,19 +785,12 @@ def test_dual_qp_kernel_solutions_are_optimal():
         assert y is not None
         stepped += it > 0
 
-        def F(w):
-            return float(w @ w + rho * np.maximum(Jv @ w + off, 0.0).sum())
-
-        x = cp.Variable(lo.size)
-        B = np.zeros((totals.size, lo.size))
-        B[grp, np.arange(lo.size)] = 1.0
-        obj = cp.sum_squares(x) + (rho * cp.sum(cp.pos(Jv @ x + off)) if Jv.shape[0] else 0.0)
-        prob = cp.Problem(cp.Minimize(obj), [x >= lo, x <= hi, B @ x == totals])
-        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-        ref = F(np.clip(x.value, lo, hi))
-        assert abs(F(y) - ref) <= 1e-8 * (1.0 + abs(ref)), (trial, F(y), ref)
+        x, _ = reference(Jv, off, rho, lo, hi, grp, totals)
+        ref = objective(np.clip(x, lo, hi), Jv, off, rho)
+        F = objective(y, Jv, off, rho)
+        assert abs(F - ref) <= 1e-8 * (1.0 + abs(ref)), (trial, F, ref)
         assert np.all(y >= lo) and np.all(y <= hi)
-        np.testing.assert_allclose(B @ y, totals, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.bincount(grp, weights=y, minlength=totals.size), totals, rtol=0, atol=1e-10)
     assert stepped >= 10  # not only instances whose starting multipliers are optimal
 
 

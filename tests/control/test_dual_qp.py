@@ -1,18 +1,20 @@
 """The dual solver of the default-cost subproblem (``receiver`` / ``sender`` budgets).
 
-References are independent: cvxpy with Clarabel at tight tolerances for the QP, bisection
-for the projection's levels.
+References are independent (``tests/control/dual_reference.py``): cvxpy with Clarabel at
+tight tolerances for the QP, bisection for the projection onto the budget rows.
 """
 
 from __future__ import annotations
 
-import cvxpy as cp
 import numpy as np
 import pytest
 
 from rhcast.control import _qp
 from rhcast.control._dual_qp import TOL, levels, solve_groups
 from rhcast.control.budget import Budget
+from tests.control.dual_reference import objective as _objective
+from tests.control.dual_reference import projection
+from tests.control.dual_reference import reference as _reference
 
 
 def _instance(rng, trial: int):
@@ -32,19 +34,6 @@ def _instance(rng, trial: int):
     off = rng.normal(0.0, 1.0, k)
     rho = float(rng.choice([1.0, 100.0, 1e4]))
     return J, off, rho, lo, hi, grp, T
-
-
-def _reference(J, off, rho, lo, hi, grp, T):
-    x = cp.Variable(lo.size)
-    cons = [x >= lo, x <= hi] + [cp.sum(x[grp == g]) == T[g] for g in range(T.size)]
-    obj = cp.sum_squares(x) + (rho * cp.sum(cp.pos(J @ x + off)) if J.shape[0] else 0)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-    return np.asarray(x.value), float(prob.value)
-
-
-def _objective(y, J, off, rho):
-    return float(y @ y + rho * np.maximum(J @ y + off, 0.0).sum())
 
 
 def test_solutions_are_optimal_against_a_tight_conic_solve():
@@ -86,13 +75,8 @@ def test_levels_meet_every_budget_row_and_match_a_bisection():
         v = u - tau[grp]
         np.testing.assert_allclose(y[free], v[free], rtol=0, atol=1e-12)
         assert np.all(np.minimum(np.abs(y - lo), np.abs(y - hi))[~free] == 0.0)
-        for g in range(ng):  # bisection on the decreasing sum, independently
-            m = grp == g
-            a, b = float((u[m] - hi[m]).min()) - 1.0, float((u[m] - lo[m]).max()) + 1.0
-            for _ in range(200):
-                c = 0.5 * (a + b)
-                a, b = (c, b) if np.clip(u[m] - c, lo[m], hi[m]).sum() > T[g] else (a, c)
-            np.testing.assert_allclose(y[m], np.clip(u[m] - 0.5 * (a + b), lo[m], hi[m]), rtol=0, atol=1e-9)
+        # bisection on the decreasing sum of every row, independently
+        np.testing.assert_allclose(y, projection(u, lo, hi, grp, T), rtol=0, atol=1e-9)
 
 
 def test_rows_that_bind_everywhere_or_nowhere_take_their_closed_form():
@@ -106,10 +90,7 @@ def test_rows_that_bind_everywhere_or_nowhere_take_their_closed_form():
     off = np.array([100.0, 100.0, -100.0, -100.0])  # rows 0, 1 always > 0; rows 2, 3 always < 0
     y, it = solve_groups(J, off, 1.0, lo, hi, grp, T)
     c = -(J[0] + J[1]) / 2.0
-    x = cp.Variable(V)
-    cp.Problem(cp.Minimize(cp.sum_squares(x - c)), [x >= lo, x <= hi, cp.sum(x) == T[0]]).solve(
-        solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-    np.testing.assert_allclose(y, x.value, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(y, projection(c, lo, hi, grp, T), rtol=0, atol=1e-8)
     assert it <= 1  # nothing to search: every multiplier is fixed
 
 

@@ -7,35 +7,14 @@ tight tolerances for the subproblem, the budget rows written out for ``_solve_du
 
 from __future__ import annotations
 
-import cvxpy as cp
 import numpy as np
 import pytest
 
 from rhcast import InputError
 from rhcast.control._dual_qp import TOL, _cholesky_solve, levels, solve_groups
-
-
-def _reference(J, off, rho, lo, hi, grp, T):
-    """The subproblem ``min |y|^2 + rho sum max(J y + off, 0)`` on the box and budget rows."""
-    x = cp.Variable(lo.size)
-    cons = [x >= lo, x <= hi] + [cp.sum(x[grp == g]) == T[g] for g in range(T.size)]
-    obj = cp.sum_squares(x) + (rho * cp.sum(cp.pos(J @ x + off)) if J.shape[0] else 0)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
-    return np.asarray(x.value), float(prob.value)
-
-
-def _projection(c, lo, hi, grp, T):
-    """``argmin |y - c|`` on the box and budget rows: one level per row, by bisection."""
-    y = np.empty_like(c)
-    for g in range(T.size):
-        m = grp == g
-        a, b = float((c[m] - hi[m]).min()) - 1.0, float((c[m] - lo[m]).max()) + 1.0
-        for _ in range(200):
-            t = 0.5 * (a + b)
-            a, b = (t, b) if np.clip(c[m] - t, lo[m], hi[m]).sum() > T[g] else (a, t)
-        y[m] = np.clip(c[m] - 0.5 * (a + b), lo[m], hi[m])
-    return y
+from tests.control.dual_reference import objective as _objective
+from tests.control.dual_reference import projection as _projection
+from tests.control.dual_reference import reference as _reference
 
 
 def _random_instance(rng):
@@ -52,10 +31,6 @@ def _random_instance(rng):
     # the zero of each row inside its range over the box: the row needs a Newton step
     off = -(J @ (0.5 * (lo + hi))) + rng.uniform(-0.1, 0.3, k)
     return J, off, lo, hi, grp, T
-
-
-def _objective(y, J, off, rho):
-    return float(y @ y + rho * np.maximum(J @ y + off, 0.0).sum())
 
 
 def _assert_optimal(y, J, off, rho, lo, hi, grp, T):
