@@ -83,6 +83,7 @@ from rhcast.comms import _jit
 from rhcast.comms._kernels import spmm_into
 from rhcast.comms._validate import check_edges, check_index, check_positive, check_rates, check_x0
 from rhcast.comms.moment_closure import Closure, assemble_rhs, edge_terms, rk4_step
+from rhcast.errors import InputError
 
 __all__ = ["DEFAULT_RATE_STEP", "MIN_STEPS", "TIE_TOL", "default_steps", "q_upper_jacobian"]
 
@@ -116,7 +117,7 @@ def default_steps(W, x0, dt: float) -> int:
 
 
 def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
-                     nodes=None) -> tuple[np.ndarray, np.ndarray]:
+                     nodes=None, columns=None) -> tuple[np.ndarray, np.ndarray]:
     """RMC upper bound on ``Pr(X_i(dt) = 0)`` and its exact Jacobian in the decision rates.
 
     Args:
@@ -131,6 +132,16 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
         nodes: optional node indices whose rows of ``J`` are wanted (e.g. the constraints
             still active); ``J`` then has one row per entry of ``nodes``, in that order, and
             only the tangent that can reach those rows is propagated. Default: every node.
+        columns: optional ``(E,)`` non-negative integers, the tangent column of each decision
+            edge. Edges sharing a column are differentiated together: column ``k`` of ``J`` is
+            the derivative along the direction ``sum of e_(rows[e], cols[e])`` over the
+            distinct rates listed with ``columns[e] == k`` (e.g. ``e_ij + e_ji`` for the two
+            directions of a link pair, whose rate is one decision), with the kink rule applied
+            to that direction (the branch active for a small increase of all its rates
+            together). ``J`` then has ``columns.max() + 1`` columns (0 for an id no live edge
+            uses), and the forward tangent has one column per id instead of one per edge.
+            Where ``q`` is differentiable a column equals the sum of its edges' columns
+            without ``columns``. Default: one column per edge, ``J[:, e]`` as described below.
 
     Returns:
         ``(q, J)``: ``q`` of shape ``(n,)`` with ``q_i = min(un_i, 1 - li_i)`` at ``dt`` (0 for
@@ -139,7 +150,7 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
         map (at a kink, the right derivative; see the module docstring).
 
     Raises:
-        InputError: bad ``W``, ``x0``, ``dt``, ``step`` or ``nodes``, or bad ``rows`` /
+        InputError: bad ``W``, ``x0``, ``dt``, ``step``, ``nodes`` or ``columns``, or bad ``rows`` /
             ``cols`` (not 1-D, different lengths, non-integer, out of range, or a self-loop
             ``rows[e] == cols[e]``).
 
@@ -156,15 +167,17 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
     if step is not None:
         step = _check_step(step)
     out_nodes = None if nodes is None else check_index(nodes, "nodes", n)
+    cid = None if columns is None else _check_columns(columns, er.size)
+    ncols = er.size if cid is None else (int(cid.max()) + 1 if cid.size else 0)
     q = np.where(x, 0.0, 1.0)
     if dt == 0.0 or x.all():
-        return q, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
+        return q, np.zeros((n if out_nodes is None else out_nodes.size, ncols))
     steps = _default_steps(Ws, x, dt) if step is None else max(1, int(math.ceil(dt / step - 1e-12)))
     if er.size == 0 or (out_nodes is not None and out_nodes.size == 0):
         qc = _q_only(Ws, x, dt, steps)
         if qc is not None:
-            return qc, np.zeros((n if out_nodes is None else out_nodes.size, er.size))
-    return _Propagator(Ws, x, er, ec).run(dt, steps, out_nodes)
+            return qc, np.zeros((n if out_nodes is None else out_nodes.size, ncols))
+    return _Propagator(Ws, x, er, ec, cid).run(dt, steps, out_nodes)
 
 
 def _q_only(Ws: sp.csr_matrix, x: np.ndarray, dt: float, steps: int) -> np.ndarray | None:
@@ -230,6 +243,20 @@ def _check_dt(dt) -> float:
 
 def _check_step(step) -> float:
     return check_positive(step, "step")
+
+
+def _check_columns(columns, E: int) -> np.ndarray:
+    arr = np.asarray(columns)
+    if arr.ndim != 1 or arr.size != E:
+        raise InputError(f"columns must be a 1-D integer array with one entry per decision edge ({E}); "
+                         f"got shape {arr.shape}")
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.dtype == bool or not np.issubdtype(arr.dtype, np.integer):
+        raise InputError(f"columns must hold integer column ids; got dtype {arr.dtype}")
+    if arr.min() < 0:
+        raise InputError(f"columns must hold column ids >= 0; got minimum {arr.min()}")
+    return arr.astype(np.int64)
 
 
 def _default_steps(Ws: sp.csr_matrix, x: np.ndarray, dt: float) -> int:
@@ -326,7 +353,8 @@ class _Propagator:
        decision columns.
     """
 
-    def __init__(self, Ws: sp.csr_matrix, x: np.ndarray, er: np.ndarray, ec: np.ndarray):
+    def __init__(self, Ws: sp.csr_matrix, x: np.ndarray, er: np.ndarray, ec: np.ndarray,
+                 columns: np.ndarray | None = None):
         n = Ws.shape[0]
         self.n = n
         self.x = x
@@ -355,14 +383,35 @@ class _Propagator:
         self.w = w
         self.M = keys.size
 
-        # Decision columns: unique decision edges into uninformed nodes.
-        ud, inv = np.unique(keys_d, return_inverse=True)
-        live = ~x[ud // n]
-        self.ncol_unique = ud.size
-        self.live_cols = np.flatnonzero(live)  # columns of ud that get a tangent
-        self.col_inverse = inv.reshape(-1)
-        self.col_edge = np.searchsorted(keys, ud[live])  # edge index of each tangent column
-        K = self.live_cols.size
+        if columns is None:
+            # Decision columns: unique decision edges into uninformed nodes.
+            ud, inv = np.unique(keys_d, return_inverse=True)
+            live = ~x[ud // n]
+            live_cols = np.flatnonzero(live)  # columns of ud that get a tangent
+            K = live_cols.size
+            # Output column e is tangent column out_src[e] (-1: edge into an informed node,
+            # derivative 0).
+            live_pos = np.full(ud.size, -1, dtype=np.int64)
+            live_pos[live_cols] = np.arange(K)
+            self.out_src = live_pos[inv.reshape(-1)]
+            # one direct entry per tangent column: its edge
+            self.dir_edge = np.searchsorted(keys, ud[live])
+            dir_col = np.arange(K)
+        else:
+            # Shared columns: the tangent of column k is seeded with the sum of e_(r, c) over
+            # the distinct rates W[r, c] listed with column k (a rate listed twice in one
+            # column counts once), so a column has one direct entry per such rate.
+            C = int(columns.max()) + 1 if columns.size else 0
+            pk = np.unique(keys_d * max(C, 1) + columns)
+            pkey, pcol = pk // max(C, 1), pk % max(C, 1)
+            live = ~x[pkey // n]
+            pkey, pcol = pkey[live], pcol[live]
+            tcols = np.unique(pcol)  # column ids with a live entry get a tangent
+            K = tcols.size
+            self.out_src = np.full(C, -1, dtype=np.int64)
+            self.out_src[tcols] = np.arange(K)
+            self.dir_edge = np.searchsorted(keys, pkey)
+            dir_col = np.searchsorted(tcols, pcol)
         self.K = K
 
         lr = loc[self.r]
@@ -389,9 +438,12 @@ class _Propagator:
         # Local tangent row -> index into the full stacked state [ui, li, un, ln].
         self.full_of_local = (np.arange(4)[:, None] * n + unin[None, :]).ravel()
         # Direct-part entries: the receiver's ui, li, un, ln rows of every column.
-        ce = self.col_edge
-        self.dir_rows = np.concatenate([self.UIr[ce], self.LIr[ce], self.UNr[ce], self.LNr[ce]])
-        self.dir_cols = np.tile(np.arange(K), 4)
+        de = self.dir_edge
+        self.dir_rows = np.concatenate([self.UIr[de], self.LIr[de], self.UNr[de], self.LNr[de]])
+        self.dir_cols = np.tile(dir_col, 4)
+        # two edges of one column into the same receiver put two direct entries on one slot
+        flat = self.dir_rows.astype(np.int64) * max(K, 1) + self.dir_cols
+        self.dir_repeats = np.unique(flat).size < flat.size
 
     # ----------------------------------------------------------------------------------
 
@@ -407,7 +459,7 @@ class _Propagator:
         oml_f = 1.0 - yc[n + self.unin]
         q[self.unin] = np.minimum(un_f, oml_f)
         nodes = np.arange(n) if out_nodes is None else out_nodes
-        J = np.zeros((nodes.size, self.col_inverse.size))
+        J = np.zeros((nodes.size, self.out_src.size))
         loc = np.full(n, -1, dtype=np.int64)
         loc[self.unin] = np.arange(m)
         kn = loc[nodes]
@@ -432,11 +484,7 @@ class _Propagator:
             if tie.any():  # (in place: these arrays are large)
                 np.minimum(Tun, Tli, out=Tun, where=tie[:, None])
             T = Tun
-            # Output column e is tangent column live_pos[col_inverse[e]] (-1: edge into an
-            # informed node, derivative 0).
-            live_pos = np.full(self.ncol_unique, -1, dtype=np.int64)
-            live_pos[self.live_cols] = np.arange(self.K)
-            src = live_pos[self.col_inverse]
+            src = self.out_src
             e_live = np.flatnonzero(src >= 0)
             if e_live.size == J.shape[1] and want.size == J.shape[0]:
                 J[:] = T[:, src]
@@ -492,7 +540,7 @@ class _Propagator:
                 f = np.empty(4 * n)
                 out = kern(y, nz, n, m, r, c, w, self.lr, self.UIr, self.LIr, self.UNr, self.LNr, self.UIc,
                            self.LIc, self.unin, self.full_of_local, self.slot, self.nnz, self.pat_row,
-                           self.pat_col, self.wcoef, self.col_edge, self.dir_rows, TIE_TOL, f)
+                           self.pat_col, self.wcoef, self.dir_edge, self.dir_rows, TIE_TOL, f)
                 return f, _PackedStage(*out[:5]), out[5]
         yc = np.clip(y, 0.0, 1.0)
         un, ln = yc[2 * n : 3 * n], yc[3 * n :]
@@ -574,8 +622,8 @@ class _Propagator:
         ec = (UNr[ic], LIc[ic], w[ic])
         ed = (LNr[id_], UIc[id_], w[id_])
 
-        ce = self.col_edge
-        dvals = np.concatenate([ga[ce], gb[ce], -gc[ce], -gd[ce]])
+        de = self.dir_edge
+        dvals = np.concatenate([ga[de], gb[de], -gc[de], -gd[de]])
 
         # Support of the tangent of f.
         nzK = np.zeros(D + 1, dtype=bool)
@@ -652,7 +700,7 @@ class _Propagator:
             # Direct-part entries on the kept rows (flat indices into a stage output).
             pd = pos[self.dir_rows]
             dsel = np.flatnonzero(pd != dummy)
-            direct = (dsel, pd[dsel].astype(np.int64) * K + self.dir_cols[dsel])
+            direct = (dsel, pd[dsel].astype(np.int64) * K + self.dir_cols[dsel], self.dir_repeats)
             size = (dummy + 1) * K
             if S is None:
                 S = pool[0][:size].reshape(dummy + 1, K)
@@ -804,6 +852,9 @@ class _Propagator:
 
     @staticmethod
     def _add_direct(st: _Stage, direct: tuple, scale: float, Kt: np.ndarray) -> None:
-        """Direct part d(w_e g_e)/d w_e = g_e at the receiver's four rows of column e."""
-        dsel, flat = direct
-        Kt.reshape(-1)[flat] += st.dvals[dsel] * scale  # distinct entries
+        """Direct part d(w_e g_e)/d w_e = g_e at the receiver's four rows of e's column."""
+        dsel, flat, repeats = direct
+        if repeats:  # in entry order, as the compiled kernel adds them
+            np.add.at(Kt.reshape(-1), flat, st.dvals[dsel] * scale)
+        else:
+            Kt.reshape(-1)[flat] += st.dvals[dsel] * scale  # distinct entries
