@@ -817,3 +817,29 @@ def test_dual_qp_rejects_arrays_of_the_wrong_shape():
         solve_groups(Jv, off, 1.0, lo, hi, np.array([0, 1, 2]), totals)
     with pytest.raises(InputError, match="Jv must be a"):
         solve_groups(np.ones(3), off, 1.0, lo, hi, grp, totals)
+
+
+def test_compiled_shared_columns_equal_the_numpy_pass_bit_for_bit():
+    # random column ids (several edges per column, some into one receiver), node subsets,
+    # rate-0 decision edges: the compiled stage record and tangent step give the numpy numbers
+    rng = np.random.default_rng(600)
+    try:
+        for trial in range(15):
+            n = int(rng.integers(2, 22))
+            W = random_rates(rng, n, rng.uniform(0.1, 0.5))
+            A = rng.random((n, n)) < 0.3
+            np.fill_diagonal(A, False)
+            rows, cols = np.nonzero(A | (W > 0))
+            x0 = np.zeros(n, dtype=int)
+            x0[rng.choice(n, int(rng.integers(1, max(2, n // 3))), replace=False)] = 1
+            dt = float(rng.uniform(0.1, 2.0))
+            nodes = None if trial % 3 else rng.choice(n, size=max(1, n // 2), replace=False)
+            columns = rng.integers(0, max(1, rows.size // 2), rows.size)
+            _jit.use_jit(True)
+            q1, J1 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes, columns=columns)
+            _jit.use_jit(False)
+            q0, J0 = q_upper_jacobian(W, x0, dt, rows, cols, nodes=nodes, columns=columns)
+            np.testing.assert_array_equal(q1, q0)
+            np.testing.assert_array_equal(J1, J0)
+    finally:
+        _jit.use_jit(True)
