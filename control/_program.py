@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
-from rhcast.comms.closure_sensitivity import q_upper_on_edges
+from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_on_edges
 from rhcast.control._qp import solve_qp
 from rhcast.control.budget import Budget
 from rhcast.control.predictors import PREDICTORS, onehop_q, predict_q
@@ -42,6 +42,12 @@ __all__ = ["Program", "DirectProgram", "Linearization", "resolve_hops"]
 _BLOCK = 256
 #: Longest pattern the fixed program compiles as one product.
 _FIXED_SINGLE = 8192
+
+#: Prototype switch: with a ``link`` budget, the ``rmc`` predictor and the direct QP, the
+#: Jacobian has one tangent column per link pair (seeded with ``e_ij + e_ji``, the direction
+#: of the one decision ``omega_ij = omega_ji``), carried by the pair's first edge, the
+#: reverse edge's column 0 (docs/controller.md, "Prototype: one tangent column per link pair").
+PAIR_COLUMNS = True
 
 
 def resolve_hops(jacobian_hops, n: int, n_edges: int) -> int | None:
@@ -144,12 +150,20 @@ class _Base:
         trust region and the acceptance test absorb the difference.
         """
         act = bud.active
-        key = act.tobytes()
+        key = act.tobytes() + bytes([self._pair_columns(bud)])
         if key != self._mask_key:
             m = hop_mask(self.n, bud.rows, bud.cols, self.hops, act)
             m[:, ~act] = False
+            if self._pair_columns(bud):
+                # the pair's column (on its first edge) keeps the rows either direction keeps
+                lead = np.flatnonzero(np.arange(bud.n_edges) < bud.pair)
+                m[:, lead] |= m[:, bud.pair[lead]]
             self._mask, self._mask_key = m, key
         return self._mask
+
+    def _pair_columns(self, bud: Budget) -> bool:
+        """Whether the Jacobian has one column per link pair (see :data:`PAIR_COLUMNS`)."""
+        return PAIR_COLUMNS and self.direct and self.predictor == "rmc" and bud.kind == "link"
 
     def predict(self, bud: Budget, omega: np.ndarray, x: np.ndarray, *, jacobian: bool = True):
         """``(q, J)`` of the predictor at ``omega`` (``J`` is None for ``onehop`` or ``jacobian=False``).
@@ -176,6 +190,14 @@ class _Base:
         seed = np.zeros(self.n, dtype=bool)
         seed[bud.rows[cols]] = True
         rows = np.flatnonzero(_reached(seed, bud.rows, bud.cols, omega) & ~x)
+        if self._pair_columns(bud):
+            # column id = the pair's first edge: J[:, lead] is the derivative along
+            # e_lead + e_reverse, J[:, reverse] = 0, so the QP's pair sum is that derivative
+            lead = np.minimum(cols, bud.pair[cols])
+            q, Jp = q_upper_jacobian(W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows, columns=lead)
+            J = np.zeros((self.n, bud.n_edges))
+            J[rows, : Jp.shape[1]] = Jp
+            return q, J
         if cols.size == bud.n_edges and rows.size == self.n - int(x.sum()):
             return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
         q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows)
