@@ -21,6 +21,7 @@ rows (:class:`Linearization`, on the pattern of :meth:`_Base.pattern_mask`).
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
 from typing import Callable
@@ -47,7 +48,8 @@ _FIXED_SINGLE = 8192
 #: Jacobian has one tangent column per link pair (seeded with ``e_ij + e_ji``, the direction
 #: of the one decision ``omega_ij = omega_ji``), carried by the pair's first edge, the
 #: reverse edge's column 0 (docs/controller.md, "Prototype: one tangent column per link pair").
-PAIR_COLUMNS = True
+#: ``RHCAST_PAIR_COLUMNS=0`` in the environment turns it off (the per-direction columns).
+PAIR_COLUMNS = os.environ.get("RHCAST_PAIR_COLUMNS", "1") != "0"
 
 
 def resolve_hops(jacobian_hops, n: int, n_edges: int) -> int | None:
