@@ -32,7 +32,11 @@ def _golden_case():
 
 
 @pytest.mark.slow
-def test_compare_on_the_sweep_reproduces_the_golden_numbers(tmp_path):
+def test_compare_on_the_sweep_reproduces_the_golden_numbers(tmp_path, monkeypatch):
+    # the golden numbers were computed with one rmc tangent column per direction; one column
+    # per link pair (control/_program.py, PAIR_COLUMNS) moves the rhc rates by ~1e-8 relative
+    # (same broadcast times and statuses), so the sweep's workers are pinned to the former
+    monkeypatch.setenv("RHCAST_PAIR_COLUMNS", "0")
     case = _golden_case()
     golden = json.loads(case.FILE.read_text())
     spec = compare_spec([case.SCENARIO], seeds=case.SEEDS,
