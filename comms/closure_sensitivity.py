@@ -65,7 +65,8 @@ against the adaptive solution ``q`` is then good to ~1e-6 absolute (for one link
 ``W``, so finite differences of ``q`` should pass ``step`` explicitly.
 
 **Cost.** ``4 * steps`` stages, each O(|E|) vector work plus one sparse-by-dense product with
-``E`` columns; forward mode, so the work grows with ``n * E``. Receiver-split network with
+``E`` columns (one per distinct ``columns`` id when given: a column per link pair halves
+the tangent's width); forward mode, so the work grows with ``n * E``. Receiver-split network with
 100 nodes, ~530 directed edges, ``dt = 0.1`` (4 steps): ~10 ms.
 """
 
