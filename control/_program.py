@@ -44,10 +44,10 @@ _BLOCK = 256
 #: Longest pattern the fixed program compiles as one product.
 _FIXED_SINGLE = 8192
 
-#: Prototype switch: with a ``link`` budget, the ``rmc`` predictor and the direct QP, the
+#: With a ``link`` budget, the ``rmc`` predictor and the direct QP, the
 #: Jacobian has one tangent column per link pair (seeded with ``e_ij + e_ji``, the direction
 #: of the one decision ``omega_ij = omega_ji``), carried by the pair's first edge, the
-#: reverse edge's column 0 (docs/controller.md, "Prototype: one tangent column per link pair").
+#: reverse edge's column 0 (docs/controller.md, "One tangent column per link pair").
 #: ``RHCAST_PAIR_COLUMNS=0`` in the environment turns it off (the per-direction columns).
 PAIR_COLUMNS = os.environ.get("RHCAST_PAIR_COLUMNS", "1") != "0"
 
