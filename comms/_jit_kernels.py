@@ -1937,3 +1937,585 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         F = Fn
         it += 1
     return False, y.copy(), it
+
+
+# --- linkdual: the SCP subproblem with link budgets (interior point, control/_link_qp.py) ---
+
+
+@_njit
+def _ld_C(R, ev, er, ex, x, out):
+    """``out = C x``: ``np.bincount(er, ex * x[ev], R)``, entries in their order."""
+    for p in range(R):
+        out[p] = 0.0
+    for a in range(ev.size):
+        out[er[a]] += ex[a] * x[ev[a]]
+
+
+@_njit
+def _ld_CT(V, ev, er, ex, u, out):
+    """``out = C^T u``: ``np.bincount(ev, ex * u[er], V)``."""
+    for v in range(V):
+        out[v] = 0.0
+    for a in range(ev.size):
+        out[ev[a]] += ex[a] * u[er[a]]
+
+
+@_njit
+def _ld_seq(x, n):
+    acc = 0.0
+    for i in range(n):
+        acc += x[i]
+    return acc
+
+
+@_njit
+def _ld_certificate(V, K, nbb, R, lo, hi, c, c0, o, mu_b, rho, m, ev, er, ex, y, lam_b, lam_a,
+                    yp, sc, tot, room, cy, uu, u, ys, tmp):
+    """``_Link.certificate``: ``(F, D)`` and the feasible point ``yp``."""
+    for v in range(V):
+        x = y[v] if y[v] >= lo[v] else lo[v]
+        yp[v] = x if x <= hi[v] else hi[v]
+    if nbb > 0:
+        for b in range(nbb):
+            tot[b] = 0.0
+            room[b] = 0.0
+        for a in range(ev.size):
+            if er[a] < nbb:
+                tot[er[a]] += yp[ev[a]] - lo[ev[a]]
+        for a in range(ev.size):
+            if er[a] < nbb:
+                room[er[a]] += lo[ev[a]]
+        for b in range(nbb):
+            rm = mu_b[b] - room[b]
+            if tot[b] > rm:
+                num = rm if rm >= 0.0 else 0.0
+                den = tot[b] if tot[b] >= 1e-300 else 1e-300
+                room[b] = num / den  # the row's factor
+            else:
+                room[b] = 1.0
+        for v in range(V):
+            sc[v] = 1.0
+        for a in range(ev.size):
+            if er[a] < nbb:
+                f = room[er[a]]
+                if f < sc[ev[a]]:
+                    sc[ev[a]] = f
+        for v in range(V):
+            x = lo[v] + (yp[v] - lo[v]) * sc[v]
+            x = x if x >= lo[v] else lo[v]
+            yp[v] = x if x <= hi[v] else hi[v]
+    _ld_C(R, ev, er, ex, yp, cy)
+    a1 = 0.0
+    a2 = 0.0
+    for v in range(V):
+        a1 += yp[v] * yp[v]
+    for v in range(V):
+        a2 += c[v] * yp[v]
+    a3 = 0.0
+    for q in range(K):
+        g = cy[nbb + q] + o[q]
+        a3 += g if g >= 0.0 else 0.0
+    F = ((m * a1 + a2) + c0) + rho * a3
+    for b in range(nbb):
+        uu[b] = lam_b[b] if lam_b[b] >= 0.0 else 0.0
+    for q in range(K):
+        x = lam_a[q] if lam_a[q] >= 0.0 else 0.0
+        uu[nbb + q] = x if x <= rho else rho
+    _ld_CT(V, ev, er, ex, uu, u)
+    h = -0.5 / m
+    for v in range(V):
+        u[v] = c[v] + u[v]
+        x = u[v] * h
+        x = x if x >= lo[v] else lo[v]
+        ys[v] = x if x <= hi[v] else hi[v]
+    d1 = 0.0
+    for v in range(V):
+        d1 += (m * ys[v] + u[v]) * ys[v]
+    d2 = 0.0
+    for q in range(K):
+        d2 += uu[nbb + q] * o[q]
+    d3 = 0.0
+    for b in range(nbb):
+        d3 += uu[b] * mu_b[b]
+    D = ((d1 + d2) + c0) - d3
+    return F, D
+
+
+@_njit
+def _ld_factor(A, n):
+    """Cholesky of the matrix whose upper triangle ``A`` holds (``L^T`` in place), as
+    ``_link_qp._factor`` (and ``_qp_cholesky_solve``). False if a pivot is not > 0."""
+    for j in range(n):
+        piv = A[j, j]
+        if not piv > 0.0:
+            return False
+        d = math.sqrt(piv)
+        A[j, j] = d
+        for a in range(j + 1, n):
+            A[j, a] = A[j, a] / d
+        for cc in range(j + 1, n):
+            lc = A[j, cc]
+            for a in range(cc, n):
+                A[cc, a] = A[cc, a] - A[j, a] * lc
+    return True
+
+
+@_njit
+def _ld_solve(A, n, b, x):
+    """``x = (L L^T)^-1 b`` with ``L^T`` in the upper triangle of ``A`` (``_solve_factored``)."""
+    for i in range(n):
+        x[i] = b[i]
+    for j in range(n):
+        x[j] = x[j] / A[j, j]
+        xj = x[j]
+        for a in range(j + 1, n):
+            x[a] = x[a] - A[j, a] * xj
+    for j in range(n - 1, -1, -1):
+        x[j] = x[j] / A[j, j]
+        xj = x[j]
+        for i in range(j):
+            x[i] = x[i] - A[i, j] * xj
+
+
+@_njit
+def _ld_direction(V, K, nbb, R, mc, ev, er, ex, lam, s, rp, rc, w, rd_y, rd_t, dinv, ob, oa, ot, S,
+                  zeta, gy, zt, rhs, dlc, tmpV, tmpR, cdy, dy, dt, ds, dl):
+    """One Newton direction of ``solve_reduced_numpy`` (its ``direction``)."""
+    iu = 0
+    il = V
+    ib = 2 * V
+    ia = ib + nbb
+    it_ = ia + K
+    for i in range(mc):
+        zeta[i] = (lam[i] * rp[i] - rc[i]) / s[i]
+    for v in range(V):
+        gy[v] = (-rd_y[v] - zeta[iu + v]) + zeta[il + v]
+    for q in range(K):
+        zt[q] = zeta[it_ + q] - rd_t[q]
+    for v in range(V):
+        tmpV[v] = dinv[v] * gy[v]
+    _ld_C(R, ev, er, ex, tmpV, rhs)
+    for b in range(nbb):
+        rhs[b] = rhs[b] - (-(zeta[ib + b] * ob[b]))
+    for q in range(K):
+        rhs[nbb + q] = rhs[nbb + q] - (zt[q] * ot[q] - zeta[ia + q] * oa[q])
+    _ld_solve(S, R, rhs, dlc)
+    _ld_CT(V, ev, er, ex, dlc, tmpV)
+    for v in range(V):
+        dy[v] = dinv[v] * (gy[v] - tmpV[v])
+    for q in range(K):
+        dt[q] = (zt[q] + dlc[nbb + q]) * ot[q]
+    _ld_C(R, ev, er, ex, dy, cdy)
+    for v in range(V):
+        ds[iu + v] = -rp[iu + v] - dy[v]
+        ds[il + v] = dy[v] - rp[il + v]
+        dl[iu + v] = w[iu + v] * dy[v] + zeta[iu + v]
+        dl[il + v] = zeta[il + v] - w[il + v] * dy[v]
+    for b in range(nbb):
+        ds[ib + b] = -rp[ib + b] - cdy[b]
+        dl[ib + b] = dlc[b]
+    for q in range(K):
+        ds[ia + q] = -rp[ia + q] - (cdy[nbb + q] - dt[q])
+        ds[it_ + q] = dt[q] - rp[it_ + q]
+        dl[ia + q] = dlc[nbb + q]
+        dl[it_ + q] = rd_t[q] - dlc[nbb + q]
+
+
+@_njit
+def _ld_max_step(mc, s, ds, lam, dl):
+    a = 1.0
+    for i in range(mc):
+        if ds[i] < 0.0:
+            x = -s[i] / ds[i]
+            if x < a:
+                a = x
+    for i in range(mc):
+        if dl[i] < 0.0:
+            x = -lam[i] / dl[i]
+            if x < a:
+                a = x
+    return a
+
+
+@_njit
+def _ld_polish(V, K, nbb, R, rho, m, lo, hi, c, o, mu_b, ev, er, ex, npair, p_r, p_c, p_w, p_v, s, lam,
+               S, yv, free, up, down, kink, plus, fw, uu, g, tmpV, cg, cf, rhs, nu, lb_out, la_out):
+    """``_link_qp._polish``: the point ``yv`` and multipliers ``lb_out``, ``la_out`` of the
+    iterate's active set; False for a singular system."""
+    ib = 2 * V
+    ia = ib + nbb
+    it_ = ia + K
+    for v in range(V):
+        up[v] = lam[v] > s[v]
+        down[v] = (lam[V + v] > s[V + v]) and not up[v]
+        free[v] = not (up[v] or down[v])
+        fw[v] = 1.0 if free[v] else 0.0
+    for q in range(K):
+        on_a = lam[ia + q] > s[ia + q]
+        kink[q] = on_a and (lam[it_ + q] > s[it_ + q])
+        plus[q] = on_a and not kink[q]
+    for b in range(nbb):
+        uu[b] = 0.0
+    for q in range(K):
+        uu[nbb + q] = rho if plus[q] else 0.0
+    _ld_CT(V, ev, er, ex, uu, tmpV)
+    for v in range(V):
+        g[v] = c[v] + tmpV[v]
+    for v in range(V):
+        tmpV[v] = fw[v] * g[v]
+    _ld_C(R, ev, er, ex, tmpV, cg)
+    for v in range(V):
+        tmpV[v] = hi[v] if up[v] else (lo[v] if down[v] else 0.0)
+    _ld_C(R, ev, er, ex, tmpV, cf)
+    for b in range(nbb):
+        rhs[b] = (-cg[b]) - (2.0 * m) * (mu_b[b] - cf[b])
+    for q in range(K):
+        rhs[nbb + q] = (-cg[nbb + q]) - (2.0 * m) * ((-o[q]) - cf[nbb + q])
+    for p in range(R):
+        for q in range(R):
+            S[p, q] = 0.0
+    for t in range(npair):
+        S[p_r[t], p_c[t]] += p_w[t] * fw[p_v[t]]
+    for p in range(R):
+        act = (lam[ib + p] > s[ib + p]) if p < nbb else kink[p - nbb]
+        if not act:
+            for q in range(R):
+                S[p, q] = 0.0
+                S[q, p] = 0.0
+            S[p, p] = 1.0
+            rhs[p] = 0.0
+    if not _ld_factor(S, R):
+        return False
+    _ld_solve(S, R, rhs, nu)
+    _ld_CT(V, ev, er, ex, nu, tmpV)
+    for v in range(V):
+        yv[v] = (-(g[v] + tmpV[v])) / (2.0 * m) if free[v] else (hi[v] if up[v] else (lo[v] if down[v] else 0.0))
+    for b in range(nbb):
+        lb_out[b] = nu[b]
+    for q in range(K):
+        la_out[q] = nu[nbb + q] if kink[q] else (rho if plus[q] else 0.0)
+    return True
+
+
+@_njit
+def qp_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, tol, max_iter, step, polish_gap):
+    """``control._link_qp.solve_link`` (reduction, interior-point method and certificate) in
+    its operations and order.
+
+    Returns ``(ok, w, iterations)``: ``ok`` False where the numpy code returns ``None``.
+    """
+    m = 2.0
+    E = lb.size
+    k = jac.shape[0]
+    n = mu.size
+    # --- reduce_link
+    V = 0
+    for t in range(act.size):
+        if act[t] < pair[act[t]]:
+            V += 1
+    lead = np.empty(V, dtype=np.int64)
+    v = 0
+    for t in range(act.size):
+        if act[t] < pair[act[t]]:
+            lead[v] = act[t]
+            v += 1
+    lo = np.empty(V)
+    hi = np.empty(V)
+    Jv = np.empty((k, V))
+    for v in range(V):
+        e1 = lead[v]
+        e2 = pair[e1]
+        a1 = center[e1] - radius
+        l1 = lb[e1] if lb[e1] >= a1 else a1
+        a2 = center[e2] - radius
+        l2 = lb[e2] if lb[e2] >= a2 else a2
+        lo[v] = l1 if l1 >= l2 else l2
+        b1 = center[e1] + radius
+        h1 = ub[e1] if ub[e1] <= b1 else b1
+        b2 = center[e2] + radius
+        h2 = ub[e2] if ub[e2] <= b2 else b2
+        hi[v] = h1 if h1 <= h2 else h2
+        for r in range(k):
+            Jv[r, v] = jac[r, e1] + jac[r, e2]
+    w_out = np.zeros(E)
+    for v in range(V):
+        if not hi[v] > lo[v]:
+            return False, w_out, 0
+    at_rho = np.empty(k, dtype=np.bool_)
+    kept = np.empty(k, dtype=np.int64)
+    K = 0
+    for r in range(k):
+        up = 0.0
+        down = 0.0
+        for v in range(V):
+            x = Jv[r, v]
+            up += x * hi[v] if x > 0 else x * lo[v]
+        for v in range(V):
+            x = Jv[r, v]
+            down += x * lo[v] if x > 0 else x * hi[v]
+        at_rho[r] = off[r] + down >= 0.0
+        if (not at_rho[r]) and off[r] + up > 0.0:
+            kept[K] = r
+            K += 1
+    c = np.empty(V)
+    for v in range(V):
+        acc = 0.0
+        for r in range(k):
+            if at_rho[r]:
+                acc += Jv[r, v]
+        c[v] = rho * acc
+    acc = 0.0
+    for r in range(k):
+        if at_rho[r]:
+            acc += off[r]
+    c0 = rho * acc
+    o = np.empty(K)
+    for q in range(K):
+        o[q] = off[kept[q]]
+    cap = np.zeros(n)
+    for v in range(V):
+        cap[rows[lead[v]]] += hi[v]
+        cap[cols[lead[v]]] += hi[v]
+    bidx = np.full(n, -1, dtype=np.int64)
+    nbb = 0
+    for i in range(n):
+        if cap[i] > mu[i]:
+            bidx[i] = nbb
+            nbb += 1
+    mu_b = np.empty(nbb)
+    for i in range(n):
+        if bidx[i] >= 0:
+            mu_b[bidx[i]] = mu[i]
+    R = nbb + K
+    nent = 0
+    for v in range(V):
+        if bidx[rows[lead[v]]] >= 0:
+            nent += 1
+        if bidx[cols[lead[v]]] >= 0:
+            nent += 1
+        for q in range(K):
+            if Jv[kept[q], v] != 0.0:
+                nent += 1
+    ev = np.empty(nent, dtype=np.int64)
+    er = np.empty(nent, dtype=np.int64)
+    ex = np.empty(nent)
+    vstart = np.empty(V + 1, dtype=np.int64)
+    a = 0
+    for v in range(V):
+        vstart[v] = a
+        bi = bidx[rows[lead[v]]]
+        bj = bidx[cols[lead[v]]]
+        bl = bi if bi <= bj else bj
+        bh = bi if bi >= bj else bj
+        if bl >= 0:
+            ev[a] = v
+            er[a] = bl
+            ex[a] = 1.0
+            a += 1
+        if bh >= 0:
+            ev[a] = v
+            er[a] = bh
+            ex[a] = 1.0
+            a += 1
+        for q in range(K):
+            x = Jv[kept[q], v]
+            if x != 0.0:
+                ev[a] = v
+                er[a] = nbb + q
+                ex[a] = x
+                a += 1
+    vstart[V] = a
+    # pairs (p <= q) of every variable's entries: the upper triangle of C diag(.) C^T
+    npair = 0
+    for v in range(V):
+        L = vstart[v + 1] - vstart[v]
+        npair += L * (L + 1) // 2
+    p_r = np.empty(npair, dtype=np.int64)
+    p_c = np.empty(npair, dtype=np.int64)
+    p_w = np.empty(npair)
+    p_v = np.empty(npair, dtype=np.int64)
+    t = 0
+    for v in range(V):
+        for a1 in range(vstart[v], vstart[v + 1]):
+            for a2 in range(a1, vstart[v + 1]):
+                p_r[t] = er[a1]
+                p_c[t] = er[a2]
+                p_w[t] = ex[a1] * ex[a2]
+                p_v[t] = v
+                t += 1
+    # --- the interior-point method
+    mc = 2 * V + nbb + 2 * K
+    ib = 2 * V
+    ia = ib + nbb
+    it_ = ia + K
+    y = np.empty(V)
+    tt = np.empty(K)
+    s = np.empty(mc)
+    lam = np.empty(mc)
+    rp = np.zeros(mc)
+    wid = np.empty(V)
+    cy = np.empty(R)
+    tmpR = np.empty(R)
+    tmpV = np.empty(V)
+    for v in range(V):
+        y[v] = 0.5 * (lo[v] + hi[v])
+        wid[v] = 0.5 * (hi[v] - lo[v])
+    _ld_C(R, ev, er, ex, y, cy)
+    for p in range(R):
+        tmpR[p] = 0.0
+    for a in range(nent):
+        tmpR[er[a]] += abs(ex[a]) * wid[ev[a]]
+    aws = 0.0
+    for q in range(K):
+        aws += tmpR[nbb + q]
+    for q in range(K):
+        g = cy[nbb + q] + o[q]
+        tt[q] = (g if g >= 0.0 else 0.0) + tmpR[nbb + q]
+        s[ia + q] = tt[q] - g
+        s[it_ + q] = tt[q]
+    for p in range(R):
+        tmpR[p] = 0.0
+    for a in range(nent):
+        tmpR[er[a]] += wid[ev[a]]
+    for b in range(nbb):
+        x = mu_b[b] - cy[b]
+        f = 0.5 * tmpR[b]
+        s[ib + b] = x if x >= f else f
+    for v in range(V):
+        s[v] = wid[v]
+        s[V + v] = wid[v]
+    mu0 = (0.5 * rho) * (aws / K) if K > 0 else 1.0
+    for b in range(nbb):
+        lam[ib + b] = mu0 / s[ib + b]
+    for q in range(K):
+        lam[ia + q] = 0.5 * rho
+        lam[it_ + q] = 0.5 * rho
+    _ld_CT(V, ev, er, ex, lam[ib:it_], tmpV)
+    for v in range(V):
+        gyv = ((2.0 * m) * y[v] + c[v]) + tmpV[v]
+        ng = -gyv
+        lam[v] = (ng if ng >= 0.0 else 0.0) + mu0 / wid[v]
+        lam[V + v] = (gyv if gyv >= 0.0 else 0.0) + mu0 / wid[v]
+    for b in range(nbb):
+        rp[ib + b] = (cy[b] + s[ib + b]) - mu_b[b]
+    # work arrays
+    yp = np.empty(V)
+    sc = np.empty(V)
+    tot = np.empty(nbb)
+    room = np.empty(nbb)
+    uu = np.empty(R)
+    u = np.empty(V)
+    ys = np.empty(V)
+    rd_y = np.empty(V)
+    rd_t = np.empty(K)
+    w = np.empty(mc)
+    dinv = np.empty(V)
+    ob = np.empty(nbb)
+    oa = np.empty(K)
+    ot = np.empty(K)
+    S = np.empty((R, R))
+    zeta = np.empty(mc)
+    gy = np.empty(V)
+    zt = np.empty(K)
+    rhs = np.empty(R)
+    dlc = np.empty(R)
+    cdy = np.empty(R)
+    dy = np.empty(V)
+    dt = np.empty(K)
+    ds = np.empty(mc)
+    dl = np.empty(mc)
+    sl = np.empty(mc)
+    rc = np.empty(mc)
+    py = np.empty(V)
+    pfree = np.empty(V, dtype=np.bool_)
+    pup = np.empty(V, dtype=np.bool_)
+    pdown = np.empty(V, dtype=np.bool_)
+    pkink = np.empty(K, dtype=np.bool_)
+    pplus = np.empty(K, dtype=np.bool_)
+    pfw = np.empty(V)
+    pg = np.empty(V)
+    pcg = np.empty(R)
+    pcf = np.empty(R)
+    prhs = np.empty(R)
+    pnu = np.empty(R)
+    plb = np.empty(nbb)
+    pla = np.empty(K)
+    it = 0
+    while True:
+        F, D = _ld_certificate(V, K, nbb, R, lo, hi, c, c0, o, mu_b, rho, m, ev, er, ex, y, lam[ib:ia],
+                               lam[ia:it_], yp, sc, tot, room, cy, uu, u, ys, tmpV)
+        if F - D <= tol * (1.0 + abs(F)):
+            for v in range(V):
+                w_out[lead[v]] = yp[v]
+                w_out[pair[lead[v]]] = yp[v]
+            return True, w_out, it
+        if it == max_iter:
+            break
+        if F - D <= polish_gap * (1.0 + abs(F)):
+            if _ld_polish(V, K, nbb, R, rho, m, lo, hi, c, o, mu_b, ev, er, ex, npair, p_r, p_c, p_w, p_v, s, lam,
+                          S, py, pfree, pup, pdown, pkink, pplus, pfw, uu, pg, tmpV, pcg, pcf, prhs, pnu, plb, pla):
+                F, D = _ld_certificate(V, K, nbb, R, lo, hi, c, c0, o, mu_b, rho, m, ev, er, ex, py, plb, pla,
+                                       yp, sc, tot, room, cy, uu, u, ys, tmpV)
+                if F - D <= tol * (1.0 + abs(F)):
+                    for v in range(V):
+                        w_out[lead[v]] = yp[v]
+                        w_out[pair[lead[v]]] = yp[v]
+                    return True, w_out, it
+        _ld_CT(V, ev, er, ex, lam[ib:it_], tmpV)
+        for v in range(V):
+            rd_y[v] = ((2.0 * m) * y[v] + c[v]) + ((lam[v] - lam[V + v]) + tmpV[v])
+        for q in range(K):
+            rd_t[q] = (rho - lam[ia + q]) - lam[it_ + q]
+        acc = 0.0
+        for i in range(mc):
+            acc += s[i] * lam[i]
+        mu_c = acc / mc
+        if not math.isfinite(mu_c):
+            break
+        for i in range(mc):
+            w[i] = lam[i] / s[i]
+        for v in range(V):
+            dinv[v] = 1.0 / ((2.0 * m + w[v]) + w[V + v])
+        for b in range(nbb):
+            ob[b] = s[ib + b] / lam[ib + b]
+        for q in range(K):
+            oa[q] = s[ia + q] / lam[ia + q]
+            ot[q] = s[it_ + q] / lam[it_ + q]
+        for p in range(R):
+            for q in range(R):
+                S[p, q] = 0.0
+        for t in range(npair):
+            S[p_r[t], p_c[t]] += p_w[t] * dinv[p_v[t]]
+        for b in range(nbb):
+            S[b, b] += ob[b]
+        for q in range(K):
+            S[nbb + q, nbb + q] += oa[q] + ot[q]
+        if not _ld_factor(S, R):
+            break
+        for i in range(mc):
+            sl[i] = s[i] * lam[i]
+        _ld_direction(V, K, nbb, R, mc, ev, er, ex, lam, s, rp, sl, w, rd_y, rd_t, dinv, ob, oa, ot, S,
+                      zeta, gy, zt, rhs, dlc, tmpV, tmpR, cdy, dy, dt, ds, dl)
+        al = _ld_max_step(mc, s, ds, lam, dl)
+        acc = 0.0
+        for i in range(mc):
+            acc += (s[i] + al * ds[i]) * (lam[i] + al * dl[i])
+        mu_aff = acc / mc
+        ratio = mu_aff / mu_c
+        sg = (ratio * ratio) * ratio
+        sigma = sg if sg <= 1.0 else 1.0
+        for i in range(mc):
+            rc[i] = (sl[i] + ds[i] * dl[i]) - sigma * mu_c
+        _ld_direction(V, K, nbb, R, mc, ev, er, ex, lam, s, rp, rc, w, rd_y, rd_t, dinv, ob, oa, ot, S,
+                      zeta, gy, zt, rhs, dlc, tmpV, tmpR, cdy, dy, dt, ds, dl)
+        al = step * _ld_max_step(mc, s, ds, lam, dl)
+        for v in range(V):
+            y[v] = y[v] + al * dy[v]
+        for q in range(K):
+            tt[q] = tt[q] + al * dt[q]
+        for i in range(mc):
+            s[i] = s[i] + al * ds[i]
+            lam[i] = lam[i] + al * dl[i]
+            rp[i] = (1.0 - al) * rp[i]
+        it += 1
+    return False, w_out, it

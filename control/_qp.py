@@ -40,10 +40,15 @@ import scipy.sparse as sp
 
 from rhcast.comms import _jit
 from rhcast.control._dual_qp import solve_groups
+from rhcast.control._link_qp import solve_link
 from rhcast.control.budget import Budget
 
 __all__ = ["solve_qp"]
 
+#: ``link`` budgets on at most this many nodes go through :func:`solve_link` (an interior-point
+#: method whose Newton system is dense in the budget rows, so its cost grows as n^3: measured
+#: faster than Clarabel at 15 and at 100 nodes; docs/controller.md, section 5).
+LINK_MAX_NODES = 100
 #: Clarabel statuses whose solution is accepted (``AlmostSolved`` is cvxpy's OPTIMAL_INACCURATE).
 _ACCEPT = ("Solved", "AlmostSolved")
 
@@ -84,6 +89,10 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
     off = np.asarray(offset, dtype=np.float64)
     if bud.kind != "link" and act.size:
         w = _solve_dual(bud, act, lb, ub, center, radius, jac, off, slack_weight)
+        if w is not None:
+            return bud.repair(w), "optimal"
+    elif act.size and bud.n <= LINK_MAX_NODES:
+        w, _ = solve_link(act, lb, ub, center, radius, bud.pair, bud.rows, bud.cols, jac, off, slack_weight, bud.mu)
         if w is not None:
             return bud.repair(w), "optimal"
     built = _assemble_compiled(bud, act, lb, ub, center, radius, jac, off, slack_weight)
@@ -243,3 +252,6 @@ def prime() -> None:
                        np.ones((1, E)), np.zeros(1), 1.0)
     solve_groups(np.array([[-1.0, 0.0, -0.5]]), np.array([0.2]), 1e3, np.zeros(3), np.ones(3),
                  np.array([0, 0, 1]), np.array([1.0, 0.5]))
+    # the link solver, through solve_qp's own call (its argument types)
+    link = Budget.build(np.ones((3, 3)) - np.eye(3), mu=1.0, kind="link").capped(np.ones(6))
+    solve_qp(link, link.even_split(), 0.25, np.array([[-1.0, 0.0, -0.5, 0.0, 0.2, 0.0]]), np.array([0.2]), 1e3)
