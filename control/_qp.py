@@ -1,9 +1,10 @@
 """The SCP subproblem for the default cost ``sum omega^2``: through its dual, or assembled for Clarabel.
 
 With ``receiver`` and ``sender`` budgets :func:`solve_qp` solves the subproblem through its
-dual (:mod:`rhcast.control._dual_qp`, a certified projected Newton method); with ``link``
-budgets, or when that solve does not certify, it assembles the QP below and hands it to
-Clarabel.
+dual (:mod:`rhcast.control._dual_qp`, a certified projected Newton method), with ``link``
+budgets (up to :data:`LINK_MAX_NODES` nodes) by a certified interior-point method
+(:mod:`rhcast.control._link_qp`); on larger ``link`` cells, or when a solve does not
+certify, it assembles the QP below and hands it to Clarabel.
 
 With the quadratic cost every SCP subproblem (docs/controller.md, section 5) is a convex QP
 with linear constraints::

@@ -1,8 +1,9 @@
 """Regenerate the golden output of ``rhcast compare`` pinned by ``tests/tools/test_compare_sweep.py``.
 
-``compare_forest_formation_small.json`` was produced by this script at commit 3822c6a, with
-the comparison code of that commit (``compare_policies``: its own process pool, before
-``rhcast compare`` ran on the sweep machinery)::
+``compare_forest_formation_small.json`` was first produced at commit 3822c6a by the comparison
+code of that commit (``compare_policies``, its own process pool), and regenerated when the
+link-budget subproblems moved to their interior-point solver (``control/_link_qp.py``) through
+the sweep machinery that ``rhcast compare`` runs on::
 
     .venv/bin/python tests/tools/golden/make_compare_golden.py
 
@@ -26,10 +27,22 @@ SEEDS = (0, 1, 2, 3)
 FILE = HERE / "compare_forest_formation_small.json"
 
 if __name__ == "__main__":
-    from rhcast.tools.cli_run import compare_policies, compare_summary, load_config
+    # regenerated (2026-12-13, the link-budget QP solver of control/_link_qp.py: the rhc
+    # decisions move within the QP's tolerance) through the sweep machinery that replaced
+    # compare_policies, as tests/tools/test_compare_sweep.py runs it (one tangent column per
+    # direction, RHCAST_PAIR_COLUMNS=0)
+    import os
+    import tempfile
 
-    cfg = load_config(SCENARIO, robots=ROBOTS).updated({"run": {"duration": DURATION}})
-    runs = compare_policies(cfg, seeds=SEEDS, workers=2)
+    os.environ["RHCAST_PAIR_COLUMNS"] = "0"
+    from rhcast.tools.compare import compare_groups, compare_spec, compare_summary
+    from rhcast.tools.sweep import LocalPool, run_sweep
+
+    spec = compare_spec([SCENARIO], seeds=SEEDS, parameters={"robots.count": ROBOTS, "run.duration": DURATION})
+    with tempfile.TemporaryDirectory() as tmp:
+        res = run_sweep(spec, table=Path(tmp) / "compare.csv", backend=LocalPool(2))
+    assert res.failed == 0
+    (runs,) = compare_groups(spec, res.rows).values()
     for ms in runs.values():
         for m in ms:
             m.pop("wall_time", None)  # a measurement of the machine, not a result
