@@ -85,7 +85,12 @@ def _compile() -> dict:
             "transmit_edges": _jit_kernels.transmit_edges,
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
             "qp_assemble": _jit_kernels.qp_assemble, "qp_dual": _jit_kernels.qp_dual,
-            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate}
+            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
+            # mapk: the separation targets' Newton loop needs numpy's BLAS symbols (else: None)
+            "formation_newton": _jit_kernels.formation_newton if _jit_kernels.NUMPY_BLAS else None,
+            "pair_max": _jit_kernels.pair_max, "feedback_gains": _jit_kernels.feedback_gains,
+            "coverage_count": _jit_kernels.coverage_count,
+            }
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

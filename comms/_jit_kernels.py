@@ -896,10 +896,10 @@ def formation_parts(P, A, i, j, ds, w_anchor, w_link):
 
 
 @_njit
-def formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, dense):
-    """The Newton system of ``formation_targets`` at ``P``: the gradient ``(2n,)`` and either
-    the dense Hessian ``(2n, 2n)`` or its COO triplets (rows, cols, values, in the numpy
-    code's order), summed as ``np.bincount`` does."""
+def formation_gradient_blocks(P, A, i, j, diff, d, r, w_anchor, w_link):
+    """The gradient ``(2n,)`` of ``formation_targets`` at ``P``, its active links (``r > 0``,
+    in pair order) and their 2 x 2 Hessian blocks ``(La, 4)`` (row-major), in the numpy
+    code's operations (the per-robot sums in link order, as ``np.bincount`` adds them)."""
     n = P.shape[0]
     m = 2 * n
     g = np.empty(m)
@@ -946,6 +946,19 @@ def formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, dense):
         for k in range(n):
             g[2 * k] += bi0[k] - bj0[k]
             g[2 * k + 1] += bi1[k] - bj1[k]
+    return g, act, blk
+
+
+@_njit
+def formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, dense):
+    """The Newton system of ``formation_targets`` at ``P``: the gradient ``(2n,)`` and either
+    the dense Hessian ``(2n, 2n)`` or its COO triplets (rows, cols, values, in the numpy
+    code's order), summed as ``np.bincount`` does."""
+    n = P.shape[0]
+    m = 2 * n
+    c2 = 2.0 * w_anchor
+    g, act, blk = formation_gradient_blocks(P, A, i, j, diff, d, r, w_anchor, w_link)
+    na = act.size
     T = m + 16 * na
     rows = np.empty(T, dtype=np.int64)
     cols = np.empty(T, dtype=np.int64)
@@ -1937,3 +1950,469 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         F = Fn
         it += 1
     return False, y.copy(), it
+
+
+# --- mapk: separation targets (the whole Newton loop) and coverage ---
+# The Newton loop of ``control.mapping.formation_targets`` solves its dense systems with
+# ``np.linalg.solve`` and forms its slope with ``@``: LAPACK ``dgesv`` and CBLAS ``ddot`` of
+# the library numpy is linked against, whose bits a hand-written LU or dot would not match
+# (blocked updates, SIMD partial sums). So the compiled loop calls those very functions: their
+# addresses are looked up through numpy's own extension modules (the dynamic linker searches
+# their dependencies, i.e. the BLAS numpy loaded) and bound by name for the JIT, which keeps
+# the kernel cacheable (the machine code names the symbol, not an address). A numpy linked
+# otherwise (no ILP64 OpenBLAS symbols) leaves ``NUMPY_BLAS`` False and the kernel unused.
+
+
+def _numpy_blas_addresses():
+    """``{symbol: address}`` of numpy's ``dgesv`` and ``cblas_ddot`` (ILP64), or ``None``."""
+    import ctypes
+    import importlib
+
+    found = {}
+    for alias, modules, names in (
+            ("rhcast_numpy_dgesv", ("numpy.linalg._umath_linalg",), ("scipy_dgesv_64_", "dgesv_64_")),
+            ("rhcast_numpy_ddot", ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"),
+             ("scipy_cblas_ddot64_", "cblas_ddot64_"))):
+        for mod in modules:
+            try:
+                lib = ctypes.CDLL(importlib.import_module(mod).__file__)
+            except (ImportError, OSError, AttributeError, TypeError):
+                continue
+            for name in names:
+                try:
+                    found[alias] = ctypes.cast(getattr(lib, name), ctypes.c_void_p).value
+                    break
+                except AttributeError:
+                    continue
+            if alias in found:
+                break
+    return found if len(found) == 2 else None
+
+
+def _bind_numpy_blas() -> bool:
+    addresses = _numpy_blas_addresses()
+    if addresses is None:
+        return False
+    import llvmlite.binding as llb
+
+    for alias, address in addresses.items():
+        llb.add_symbol(alias, address)
+    return True
+
+
+#: Whether numpy's ``dgesv`` and ``cblas_ddot`` were found (``formation_newton`` needs them).
+NUMPY_BLAS = _bind_numpy_blas()
+
+_vp = numba.types.voidptr
+_i64 = numba.types.int64
+_numpy_dgesv = numba.types.ExternalFunction("rhcast_numpy_dgesv", numba.types.void(_vp, _vp, _vp, _vp, _vp, _vp,
+                                                                                   _vp, _vp))
+_numpy_ddot = numba.types.ExternalFunction("rhcast_numpy_ddot", numba.types.float64(_i64, _vp, _i64, _vp, _i64))
+
+
+@numba.extending.intrinsic
+def _data_ptr(typingctx, arr):
+    """The data pointer of a contiguous array, as ``void *`` (for the BLAS calls)."""
+    def codegen(context, builder, sig, args):
+        ary = context.make_array(sig.args[0])(context, builder, args[0])
+        return builder.bitcast(ary.data, numba.core.cgutils.voidptr_t)
+    return _vp(arr), codegen
+
+
+@_njit
+def numpy_ddot(x, y):
+    """``x @ y`` of two contiguous float vectors as numpy forms it (``0.0 + cblas_ddot``)."""
+    return 0.0 + _numpy_ddot(x.size, _data_ptr(x), 1, _data_ptr(y), 1)
+
+
+@_njit
+def _dgesv_colmajor(a, m, b):
+    """numpy's ``dgesv`` on the column-major ``m x m`` matrix ``a`` (overwritten by its LU
+    factors) and a copy of ``b``: ``(x, info)``."""
+    x = b.copy()
+    ints = np.empty(3, dtype=np.int64)
+    ints[0] = m
+    ints[1] = 1
+    ints[2] = 0
+    piv = np.empty(m, dtype=np.int64)
+    nn = ints[0:1]
+    _numpy_dgesv(_data_ptr(nn), _data_ptr(ints[1:2]), _data_ptr(a), _data_ptr(nn), _data_ptr(piv), _data_ptr(x),
+                 _data_ptr(nn), _data_ptr(ints[2:3]))
+    return x, ints[2]
+
+
+@_njit
+def numpy_solve(H, b):
+    """``np.linalg.solve(H, b)`` for a C-ordered square ``H`` and a vector ``b``: numpy's
+    ``dgesv`` on the column-major copy of ``H``. Returns ``(x, info)`` (``info != 0``: singular,
+    where numpy raises)."""
+    m = H.shape[0]
+    a = np.empty(m * m)
+    for c in range(m):
+        for r in range(m):
+            a[c * m + r] = H[r, c]
+    return _dgesv_colmajor(a, m, b)
+
+
+@_njit
+def _dense_hessian_colmajor(n, i, j, act, blk, c2):
+    """The dense Hessian of ``formation_system`` (its triplets summed in their order: the
+    diagonal, then the (i, i), (j, j), (i, j) and (j, i) blocks of every active link),
+    written column-major for ``dgesv``."""
+    m = 2 * n
+    a = np.zeros(m * m)
+    for k in range(m):
+        a[k * m + k] += c2
+    for grp in range(4):
+        sg = 1.0 if grp < 2 else -1.0
+        for t in range(act.size):
+            q = act[t]
+            ra = 2 * (i[q] if (grp == 0 or grp == 2) else j[q])
+            cb = 2 * (i[q] if (grp == 0 or grp == 3) else j[q])
+            a[cb * m + ra] += sg * blk[t, 0]
+            a[(cb + 1) * m + ra] += sg * blk[t, 1]
+            a[cb * m + ra + 1] += sg * blk[t, 2]
+            a[(cb + 1) * m + ra + 1] += sg * blk[t, 3]
+    return a
+
+
+@_njit
+def _absmax(x):
+    """``np.max(np.abs(x))`` of a non-empty array (NaN if any entry is NaN, as numpy)."""
+    v = x.ravel()
+    mx = abs(v[0])
+    for k in range(1, v.size):
+        a = abs(v[k])
+        if a > mx or a != a:
+            mx = a
+        if mx != mx:
+            return mx
+    return mx
+
+
+@_njit
+def block_elimination(n, i, j):
+    """``control.mapping._block_elimination``: a minimum-degree order of the robots for the
+    block Cholesky factor of the sparse Newton system, and the factor's block pattern.
+
+    Returns ``(order, pos, colptr, rowpos, link_slot)``: ``order[k]`` the robot eliminated
+    k-th and ``pos`` its inverse; the block column ``k`` of the factor holds the rows
+    ``rowpos[colptr[k]:colptr[k + 1]]`` (positions, ascending); ``link_slot[q]`` is the
+    block of pair ``q`` (-1 for a pair of a robot with itself).
+    """
+    linked = np.zeros(n, dtype=np.bool_)
+    for q in range(i.size):
+        if i[q] != j[q]:
+            linked[i[q]] = True
+            linked[j[q]] = True
+    # robots without a link have degree 0 throughout: the order takes them first, by index,
+    # so the search runs over the linked ones only (local indices, ascending robot index)
+    order = np.empty(n, dtype=np.int64)
+    pos = np.empty(n, dtype=np.int64)
+    loc = np.full(n, -1, dtype=np.int64)
+    k = 0
+    nl = 0
+    for u in range(n):
+        if linked[u]:
+            loc[u] = nl
+            nl += 1
+        else:
+            order[k] = u
+            pos[u] = k
+            k += 1
+    glob = np.empty(nl, dtype=np.int64)
+    for u in range(n):
+        if loc[u] >= 0:
+            glob[loc[u]] = u
+    k0 = k
+    adj = np.zeros((nl, nl), dtype=np.bool_)
+    deg = np.zeros(nl, dtype=np.int64)
+    for q in range(i.size):
+        a = loc[i[q]]
+        b = loc[j[q]]
+        if a != b and not adj[a, b]:
+            adj[a, b] = True
+            adj[b, a] = True
+            deg[a] += 1
+            deg[b] += 1
+    alive = np.ones(nl, dtype=np.bool_)
+    colptr = np.zeros(n + 1, dtype=np.int64)
+    struct = np.empty(4 * nl + 16, dtype=np.int64)  # grown as needed (local indices)
+    nb = np.empty(nl, dtype=np.int64)
+    for step in range(nl):
+        v = -1
+        for u in range(nl):  # smallest degree, lowest index on ties
+            if alive[u] and (v < 0 or deg[u] < deg[v]):
+                v = u
+        k = k0 + step
+        order[k] = glob[v]
+        pos[glob[v]] = k
+        alive[v] = False
+        c = 0
+        for u in range(nl):
+            if adj[v, u]:
+                nb[c] = u
+                c += 1
+        if colptr[k] + c > struct.size:
+            bigger = np.empty(2 * struct.size + c, dtype=np.int64)
+            bigger[:colptr[k]] = struct[:colptr[k]]
+            struct = bigger
+        for t in range(c):
+            struct[colptr[k] + t] = nb[t]
+        colptr[k + 1] = colptr[k] + c
+        for t in range(c):  # the neighbours become a clique
+            a = nb[t]
+            for s in range(t + 1, c):
+                b = nb[s]
+                if not adj[a, b]:
+                    adj[a, b] = True
+                    adj[b, a] = True
+                    deg[a] += 1
+                    deg[b] += 1
+        for t in range(c):
+            a = nb[t]
+            adj[a, v] = False
+            adj[v, a] = False
+            deg[a] -= 1
+    for k in range(k0):
+        colptr[k + 1] = colptr[k]
+    rowpos = np.empty(colptr[n], dtype=np.int64)
+    for k in range(n):
+        lo = colptr[k]
+        hi = colptr[k + 1]
+        for t in range(lo, hi):
+            rowpos[t] = pos[glob[struct[t]]]
+        for t in range(lo + 1, hi):  # insertion sort: the columns are short
+            x = rowpos[t]
+            s = t - 1
+            while s >= lo and rowpos[s] > x:
+                rowpos[s + 1] = rowpos[s]
+                s -= 1
+            rowpos[s + 1] = x
+    link_slot = np.full(i.size, -1, dtype=np.int64)
+    for q in range(i.size):
+        pa = pos[i[q]]
+        pb = pos[j[q]]
+        if pa == pb:
+            continue
+        col = pa if pa < pb else pb
+        row = pb if pa < pb else pa
+        for t in range(colptr[col], colptr[col + 1]):
+            if rowpos[t] == row:
+                link_slot[q] = t
+                break
+    return order, pos, colptr, rowpos, link_slot
+
+
+@_njit
+def block_cholesky_solve(n, order, pos, colptr, rowpos, link_slot, i, j, active, blk, c2, rhs):
+    """``control.mapping._block_cholesky_solve``: the sparse Newton system (diagonal ``c2``
+    per coordinate plus the 2 x 2 blocks ``blk`` of the ``active`` links) factored as
+    ``L L^T`` by 2 x 2 blocks in the elimination order, and solved for ``rhs`` ``(2n,)``.
+
+    Returns ``(x, ok)``; ``ok`` is False when a pivot is not positive (the numpy code raises).
+    """
+    D = np.empty((n, 3))
+    for k in range(n):
+        D[k, 0] = c2
+        D[k, 1] = 0.0
+        D[k, 2] = c2
+    S = np.zeros((rowpos.size, 4))
+    for t in range(active.size):
+        q = active[t]
+        b00 = blk[t, 0]
+        b01 = blk[t, 1]
+        b10 = blk[t, 2]
+        b11 = blk[t, 3]
+        for p in (pos[i[q]], pos[j[q]]):
+            D[p, 0] += b00
+            D[p, 1] += b10
+            D[p, 2] += b11
+        s = link_slot[q]
+        if s >= 0:
+            S[s, 0] -= b00
+            S[s, 1] -= b01
+            S[s, 2] -= b10
+            S[s, 3] -= b11
+    mark = np.full(n, -1, dtype=np.int64)
+    for k in range(n):
+        d0 = D[k, 0]
+        if not d0 > 0.0:
+            return rhs.copy(), False
+        a = math.sqrt(d0)
+        bq = D[k, 1] / a
+        e = D[k, 2] - bq * bq
+        if not e > 0.0:
+            return rhs.copy(), False
+        c = math.sqrt(e)
+        D[k, 0] = a
+        D[k, 1] = bq
+        D[k, 2] = c
+        lo = colptr[k]
+        hi = colptr[k + 1]
+        for s in range(lo, hi):
+            l00 = S[s, 0] / a
+            l01 = (S[s, 1] - l00 * bq) / c
+            l10 = S[s, 2] / a
+            l11 = (S[s, 3] - l10 * bq) / c
+            S[s, 0] = l00
+            S[s, 1] = l01
+            S[s, 2] = l10
+            S[s, 3] = l11
+        for s2 in range(lo, hi):
+            jj = rowpos[s2]
+            for t in range(colptr[jj], colptr[jj + 1]):
+                mark[rowpos[t]] = t
+            m00 = S[s2, 0]
+            m01 = S[s2, 1]
+            m10 = S[s2, 2]
+            m11 = S[s2, 3]
+            D[jj, 0] -= m00 * m00 + m01 * m01
+            D[jj, 1] -= m10 * m00 + m11 * m01
+            D[jj, 2] -= m10 * m10 + m11 * m11
+            for s1 in range(s2 + 1, hi):
+                tt = mark[rowpos[s1]]
+                S[tt, 0] -= S[s1, 0] * m00 + S[s1, 1] * m01
+                S[tt, 1] -= S[s1, 0] * m10 + S[s1, 1] * m11
+                S[tt, 2] -= S[s1, 2] * m00 + S[s1, 3] * m01
+                S[tt, 3] -= S[s1, 2] * m10 + S[s1, 3] * m11
+    y = np.empty((n, 2))
+    for k in range(n):
+        y[k, 0] = rhs[2 * order[k]]
+        y[k, 1] = rhs[2 * order[k] + 1]
+    for k in range(n):
+        y0 = y[k, 0] / D[k, 0]
+        y1 = (y[k, 1] - D[k, 1] * y0) / D[k, 2]
+        y[k, 0] = y0
+        y[k, 1] = y1
+        for s in range(colptr[k], colptr[k + 1]):
+            r = rowpos[s]
+            y[r, 0] -= S[s, 0] * y0 + S[s, 1] * y1
+            y[r, 1] -= S[s, 2] * y0 + S[s, 3] * y1
+    x = np.empty(2 * n)
+    for k in range(n - 1, -1, -1):
+        z0 = y[k, 0]
+        z1 = y[k, 1]
+        for s in range(colptr[k], colptr[k + 1]):
+            r = rowpos[s]
+            z0 -= S[s, 0] * y[r, 0] + S[s, 2] * y[r, 1]
+            z1 -= S[s, 1] * y[r, 0] + S[s, 3] * y[r, 1]
+        x1 = z1 / D[k, 2]
+        x0 = (z0 - D[k, 1] * x1) / D[k, 0]
+        y[k, 0] = x0  # the rows below k are solved: y holds x there
+        y[k, 1] = x1
+        x[2 * order[k]] = x0
+        x[2 * order[k] + 1] = x1
+    return x, True
+
+
+@_njit
+def formation_newton(P0, A, i, j, ds, w_anchor, w_link, max_iter, gtol, dense):
+    """The whole Newton loop of ``control.mapping.formation_targets`` (objective, gradient,
+    Hessian, solve, Armijo backtracking, stopping tests) in its operations and order: the
+    dense system through numpy's ``dgesv``, the sparse one by the block Cholesky factor.
+
+    Returns ``(P, ok)``; ``ok`` is False where the numpy code raises (a singular system).
+    """
+    n = P0.shape[0]
+    m = 2 * n
+    c2 = 2.0 * w_anchor
+    P = P0.copy()
+    thr = 1e-10 * (1.0 + _absmax(A))
+    if not dense:
+        order, pos, colptr, rowpos, link_slot = block_elimination(n, i, j)
+    F, diff, d, r = formation_parts(P, A, i, j, ds, w_anchor, w_link)
+    for _ in range(max_iter):
+        g, act, blk = formation_gradient_blocks(P, A, i, j, diff, d, r, w_anchor, w_link)
+        if _absmax(g) <= gtol * (1.0 + w_anchor):
+            break
+        rhs = -g
+        if dense:
+            step, info = _dgesv_colmajor(_dense_hessian_colmajor(n, i, j, act, blk, c2), m, rhs)
+            if info != 0:
+                return P, False
+        else:
+            step, ok = block_cholesky_solve(n, order, pos, colptr, rowpos, link_slot, i, j, act, blk, c2, rhs)
+            if not ok:
+                return P, False
+        slope = numpy_ddot(g, step)
+        s = 1.0
+        while True:
+            trial = P + (s * step).reshape((n, 2))
+            Fn, diffn, dn, rn = formation_parts(trial, A, i, j, ds, w_anchor, w_link)
+            if Fn <= F + 1e-4 * s * slope or s < 1e-8:
+                break
+            s *= 0.5
+        moved = s * _absmax(step)
+        P = trial
+        F, diff, d, r = Fn, diffn, dn, rn
+        if moved <= thr:
+            break
+    return P, True
+
+
+@_njit
+def pair_max(inv, w, L):
+    """``rate = zeros(L); np.maximum.at(rate, inv, w)`` (numpy's ``maximum``: the first operand
+    unless the second is larger, NaN propagated)."""
+    rate = np.zeros(L)
+    for e in range(inv.size):
+        k = inv[e]
+        a = rate[k]
+        b = w[e]
+        rate[k] = a if (a >= b or a != a) else b
+    return rate
+
+
+@_njit
+def feedback_gains(g, dsum, rsum, eps, k_tau, g_max):
+    """``control.mapping._feedback_gains``: ``min(g_max, max(0, g - k_tau min(1, max(-1,
+    log((r + eps) / (d + eps))))))`` per pair, with Python's ``min``/``max`` (the first
+    argument unless the second is strictly smaller/larger) and the C library's ``log``.
+    Returns ``(gains, ok)``; ``ok`` is False for a ratio out of the log's domain."""
+    out = np.empty(g.size)
+    for k in range(g.size):
+        x = (rsum[k] + eps) / (dsum[k] + eps)
+        if not x > 0.0:
+            return out, False
+        lg = math.log(x)
+        e = lg if lg > -1.0 else -1.0
+        e = e if e < 1.0 else 1.0
+        v = g[k] - k_tau * e
+        v = v if v > 0.0 else 0.0
+        out[k] = v if v < g_max else g_max
+    return out, True
+
+
+@_njit
+def coverage_count(P, radius, nx, ny, cx, cy, kx, ky):
+    """``control.mapping.coverage_fraction``'s grid: the number of cells whose centre is
+    within ``radius`` of a robot, each robot testing the ``kx x ky`` window of cells from
+    ``floor((p - radius) / c)`` with the numpy code's arithmetic."""
+    grid = np.zeros(nx * ny, dtype=np.bool_)
+    rr = radius * radius
+    count = 0
+    for k in range(P.shape[0]):
+        x = P[k, 0]
+        y = P[k, 1]
+        ix0 = int(np.floor((x - radius) / cx))
+        iy0 = int(np.floor((y - radius) / cy))
+        for a in range(kx):
+            ix = ix0 + a
+            if ix < 0 or ix >= nx:
+                continue
+            dx = (ix + 0.5) * cx - x
+            dx2 = dx * dx
+            if dx2 > rr:  # then dx2 + dy2 > rr for every cell of the column
+                continue
+            for b in range(ky):
+                iy = iy0 + b
+                if iy < 0 or iy >= ny:
+                    continue
+                dy = (iy + 0.5) * cy - y
+                if dx2 + dy * dy <= rr:
+                    c = ix * ny + iy
+                    if not grid[c]:
+                        grid[c] = True
+                        count += 1
+    return count

@@ -33,8 +33,6 @@ from functools import lru_cache
 from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
 from rhcast.comms import _jit
@@ -174,6 +172,9 @@ def coverage_fraction(positions, width: float, height: float, radius: float, *,
     cx, cy = w / nx, h / ny
     kx = int(math.ceil(2 * radius / cx)) + 2
     ky = int(math.ceil(2 * radius / cy)) + 2
+    kern = _jit.kernel("coverage_count")
+    if kern is not None:  # the same cells, counted in one compiled pass
+        return kern(np.ascontiguousarray(P), float(radius), nx, ny, cx, cy, kx, ky) / (nx * ny)
     ix0 = np.floor((P[:, 0] - radius) / cx).astype(np.int64)
     iy0 = np.floor((P[:, 1] - radius) / cy).astype(np.int64)
     ix = ix0[:, None, None] + np.arange(kx)[None, :, None]  # (n, kx, 1)
@@ -240,12 +241,27 @@ def pair_rates(n: int, edges, omega) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"edges and omega must have the same length; got {E.shape[0]} and {w.size}")
     if E.size == 0:
         return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
+    pairs, inv = _pair_index(n, E)
+    return pairs, _pair_max(inv, w, pairs.shape[0])
+
+
+def _pair_index(n: int, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sorted unordered pairs ``(L, 2)`` of the directed edges ``E`` (non-empty) and the
+    pair of every edge."""
     lo, hi = np.minimum(E[:, 0], E[:, 1]), np.maximum(E[:, 0], E[:, 1])
     key = lo * n + hi
     uniq, inv = np.unique(key, return_inverse=True)
-    rate = np.zeros(uniq.size)
+    return np.column_stack([uniq // n, uniq % n]), np.ascontiguousarray(inv.reshape(-1), dtype=np.int64)
+
+
+def _pair_max(inv: np.ndarray, w: np.ndarray, L: int) -> np.ndarray:
+    """Per pair, the largest of 0 and the values ``w`` of its edges (``np.maximum.at``)."""
+    k = _jit.kernel("pair_max")
+    if k is not None:
+        return k(inv, np.ascontiguousarray(w, dtype=np.float64), L)
+    rate = np.zeros(L)
     np.maximum.at(rate, inv, w)
-    return np.column_stack([uniq // n, uniq % n]), rate
+    return rate
 
 
 # ---------------------------------------------------------------------------------- formation
@@ -281,10 +297,14 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
     point onto the convex hull of the anchors shortens every anchor offset and every
     pairwise distance, so the minimiser lies in that hull, inside the box.
 
+    Up to 40 robots (80 unknowns) the Newton system is solved densely (LU); above, where a
+    robot has a handful of links, by a sparse Cholesky factor in 2 x 2 blocks (one per robot)
+    after a minimum-degree ordering of the pair graph (docs/cosim.md, "Separation targets").
+
     Args:
         anchors: ``(n, 2)`` anchor points.
         pairs: ``(L, 2)`` linked pairs.
-        d_star: ``(L,)`` separation targets, m (> 0).
+        d_star: ``(L,)`` separation targets, m (finite, >= 0).
         w_anchor, w_link: weights (> 0). With one link between two anchors ``D`` apart, the
             link ends ``(D - d*) / (1 + 2 w_link / w_anchor)`` longer than ``d*``.
         start: initial points (default: the anchors).
@@ -293,28 +313,55 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
 
     Returns:
         ``(n, 2)`` target points.
+
+    Raises:
+        InputError: bad shapes, non-finite points or separation targets, weights not > 0,
+            pairs that do not index the anchors.
     """
-    A = _points(anchors, "anchors")
+    A = np.ascontiguousarray(_points(anchors, "anchors"))
     n = A.shape[0]
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-    ds = np.asarray(d_star, dtype=np.float64).reshape(-1)
+    ds = np.ascontiguousarray(np.asarray(d_star, dtype=np.float64).reshape(-1))
     if ds.size != pairs.shape[0]:
         raise InputError(f"d_star must have one entry per pair; got {ds.size} for {pairs.shape[0]} pairs")
     if not (w_anchor > 0 and w_link > 0):
         raise InputError(f"w_anchor and w_link must be > 0; got {w_anchor!r}, {w_link!r}")
+    if ds.size and not (np.all(np.isfinite(ds)) and ds.min() >= 0):
+        bad = ds[~(np.isfinite(ds) & (ds >= 0))][0]
+        raise InputError(f"d_star must be finite and >= 0; got {bad!r}")
+    if pairs.size and (pairs.min() < 0 or pairs.max() >= n):
+        raise InputError(f"pairs must index the {n} anchors (0 .. {n - 1}); got {pairs.min()} .. {pairs.max()}")
     if pairs.shape[0] == 0:
         return A.copy()
-    P = A.copy() if start is None else _points(start, "start", n).copy()
-    i, j = pairs[:, 0], pairs[:, 1]
+    P = A if start is None else np.ascontiguousarray(_points(start, "start", n))
+    return _solve_targets(A, np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]), ds,
+                          float(w_anchor), float(w_link), P, int(max_iter), float(gtol))
+
+
+def _solve_targets(A, i, j, ds, w_anchor, w_link, start, max_iter=50, gtol=1e-9) -> np.ndarray:
+    """:func:`formation_targets` on checked input: contiguous float ``A``, ``start`` ``(n, 2)``
+    and ``ds``, contiguous int64 ``i``, ``j`` (at least one pair), float weights."""
+    dense = 2 * A.shape[0] <= _DENSE_MAX
+    kn = _jit.kernel("formation_newton")
+    if kn is not None:  # the loop below, compiled whole (its twin: the same operations)
+        out, ok = kn(start, A, i, j, ds, w_anchor, w_link, max_iter, gtol, dense)
+        if ok:
+            return out
+        # a singular system: the loop below raises as numpy does
+    return _formation_newton(start.copy(), A, i, j, ds, w_anchor, w_link, max_iter, gtol, dense)
+
+
+def _formation_newton(P, A, i, j, ds, w_anchor, w_link, max_iter, gtol, dense):
+    """The Newton loop of :func:`formation_targets` (numpy; checked inputs, ``P`` a copy)."""
+    n = A.shape[0]
     m = 2 * n
-    dense = m <= _DENSE_MAX
     pq_r = np.array([0, 0, 1, 1])
     pq_c = np.array([0, 1, 0, 1])
     eye = np.array([1.0, 0.0, 0.0, 1.0])
-
+    # the objective and the system alone compiled (when the whole loop is not: a numpy
+    # without the BLAS symbols the loop kernel binds), the same numbers either way
     kp, ks = _jit.kernel("formation_parts"), _jit.kernel("formation_system")
-    if kp is not None:
-        i, j, ds = np.ascontiguousarray(i), np.ascontiguousarray(j), np.ascontiguousarray(ds)
+    elim = None if dense else _block_elimination(n, i, j)
 
     def parts(P):
         if kp is not None:
@@ -341,9 +388,10 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
                 H = np.bincount(rr * m + cc, weights=vv, minlength=m * m).reshape(m, m)
             step = np.linalg.solve(H, -gv)
         else:
-            # sparse LU: one 2x2 block per robot and per active link; dense LAPACK on large
-            # systems thrashes when BLAS threads share busy cores
-            step = spla.spsolve(sp.csc_matrix((vv, (rr, cc)), shape=(m, m)), -gv)
+            active = np.flatnonzero(r > 0)
+            # after the diagonal, the triplets start with the (i, i) block of every active link
+            blk = vv[m:m + 4 * active.size].reshape(-1, 4)
+            step = _block_cholesky_solve(n, *elim, i, j, active, blk, 2.0 * w_anchor, -gv)
         step = step.reshape(n, 2)
         slope = float(gv @ step.reshape(-1))
         s = 1.0
@@ -387,6 +435,157 @@ def _formation_system(P, A, i, j, diff, d, r, w_anchor, w_link, n, pq_r, pq_c, e
 
 #: Largest system (2n unknowns) solved densely by :func:`formation_targets`.
 _DENSE_MAX = 80
+
+
+def _block_elimination(n: int, i: np.ndarray, j: np.ndarray):
+    """Minimum-degree elimination order of the pair graph and the block pattern of the factor.
+
+    The robots are eliminated one at a time, always one of smallest degree in the graph
+    that remains (the lowest index on ties); eliminating a robot joins its remaining
+    neighbours to each other (the fill of the factor). The block column of the robot
+    eliminated ``k``-th holds its neighbours at that moment. A pair graph that is close to a
+    forest (the scenarios: a few links per robot) gets next to no fill.
+
+    Returns:
+        ``(order, pos, colptr, rowpos, link_slot)``: ``order[k]`` the robot eliminated
+        ``k``-th, ``pos`` its inverse; block column ``k`` has the rows (positions, ascending)
+        ``rowpos[colptr[k]:colptr[k + 1]]``; ``link_slot[q]`` is the block of pair ``q``
+        (-1 for a pair of a robot with itself). The same as the compiled
+        ``block_elimination``.
+    """
+    adj = [set() for _ in range(n)]
+    for a, b in zip(i.tolist(), j.tolist()):
+        if a != b:
+            adj[a].add(b)
+            adj[b].add(a)
+    alive = set(range(n))
+    order, struct = [], []
+    for _ in range(n):
+        v = min(alive, key=lambda u: (len(adj[u]), u))
+        nb = sorted(adj[v])
+        order.append(v)
+        struct.append(nb)
+        alive.remove(v)
+        for t, a in enumerate(nb):
+            adj[a].update(nb[t + 1:])
+            for b in nb[t + 1:]:
+                adj[b].add(a)
+        for a in nb:
+            adj[a].discard(v)
+        adj[v].clear()
+    pos = np.empty(n, dtype=np.int64)
+    pos[order] = np.arange(n)
+    cols = [sorted(int(pos[u]) for u in nb) for nb in struct]
+    colptr = np.zeros(n + 1, dtype=np.int64)
+    colptr[1:] = np.cumsum([len(c) for c in cols])
+    rowpos = np.array([r for c in cols for r in c], dtype=np.int64)
+    slot = {(k, r): colptr[k] + t for k, c in enumerate(cols) for t, r in enumerate(c)}
+    link_slot = np.array([-1 if a == b else slot[(min(pos[a], pos[b]), max(pos[a], pos[b]))]
+                          for a, b in zip(i.tolist(), j.tolist())], dtype=np.int64)
+    return np.array(order, dtype=np.int64), pos, colptr, rowpos, link_slot
+
+
+def _block_cholesky_solve(n, order, pos, colptr, rowpos, link_slot, i, j, active, blk, c2, rhs) -> np.ndarray:
+    """Solve the sparse Newton system by its block Cholesky factor ``L L^T``.
+
+    The matrix is ``c2 I`` plus, for every active link ``q`` with 2 x 2 block ``B``
+    (``blk``), ``B`` on the diagonal blocks of both robots and ``-B`` on their off-diagonal
+    block. In the order of :func:`_block_elimination`, each robot's diagonal block ``D`` is
+    factored as ``[[a, 0], [b, c]]`` (``a = sqrt(D00)``, ``b = D10 / a``,
+    ``c = sqrt(D11 - b^2)``), its column blocks are divided by the transpose of that, and
+    their products update the blocks of the later robots (right-looking, in elimination
+    order); then a forward and a backward block substitution. Scalar loops in this exact
+    order: the compiled ``block_cholesky_solve`` performs the same operations.
+
+    Raises:
+        numpy.linalg.LinAlgError: a pivot is not positive (impossible for finite input: the
+            matrix is at least ``c2 I``).
+    """
+    order_l, pos_l, ptr, rows, lslot = order.tolist(), pos.tolist(), colptr.tolist(), rowpos.tolist(), link_slot.tolist()
+    D = [[c2, 0.0, c2] for _ in range(n)]
+    S = [[0.0, 0.0, 0.0, 0.0] for _ in range(len(rows))]
+    for q, (b00, b01, b10, b11) in zip(active.tolist(), blk.tolist()):
+        for p in (pos_l[int(i[q])], pos_l[int(j[q])]):
+            D[p][0] = D[p][0] + b00
+            D[p][1] = D[p][1] + b10
+            D[p][2] = D[p][2] + b11
+        s = lslot[q]
+        if s >= 0:
+            S[s] = [S[s][0] - b00, S[s][1] - b01, S[s][2] - b10, S[s][3] - b11]
+    for k in range(n):
+        d0, d1, d2 = D[k]
+        if not d0 > 0.0:
+            raise np.linalg.LinAlgError("formation_targets: the Newton system is not positive definite")
+        a = math.sqrt(d0)
+        bq = d1 / a
+        e = d2 - bq * bq
+        if not e > 0.0:
+            raise np.linalg.LinAlgError("formation_targets: the Newton system is not positive definite")
+        c = math.sqrt(e)
+        D[k] = [a, bq, c]
+        lo, hi = ptr[k], ptr[k + 1]
+        for s in range(lo, hi):
+            x00, x01, x10, x11 = S[s]
+            l00 = x00 / a
+            l10 = x10 / a
+            S[s] = [l00, (x01 - l00 * bq) / c, l10, (x11 - l10 * bq) / c]
+        for s2 in range(lo, hi):
+            jj = rows[s2]
+            mark = {rows[t]: t for t in range(ptr[jj], ptr[jj + 1])}
+            m00, m01, m10, m11 = S[s2]
+            dj = D[jj]
+            D[jj] = [dj[0] - (m00 * m00 + m01 * m01), dj[1] - (m10 * m00 + m11 * m01),
+                     dj[2] - (m10 * m10 + m11 * m11)]
+            for s1 in range(s2 + 1, hi):
+                tt = mark[rows[s1]]
+                x00, x01, x10, x11 = S[s1]
+                St = S[tt]
+                S[tt] = [St[0] - (x00 * m00 + x01 * m01), St[1] - (x00 * m10 + x01 * m11),
+                         St[2] - (x10 * m00 + x11 * m01), St[3] - (x10 * m10 + x11 * m11)]
+    rhs_l = rhs.tolist()
+    y = [[rhs_l[2 * order_l[k]], rhs_l[2 * order_l[k] + 1]] for k in range(n)]
+    for k in range(n):
+        a, bq, c = D[k]
+        y0 = y[k][0] / a
+        y1 = (y[k][1] - bq * y0) / c
+        y[k] = [y0, y1]
+        for s in range(ptr[k], ptr[k + 1]):
+            r = rows[s]
+            l00, l01, l10, l11 = S[s]
+            y[r] = [y[r][0] - (l00 * y0 + l01 * y1), y[r][1] - (l10 * y0 + l11 * y1)]
+    x = np.empty(2 * n)
+    for k in range(n - 1, -1, -1):
+        a, bq, c = D[k]
+        z0, z1 = y[k]
+        for s in range(ptr[k], ptr[k + 1]):
+            r = rows[s]
+            l00, l01, l10, l11 = S[s]
+            z0 = z0 - (l00 * y[r][0] + l10 * y[r][1])
+            z1 = z1 - (l01 * y[r][0] + l11 * y[r][1])
+        x1 = z1 / c
+        x0 = (z0 - bq * x1) / a
+        y[k] = [x0, x1]  # the rows below k are solved: y holds x there
+        x[2 * order_l[k]] = x0
+        x[2 * order_l[k] + 1] = x1
+    return x
+
+
+def _feedback_gains(g, dsum, rsum, eps: float, k_tau: float, g_max: float) -> np.ndarray:
+    """One feedback step of :meth:`FormationMapping.observe` for the asked-for pairs:
+    ``clip(g - k tau clip(ln((R + eps) / (D + eps)), -1, 1), 0, g_max)`` per pair, with the
+    library ``log`` and Python's ``min``/``max`` (the compiled ``feedback_gains`` does the same)."""
+    kern = _jit.kernel("feedback_gains")
+    if kern is not None and g.size:
+        out, ok = kern(np.ascontiguousarray(g, dtype=np.float64), np.ascontiguousarray(dsum),
+                       np.ascontiguousarray(rsum), eps, k_tau, g_max)
+        if ok:
+            return out
+        # a ratio out of the log's domain: the loop below raises as before
+    out = []
+    for g0, d_, r_ in zip(g.tolist(), dsum.tolist(), rsum.tolist()):
+        e = min(1.0, max(-1.0, math.log((r_ + eps) / (d_ + eps))))
+        out.append(min(g_max, max(0.0, g0 - k_tau * e)))
+    return np.array(out, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -455,7 +654,9 @@ class FormationMapping:
                  v_max: float, d_min: float, w_anchor: float = 1.0, w_link: float = 100.0, omega_floor: float = 1e-3,
                  table_points: int = 4096, feedback_gain: float = 0.0, feedback_max: float = 5.0,
                  bound: str = "endpoint"):
-        self.anchors = _points(anchors, "anchors")
+        # a read-only copy: targets() hands it out before the first plan
+        self.anchors = np.array(_points(anchors, "anchors"), dtype=np.float64, order="C")
+        self.anchors.setflags(write=False)
         for name, v in (("R", R), ("v_max", v_max), ("d_min", d_min), ("w_anchor", w_anchor),
                         ("w_link", w_link)):
             if not (np.isfinite(v) and v > 0):
@@ -487,11 +688,16 @@ class FormationMapping:
         self.plan_: FormationPlan | None = None
         self._modes: list[str] = ["anchor"] * self.n
         self.gain: dict[int, float] = {}
+        # the pairs of the last edge list (an interval's plan and observations share one)
+        self._edge_pairs: tuple | None = None
+        self._plan_codes: list[int] = []
+        self._plan_ij: tuple[np.ndarray, np.ndarray] | None = None
 
     def reset(self) -> None:
         """Targets go back to the anchors; the feedback forgets every pair."""
         self.plan_ = None
         self.gain: dict[int, float] = {}
+        self._plan_codes, self._plan_ij = [], None
 
     def planning_range(self, dt: float) -> float:
         """``R + 2 v_max dt``: pairs farther apart cannot come in range within ``dt``."""
@@ -500,9 +706,10 @@ class FormationMapping:
     def candidates(self, positions, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Pairs within the planning range and the rate each can reach within ``dt``."""
         P = _points(positions, "positions", self.n)
-        pairs = np.array(sorted(cKDTree(P).query_pairs(self.planning_range(dt))), dtype=np.int64).reshape(-1, 2)
-        if pairs.shape[0] == 0:
-            return pairs, np.zeros(0)
+        found = cKDTree(P).query_pairs(self.planning_range(dt), output_type="ndarray").astype(np.int64, copy=False)
+        if found.shape[0] == 0:
+            return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
+        pairs = found[np.argsort(found[:, 0] * self.n + found[:, 1])]  # the pairs i < j in sorted order
         d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
         if self.bound == "endpoint":
             reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
@@ -545,16 +752,19 @@ class FormationMapping:
 
     def plan(self, t: float, positions, edges, omega, dt: float) -> FormationPlan:
         """Separation targets for the decided rates and the team's new target points."""
-        pairs, rate = pair_rates(self.n, edges, omega)
+        all_pairs, inv, all_codes = self._pairs_of(edges)
+        rate = _pair_max(inv, self._values(omega, inv.size, "omega"), all_pairs.shape[0])
         keep = rate >= max(self.omega_floor, 1e-300)
-        pairs, rate = pairs[keep], rate[keep]
+        pairs, rate = all_pairs[keep], rate[keep]
+        codes = all_codes[keep].tolist()
         asked = rate
         if self.gain:
-            codes = pairs[:, 0] * self.n + pairs[:, 1]
-            asked = rate * np.exp(np.array([self.gain.get(int(c), 0.0) for c in codes]))
+            asked = rate * np.exp(np.array([self.gain.get(c, 0.0) for c in codes]))
         d_star = self.separations(asked)
-        start = self.plan_.targets if self.plan_ is not None else None
-        P = formation_targets(self.anchors, pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link, start=start)
+        self._plan_codes = codes
+        self._plan_ij = (np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]))
+        start = self.plan_.targets if self.plan_ is not None else self.anchors
+        P = self._solve(d_star, start)
         self.plan_ = FormationPlan(t=float(t), pairs=pairs, rate=np.minimum(rate, self.rate_max), d_star=d_star,
                                    targets=P)
         linked = np.zeros(self.n, dtype=bool)
@@ -571,15 +781,49 @@ class FormationMapping:
         if self.plan_ is None or self.plan_.pairs.shape[0] == 0 or not self.gain:
             return self.plan_
         p = self.plan_
-        codes = p.pairs[:, 0] * self.n + p.pairs[:, 1]
-        asked = p.rate * np.exp(np.array([self.gain.get(int(c), 0.0) for c in codes]))
+        asked = p.rate * np.exp(np.array([self.gain.get(c, 0.0) for c in self._plan_codes]))
         d_star = self.separations(asked)
         if np.array_equal(d_star, p.d_star):
             return p
-        P = formation_targets(self.anchors, p.pairs, d_star, w_anchor=self.w_anchor, w_link=self.w_link,
-                              start=p.targets)
+        P = self._solve(d_star, p.targets)
         self.plan_ = FormationPlan(t=p.t, pairs=p.pairs, rate=p.rate, d_star=d_star, targets=P)
         return self.plan_
+
+    def _solve(self, d_star: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """:func:`formation_targets` for the plan's pairs (read-only result: targets() hands
+        out the same array until the next solve)."""
+        if not self._plan_codes:
+            P = self.anchors.copy()
+        else:
+            i, j = self._plan_ij
+            P = _solve_targets(self.anchors, i, j, np.ascontiguousarray(d_star, dtype=np.float64), self.w_anchor,
+                               self.w_link, start)
+        P.setflags(write=False)
+        return P
+
+    def _pairs_of(self, edges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(pairs, inv, codes)`` of an edge list (:func:`pair_rates`'s pairs, the pair of every
+        edge, ``i n + j`` of every pair), kept for the next call with the same edges."""
+        E = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        c = self._edge_pairs
+        if c is not None and c[0].shape == E.shape and np.array_equal(c[0], E):
+            return c[1], c[2], c[3]
+        if E.size == 0:
+            pairs, inv = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+        else:
+            pairs, inv = _pair_index(self.n, E)
+        codes = pairs[:, 0] * self.n + pairs[:, 1]
+        for a in (pairs, inv, codes):
+            a.setflags(write=False)
+        self._edge_pairs = (E.copy(), pairs, inv, codes)
+        return pairs, inv, codes
+
+    @staticmethod
+    def _values(v, size: int, name: str) -> np.ndarray:
+        w = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
+        if w.size != size:
+            raise InputError(f"edges and {name} must have the same length; got {size} and {w.size}")
+        return w
 
     def observe(self, t0: float, t1: float, edges, desired, realised) -> None:
         """Realised-rate feedback over ``[t0, t1)`` (a sample interval or a part of one).
@@ -601,21 +845,19 @@ class FormationMapping:
         """
         if self.feedback_gain == 0.0:
             return
-        n = self.n
-        _, dsum = pair_rates(n, edges, desired)
-        pairs, rsum = pair_rates(n, edges, realised)
+        pairs, inv, codes = self._pairs_of(edges)
+        L = pairs.shape[0]
+        dsum = _pair_max(inv, self._values(desired, inv.size, "desired"), L)
+        rsum = _pair_max(inv, self._values(realised, inv.size, "realised"), L)
         tau = max(float(t1) - float(t0), 1e-12)
         eps = 1e-3 * tau * max(self.omega_floor, 1e-6)
         active = dsum >= self.omega_floor * tau
-        seen = set()
-        for (i, j), d_, r_, a in zip(pairs.tolist(), dsum.tolist(), rsum.tolist(), active.tolist()):
-            if not a:
-                continue
-            c = i * n + j
-            seen.add(c)
-            e = min(1.0, max(-1.0, math.log((r_ + eps) / (d_ + eps))))
-            g = min(self.feedback_max, max(0.0, self.gain.get(c, 0.0) - self.feedback_gain * tau * e))
+        seen = codes[active].tolist()
+        old = np.array([self.gain.get(c, 0.0) for c in seen])
+        new = _feedback_gains(old, dsum[active], rsum[active], eps, self.feedback_gain * tau, self.feedback_max)
+        for c, g in zip(seen, new.tolist()):
             self.gain[c] = g
+        seen = set(seen)
         for c in list(self.gain):
             if c not in seen:
                 self.gain[c] *= 0.5
