@@ -2416,3 +2416,48 @@ def coverage_count(P, radius, nx, ny, cx, cy, kx, ky):
                         grid[c] = True
                         count += 1
     return count
+
+
+@_njit
+def _np_clip(x, lo, hi):
+    """``np.clip`` of a float: ``min(max(x, lo), hi)`` as numpy's clip loop (NaN kept)."""
+    if x != x:
+        return x
+    v = x if x > lo else lo
+    return v if v < hi else hi
+
+
+@_njit
+def table_separations(w, tw, td, rate_at_R, rate_max, d_min, R):
+    """``control.mapping.FormationMapping.separations`` with the inverse table: ``R`` where
+    the rate is at most ``rate_at_R``, ``d_min`` where it is at least ``rate_max``, else the
+    last table point whose rate is at least ``w`` (``searchsorted`` of the negated table),
+    refined by linear interpolation towards the next, in the numpy code's operations."""
+    out = np.empty(w.size)
+    size = tw.size
+    for e in range(w.size):
+        x = w[e]
+        if not x > rate_at_R:
+            out[e] = R
+            continue
+        if x >= rate_max:
+            out[e] = d_min
+            continue
+        lo = 0
+        hi = size
+        nx = -x
+        while lo < hi:  # searchsorted(-tw, -x, side="right")
+            mid = (lo + hi) // 2
+            if -tw[mid] <= nx:
+                lo = mid + 1
+            else:
+                hi = mid
+        k = lo - 1
+        k = k if k > 0 else 0
+        k = k if k < size - 2 else size - 2
+        w0 = tw[k]
+        w1 = tw[k + 1]
+        frac = (w0 - x) / (w0 - w1) if w0 > w1 else 0.0
+        d = td[k] + _np_clip(frac, 0.0, 1.0) * (td[k + 1] - td[k])
+        out[e] = _np_clip(d, d_min, R)
+    return out

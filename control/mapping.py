@@ -327,10 +327,11 @@ def formation_targets(anchors, pairs, d_star, *, w_anchor: float = 1.0, w_link: 
     if not (w_anchor > 0 and w_link > 0):
         raise InputError(f"w_anchor and w_link must be > 0; got {w_anchor!r}, {w_link!r}")
     if ds.size and not (np.all(np.isfinite(ds)) and ds.min() >= 0):
-        bad = ds[~(np.isfinite(ds) & (ds >= 0))][0]
+        bad = float(ds[~(np.isfinite(ds) & (ds >= 0))][0])
         raise InputError(f"d_star must be finite and >= 0; got {bad!r}")
     if pairs.size and (pairs.min() < 0 or pairs.max() >= n):
-        raise InputError(f"pairs must index the {n} anchors (0 .. {n - 1}); got {pairs.min()} .. {pairs.max()}")
+        raise InputError(f"pairs must index the {n} anchors (0 .. {n - 1}); got {int(pairs.min())} .. "
+                         f"{int(pairs.max())}")
     if pairs.shape[0] == 0:
         return A.copy()
     P = A if start is None else np.ascontiguousarray(_points(start, "start", n))
@@ -728,6 +729,10 @@ class FormationMapping:
     def separations(self, rate) -> np.ndarray:
         """Separation targets for pair rates (capped to ``[d_min, R]``)."""
         w = np.asarray(rate, dtype=np.float64)
+        kern = _jit.kernel("table_separations") if self.separation_for_rate is None else None
+        if kern is not None:  # the same steps for the table inverse, compiled
+            return kern(np.ascontiguousarray(w).reshape(-1), self._table_w, self._table_d, self.rate_at_R,
+                        self.rate_max, self.d_min, self.R).reshape(w.shape)
         out = np.full(w.shape, self.R)
         mid = w > self.rate_at_R
         top = w >= self.rate_max
