@@ -90,6 +90,7 @@ def _compile() -> dict:
             "formation_newton": _jit_kernels.formation_newton if _jit_kernels.NUMPY_BLAS else None,
             "pair_max": _jit_kernels.pair_max, "feedback_gains": _jit_kernels.feedback_gains,
             "coverage_count": _jit_kernels.coverage_count, "table_separations": _jit_kernels.table_separations,
+            "pair_index": _jit_kernels.pair_index,
             }
 
 

@@ -2385,36 +2385,139 @@ def feedback_gains(g, dsum, rsum, eps, k_tau, g_max):
 
 
 @_njit
+def _cover_test(dx2, iy, cy, y, rr):
+    """Whether cell row ``iy`` of a column at squared offset ``dx2`` is covered (numpy's test)."""
+    dy = (iy + 0.5) * cy - y
+    return dx2 + dy * dy <= rr
+
+
+@_njit
+def _cover_g(dx2, iy, cy, y):
+    dy = (iy + 0.5) * cy - y
+    return dx2 + dy * dy
+
+
+@_njit
+def _column_run(dx2, y, cy, rr, lb, ub):
+    """The covered cell rows ``[lo, hi]`` of one column within ``[lb, ub]`` (``lo > hi``: none).
+
+    Along a column the centre offset ``dy`` grows with the row (rounding is monotone), so the
+    test ``dx2 + dy^2 <= rr`` holds on one run of rows around the row nearest ``y``: find that
+    row, then the run's ends from the circle's estimate, corrected by the exact test."""
+    q = int(np.floor(y / cy))
+    if not ((q - 1 + 0.5) * cy - y <= 0.0 and (q + 1 + 0.5) * cy - y >= 0.0):
+        lo = lb  # the row estimate is off (huge coordinates): scan the column
+        while lo <= ub and not _cover_test(dx2, lo, cy, y, rr):
+            lo += 1
+        hi = lo - 1
+        while hi + 1 <= ub and _cover_test(dx2, hi + 1, cy, y, rr):
+            hi += 1
+        return lo, hi
+    c = -1
+    gc = 0.0
+    for t in (q - 1, q, q + 1):  # the rows beyond these are farther from y
+        u = t if t > lb else lb
+        u = u if u < ub else ub
+        gu = _cover_g(dx2, u, cy, y)
+        if c < 0 or gu < gc:
+            c = u
+            gc = gu
+    if not gc <= rr:
+        return 1, 0
+    h = math.sqrt(rr - dx2) if rr > dx2 else 0.0
+    lo = int(math.ceil((y - h) / cy - 0.5))
+    lo = lo if lo > lb else lb
+    lo = lo if lo < c else c
+    if _cover_test(dx2, lo, cy, y, rr):
+        while lo - 1 >= lb and _cover_test(dx2, lo - 1, cy, y, rr):
+            lo -= 1
+    else:
+        while not _cover_test(dx2, lo, cy, y, rr):
+            lo += 1
+    hi = int(math.floor((y + h) / cy - 0.5))
+    hi = hi if hi < ub else ub
+    hi = hi if hi > c else c
+    if _cover_test(dx2, hi, cy, y, rr):
+        while hi + 1 <= ub and _cover_test(dx2, hi + 1, cy, y, rr):
+            hi += 1
+    else:
+        while not _cover_test(dx2, hi, cy, y, rr):
+            hi -= 1
+    return lo, hi
+
+
+@_njit
 def coverage_count(P, radius, nx, ny, cx, cy, kx, ky):
     """``control.mapping.coverage_fraction``'s grid: the number of cells whose centre is
     within ``radius`` of a robot, each robot testing the ``kx x ky`` window of cells from
-    ``floor((p - radius) / c)`` with the numpy code's arithmetic."""
-    grid = np.zeros(nx * ny, dtype=np.bool_)
+    ``floor((p - radius) / c)`` with the numpy code's arithmetic. Per robot and column the
+    covered cells are one run of rows (:func:`_column_run`); the runs of each column are
+    merged, so the count costs no pass over the cells."""
+    n = P.shape[0]
     rr = radius * radius
-    count = 0
-    for k in range(P.shape[0]):
+    cap = n * kx
+    run_col = np.empty(cap, dtype=np.int64)
+    run_lo = np.empty(cap, dtype=np.int64)
+    run_hi = np.empty(cap, dtype=np.int64)
+    nr = 0
+    for k in range(n):
         x = P[k, 0]
         y = P[k, 1]
         ix0 = int(np.floor((x - radius) / cx))
         iy0 = int(np.floor((y - radius) / cy))
+        lb = iy0 if iy0 > 0 else 0
+        ub = iy0 + ky - 1
+        ub = ub if ub < ny - 1 else ny - 1
+        if lb > ub:
+            continue
         for a in range(kx):
             ix = ix0 + a
             if ix < 0 or ix >= nx:
                 continue
             dx = (ix + 0.5) * cx - x
             dx2 = dx * dx
-            if dx2 > rr:  # then dx2 + dy2 > rr for every cell of the column
+            if dx2 > rr:  # then dx2 + dy^2 > rr for every cell of the column
                 continue
-            for b in range(ky):
-                iy = iy0 + b
-                if iy < 0 or iy >= ny:
-                    continue
-                dy = (iy + 0.5) * cy - y
-                if dx2 + dy * dy <= rr:
-                    c = ix * ny + iy
-                    if not grid[c]:
-                        grid[c] = True
-                        count += 1
+            lo, hi = _column_run(dx2, y, cy, rr, lb, ub)
+            if lo <= hi:
+                run_col[nr] = ix
+                run_lo[nr] = lo
+                run_hi[nr] = hi
+                nr += 1
+    # the runs by column (counting sort), each column's by start, merged
+    ptr = np.zeros(nx + 1, dtype=np.int64)
+    for t in range(nr):
+        ptr[run_col[t] + 1] += 1
+    for c in range(nx):
+        ptr[c + 1] += ptr[c]
+    fill = ptr[:nx].copy()
+    slo = np.empty(nr, dtype=np.int64)
+    shi = np.empty(nr, dtype=np.int64)
+    for t in range(nr):
+        c = run_col[t]
+        slo[fill[c]] = run_lo[t]
+        shi[fill[c]] = run_hi[t]
+        fill[c] += 1
+    count = 0
+    for c in range(nx):
+        a0 = ptr[c]
+        a1 = ptr[c + 1]
+        for t in range(a0 + 1, a1):  # insertion sort by start: few runs per column
+            vl = slo[t]
+            vh = shi[t]
+            u = t - 1
+            while u >= a0 and slo[u] > vl:
+                slo[u + 1] = slo[u]
+                shi[u + 1] = shi[u]
+                u -= 1
+            slo[u + 1] = vl
+            shi[u + 1] = vh
+        end = -1
+        for t in range(a0, a1):
+            lo = slo[t] if slo[t] > end + 1 else end + 1
+            if shi[t] >= lo:
+                count += shi[t] - lo + 1
+                end = shi[t]
     return count
 
 
@@ -2461,3 +2564,30 @@ def table_separations(w, tw, td, rate_at_R, rate_max, d_min, R):
         d = td[k] + _np_clip(frac, 0.0, 1.0) * (td[k + 1] - td[k])
         out[e] = _np_clip(d, d_min, R)
     return out
+
+
+@_njit
+def pair_index(E, n):
+    """``control.mapping._pair_index``: the sorted unordered pairs ``(L, 2)`` of the directed
+    edges ``E`` (the unique keys ``min n + max``, as ``np.unique``) and the pair of every edge."""
+    m = E.shape[0]
+    key = np.empty(m, dtype=np.int64)
+    for e in range(m):
+        a = E[e, 0]
+        b = E[e, 1]
+        key[e] = a * n + b if a <= b else b * n + a
+    order = np.argsort(key)
+    inv = np.empty(m, dtype=np.int64)
+    uniq = np.empty(m, dtype=np.int64)
+    L = 0
+    for t in range(m):
+        e = order[t]
+        if L == 0 or key[e] != uniq[L - 1]:
+            uniq[L] = key[e]
+            L += 1
+        inv[e] = L - 1
+    pairs = np.empty((L, 2), dtype=np.int64)
+    for k in range(L):
+        pairs[k, 0] = uniq[k] // n
+        pairs[k, 1] = uniq[k] % n
+    return pairs, inv

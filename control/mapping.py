@@ -248,6 +248,9 @@ def pair_rates(n: int, edges, omega) -> tuple[np.ndarray, np.ndarray]:
 def _pair_index(n: int, E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The sorted unordered pairs ``(L, 2)`` of the directed edges ``E`` (non-empty) and the
     pair of every edge."""
+    kern = _jit.kernel("pair_index")
+    if kern is not None:  # the same pairs, sorted in one compiled pass
+        return kern(np.ascontiguousarray(E), n)
     lo, hi = np.minimum(E[:, 0], E[:, 1]), np.maximum(E[:, 0], E[:, 1])
     key = lo * n + hi
     uniq, inv = np.unique(key, return_inverse=True)
@@ -809,9 +812,10 @@ class FormationMapping:
     def _pairs_of(self, edges) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(pairs, inv, codes)`` of an edge list (:func:`pair_rates`'s pairs, the pair of every
         edge, ``i n + j`` of every pair), kept for the next call with the same edges."""
-        E = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        E = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
+        key = E.tobytes()  # (an interval passes the same edges several times)
         c = self._edge_pairs
-        if c is not None and c[0].shape == E.shape and np.array_equal(c[0], E):
+        if c is not None and c[0] == key:
             return c[1], c[2], c[3]
         if E.size == 0:
             pairs, inv = np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -820,7 +824,7 @@ class FormationMapping:
         codes = pairs[:, 0] * self.n + pairs[:, 1]
         for a in (pairs, inv, codes):
             a.setflags(write=False)
-        self._edge_pairs = (E.copy(), pairs, inv, codes)
+        self._edge_pairs = (key, pairs, inv, codes)
         return pairs, inv, codes
 
     @staticmethod
