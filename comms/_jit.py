@@ -91,6 +91,8 @@ def _compile() -> dict:
             "pair_max": _jit_kernels.pair_max, "feedback_gains": _jit_kernels.feedback_gains,
             "coverage_count": _jit_kernels.coverage_count, "table_separations": _jit_kernels.table_separations,
             "pair_index": _jit_kernels.pair_index,
+            "formation_bounds": _jit_kernels.formation_bounds if _jit_kernels.NUMPY_BLAS else None,
+            "observe_sums": _jit_kernels.observe_sums,
             }
 
 

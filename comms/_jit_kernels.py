@@ -1964,7 +1964,7 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
 
 
 def _numpy_blas_addresses():
-    """``{symbol: address}`` of numpy's ``dgesv`` and ``cblas_ddot`` (ILP64), or ``None``."""
+    """``{symbol: address}`` of numpy's ``dgesv``, ``cblas_ddot`` and ``cblas_dgemv`` (ILP64), or ``None``."""
     import ctypes
     import importlib
 
@@ -1972,7 +1972,9 @@ def _numpy_blas_addresses():
     for alias, modules, names in (
             ("rhcast_numpy_dgesv", ("numpy.linalg._umath_linalg",), ("scipy_dgesv_64_", "dgesv_64_")),
             ("rhcast_numpy_ddot", ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"),
-             ("scipy_cblas_ddot64_", "cblas_ddot64_"))):
+             ("scipy_cblas_ddot64_", "cblas_ddot64_")),
+            ("rhcast_numpy_dgemv", ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"),
+             ("scipy_cblas_dgemv64_", "cblas_dgemv64_"))):
         for mod in modules:
             try:
                 lib = ctypes.CDLL(importlib.import_module(mod).__file__)
@@ -1986,7 +1988,7 @@ def _numpy_blas_addresses():
                     continue
             if alias in found:
                 break
-    return found if len(found) == 2 else None
+    return found if len(found) == 3 else None
 
 
 def _bind_numpy_blas() -> bool:
@@ -2000,7 +2002,8 @@ def _bind_numpy_blas() -> bool:
     return True
 
 
-#: Whether numpy's ``dgesv`` and ``cblas_ddot`` were found (``formation_newton`` needs them).
+#: Whether numpy's ``dgesv``, ``cblas_ddot`` and ``cblas_dgemv`` were found (``formation_newton``
+#: and ``formation_bounds`` need them).
 NUMPY_BLAS = _bind_numpy_blas()
 
 _vp = numba.types.voidptr
@@ -2008,6 +2011,11 @@ _i64 = numba.types.int64
 _numpy_dgesv = numba.types.ExternalFunction("rhcast_numpy_dgesv", numba.types.void(_vp, _vp, _vp, _vp, _vp, _vp,
                                                                                    _vp, _vp))
 _numpy_ddot = numba.types.ExternalFunction("rhcast_numpy_ddot", numba.types.float64(_i64, _vp, _i64, _vp, _i64))
+_i32 = numba.types.int32
+_f64 = numba.types.float64
+# cblas_dgemv(order, trans, M, N, alpha, A, lda, x, incx, beta, y, incy): the enums are C ints
+_numpy_dgemv = numba.types.ExternalFunction("rhcast_numpy_dgemv", numba.types.void(_i32, _i32, _i64, _i64, _f64, _vp,
+                                                                                   _i64, _vp, _i64, _f64, _vp, _i64))
 
 
 @numba.extending.intrinsic
@@ -2591,3 +2599,95 @@ def pair_index(E, n):
         pairs[k, 0] = uniq[k] // n
         pairs[k, 1] = uniq[k] % n
     return pairs, inv
+
+
+@_njit
+def numpy_matvec(w, x):
+    """``w @ x`` of a C-ordered ``(L, k)`` matrix and a vector as numpy forms it: ``cblas_dgemv``
+    (column-major, transposed) for ``L >= 2``, a dot for one row."""
+    L = w.shape[0]
+    k = w.shape[1]
+    y = np.zeros(L)
+    if L == 1:
+        y[0] = 0.0 + _numpy_ddot(k, _data_ptr(w), 1, _data_ptr(x), 1)
+    elif L > 1:
+        _numpy_dgemv(np.int32(102), np.int32(112), k, L, 1.0, _data_ptr(w), k, _data_ptr(x), 1, 0.0, _data_ptr(y), 1)
+    return y
+
+
+@_njit
+def np_interp(x, xp, fp, per_step):
+    """``np.interp(x, xp, fp)`` of a finite ``x`` on a strictly increasing table (numpy's
+    ``arr_interp``: the interval ``xp[j] <= x < xp[j + 1]``, then ``slope (x - xp[j]) +
+    fp[j]``). The interval is found from the guess ``(x - xp[0]) per_step`` (exact for an
+    even table) and corrected by comparisons, so it is the one numpy's search finds."""
+    n = xp.size
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    if x < xp[0]:
+        return fp[0]
+    g = (x - xp[0]) * per_step
+    j = int(g) if g < n - 1 else n - 1
+    while j > 0 and xp[j] > x:
+        j -= 1
+    while j < n - 1 and xp[j + 1] <= x:
+        j += 1
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    r = slope * (x - xp[j]) + fp[j]
+    if r != r:
+        r = slope * (x - xp[j + 1]) + fp[j + 1]
+        if r != r and fp[j] == fp[j + 1]:
+            r = fp[j]
+    return r
+
+
+@_njit
+def formation_bounds(P, pairs, closing, d_min, R, td, tw, gl_w, average):
+    """``control.mapping.FormationMapping.candidates`` after the pair search: the distance of
+    every pair (``np.linalg.norm``) and its bound, the table rate at ``max(d - closing[0],
+    d_min)`` (endpoint) or ``0.5 (rates along max(d - closing[k], d_min)) @ gl_w`` (average),
+    in the numpy code's operations."""
+    L = pairs.shape[0]
+    K = closing.size
+    w = np.empty((L, K))
+    per_step = (td.size - 1) / (td[td.size - 1] - td[0])
+    for q in range(L):
+        dx = P[pairs[q, 0], 0] - P[pairs[q, 1], 0]
+        dy = P[pairs[q, 0], 1] - P[pairs[q, 1], 1]
+        d = math.sqrt(dx * dx + dy * dy)
+        for k in range(K):
+            x = d - closing[k]
+            x = x if (x >= d_min or x != x) else d_min
+            w[q, k] = np_interp(x, td, tw, per_step) if x <= R else 0.0
+    if not average:
+        return w[:, 0].copy()
+    y = numpy_matvec(w, gl_w)
+    for q in range(L):
+        y[q] = 0.5 * y[q]
+    return y
+
+
+@_njit
+def observe_sums(inv, desired, realised, L, floor_tau):
+    """The start of ``control.mapping.FormationMapping.observe``: the pair maxima of the
+    desired and realised integrals (``pair_max``) and the pairs asked for at least
+    ``floor_tau``. Returns ``(active, desired_sum[active], realised_sum[active])``."""
+    dsum = pair_max(inv, desired, L)
+    rsum = pair_max(inv, realised, L)
+    na = 0
+    for k in range(L):
+        if dsum[k] >= floor_tau:
+            na += 1
+    act = np.empty(na, dtype=np.int64)
+    da = np.empty(na)
+    ra = np.empty(na)
+    t = 0
+    for k in range(L):
+        if dsum[k] >= floor_tau:
+            act[t] = k
+            da[t] = dsum[k]
+            ra[t] = rsum[k]
+            t += 1
+    return act, da, ra

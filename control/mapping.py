@@ -580,8 +580,7 @@ def _feedback_gains(g, dsum, rsum, eps: float, k_tau: float, g_max: float) -> np
     library ``log`` and Python's ``min``/``max`` (the compiled ``feedback_gains`` does the same)."""
     kern = _jit.kernel("feedback_gains")
     if kern is not None and g.size:
-        out, ok = kern(np.ascontiguousarray(g, dtype=np.float64), np.ascontiguousarray(dsum),
-                       np.ascontiguousarray(rsum), eps, k_tau, g_max)
+        out, ok = kern(g.astype(np.float64, copy=False), dsum, rsum, eps, k_tau, g_max)
         if ok:
             return out
         # a ratio out of the log's domain: the loop below raises as before
@@ -714,13 +713,20 @@ class FormationMapping:
         if found.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
         pairs = found[np.argsort(found[:, 0] * self.n + found[:, 1])]  # the pairs i < j in sorted order
+        average = self.bound != "endpoint"
+        # how much closer the pair gets: by dt (endpoint), by each Gauss-Legendre node s (average)
+        closing = (2.0 * self.v_max * (0.5 * float(dt) * (_GL_X + 1.0)) if average
+                   else np.array([2.0 * self.v_max * float(dt)]))
+        kern = _jit.kernel("formation_bounds")
+        if kern is not None:  # the distances and bounds below, compiled
+            return pairs, kern(np.ascontiguousarray(P), pairs, closing, self.d_min, self.R, self._table_d,
+                               self._table_w, _GL_W, average)
         d = np.linalg.norm(P[pairs[:, 0]] - P[pairs[:, 1]], axis=1)
-        if self.bound == "endpoint":
-            reach = np.maximum(d - 2.0 * self.v_max * float(dt), self.d_min)
+        if not average:
+            reach = np.maximum(d - closing[0], self.d_min)
             return pairs, self._table_rate(reach)
         # mean of the rate along the closing trajectory d(s) = max(d - 2 v s, d_min), s in [0, dt]
-        s = 0.5 * float(dt) * (_GL_X + 1.0)
-        traj = np.maximum(d[:, None] - 2.0 * self.v_max * s[None, :], self.d_min)
+        traj = np.maximum(d[:, None] - closing[None, :], self.d_min)
         w = self._table_rate(traj.reshape(-1)).reshape(traj.shape)
         return pairs, 0.5 * (w @ _GL_W)
 
@@ -856,14 +862,20 @@ class FormationMapping:
             return
         pairs, inv, codes = self._pairs_of(edges)
         L = pairs.shape[0]
-        dsum = _pair_max(inv, self._values(desired, inv.size, "desired"), L)
-        rsum = _pair_max(inv, self._values(realised, inv.size, "realised"), L)
+        desired = self._values(desired, inv.size, "desired")
+        realised = self._values(realised, inv.size, "realised")
         tau = max(float(t1) - float(t0), 1e-12)
         eps = 1e-3 * tau * max(self.omega_floor, 1e-6)
-        active = dsum >= self.omega_floor * tau
+        kern = _jit.kernel("observe_sums")
+        if kern is not None:  # the three lines below in one compiled pass
+            active, d_act, r_act = kern(inv, desired, realised, L, self.omega_floor * tau)
+        else:
+            dsum, rsum = _pair_max(inv, desired, L), _pair_max(inv, realised, L)
+            active = np.flatnonzero(dsum >= self.omega_floor * tau)
+            d_act, r_act = dsum[active], rsum[active]
         seen = codes[active].tolist()
         old = np.array([self.gain.get(c, 0.0) for c in seen])
-        new = _feedback_gains(old, dsum[active], rsum[active], eps, self.feedback_gain * tau, self.feedback_max)
+        new = _feedback_gains(old, d_act, r_act, eps, self.feedback_gain * tau, self.feedback_max)
         for c, g in zip(seen, new.tolist()):
             self.gain[c] = g
         seen = set(seen)
