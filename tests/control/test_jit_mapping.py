@@ -294,6 +294,89 @@ def test_the_compiled_coverage_count_equals_the_numpy_grid_and_a_brute_force_cou
         assert fast == pytest.approx(_grid_cover(P, W, H, r, res), abs=1e-12)
 
 
+def test_pair_index_equals_np_unique():
+    rng = np.random.default_rng(8)
+    for n, E in ((2, 1), (15, 160), (100, 900)):
+        edges = rng.integers(0, n, (E, 2))
+        fast, slow = _both(M._pair_index, n, edges)
+        for a, b in zip(fast, slow):
+            np.testing.assert_array_equal(a, b)
+        pairs, inv = fast
+        assert np.all(pairs[:, 0] <= pairs[:, 1])
+        np.testing.assert_array_equal(pairs[inv], np.sort(edges, axis=1))  # every edge's own pair
+
+
+@needs_blas
+@pytest.mark.parametrize("bound", ["endpoint", "average"])
+def test_candidate_bounds_equal_the_numpy_bounds(bound):
+    # the compiled distances, table reads (np.interp's rule) and Gauss-Legendre sum
+    rng = np.random.default_rng(12)
+    for n, box in ((2, 10.0), (3, 30.0), (15, 60.0), (100, 150.0)):
+        A = rng.uniform(0.0, box, (n, 2))
+        m = FormationMapping(A, expected_rate=lambda d: np.where(d <= 12.0, 2.0 * np.exp(-0.15 * d), 0.0), R=12.0,
+                             v_max=1.5, d_min=1.0, bound=bound, table_points=1000 + n)
+        for dt in (0.3, 1.0, 5.0):
+            P = A + rng.normal(0.0, 2.0, A.shape)
+            P[0] = P[1] + [0.5, 0.0]  # one pair closer than d_min
+            (pf, wf), (ps, ws) = _both(m.candidates, P, dt)
+            np.testing.assert_array_equal(pf, ps)
+            np.testing.assert_array_equal(wf, ws)
+            assert wf.size == pf.shape[0] and np.all(wf <= m.rate_max)
+
+
+def test_observe_sums_equal_the_pair_maxima():
+    K = _kernels()
+    rng = np.random.default_rng(13)
+    for L, E in ((1, 2), (30, 80), (200, 700)):
+        inv = rng.integers(0, L, E)
+        d, r = rng.uniform(0.0, 0.01, E), rng.uniform(0.0, 0.01, E)
+        act, da, ra = K.observe_sums(inv, d, r, L, 0.004)
+        _jit.use_jit(False)
+        try:
+            dsum, rsum = M._pair_max(inv, d, L), M._pair_max(inv, r, L)
+        finally:
+            _jit.use_jit(True)
+        want = np.flatnonzero(dsum >= 0.004)
+        np.testing.assert_array_equal(act, want)
+        np.testing.assert_array_equal(da, dsum[want])
+        np.testing.assert_array_equal(ra, rsum[want])
+
+
+def test_a_mapping_run_is_the_same_with_and_without_the_kernels():
+    # plan, observe (feedback), replan and candidates over a few samples, both paths
+    rng = np.random.default_rng(14)
+    A = rng.uniform(0.0, 60.0, (15, 2))
+
+    def run():
+        m = FormationMapping(A, expected_rate=lambda d: np.where(d <= 14.0, 2.0 * np.exp(-0.15 * d), 0.0), R=14.0,
+                             v_max=1.5, d_min=1.0, feedback_gain=5.0, bound="average")
+        out = []
+        P = A.copy()
+        for k in range(4):
+            pairs, wmax = m.candidates(P, 1.0)
+            edges = np.concatenate([pairs, pairs[:, ::-1]])
+            omega = np.concatenate([wmax, 0.5 * wmax]) * rng.uniform(0.0, 1.0, 2 * len(pairs))
+            plan = m.plan(float(k), P, edges, omega, 1.0)
+            for s in range(1, 5):
+                m.observe(k + 0.2 * (s - 1), k + 0.2 * s, edges, omega * 0.2, omega * 0.2 * rng.uniform(0, 2, omega.size))
+                plan = m.replan(k + 0.2 * s, P)
+            P = 0.5 * (P + plan.targets)
+            out += [pairs, wmax, plan.targets, plan.d_star, np.array(sorted(m.gain.items()))]
+        return out
+
+    state = rng.bit_generator.state
+    fast = run()
+    rng.bit_generator.state = state
+    _jit.use_jit(False)
+    try:
+        slow = run()
+    finally:
+        _jit.use_jit(True)
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow):
+        np.testing.assert_array_equal(a, b)
+
+
 # ------------------------------------------------------------------------- the mapping
 def test_formation_targets_are_one_read_only_array_until_the_next_solve():
     A = np.array([[0.0, 0.0], [20.0, 0.0], [40.0, 0.0]])
