@@ -886,7 +886,11 @@ class FormationMapping:
                     del self.gain[c]
 
     def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
-        """The last plan's targets (the anchors before the first plan)."""
+        """The last plan's targets (the anchors before the first plan).
+
+        The array is read-only and the same object until the next solve changes the targets,
+        so a caller may compare by identity before comparing values.
+        """
         if self.plan_ is None:
             return self.anchors, ["anchor"] * self.n
         return self.plan_.targets, self._modes
