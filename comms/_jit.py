@@ -86,7 +86,15 @@ def _compile() -> dict:
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
             "qp_assemble": _jit_kernels.qp_assemble, "qp_dual": _jit_kernels.qp_dual,
             "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
-            "qp_link": _jit_kernels.qp_link}
+            "qp_link": _jit_kernels.qp_link,
+            # mapk: the separation targets' Newton loop needs numpy's BLAS symbols (else: None)
+            "formation_newton": _jit_kernels.formation_newton if _jit_kernels.NUMPY_BLAS else None,
+            "pair_max": _jit_kernels.pair_max, "feedback_gains": _jit_kernels.feedback_gains,
+            "coverage_count": _jit_kernels.coverage_count, "table_separations": _jit_kernels.table_separations,
+            "pair_index": _jit_kernels.pair_index,
+            "formation_bounds": _jit_kernels.formation_bounds if _jit_kernels.NUMPY_BLAS else None,
+            "observe_sums": _jit_kernels.observe_sums,
+            }
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,
