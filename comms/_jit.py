@@ -85,7 +85,9 @@ def _compile() -> dict:
             "transmit_edges": _jit_kernels.transmit_edges,
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
             "qp_assemble": _jit_kernels.qp_assemble, "qp_dual": _jit_kernels.qp_dual,
-            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate}
+            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
+            "motion_control": _jit_kernels.motion_control, "motion_push": _jit_kernels.motion_push,
+            "motion_settle": _jit_kernels.motion_settle, "project_discs": _jit_kernels.project_discs}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -1937,3 +1937,627 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         F = Fn
         it += 1
     return False, y.copy(), it
+
+
+# --- motionk: the robots' motion controller and physics step ---
+#
+# Twins of ``sim.robots.RobotTeam``'s numpy code (``_control`` with ``_tree_push``,
+# ``_robot_push``, ``_brake``; ``step`` and ``_settle``). Two conventions of numpy's that the
+# results depend on, down to the sign of a zero: ``np.minimum(a, b)`` is ``a < b ? a : b`` and
+# ``np.maximum(a, b)`` is ``a > b ? a : b`` (ties give ``b``), and ``np.bincount`` adds its
+# weights into zeros in index order (so a bin's total is never ``-0.0``, and adding it to a
+# ``-0.0`` gives ``+0.0``).
+
+
+@_njit
+def _mn(a, b):
+    """``np.minimum(a, b)`` for two floats (ties, signed zeros included, give ``b``)."""
+    return a if a < b else b
+
+
+@_njit
+def _mx(a, b):
+    """``np.maximum(a, b)`` for two floats (ties give ``b``)."""
+    return a if a > b else b
+
+
+@_njit
+def _grid_row(px, py, inv, nx, ny):
+    """The row of ``NeighbourGrid._table`` of the cell holding ``(px, py)`` (``candidates``)."""
+    a = np.int64(px * inv)
+    b = np.int64(py * inv)
+    a = a if a >= 0 else 0
+    a = a if a <= nx - 1 else nx - 1
+    b = b if b >= 0 else 0
+    b = b if b <= ny - 1 else ny - 1
+    return a * ny + b
+
+
+@_njit
+def _goal_and_watchdog(p, goal, beyond, par, best, stuck_for, stalls, vg, d, s_goal):
+    """``RobotTeam._control``'s goal velocity (into ``vg``, ``d``, ``s_goal``) and the arithmetic
+    of ``_watch_progress`` (``best``, ``stuck_for``, ``stalls`` in place). Returns the robots
+    that stalled now, in index order."""
+    n = p.shape[0]
+    vmax, a, T = par[0], par[1], par[2]
+    progress, patience0, arrived = par[11], par[12], par[13]
+    aT2 = 0.5 * a * T
+    ab = 2.0 * a
+    nst = 0
+    stuck = np.empty(n, dtype=np.int64)
+    for r in range(n):
+        ex = goal[r, 0] - p[r, 0]
+        ey = goal[r, 1] - p[r, 1]
+        dg = math.hypot(ex, ey)
+        dr = dg + beyond[r]
+        s = _mn(_mn(vmax, math.sqrt(aT2 * aT2 + ab * dr) - aT2), dr / T)
+        k = s / dg if dg > 0 else 0.0
+        vg[r, 0] = ex * k
+        vg[r, 1] = ey * k
+        d[r] = dr
+        s_goal[r] = s
+        b = best[r]
+        if dr < b - _mn(progress, 0.5 * b):
+            best[r] = dr
+            stuck_for[r] = 0.0
+            stalls[r] = 0
+        else:
+            stuck_for[r] = stuck_for[r] + T
+        st = stalls[r] if stalls[r] < 3 else 3
+        if stuck_for[r] > patience0 * float(1 << st) and dr > arrived:
+            stuck[nst] = r
+            nst += 1
+    for c in range(nst):
+        stuck_for[stuck[c]] = 0.0
+        stalls[stuck[c]] += 1
+    return stuck[:nst]
+
+
+@_njit
+def _tree_push_entries(p, goal, vg, d, s_goal, vd, commit_label, commit_side, stalls, on_path, any_path,
+                       e_row, e_tree, e_dist, e_gap, e_nx, e_ny, E, cx, cy, rr, labels, n_labels, par):
+    """``RobotTeam._tree_push`` on the near entries ``e_*[:E]`` (robot-major, slot order):
+    the avoidance term added to ``vd``, the speed cap lowered in ``s_goal``, the cluster
+    commitments updated in place."""
+    n = p.shape[0]
+    A, amax, local_range = par[3], par[1], par[14]
+    # the approaching entries, in entry order
+    app = np.empty(E, dtype=np.int64)
+    vn = np.empty(E)
+    m = 0
+    for e in range(E):
+        r = e_row[e]
+        x = vg[r, 0] * e_nx[e] + vg[r, 1] * e_ny[e]
+        if x < 0:
+            app[m] = e
+            vn[m] = x
+            m += 1
+    if m == 0:
+        return
+    w = np.empty(m)
+    lo_e = np.empty(m)
+    hi_e = np.empty(m)
+    vt = np.empty(m)
+    key = np.empty(m, dtype=np.int64)
+    for k in range(m):
+        e = app[k]
+        r = e_row[e]
+        wk = 1.0 - _mx(e_gap[e], 0.0) / A
+        w[k] = wk * wk
+        vx = vg[r, 0]
+        vy = vg[r, 1]
+        vt[k] = vy * e_nx[e] - vx * e_ny[e]
+        phi = math.atan2(vt[k], -vn[k])
+        alpha = math.asin(_mn(rr[e_tree[e]] / e_dist[e], 1.0))
+        lo_e[k] = phi - alpha
+        hi_e[k] = phi + alpha
+        key[k] = r * n_labels + labels[e_tree[e]]
+    # np.argsort(key, kind="stable"): the keys are sorted by robot already; an insertion
+    # sort within each robot's run by label keeps the entry order of equal keys
+    order = np.arange(m)
+    for k in range(1, m):
+        o = order[k]
+        j = k - 1
+        while j >= 0 and key[order[j]] > key[o]:
+            order[j + 1] = order[j]
+            j -= 1
+        order[j + 1] = o
+    # the (robot, cluster) groups in key order: extent [lo, hi], smallest gap, side
+    grp = np.empty(m, dtype=np.int64)  # group of each approaching entry
+    g_robot = np.empty(m, dtype=np.int64)
+    g_label = np.empty(m, dtype=np.int64)
+    g_lo = np.empty(m)
+    g_hi = np.empty(m)
+    g_gmin = np.empty(m)
+    G = 0
+    for k in range(m):
+        o = order[k]
+        if k == 0 or key[o] != key[order[k - 1]]:
+            g_robot[G] = key[o] // n_labels
+            g_label[G] = key[o] % n_labels
+            g_lo[G] = lo_e[o]
+            g_hi[G] = hi_e[o]
+            g_gmin[G] = e_gap[app[o]]
+            G += 1
+        else:
+            g = G - 1
+            g_lo[g] = _mn(g_lo[g], lo_e[o])
+            g_hi[g] = _mx(g_hi[g], hi_e[o])
+            g_gmin[g] = _mn(g_gmin[g], e_gap[app[o]])
+        grp[o] = G - 1
+    g_side = np.empty(G)
+    committed = np.empty(G, dtype=np.bool_)
+    any_blocked = False
+    for g in range(G):
+        g_side[g] = -1.0 if g_hi[g] < -g_lo[g] else 1.0
+        committed[g] = commit_label[g_robot[g]] == g_label[g]
+        if g_lo[g] < 0.0 and g_hi[g] > 0.0 and not committed[g]:
+            any_blocked = True
+    if any_blocked:
+        # a robot whose committed cluster is out of view commits to its nearest blocking one
+        seen = np.zeros(n, dtype=np.bool_)
+        for g in range(G):
+            if committed[g]:
+                seen[g_robot[g]] = True
+        g = 0
+        while g < G:
+            r = g_robot[g]
+            pick = -1
+            while g < G and g_robot[g] == r:
+                if g_lo[g] < 0.0 and g_hi[g] > 0.0 and not committed[g] and not seen[r]:
+                    if pick < 0 or g_gmin[g] < g_gmin[pick]:
+                        pick = g
+                g += 1
+            if pick >= 0:
+                commit_label[r] = g_label[pick]
+                commit_side[r] = g_side[pick]
+        for g in range(G):
+            committed[g] = commit_label[g_robot[g]] == g_label[g]
+    side = np.empty(m)
+    for k in range(m):
+        g = grp[k]
+        side[k] = commit_side[g_robot[g]] if committed[g] else g_side[g]
+    # near its goal, or on a path, a robot that has not stalled slides toward its goal
+    any_local = any_path
+    if not any_local:
+        for r in range(n):
+            if d[r] < local_range and stalls[r] == 0:
+                any_local = True
+                break
+    if any_local:
+        for k in range(m):
+            r = e_row[app[k]]
+            if (d[r] < local_range and stalls[r] == 0) or on_path[r]:
+                side[k] = 1.0 if vt[k] >= 0 else -1.0
+    # within avoidance range of its goal with a clear straight line: straight there
+    any_close = False
+    for r in range(n):
+        if d[r] <= A:
+            any_close = True
+            break
+    if any_close:
+        direct = np.empty(n, dtype=np.bool_)
+        for r in range(n):
+            direct[r] = d[r] <= A
+        for k in range(m):
+            e = app[k]
+            r = e_row[e]
+            if d[r] <= A:
+                ex = goal[r, 0] - p[r, 0]
+                ey = goal[r, 1] - p[r, 1]
+                cxr = -e_nx[e] * e_dist[e]
+                cyr = -e_ny[e] * e_dist[e]
+                tt = (cxr * ex + cyr * ey) / _mx(ex * ex + ey * ey, 1e-300)
+                tt = 0.0 if tt < 0.0 else (1.0 if tt > 1.0 else tt)
+                if math.hypot(cxr - tt * ex, cyr - tt * ey) < rr[e_tree[e]]:
+                    direct[r] = False
+        for k in range(m):
+            if direct[e_row[app[k]]]:
+                w[k] = 0.0
+    acc0 = np.zeros(n)
+    acc1 = np.zeros(n)
+    for k in range(m):
+        e = app[k]
+        r = e_row[e]
+        push = -w[k] * vn[k]
+        acc0[r] += push * (e_nx[e] - side[k] * e_ny[e])
+        acc1[r] += push * (e_ny[e] + side[k] * e_nx[e])
+    for r in range(n):
+        vd[r, 0] = vd[r, 0] + acc0[r]
+        vd[r, 1] = vd[r, 1] + acc1[r]
+    # sliding closely around a tree: centripetal acceleration within a_max
+    half = 0.5 * A
+    for k in range(m):
+        e = app[k]
+        if e_gap[e] < half:
+            r = e_row[e]
+            s_goal[r] = _mn(s_goal[r], math.sqrt(amax * rr[e_tree[e]]))
+
+
+@_njit
+def _robot_push_pairs(p, vd, pairs, brute, reach, radius, Ar):
+    """``RobotTeam._robot_push`` for the velocities ``vd`` (a copy is read, ``vd`` is added
+    to): the pairs closer than ``reach`` by brute force (``brute``, in ``np.triu_indices``
+    order), else the given ``pairs`` (the k-d tree's, in its order)."""
+    n = p.shape[0]
+    if brute:
+        np_ = 0
+        pi = np.empty(n * (n - 1) // 2, dtype=np.int64)
+        pj = np.empty(n * (n - 1) // 2, dtype=np.int64)
+        rr2 = reach * reach
+        for i in range(n):
+            for j in range(i + 1, n):
+                dx = p[i, 0] - p[j, 0]
+                dy = p[i, 1] - p[j, 1]
+                if dx * dx + dy * dy < rr2:
+                    pi[np_] = i
+                    pj[np_] = j
+                    np_ += 1
+    else:
+        np_ = pairs.shape[0]
+        pi = pairs[:, 0].copy()
+        pj = pairs[:, 1].copy()
+    if np_ == 0:
+        return
+    v = vd.copy()
+    acc0 = np.zeros(n)
+    acc1 = np.zeros(n)
+    two_r = 2.0 * radius
+    # the directed pairs (i, j) then (j, i), each adding to its first robot, in that order
+    for half in range(2):
+        for e in range(np_):
+            i = pi[e] if half == 0 else pj[e]
+            j = pj[e] if half == 0 else pi[e]
+            dx = p[i, 0] - p[j, 0]
+            dy = p[i, 1] - p[j, 1]
+            dist = _mx(math.hypot(dx, dy), 1e-12)
+            nx = dx / dist
+            ny = dy / dist
+            w = _mn(1.0, 1.0 - (dist - two_r) / Ar)
+            w *= w
+            push = w * _mx(-(v[i, 0] * nx + v[i, 1] * ny), 0.0)
+            acc0[i] += push * (nx - ny)
+            acc1[i] += push * (ny + nx)
+    for r in range(n):
+        vd[r, 0] = vd[r, 0] + acc0[r]
+        vd[r, 1] = vd[r, 1] + acc1[r]
+
+
+@_njit
+def _brake_entries(vd, e_row, e_gap, e_nx, e_ny, E, amax):
+    """``RobotTeam._brake``: the approach speed to each near tree at most ``sqrt(a_max gap)``
+    (one binding tree: removed along its normal; several: three Gauss-Seidel sweeps)."""
+    lim = np.empty(E)
+    x = np.empty(E)
+    e = 0
+    while e < E:
+        r = e_row[e]
+        e1 = e
+        while e1 < E and e_row[e1] == r:
+            e1 += 1
+        nact = 0
+        last = -1
+        for k in range(e, e1):
+            lim[k] = math.sqrt(amax * _mx(e_gap[k], 0.0))
+            vn = vd[r, 0] * e_nx[k] + vd[r, 1] * e_ny[k]
+            x[k] = -vn - lim[k]
+            if x[k] > 0:
+                nact += 1
+                last = k
+        if nact == 1:
+            vd[r, 0] += x[last] * e_nx[last]
+            vd[r, 1] += x[last] * e_ny[last]
+        elif nact > 1:
+            v0 = vd[r, 0]
+            v1 = vd[r, 1]
+            for _ in range(3):
+                for k in range(e, e1):
+                    xk = -(v0 * e_nx[k] + v1 * e_ny[k]) - lim[k]
+                    if xk > 0:
+                        v0 += xk * e_nx[k]
+                        v1 += xk * e_ny[k]
+            vd[r, 0] = v0
+            vd[r, 1] = v1
+        e = e1
+
+
+@_njit
+def motion_control(phase, p, goal, beyond, par, best, stuck_for, stalls, commit_label, commit_side, on_path,
+                   any_path, vg, d, s_goal, table, inv, nx, ny, cx, cy, rr, labels, n_labels, has_trees, pairs,
+                   brute):
+    """The motion controller of ``sim.robots.RobotTeam._control``, in its operations.
+
+    ``phase`` 0 computes the goal velocity (into ``vg``, ``d``, ``s_goal``) and the
+    progress watchdog's arithmetic (``best``, ``stuck_for``, ``stalls`` in place); if a robot
+    stalled and may plan (``par[3] > 0`` and trees), it returns ``(1, stuck, ...)`` for the
+    caller's planning, which then calls phase 1 to go on from ``vg``, ``d``, ``s_goal``. The
+    rest: the trees near each robot (``NeighbourGrid``), the clearance budget, the tree
+    avoidance with the cluster commitments (``commit_label``, ``commit_side`` in place), the
+    robot avoidance (``pairs`` from the k-d tree, or brute force when ``brute``), the
+    braking limits toward trees and box edges and the speed cap.
+
+    ``par``: ``v_max, a_max, T, A, A_robots, r_b, A_reach, lo_x, lo_y, hi_x, hi_y,
+    PROGRESS_STEP, NO_PROGRESS_TIME, ARRIVED, LOCAL_RANGE``.
+
+    Returns:
+        ``(status, stuck, vd, budget)``: ``status`` 1 with the stalled robots (``vd``,
+        ``budget`` empty), or 0 with the held command and the clearance budget.
+    """
+    n = p.shape[0]
+    A, Ar, radius, A_reach = par[3], par[4], par[5], par[6]
+    if phase == 0:
+        stuck = _goal_and_watchdog(p, goal, beyond, par, best, stuck_for, stalls, vg, d, s_goal)
+        if stuck.size and A > 0 and has_trees:
+            return 1, stuck, np.empty((0, 2)), np.empty(0)
+    else:
+        stuck = np.empty(0, dtype=np.int64)
+    vd = vg.copy()
+    budget = np.empty(n)
+    K = table.shape[1]
+    do_tree = has_trees and A > 0
+    cap_e = n * K if do_tree else 0
+    e_row = np.empty(cap_e, dtype=np.int64)
+    e_tree = np.empty(cap_e, dtype=np.int64)
+    e_dist = np.empty(cap_e)
+    e_gap = np.empty(cap_e)
+    e_nx = np.empty(cap_e)
+    e_ny = np.empty(cap_e)
+    E = 0
+    for r in range(n):
+        px = p[r, 0]
+        py = p[r, 1]
+        box = _mn(_mn(px - par[7], py - par[8]), _mn(par[9] - px, par[10] - py))
+        if not has_trees:
+            budget[r] = box
+            continue
+        row = _grid_row(px, py, inv, nx, ny)
+        g = np.inf
+        for s in range(K):
+            t = table[row, s]
+            dx = px - cx[t]
+            dy = py - cy[t]
+            dist = math.hypot(dx, dy)
+            gap = dist - rr[t]
+            g = _mn(g, gap)
+            if do_tree and gap < A:
+                dc = _mx(dist, 1e-12)
+                e_row[E] = r
+                e_tree[E] = t
+                e_dist[E] = dc
+                e_gap[E] = gap
+                e_nx[E] = dx / dc
+                e_ny[E] = dy / dc
+                E += 1
+        budget[r] = _mn(_mn(g, A_reach), box)
+    if E:
+        _tree_push_entries(p, goal, vg, d, s_goal, vd, commit_label, commit_side, stalls, on_path, any_path,
+                           e_row, e_tree, e_dist, e_gap, e_nx, e_ny, E, cx, cy, rr, labels, n_labels, par)
+    if Ar > 0 and n > 1:
+        _robot_push_pairs(p, vd, pairs, brute, 2.0 * radius + Ar, radius, Ar)
+    if E:
+        _brake_entries(vd, e_row, e_gap, e_nx, e_ny, E, par[1])
+    a = par[1]
+    for r in range(n):
+        for c in range(2):
+            sq = math.sqrt(a * _mx(p[r, c] - par[7 + c], 0.0))
+            vd[r, c] = _mx(vd[r, c], -sq)
+        for c in range(2):
+            sq = math.sqrt(a * _mx(par[9 + c] - p[r, c], 0.0))
+            vd[r, c] = _mn(vd[r, c], sq)
+        s = math.hypot(vd[r, 0], vd[r, 1])
+        if s > s_goal[r]:
+            f = s_goal[r] / s
+            vd[r, 0] *= f
+            vd[r, 1] *= f
+    return 0, stuck, vd, budget
+
+
+@_njit
+def project_attempts(q, moved, gmin, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin):
+    """The two projection attempts of ``sim.robots.RobotTeam._project_out`` after
+    :func:`project_first`, in place on ``q``, ``moved``, ``gmin``: each disc that overlaps a
+    tree goes out of its deepest one along the normal, to ``rr + margin`` from its centre;
+    a disc that still overlaps goes to the intersection of the touching circles of its two
+    deepest trees nearer to it (when they intersect). Returns the discs still overlapping
+    (for the exact nearest free point).
+
+    The deepest and second deepest trees are the first two of a stable sort of the gaps;
+    numpy's ``argsort`` leaves the order of equal gaps open, and only the sentinel (never
+    a deepest tree) repeats a gap.
+    """
+    k = q.shape[0]
+    K = table.shape[1]
+    rows = np.empty(k, dtype=np.int64)
+    nr = 0
+    for a in range(k):
+        if gmin[a] < 0:
+            rows[nr] = a
+            nr += 1
+    one = np.empty((1, 2))
+    for attempt in range(2):
+        if nr == 0:
+            return rows[:0].copy()
+        keep = 0
+        for c in range(nr):
+            a = rows[c]
+            moved[a] = True
+            px = q[a, 0]
+            py = q[a, 1]
+            row = _grid_row(px, py, inv, nx, ny)
+            s1 = -1
+            s2 = -1
+            g1 = np.inf
+            g2 = np.inf
+            for s in range(K):
+                t = table[row, s]
+                g = math.hypot(px - cx[t], py - cy[t]) - rr[t]
+                if s1 < 0 or g < g1:
+                    s2, g2 = s1, g1
+                    s1, g1 = s, g
+                elif s2 < 0 or g < g2:
+                    s2, g2 = s, g
+            t = table[row, s1]
+            dx = px - cx[t]
+            dy = py - cy[t]
+            scale = (rr[t] + margin) / _mx(math.hypot(dx, dy), 1e-12)
+            qx = cx[t] + dx * scale
+            qy = cy[t] + dy * scale
+            if attempt == 1 and K > 1:
+                t2 = table[row, s2]
+                R1 = rr[t] + margin
+                R2 = rr[t2] + margin
+                ex = cx[t2] - cx[t]
+                ey = cy[t2] - cy[t]
+                L = _mx(math.hypot(ex, ey), 1e-12)
+                if L < R1 + R2 and L > abs(R1 - R2):
+                    aa = (R1 * R1 - R2 * R2 + L * L) / (2 * L)
+                    hh = math.sqrt(_mx(R1 * R1 - aa * aa, 0.0))
+                    ux = ex / L
+                    uy = ey / L
+                    bx = cx[t] + ux * aa
+                    by = cy[t] + uy * aa
+                    ppx = -uy * hh
+                    ppy = ux * hh
+                    cax, cay = bx + ppx, by + ppy
+                    cbx, cby = bx - ppx, by - ppy
+                    if math.hypot(cax - px, cay - py) <= math.hypot(cbx - px, cby - py):
+                        qx, qy = cax, cay
+                    else:
+                        qx, qy = cbx, cby
+            qx = _mn(_mx(qx, lo[0]), hi[0])
+            qy = _mn(_mx(qy, lo[1]), hi[1])
+            q[a, 0] = qx
+            q[a, 1] = qy
+            one[0, 0] = qx
+            one[0, 1] = qy
+            gmin[a] = _mn(min_disc_gap(one, table, inv, nx, ny, cx, cy, rr)[0], reach)
+            if gmin[a] < 0:
+                rows[keep] = a
+                keep += 1
+        nr = keep
+    return rows[:nr].copy()
+
+
+@_njit
+def project_discs(p, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin):
+    """:func:`project_first` and :func:`project_attempts`: ``(q, moved, gmin, rest)`` with
+    ``rest`` the discs that still overlap a tree."""
+    q, moved, gmin, overlap = project_first(p, lo, hi, table, inv, nx, ny, cx, cy, rr, reach)
+    if not overlap:
+        return q, moved, gmin, np.empty(0, dtype=np.int64)
+    rest = project_attempts(q, moved, gmin, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin)
+    return q, moved, gmin, rest
+
+
+@_njit
+def motion_push(p, goal, beyond, vd, v, a, h, dv_max, vel_rec, rows):
+    """``RobotTeam.step``'s velocity update (:func:`arrival_velocity`), also written into the
+    rows ``rows`` of pymunk's batch velocity records ``vel_rec``. Returns the new velocities."""
+    out = arrival_velocity(p, goal, beyond, vd, v, a, h, dv_max)
+    for k in range(out.shape[0]):
+        vel_rec[rows[k], 0] = out[k, 0]
+        vel_rec[rows[k], 1] = out[k, 1]
+    return out
+
+
+@_njit
+def motion_settle(rec, rows, v, vd, prev, budget, vmax, lo, hi, table, inv, nx, ny, cx, cy, rr, reach,
+                  has_trees, margin):
+    """``RobotTeam._settle`` after pymunk's step when no checked robot overlaps a tree.
+
+    Reads positions and velocities from pymunk's batch records ``rec`` (flat, 4 per body:
+    position, velocity) at ``rows``; :func:`settle_begin` (``v`` takes pymunk's velocities
+    in place if any robot was bumped; ``budget`` spent in place); the robots whose budget is
+    used up are clipped into the box and projected out of trees (:func:`project_discs`). If
+    one of them is still inside a tree (wedged between three obstacles), returns status 1
+    with the raw positions, the bumped flags and the checked robots, for the caller's full
+    projection. Otherwise finishes: positions, budget, the contact update of ``v`` and ``vd``
+    (in place), and status 0.
+
+    Returns:
+        ``(status, p, flags, check, idx, n_bumped, still)``: the new positions (status 1:
+        the raw ones); the contact flags (status 1: the bumped flags); the robots whose
+        budget was used up; the robots moved by the check (their pymunk bodies need the new
+        position); the number bumped; whether nothing moved or is commanded to.
+    """
+    n = rows.size
+    raw = np.empty((n, 2))
+    vel = np.empty((n, 2))
+    for k in range(n):
+        b = 4 * rows[k]
+        raw[k, 0] = rec[b]
+        raw[k, 1] = rec[b + 1]
+        vel[k, 0] = rec[b + 2]
+        vel[k, 1] = rec[b + 3]
+    bumped, any_bumped, check = settle_begin(raw, vel, v, prev, budget, vmax)
+    if any_bumped:
+        for k in range(n):
+            v[k, 0] = vel[k, 0]
+            v[k, 1] = vel[k, 1]
+    nb = 0
+    for k in range(n):
+        if bumped[k]:
+            nb += 1
+    nc = check.size
+    q = np.empty((0, 2))
+    moved = np.empty(0, dtype=np.bool_)
+    gmin = np.empty(0)
+    if nc:
+        sub = np.empty((nc, 2))
+        for c in range(nc):
+            sub[c, 0] = raw[check[c], 0]
+            sub[c, 1] = raw[check[c], 1]
+        if has_trees:
+            q, moved, gmin, rest = project_discs(sub, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin)
+            if rest.size:
+                return 1, raw, bumped, check, np.empty(0, dtype=np.int64), nb, False
+        else:
+            q = np.empty((nc, 2))
+            moved = np.empty(nc, dtype=np.bool_)
+            gmin = np.full(nc, reach)
+            for a in range(nc):
+                for c in range(2):
+                    x = sub[a, c]
+                    x = x if x >= lo[c] else lo[c]
+                    x = x if x <= hi[c] else hi[c]
+                    q[a, c] = x
+                moved[a] = q[a, 0] != sub[a, 0] or q[a, 1] != sub[a, 1]
+    # The numpy code writes the corrections into the array it read (``p = raw``), so its
+    # correction ``c = p - raw`` is zero; mirrored as is.
+    p = raw
+    nm = 0
+    for c in range(nc):
+        k = check[c]
+        p[k, 0] = q[c, 0]
+        p[k, 1] = q[c, 1]
+        box = _mn(_mn(q[c, 0] - lo[0], q[c, 1] - lo[1]), _mn(hi[0] - q[c, 0], hi[1] - q[c, 1]))
+        budget[k] = _mn(gmin[c], box)
+        if moved[c]:
+            nm += 1
+    idx = np.empty(nm, dtype=np.int64)
+    flags = bumped.copy()
+    j = 0
+    for c in range(nc):
+        if moved[c]:
+            k = check[c]
+            idx[j] = k
+            j += 1
+            flags[k] = True
+            c0 = p[k, 0] - raw[k, 0]
+            c1 = p[k, 1] - raw[k, 1]
+            nrm = _mx(math.hypot(c0, c1), 1e-300)
+            u0 = c0 / nrm
+            u1 = c1 / nrm
+            vn = _mn(0.0 + v[k, 0] * u0 + v[k, 1] * u1, 0.0)
+            v[k, 0] -= vn * u0
+            v[k, 1] -= vn * u1
+            vn = _mn(0.0 + vd[k, 0] * u0 + vd[k, 1] * u1, 0.0)
+            vd[k, 0] -= vn * u0
+            vd[k, 1] -= vn * u1
+    still = True
+    for k in range(n):
+        if (v[k, 0] != 0.0 or v[k, 1] != 0.0 or vd[k, 0] != 0.0 or vd[k, 1] != 0.0 or flags[k]
+                or p[k, 0] != prev[k, 0] or p[k, 1] != prev[k, 1]):
+            still = False
+            break
+    return 0, p, flags, check, idx, nb, still

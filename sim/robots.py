@@ -227,6 +227,14 @@ class RobotTeam:
         self.rest_steps_total = 0
         self._no_contacts = np.zeros(n, bool)
         self._no_contacts.setflags(write=False)
+        # The compiled controller (comms/_jit_kernels.py, motion_control): its constants in one
+        # array, and its work arrays (goal velocity, distance to go, speed cap of a control step).
+        self._par = np.array([self._vmax, self._amax, self._T, self._A, self._Ar, self.radius, self._A_reach,
+                              self._lo[0], self._lo[1], self._hi[0], self._hi[1], PROGRESS_STEP,
+                              NO_PROGRESS_TIME, ARRIVED, LOCAL_RANGE])
+        self._work = (np.zeros((n, 2)), np.zeros(n), np.zeros(n))
+        self._no_path = np.zeros(n, bool)
+        self._no_pairs = np.zeros((0, 2), dtype=np.int64)
         self._setup_batch()
 
     # --- pymunk state transfer -------------------------------------------------------
@@ -244,6 +252,8 @@ class RobotTeam:
         self._vel_buf = _batch.Buffer()
         self._vel_buf.set_float_buf(self._vel_rec.reshape(-1))
         self._pos_buf = _batch.Buffer()
+        self._f_vel = _batch.BodyFields.VELOCITY
+        self._f_pos_vel = _batch.BodyFields.POSITION | _batch.BodyFields.VELOCITY
 
     def _push_velocities(self, v: np.ndarray) -> None:
         if self._batch:
@@ -338,6 +348,9 @@ class RobotTeam:
         """
         if self._resting():
             return self._rest_step()
+        settle = _jit.kernel("motion_settle") if self._batch else None
+        if settle is not None:
+            return self._step_compiled(settle)
         p0 = self._p
         if self._steps % self._every == 0:
             self._control()
@@ -364,6 +377,51 @@ class RobotTeam:
             self._rest, self._rest_apart = 0, None
         else:
             self._rest += 1
+        return contacts
+
+    def _step_compiled(self, settle) -> np.ndarray:
+        """:meth:`step` through the compiled kernels (``motion_push``, ``motion_settle``; the
+        controller's ``motion_control``): the same operations, with the velocities written
+        straight into pymunk's batch records and the positions read from them. The rare
+        cases (a checked robot inside a tree, a stalled robot, a planned path) run the numpy
+        code."""
+        p0 = self._p
+        if self._steps % self._every == 0:
+            self._control()
+        self._v = _jit.kernel("motion_push")(p0, self._goal, self._beyond, self._vd, self._v, self._amax, self.h,
+                                             self._dv_max, self._vel_rec, self._rows)
+        space = self.space
+        _batch.set_space_bodies(space, self._f_vel, self._vel_buf)
+        dt = self.h / self.substeps
+        for _ in range(self.substeps):
+            space.step(dt)
+        buf = self._pos_buf
+        buf.clear()
+        _batch.get_space_bodies(space, self._f_pos_vel, buf)
+        g = self.grid
+        status, p, flags, check, idx, n_bumped, still = settle(
+            np.frombuffer(buf.float_buf(), dtype=np.float64), self._rows, self._v, self._vd, p0, self._budget,
+            self._vmax, self._lo, self._hi, g._table, g._inv, g._nx, g._ny, self._cx, self._cy, self._rr,
+            self._A_reach, self._trees, PROJECTION_MARGIN)
+        if status:  # a checked robot is wedged in a thicket: the full projection
+            contacts = self._settle_end(p, p0, check, flags)
+            still = not (self._v.any() or self._vd.any() or contacts.any() or not np.array_equal(self._p, p0))
+        else:
+            for i in idx.tolist():
+                self.bodies[i].position = (float(p[i, 0]), float(p[i, 1]))
+                self.bodies[i].velocity = (float(self._v[i, 0]), float(self._v[i, 1]))
+            self._p = p
+            self._steps += 1
+            if self._steps % self._hist_every == 0:
+                self._hist[self._hist_count % HISTORY_LENGTH] = p
+                self._hist_count += 1
+            self.corrections_total += idx.size
+            self.bumps_total += n_bumped
+            contacts = flags
+        if still:
+            self._rest += 1
+        else:
+            self._rest, self._rest_apart = 0, None
         return contacts
 
     def _resting(self) -> bool:
@@ -404,6 +462,10 @@ class RobotTeam:
         goal, beyond = self._path_goals(p) if self._paths else (self._targets, None)
         self._goal = goal
         self._beyond = np.zeros(self.n) if beyond is None else beyond
+        kern = _jit.kernel("motion_control")
+        if kern is not None:
+            self._control_compiled(kern, p, goal)
+            return
         ex, ey = goal[:, 0] - p[:, 0], goal[:, 1] - p[:, 1]
         dg = np.hypot(ex, ey)
         d = dg if beyond is None else dg + beyond
@@ -437,6 +499,32 @@ class RobotTeam:
         np.minimum(vd, sq, out=vd)
         _scale_to(vd, s_goal)
         self._vd = vd
+
+    def _control_compiled(self, kern, p: np.ndarray, goal: np.ndarray) -> None:
+        """:meth:`_control` from the goal on, through the compiled twin ``motion_control``
+        (the same operations); a robot that stalls is handled by :meth:`_react` between its
+        two phases."""
+        if self._Ar > 0 and self.n > BRUTE_FORCE_ROBOTS:
+            pairs = np.ascontiguousarray(cKDTree(p).query_pairs(2.0 * self.radius + self._Ar, output_type="ndarray"),
+                                         dtype=np.int64).reshape(-1, 2)
+        else:
+            pairs = self._no_pairs
+        g = self.grid
+        vg, d, s_goal = self._work
+        phase = 0
+        while True:
+            on_path = self.following_path if self._paths else self._no_path
+            status, stuck, vd, budget = kern(
+                phase, p, goal, self._beyond, self._par, self._best, self._stuck_for, self._stalls,
+                self._commit_label, self._commit_side, on_path, bool(self._paths), vg, d, s_goal, g._table, g._inv,
+                g._nx, g._ny, self._cx, self._cy, self._rr, self._labels, self._n_labels, self._trees, pairs,
+                self._pairs is not None)
+            if status == 0:
+                break
+            self._react(p, stuck)  # plans paths, turns robots: then the rest of the controller
+            phase = 1
+        self._vd = vd
+        self._budget = budget
 
     def _box_gap(self, p: np.ndarray) -> np.ndarray:
         return np.minimum((p - self._lo).min(axis=1), (self._hi - p).min(axis=1))
@@ -507,6 +595,11 @@ class RobotTeam:
                 self._v = vel
             self._budget -= np.hypot(raw[:, 0] - prev[:, 0], raw[:, 1] - prev[:, 1])
             check = np.nonzero(self._budget <= 0)[0]
+        return self._settle_end(raw, prev, check, bumped)
+
+    def _settle_end(self, raw: np.ndarray, prev: np.ndarray, check: np.ndarray, bumped: np.ndarray) -> np.ndarray:
+        """The rest of :meth:`_settle` once the budgets are spent: project the robots
+        ``check`` whose budget is used up, the contact update, the step's bookkeeping."""
         moved = np.zeros(self.n, bool)
         p = raw
         if check.size:
@@ -574,23 +667,37 @@ class RobotTeam:
             (capped at the avoidance reach).
         """
         bad = np.zeros(len(p), bool)
-        kern = _jit.kernel("project_first") if self._trees else None
-        if kern is not None:  # the first step below, compiled
+        kern = _jit.kernel("project_discs") if self._trees else None
+        if kern is not None:  # the box and the two attempts of _project_attempts, compiled
             g = self.grid
-            q, moved, gmin, overlap = kern(np.ascontiguousarray(p), self._lo, self._hi, g._table, g._inv, g._nx,
-                                           g._ny, self._cx, self._cy, self._rr, self._A_reach)
-            if not overlap:
-                return q, moved, bad, gmin
+            q, moved, gmin, rows = kern(np.ascontiguousarray(p), self._lo, self._hi, g._table, g._inv, g._nx,
+                                        g._ny, self._cx, self._cy, self._rr, self._A_reach, PROJECTION_MARGIN)
         else:
             q = np.minimum(np.maximum(p, self._lo), self._hi)
             moved = (q[:, 0] != p[:, 0]) | (q[:, 1] != p[:, 1])
             if not self._trees:
                 return q, moved, bad, np.full(len(q), self._A_reach)
             gmin = np.minimum(self._min_gap(q), self._A_reach)
+            rows = self._project_attempts(q, moved, gmin)
+        for i in rows.tolist():
+            x = self._nearest_free_point(p[i])
+            # A free point much farther than a step's motion means the disc is enclosed:
+            # better to go back to the start of the step than to jump.
+            if x is None or math.hypot(*(x - p[i])) > self.radius:
+                bad[i] = True
+            else:
+                q[i] = x
+                gmin[i] = max(0.0, min(float(self._geometry(x[None])[4].min()), self._A_reach))
+        return q, moved, bad, gmin
+
+    def _project_attempts(self, q: np.ndarray, moved: np.ndarray, gmin: np.ndarray) -> np.ndarray:
+        """The two projection attempts of :meth:`_project_out` on the discs that overlap a
+        tree (``gmin < 0``), in place on ``q``, ``moved`` and ``gmin``. Returns the discs that
+        still overlap."""
         rows = np.nonzero(gmin < 0)[0]
         for attempt in range(2):
             if rows.size == 0:
-                return q, moved, bad, gmin
+                return rows
             moved[rows] = True
             cand, dx, dy, dist, gap = self._geometry(q[rows])
             r = np.arange(rows.size)
@@ -623,16 +730,7 @@ class RobotTeam:
             q[rows] = np.minimum(np.maximum(qq, self._lo), self._hi)
             gmin[rows] = np.minimum(self._min_gap(q[rows]), self._A_reach)
             rows = rows[gmin[rows] < 0]
-        for i in rows.tolist():
-            x = self._nearest_free_point(p[i])
-            # A free point much farther than a step's motion means the disc is enclosed:
-            # better to go back to the start of the step than to jump.
-            if x is None or math.hypot(*(x - p[i])) > self.radius:
-                bad[i] = True
-            else:
-                q[i] = x
-                gmin[i] = max(0.0, min(float(self._geometry(x[None])[4].min()), self._A_reach))
-        return q, moved, bad, gmin
+        return rows
 
     def _nearest_free_point(self, x: np.ndarray) -> np.ndarray | None:
         """The free point nearest to ``x`` for one disc: in the box, touching no tree.
@@ -724,8 +822,11 @@ class RobotTeam:
 
         # Angular extent of each tree (grown by r_b) around the goal direction: phi is the
         # angle of the tree centre left of the goal direction, alpha its half-width.
-        phi = np.arctan2(vy * nx - vx * ny, -vn)
-        alpha = np.arcsin(np.minimum(self._rr[tree] / dist, 1.0))
+        # The C library's atan2 and asin, element by element: numpy's own (vectorised) loops
+        # differ from them in the last bit for a few percent of inputs, and the compiled twin
+        # of this method (motion_control) can only call the C library's.
+        phi = np.array(list(map(math.atan2, (vy * nx - vx * ny).tolist(), (-vn).tolist())))
+        alpha = np.array(list(map(math.asin, np.minimum(self._rr[tree] / dist, 1.0).tolist())))
         key = rows * self._n_labels + self._labels[tree]
         order = np.argsort(key, kind="stable")
         ks = key[order]
@@ -854,6 +955,11 @@ class RobotTeam:
             return
         self._stuck_for[stuck] = 0.0
         self._stalls[stuck] += 1
+        self._react(p, stuck)
+
+    def _react(self, p: np.ndarray, stuck: np.ndarray) -> None:
+        """The stalled robots ``stuck`` plan a path, or drop theirs and turn (see
+        :meth:`_watch_progress`)."""
         if self._A <= 0 or not self._trees:
             return
         for i in stuck.tolist():
