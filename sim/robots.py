@@ -2,7 +2,8 @@
 
 Robots are dynamic pymunk circles of radius ``r_b`` that do not rotate. The controller
 runs at ``control_hz`` (every ``T = physics_hz / control_hz`` physics steps of length
-``h``), vectorised over robots with numpy. It
+``h``), vectorised over robots with numpy (the reference; compiled twins in
+``rhcast.comms._jit_kernels`` run the same operations, bit for bit). It
 
 1. computes a goal velocity toward the robot's goal (its target, or the next waypoint of a
    planned path) with the arrival profile
@@ -31,6 +32,7 @@ equations, the gains and why, and the guarantees.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pymunk
@@ -379,7 +381,7 @@ class RobotTeam:
             self._rest += 1
         return contacts
 
-    def _step_compiled(self, settle) -> np.ndarray:
+    def _step_compiled(self, settle: Callable[..., tuple]) -> np.ndarray:
         """:meth:`step` through the compiled kernels (``motion_push``, ``motion_settle``; the
         controller's ``motion_control``): the same operations, with the velocities written
         straight into pymunk's batch records and the positions read from them. The rare
@@ -500,7 +502,7 @@ class RobotTeam:
         _scale_to(vd, s_goal)
         self._vd = vd
 
-    def _control_compiled(self, kern, p: np.ndarray, goal: np.ndarray) -> None:
+    def _control_compiled(self, kern: Callable[..., tuple], p: np.ndarray, goal: np.ndarray) -> None:
         """:meth:`_control` from the goal on, through the compiled twin ``motion_control``
         (the same operations); a robot that stalls is handled by :meth:`_react` between its
         two phases."""
@@ -613,6 +615,9 @@ class RobotTeam:
             idx = check[mv | bad]
             if idx.size:
                 moved[idx] = True
+                # p is raw (the same array, corrected in place above), so c is zero and the
+                # two updates below leave v and vd as they are; the compiled twin
+                # (motion_settle) repeats this exactly.
                 c = p[idx] - raw[idx]
                 u = c / np.maximum(np.hypot(c[:, 0], c[:, 1]), 1e-300)[:, None]
                 vn = np.minimum((self._v[idx] * u).sum(axis=1), 0.0)

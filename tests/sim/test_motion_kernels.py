@@ -266,7 +266,8 @@ def test_projection_of_discs_equals_the_numpy_projection_and_frees_them():
 # --- the controller's rules, computed independently -------------------------------------
 
 def _team(trees, radii, points, **robots) -> RobotTeam:
-    forest = Forest(width=40.0, height=40.0, centers=np.array(trees, float).reshape(-1, 2), radii=np.array(radii, float))
+    forest = Forest(width=40.0, height=40.0, centers=np.array(trees, float).reshape(-1, 2),
+                    radii=np.array(radii, float))
     space = pymunk.Space()
     forest.add_to_space(space)
     rc = RobotConfig.from_dict({"count": len(points), "placement": "points", "points": [list(p) for p in points],
