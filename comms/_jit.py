@@ -94,7 +94,8 @@ def _compile() -> dict:
             "pair_index": _jit_kernels.pair_index,
             "formation_bounds": _jit_kernels.formation_bounds if _jit_kernels.NUMPY_BLAS else None,
             "observe_sums": _jit_kernels.observe_sums,
-            }
+            "motion_control": _jit_kernels.motion_control, "motion_push": _jit_kernels.motion_push,
+            "motion_settle": _jit_kernels.motion_settle, "project_discs": _jit_kernels.project_discs}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,
