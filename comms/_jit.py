@@ -85,7 +85,15 @@ def _compile() -> dict:
             "transmit_edges": _jit_kernels.transmit_edges,
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
             "qp_assemble": _jit_kernels.qp_assemble, "qp_dual": _jit_kernels.qp_dual,
-            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate}
+            "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
+            "link_update": _jit_kernels.link_update,
+            "gather_refresh": _jit_kernels.gather_refresh,
+            "fp_delays": _jit_kernels.fp_delays,
+            "frontier_size": _jit_kernels.frontier_size,
+            "frontier_fires": _jit_kernels.frontier_fires,
+            "ledger_add": _jit_kernels.ledger_add,
+            "points_equal": _jit_kernels.points_equal,
+            }
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -675,46 +675,11 @@ def pair_state(P, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2, R, plan
     meaningful when ``any_need`` is False (otherwise the caller refreshes the candidates
     and calls :func:`pairs_blocked`).
     """
-    V = vi.size
-    d = np.empty(V)
-    in_range = np.empty(V, dtype=np.bool_)
-    need = np.zeros(V, dtype=np.bool_)
-    drift = np.empty(V)
-    any_need = False
-    n_in = 0
-    n_out = 0
-    for k in range(V):
-        ax = P[vi[k], 0]
-        ay = P[vi[k], 1]
-        bx = P[vj[k], 0]
-        by = P[vj[k], 1]
-        d[k] = math.hypot(bx - ax, by - ay)
-        ir = d[k] <= R
-        in_range[k] = ir
-        if ir:
-            n_in += 1
-        if d[k] <= planning_range:
-            n_out += 1
-        d1 = (ax - anc[k, 0]) ** 2 + (ay - anc[k, 1]) ** 2
-        d2 = (bx - anc[k, 2]) ** 2 + (by - anc[k, 3]) ** 2
-        drift[k] = d1 if d1 >= d2 else d2
-        if ir and ((not has[k]) or drift[k] >= m2):
-            need[k] = True
-            any_need = True
-    if any_need:  # batch: pairs half-way to a refresh are refreshed with it
-        q = 0.25 * m2
-        for k in range(V):
-            if in_range[k] and drift[k] >= q:
-                need[k] = True
+    d, in_range, need, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
+    if any_need:
         blocked = np.zeros(0, dtype=np.bool_)
     else:
         blocked = pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2)
-    out = np.empty(n_out, dtype=np.int64)
-    p = 0
-    for k in range(V):
-        if d[k] <= planning_range:
-            out[p] = k
-            p += 1
     return d, in_range, need, any_need, blocked, out, n_in
 
 
@@ -1937,3 +1902,330 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         F = Fn
         it += 1
     return False, y.copy(), it
+
+
+# --- linkk: link layer, transmissions and first passage per physics step ---
+
+@_njit
+def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
+    """The first loop of :func:`pair_state` (distances, range flags, refresh needs, the
+    reported rows) without its line-of-sight test."""
+    V = vi.size
+    d = np.empty(V)
+    in_range = np.empty(V, dtype=np.bool_)
+    need = np.zeros(V, dtype=np.bool_)
+    drift = np.empty(V)
+    any_need = False
+    n_in = 0
+    n_out = 0
+    for k in range(V):
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        d[k] = math.hypot(bx - ax, by - ay)
+        ir = d[k] <= R
+        in_range[k] = ir
+        if ir:
+            n_in += 1
+        if d[k] <= planning_range:
+            n_out += 1
+        d1 = (ax - anc[k, 0]) ** 2 + (ay - anc[k, 1]) ** 2
+        d2 = (bx - anc[k, 2]) ** 2 + (by - anc[k, 3]) ** 2
+        drift[k] = d1 if d1 >= d2 else d2
+        if ir and ((not has[k]) or drift[k] >= m2):
+            need[k] = True
+            any_need = True
+    if any_need:  # batch: pairs half-way to a refresh are refreshed with it
+        q = 0.25 * m2
+        for k in range(V):
+            if in_range[k] and drift[k] >= q:
+                need[k] = True
+    out = np.empty(n_out, dtype=np.int64)
+    p = 0
+    for k in range(V):
+        if d[k] <= planning_range:
+            out[p] = k
+            p += 1
+    return d, in_range, need, any_need, out, n_in
+
+
+@_njit
+def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2,
+                R, planning_range, prev_pairs, prev_d, prev_ir, prev_los, beta_code, beta0, beta_len, need, pairs):
+    """One ``LinkLayer`` update in one call: ``_update``'s tests and per-pair arithmetic in
+    its order, and the reported state.
+
+    ``stage`` 0 runs every test; 1 (after a rebuild) skips the "nobody moved" and rebuild
+    tests; 2 (after a refresh of the candidates) also the refresh test. ``need`` and
+    ``pairs`` are work arrays of the caller, ``(V,)`` bool and ``(V, 2)`` int64 for the
+    ``V`` listed pairs (written, not returned: fewer arrays to hand back to Python). Returns
+    ``(code, n_in, d, in_range, los, rate)`` with ``code``:
+
+    - 0: ``P`` equals ``last_p`` (nobody moved: the last state stands);
+    - 1: some robot moved ``sqrt(m2)`` from ``ref`` (rebuild the pair list, then stage 1);
+    - 2: some in-range pair needs its candidates (in ``need``; refresh, then stage 2);
+    - 3: a new state (``d``, ``in_range``, ``los``, ``rate`` of the reported pairs, which
+      are ``pairs[:L]``), on other pairs than ``prev_pairs``;
+    - 4: a new state on the same pairs as ``prev_pairs``;
+    - 5: the same state as ``prev_*`` (no arrays returned).
+
+    ``rate`` is ``beta(d)`` on up links for ``beta_code`` 0 (constant ``beta0``) and 1
+    (``beta0 / (1 + (d / beta_len)^2)``), the operations of ``ConstantBeta`` and
+    ``InverseSquareBeta``; for other codes it is left 0 (the caller evaluates its model).
+    With codes 3-5, ``P`` is copied into ``last_p``.
+    """
+    n = P.shape[0]
+    e_f = np.zeros(0)
+    e_b = np.zeros(0, dtype=np.bool_)
+    if stage == 0:
+        if has_last:
+            same = True
+            for k in range(n):
+                if P[k, 0] != last_p[k, 0] or P[k, 1] != last_p[k, 1]:
+                    same = False
+                    break
+            if same:
+                return 0, 0, e_f, e_b, e_b, e_f
+        if moved_beyond(P, ref, m2):
+            return 1, 0, e_f, e_b, e_b, e_f
+    d, in_range, nd, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
+    if any_need and stage < 2:
+        need[:] = nd
+        return 2, n_in, e_f, e_b, e_b, e_f
+    # only in-range pairs' line of sight is reported (pairs_blocked also tests the others)
+    blocked = np.zeros(vi.size, dtype=np.bool_)
+    for c in range(cand_row.size):
+        k = cand_row[c]
+        if blocked[k] or not in_range[k]:
+            continue
+        a = vi[k]
+        b = vj[k]
+        if _seg_dist2(P[a, 0], P[a, 1], P[b, 0], P[b, 1], cand_cx[c], cand_cy[c]) <= cand_r2[c]:
+            blocked[k] = True
+    L = out.size
+    dd = np.empty(L)
+    ir = np.empty(L, dtype=np.bool_)
+    los = np.empty(L, dtype=np.bool_)
+    same_pairs = prev_pairs.shape[0] == L
+    same_state = same_pairs and has_last and prev_d.size == L
+    for q in range(L):
+        k = out[q]
+        a = vi[k]
+        b = vj[k]
+        pairs[q, 0] = a
+        pairs[q, 1] = b
+        dd[q] = d[k]
+        ir[q] = in_range[k]
+        los[q] = in_range[k] and not blocked[k]
+        if same_pairs and (prev_pairs[q, 0] != a or prev_pairs[q, 1] != b):
+            same_pairs = False
+            same_state = False
+        if same_state and (prev_d[q] != dd[q] or prev_ir[q] != ir[q] or prev_los[q] != los[q]):
+            same_state = False
+    for k in range(n):
+        last_p[k, 0] = P[k, 0]
+        last_p[k, 1] = P[k, 1]
+    if same_state:
+        return 5, n_in, e_f, e_b, e_b, e_f
+    rate = np.zeros(L)
+    for q in range(L):
+        if ir[q] and los[q]:
+            if beta_code == 0:
+                rate[q] = beta0
+            elif beta_code == 1:
+                u = dd[q] / beta_len
+                rate[q] = beta0 / (1.0 + u * u)
+    return 4 if same_pairs else 3, n_in, dd, ir, los, rate
+
+
+@_njit
+def gather_refresh(P, vi, vj, need, anc, has, cand_row, cand_tree, cell_ptr, cell_tree, x0, y0, cell, nx, ny,
+                   tcx, tcy, radii, r2, reach, rmax):
+    """``LinkLayer``'s refresh of the candidate trees of the pairs ``need``, with a grid of
+    the trees (``cell_ptr``/``cell_tree``: CSR of the trees by cell ``iy * nx + ix`` of side
+    ``cell`` from ``(x0, y0)``) instead of the kd-tree.
+
+    The candidates of a refreshed pair are the trees whose disc grown by ``reach`` meets its
+    segment (``_segment_point_dist2 <= (radius + reach)^2``, the numpy path's test on the
+    same numbers), in ascending tree order; the grid cells searched cover the segment's box
+    grown by ``rmax + reach`` (and a hair), a superset of them, as the kd-tree's ball is.
+    Kept candidates come first, then the new ones by pair; the anchors and ``has`` of the
+    refreshed pairs are set in place.
+
+    Returns ``(cand_row, cand_tree, cand_cx, cand_cy, cand_r2, n_fresh)``.
+    """
+    V = vi.size
+    C = cand_row.size
+    n_keep = 0
+    for c in range(C):
+        if not need[cand_row[c]]:
+            n_keep += 1
+    ext = (rmax + reach) * (1.0 + 1e-9) + 1e-9
+    # first pass: an upper bound on the new candidates (the trees of the searched cells)
+    bound = 0
+    n_fresh = 0
+    for k in range(V):
+        if not need[k]:
+            continue
+        n_fresh += 1
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        ix0, ix1, iy0, iy1 = _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny)
+        for iy in range(iy0, iy1 + 1):
+            bound += cell_ptr[iy * nx + ix1 + 1] - cell_ptr[iy * nx + ix0]
+    rows = np.empty(n_keep + bound, dtype=np.int64)
+    trees = np.empty(n_keep + bound, dtype=np.int64)
+    p = 0
+    for c in range(C):
+        if not need[cand_row[c]]:
+            rows[p] = cand_row[c]
+            trees[p] = cand_tree[c]
+            p += 1
+    for k in range(V):
+        if not need[k]:
+            continue
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        ix0, ix1, iy0, iy1 = _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny)
+        start = p
+        for iy in range(iy0, iy1 + 1):
+            for s in range(cell_ptr[iy * nx + ix0], cell_ptr[iy * nx + ix1 + 1]):
+                t = cell_tree[s]
+                g = radii[t] + reach
+                if _seg_dist2(ax, ay, bx, by, tcx[t], tcy[t]) <= g ** 2:
+                    # insertion in ascending tree order (a few candidates per pair)
+                    q = p
+                    while q > start and trees[q - 1] > t:
+                        trees[q] = trees[q - 1]
+                        q -= 1
+                    trees[q] = t
+                    rows[p] = k
+                    p += 1
+        anc[k, 0] = ax
+        anc[k, 1] = ay
+        anc[k, 2] = bx
+        anc[k, 3] = by
+        has[k] = True
+    rows = rows[:p].copy()
+    trees = trees[:p].copy()
+    cx = np.empty(p)
+    cy = np.empty(p)
+    cr2 = np.empty(p)
+    for c in range(p):
+        t = trees[c]
+        cx[c] = tcx[t]
+        cy[c] = tcy[t]
+        cr2[c] = r2[t]
+    return rows, trees, cx, cy, cr2, n_fresh
+
+
+@_njit
+def _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny):
+    """Grid cells ``ix0..ix1``, ``iy0..iy1`` (clipped) of the box of ``[a, b]`` grown by ``ext``."""
+    lox = (ax if ax < bx else bx) - ext
+    hix = (ax if ax > bx else bx) + ext
+    loy = (ay if ay < by else by) - ext
+    hiy = (ay if ay > by else by) + ext
+    return (_cell_index(lox, x0, cell, nx), _cell_index(hix, x0, cell, nx),
+            _cell_index(loy, y0, cell, ny), _cell_index(hiy, y0, cell, ny))
+
+
+@_njit
+def _cell_index(v, v0, cell, m):
+    """``clip(floor((v - v0) / cell), 0, m - 1)``: monotone in ``v`` (every operation is)."""
+    f = np.floor((v - v0) / cell)
+    if f < 0.0:
+        return 0
+    if f > m - 1:
+        return m - 1
+    return int(f)
+
+
+@_njit
+def _delays(e, data):
+    """``max(e / data, tiny)``: ``_first_passage``'s edge delays."""
+    tiny = np.finfo(np.float64).tiny
+    delay = np.empty(data.size)
+    for q in range(data.size):
+        v = e[q] / data[q]
+        delay[q] = v if v > tiny else tiny
+    return delay
+
+
+@_njit
+def _fires_from(delay, indptr, rows, limit):
+    """Whether an edge out of one of ``rows`` (CSR arrays by sender) has ``delay <= limit``."""
+    for s in range(rows.size):
+        r = rows[s]
+        for q in range(indptr[r], indptr[r + 1]):
+            if delay[q] <= limit:
+                return True
+    return False
+
+
+@_njit
+def fp_delays(e, data, indptr, src, limit):
+    """``_first_passage``'s delays ``max(e / data, tiny)`` and its quick test: whether some
+    edge out of a source (rows ``src`` of the CSR arrays) fires within ``limit``.
+
+    Returns ``(delay, fires)``.
+    """
+    delay = _delays(e, data)
+    return delay, _fires_from(delay, indptr, src, limit)
+
+
+@_njit
+def frontier_size(x, pairs, rate):
+    """The number of edges ``channel._transmit`` draws (an up link's direction into an
+    uninformed node), or -1 when no up link joins an informed and an uninformed node
+    (nothing is drawn); ``transmit_edges``'s first loop."""
+    frontier = False
+    E = 0
+    for q in range(rate.size):
+        if rate[q] > 0:
+            xi = x[pairs[q, 0]]
+            xj = x[pairs[q, 1]]
+            if xi != xj:
+                frontier = True
+            if not xi:
+                E += 1
+            if not xj:
+                E += 1
+    return E if frontier else -1
+
+
+@_njit
+def frontier_fires(x, pairs, rate, e, limit):
+    """Whether ``_first_passage`` on the edges of :func:`transmit_edges` with the standard
+    exponentials ``e`` (one per edge, in their order) has an edge out of an informed node
+    that fires within ``limit``: its quick test (:func:`fp_delays`), without handing the
+    edges back (when it is False, as at most physics steps, nothing is reached)."""
+    frontier, snd, rcv, w, indptr = transmit_edges(x, pairs, rate)
+    delay = _delays(e, w)
+    return _fires_from(delay, indptr, np.flatnonzero(x), limit)
+
+
+@_njit
+def ledger_add(realised, rate, pos, hit, h):
+    """The co-simulation's rate ledger over one physics step, in place:
+    ``realised += where(hit, rate[pos], 0) * h`` (the numpy loop's operations)."""
+    for e in range(realised.size):
+        v = rate[pos[e]] if hit[e] else 0.0
+        realised[e] = realised[e] + v * h
+
+
+@_njit
+def points_equal(a, b):
+    """``np.array_equal`` of two 2-D float arrays."""
+    if a.shape[0] != b.shape[0] or a.shape[1] != b.shape[1]:
+        return False
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
+    return True

@@ -704,6 +704,8 @@ class LinkLayer:
         self._rmax = float(r.max()) if r.size else 0.0
         # gathering a hair wider than the validity tests keeps rounding on the safe side
         self._pad = 1e-6
+        self._grid = _tree_grid(C, self._rmax + self.margin + self._pad)
+        self._beta_of: BetaModel | None = None  # the model _beta_code describes
         self.reset()
 
     @classmethod
@@ -725,10 +727,10 @@ class LinkLayer:
         self._vi, self._vj, self._codes = empty, empty, empty  # pair list, sorted by (i, j)
         self._anc = np.zeros((0, 4))  # per listed pair: anchor (xi, yi, xj, yj) of its candidates
         self._has = np.zeros(0, dtype=bool)  # per listed pair: candidates gathered
+        self._work = (np.zeros(0, dtype=bool), np.zeros((0, 2), dtype=np.int64))  # per listed pair: the compiled update's
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
         self._set_cand_trees()
         self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update
-        self._pairs_out: tuple | None = None  # (pair list, reported rows, their pairs array)
 
     def _set_cand_trees(self) -> None:
         """Centre and squared radius of every candidate's tree, aligned with the candidates."""
@@ -761,7 +763,9 @@ class LinkLayer:
         kept = carried >= 0
         self._cand_row, self._cand_tree = carried[kept], self._cand_tree[kept]
         self._set_cand_trees()
-        self._vi, self._vj, self._codes, self._has, self._anc = pairs[:, 0], pairs[:, 1], codes, has, anc
+        vi, vj = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+        self._vi, self._vj, self._codes, self._has, self._anc = vi, vj, codes, has, anc
+        self._work = (np.zeros(V, dtype=bool), np.zeros((V, 2), dtype=np.int64))  # the compiled update's
         self._ref = P.copy()
         self._stats[1] += 1
 
@@ -772,7 +776,7 @@ class LinkLayer:
         mid = np.column_stack([0.5 * (ax + bx), 0.5 * (ay + by)])
         reach = self.margin + self._pad
         r = (0.5 * np.hypot(bx - ax, by - ay) + self._rmax + reach) * (1 + 1e-9)
-        hits = self._kd.query_ball_point(mid, r, return_sorted=False)
+        hits = self._kd.query_ball_point(mid, r, return_sorted=True)  # candidates in tree order
         counts = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
         if counts.sum() == 0:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -802,21 +806,21 @@ class LinkLayer:
     def _update(self, P: np.ndarray) -> LinkState:
         """:meth:`update` on validated ``(n, 2)`` float64 positions."""
         n = P.shape[0]
+        if n != self._n:  # robots are indexed anew: the caches start over
+            self._clear()
+            self._n = n
+        m2 = self.margin * self.margin
+        kern = _jit.kernel("link_update")
+        if kern is not None:
+            return self._update_compiled(P, m2, kern)
         last = self._last
-        if last is not None and n == self._n and np.array_equal(P, last[0]):
+        if last is not None and np.array_equal(P, last[0]):
             # nobody moved: the same state (bit for bit) and the same counts as computing it
             st = self._stats
             st[0] += 1
             st[2] += last[2]
             st[4] += last[3]
             return last[1]
-        if n != self._n:  # robots are indexed anew: the caches start over
-            self._clear()
-            self._n = n
-        m2 = self.margin * self.margin
-        kern = _jit.kernel("pair_state")
-        if kern is not None:
-            return self._update_compiled(P, m2, kern)
         if self._ref is None or np.max(np.sum((P - self._ref) ** 2, axis=1), initial=0.0) >= m2:
             self._rebuild(P)
         X, Y = P[:, 0], P[:, 1]
@@ -857,47 +861,144 @@ class LinkLayer:
     def _state(self, P, d, in_range, blocked, out, n_in) -> LinkState:
         """The reported state of the pairs ``out`` (and the cache of the last update)."""
         vi, vj = self._vi, self._vj
-        pc = self._pairs_out
-        if pc is not None and pc[0] is vi and np.array_equal(pc[1], out):
-            pairs = pc[2]  # the same pair list: the same (read-only) array, so callers can cache by it
+        pairs = np.column_stack([vi[out], vj[out]])
+        d_out, ir_out = d[out], in_range[out]
+        los = (in_range & ~blocked)[out]
+        prev = self._last[1] if self._last is not None else None
+        if prev is not None and np.array_equal(prev.pairs, pairs):
+            if (np.array_equal(prev.distance, d_out) and np.array_equal(prev.in_range, ir_out)
+                    and np.array_equal(prev.los, los)):
+                # the same state: the same object, so callers can cache by it
+                self._last = (P.copy(), prev, n_in, int(self._cand_row.size))
+                return prev
+            pairs = prev.pairs  # the same pairs: the same (read-only) array, so callers can cache by it
         else:
-            pairs = np.column_stack([vi[out], vj[out]])
             pairs.setflags(write=False)
-            self._pairs_out = (vi, out, pairs)
-        state = _finish(pairs, d[out], in_range[out], (in_range & ~blocked)[out], self.beta)
+        state = _finish(pairs, d_out, ir_out, los, self.beta)
         for a in (state.distance, state.in_range, state.los, state.rate):
             a.setflags(write=False)  # the state may be handed out again (nobody moved)
         self._last = (P.copy(), state, n_in, int(self._cand_row.size))
         return state
 
+    def _beta_code(self) -> tuple[int, float, float]:
+        """How :func:`~rhcast.comms._jit_kernels.link_update` evaluates ``self.beta``: the code
+        of a model whose arithmetic it repeats (constant, inverse-square), else -1."""
+        b = self.beta
+        if b is not self._beta_of:
+            if type(b) is ConstantBeta:
+                self._beta_args = (0, b.beta0, 1.0)
+            elif type(b) is InverseSquareBeta:
+                self._beta_args = (1, b.beta0, b.length)
+            else:
+                self._beta_args = (-1, 0.0, 1.0)
+            self._beta_of = b
+        return self._beta_args
+
     def _update_compiled(self, P: np.ndarray, m2: float, kern) -> LinkState:
-        """:meth:`_update` with the per-pair loops compiled (:mod:`rhcast.comms._jit_kernels`):
-        the same arithmetic in the same order, so the same state bit for bit."""
-        if self._ref is None or _jit.kernel("moved_beyond")(P, self._ref, m2):
+        """:meth:`_update` in one compiled call per update (:mod:`rhcast.comms._jit_kernels`,
+        ``link_update``): the same tests and arithmetic in the same order, so the same state
+        bit for bit; the rare rebuild and refresh run in between and call it again."""
+        last = self._last
+        if last is not None:
+            last_p, prev = last[0], last[1]
+        else:
+            last_p, prev = np.empty_like(P), _NO_STATE
+        stage = 0
+        if self._ref is None:
             self._rebuild(P)
-        d, in_range, need, any_need, blocked, out, n_in = kern(
-            P, self._vi, self._vj, self._anc, self._has, self._cand_row, self._cand_cx, self._cand_cy,
-            self._cand_r2, self.R, self.planning_range, m2)
-        fresh = np.flatnonzero(need) if any_need else np.zeros(0, dtype=np.int64)
-        if fresh.size:
-            X, Y = P[:, 0], P[:, 1]
-            ax, ay = X[self._vi[fresh]], Y[self._vi[fresh]]
-            bx, by = X[self._vj[fresh]], Y[self._vj[fresh]]
-            keep = ~need[self._cand_row]
-            rows_new, trees_new = self._gather(ax, ay, bx, by)
-            self._cand_row = np.concatenate([self._cand_row[keep], fresh[rows_new]])
-            self._cand_tree = np.concatenate([self._cand_tree[keep], trees_new])
-            self._set_cand_trees()
-            self._anc[fresh] = np.column_stack([ax, ay, bx, by])
-            self._has[fresh] = True
-            blocked = _jit.kernel("pairs_blocked")(P, self._vi, self._vj, self._cand_row, self._cand_cx,
-                                                   self._cand_cy, self._cand_r2)
+            stage = 1
+        code_b, beta0, beta_len = self._beta_code()
+        n_fresh = 0
+        while True:
+            work = self._work
+            code, n_in, d, ir, los, rate = kern(
+                P, last_p, last is not None, self._ref, m2, stage, self._vi, self._vj, self._anc, self._has,
+                self._cand_row, self._cand_cx, self._cand_cy, self._cand_r2, self.R, self.planning_range,
+                prev.pairs, prev.distance, prev.in_range, prev.los, code_b, beta0, beta_len, work[0], work[1])
+            if code == 1:
+                self._rebuild(P)
+                stage = 1
+            elif code == 2:
+                n_fresh = self._refresh_compiled(P, work[0])
+                stage = 2
+            else:
+                break
         st = self._stats
         st[0] += 1
-        st[2] += int(n_in)
-        st[3] += int(fresh.size)
-        st[4] += int(self._cand_row.size)
-        return self._state(P, d, in_range, blocked, out, int(n_in))
+        if code == 0:  # nobody moved: the same state and the same counts as computing it
+            st[2] += last[2]
+            st[4] += last[3]
+            return prev
+        n_cand = self._cand_row.size
+        st[2] += n_in
+        st[3] += n_fresh
+        st[4] += n_cand
+        if code == 5:
+            state = prev
+        else:
+            if code == 4:
+                pairs = prev.pairs
+            else:
+                pairs = work[1][:d.size].copy()
+                pairs.setflags(write=False)
+            if code_b < 0:
+                up = ir & los
+                if up.any():
+                    rate[up] = self.beta(d[up])
+            d.setflags(write=False)
+            ir.setflags(write=False)
+            los.setflags(write=False)
+            rate.setflags(write=False)
+            state = LinkState(pairs, d, ir, los, rate)
+        self._last = (last_p, state, n_in, n_cand)
+        return state
+
+    def _refresh_compiled(self, P: np.ndarray, need: np.ndarray) -> int:
+        """The refresh of ``_update`` for the pairs ``need``, compiled (``gather_refresh``: a
+        grid of the trees for the kd-tree, the same candidates in the same order)."""
+        cell_ptr, cell_tree, x0, y0, cell, nx, ny = self._grid
+        (self._cand_row, self._cand_tree, self._cand_cx, self._cand_cy, self._cand_r2,
+         n_fresh) = _jit.kernel("gather_refresh")(
+            P, self._vi, self._vj, need, self._anc, self._has, self._cand_row, self._cand_tree, cell_ptr,
+            cell_tree, x0, y0, cell, nx, ny, self._cx, self._cy, self.radii, self._r2, self.margin + self._pad,
+            self._rmax)
+        return int(n_fresh)
+
+
+def _frozen_empty(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+#: The "previous state" of a layer's first update (read-only, as every handed-out state).
+_NO_STATE = LinkState(pairs=_frozen_empty(np.zeros((0, 2), dtype=np.int64)), distance=_frozen_empty(np.zeros(0)),
+                      in_range=_frozen_empty(np.zeros(0, dtype=bool)), los=_frozen_empty(np.zeros(0, dtype=bool)),
+                      rate=_frozen_empty(np.zeros(0)))
+
+
+def _tree_grid(C: np.ndarray, reach: float) -> tuple:
+    """A uniform grid of the tree centres ``C`` for the compiled refresh: ``(cell_ptr,
+    cell_tree, x0, y0, cell, nx, ny)``, trees sorted by cell ``iy * nx + ix``.
+
+    About one tree per cell (and cells no smaller than ``reach``, the distance a candidate
+    may lie from a segment): a refresh visits the cells of a segment's box.
+    """
+    m = C.shape[0]
+    if m == 0:
+        return np.zeros(2, dtype=np.int64), np.zeros(0, dtype=np.int64), 0.0, 0.0, 1.0, 1, 1
+    lo, hi = C.min(axis=0), C.max(axis=0)
+    span = np.maximum(hi - lo, 1e-9)
+    cell = float(max(math.sqrt(float(span[0] * span[1]) / m), reach, 1e-6, float(span.max()) / 4096.0))
+    nx, ny = int(span[0] // cell) + 1, int(span[1] // cell) + 1
+    x0, y0 = float(lo[0]), float(lo[1])
+    # the kernel's _cell_index on the same numbers: clip(floor((v - v0) / cell), 0, m - 1)
+    ix = np.clip(np.floor((C[:, 0] - x0) / cell), 0, nx - 1).astype(np.int64)
+    iy = np.clip(np.floor((C[:, 1] - y0) / cell), 0, ny - 1).astype(np.int64)
+    key = iy * nx + ix
+    cell_tree = np.argsort(key, kind="stable").astype(np.int64)
+    cell_ptr = np.zeros(nx * ny + 1, dtype=np.int64)
+    np.cumsum(np.bincount(key, minlength=nx * ny), out=cell_ptr[1:])
+    return cell_ptr, cell_tree, x0, y0, cell, nx, ny
 
 
 # --------------------------------------------------------------------------- transmissions
@@ -929,6 +1030,17 @@ class Transmissions:
 
 def _no_transmissions() -> Transmissions:
     return Transmissions(time=np.zeros(0), receiver=np.zeros(0, dtype=np.int64), sender=np.zeros(0, dtype=np.int64))
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+#: What :func:`_transmit` returns for a step with a live frontier link on which nothing fired
+#: (read-only, shared: the world's common case needs no new object).
+_QUIET = Transmissions(time=_read_only(np.zeros(0)), receiver=_read_only(np.zeros(0, dtype=np.int64)),
+                       sender=_read_only(np.zeros(0, dtype=np.int64)))
 
 
 def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
@@ -998,19 +1110,30 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
     key = np.sort(np.minimum(i, j) * n + np.maximum(i, j))
     if np.any(key[1:] == key[:-1]):
         raise InputError("pairs must not repeat a pair (in either order)")
-    return _transmit(x, pa.astype(np.int64, copy=False), r, hh, gen)
+    tx = _transmit(x, pa.astype(np.int64, copy=False), r, hh, gen)
+    return _no_transmissions() if tx is None or tx is _QUIET else tx
 
 
-def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen: np.random.Generator) -> Transmissions:
+def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float,
+              gen: np.random.Generator) -> Transmissions | None:
     """:func:`transmit` on checked input: ``x`` boolean, ``pairs`` ``(L, 2)`` int64 of valid
-    distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator."""
+    distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator.
+
+    Returns ``None`` when no up link joins an informed and an uninformed node (nothing is
+    drawn: the world skips the next steps on the same link state), and :data:`_QUIET` (read
+    only, shared) when some does but nothing fires within ``h``.
+    """
     n = x.size
-    kern = _jit.kernel("transmit_edges")
-    if kern is not None:  # the same edges in the same order, compiled
-        frontier, snd_s, rcv_s, w_s, indptr = kern(x, pairs, rate)
-        if not frontier:
-            return _no_transmissions()
-        fp = _first_passage(indptr, rcv_s, w_s, n, np.flatnonzero(x), gen, float(h), senders=snd_s)
+    size = _jit.kernel("frontier_size")
+    if size is not None:  # the same edges, draws and quick test, compiled
+        E = size(x, pairs, rate)
+        if E < 0:
+            return None
+        e = gen.standard_exponential(E)  # the draws of _first_passage on these edges
+        if not _jit.kernel("frontier_fires")(x, pairs, rate, e, h):
+            return _QUIET  # its quick test: no edge out of an informed node fires within h
+        frontier, snd_s, rcv_s, w_s, indptr = _jit.kernel("transmit_edges")(x, pairs, rate)
+        fp = _first_passage(indptr, rcv_s, w_s, n, np.flatnonzero(x), gen, h, senders=snd_s, draws=e)
         new = np.flatnonzero(~x & (fp.times < h))
         new = new[np.argsort(fp.times[new], kind="stable")]
         return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])
@@ -1018,7 +1141,7 @@ def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen:
     i, j, r = pairs[up, 0], pairs[up, 1], rate[up]
     xi, xj = x[i], x[j]
     if not np.any(xi != xj):
-        return _no_transmissions()
+        return None
     # only edges into uninformed nodes can change anything: the others are not drawn
     to_i, to_j = ~xi, ~xj
     snd = np.concatenate([j[to_i], i[to_j]])
@@ -1028,8 +1151,10 @@ def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float, gen:
     indptr = np.zeros(n + 1, dtype=np.int32)  # int32 indices: scipy takes them without a copy
     np.cumsum(np.bincount(snd, minlength=n), out=indptr[1:])
     # first_passage on the CSR arrays of WT (WT[j, i] = rate j -> i), already checked here
-    fp = _first_passage(indptr, rcv[order].astype(np.int32), w[order], n, np.flatnonzero(x), gen, float(h),
-                        senders=snd[order])
+    fp = _first_passage(indptr, rcv[order].astype(np.int32), w[order], n, np.flatnonzero(x), gen, h,
+                        senders=snd[order], quick_none=True)
+    if fp is None:
+        return _QUIET
     new = np.flatnonzero(~x & (fp.times < h))
     new = new[np.argsort(fp.times[new], kind="stable")]
     return Transmissions(time=fp.times[new], receiver=new.astype(np.int64), sender=fp.predecessors[new])

@@ -13,6 +13,7 @@ limited to ``dt`` gives the exact informed times inside it (:func:`simulate_samp
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -21,6 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
+from rhcast.comms import _jit
 from rhcast.comms._validate import as_rng, check_index, check_rates, check_x0
 from rhcast.errors import InputError
 
@@ -95,23 +97,41 @@ _TINY = np.finfo(float).tiny
 
 
 def _first_passage(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, n: int, src: np.ndarray,
-                   gen: np.random.Generator, limit: float, senders: np.ndarray | None = None) -> FirstPassage:
+                   gen: np.random.Generator, limit: float, senders: np.ndarray | None = None,
+                   quick_none: bool = False, draws: np.ndarray | None = None) -> FirstPassage | None:
     """:func:`first_passage` on checked CSR arrays (``WT = (data, indices, indptr)``), sources
     ``src`` and a Generator; ``senders`` (optional) is the row of every stored entry, which
     callers that built the CSR arrays have at hand. The CSR matrix is only formed when the
-    search runs."""
+    search runs. With ``quick_none``, a finite ``limit`` within which no edge out of a
+    source fires (so nothing is reached) returns ``None`` instead of the (trivial) result:
+    for callers that only want the nodes reached, at every physics step. ``draws`` are the
+    standard exponentials of the edges when the caller already drew them from ``gen`` (one
+    per stored entry, in storage order: what this function would draw).
+
+    The delays and the quick test are one compiled call when the kernels are on
+    (``fp_delays``, the same numbers)."""
+    e = gen.standard_exponential(data.size) if draws is None else draws
     # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
     # (csgraph would read a weight of exactly 0 as a missing edge).
-    delay = np.maximum(gen.standard_exponential(data.size) / data, _TINY)
+    kern = _jit.kernel("fp_delays")
+    if kern is not None:
+        delay, fires = kern(e, data, indptr, src, limit)
+    else:
+        delay = np.maximum(e / data, _TINY)
+        fires = None
     if src.size == 0:
         return FirstPassage(np.full(n, np.inf), np.full(n, -1, dtype=np.int64))
-    if np.isfinite(limit):
+    if math.isfinite(limit):
         # every path leaves a source first: when no edge out of a source fires within the
         # limit nothing does, and the search is not needed (the common case for short steps)
-        is_src = np.zeros(n, dtype=bool)
-        is_src[src] = True
-        out_of_src = is_src[senders] if senders is not None else np.repeat(is_src, np.diff(indptr))
-        if not np.any(delay[out_of_src] <= limit):
+        if fires is None:
+            is_src = np.zeros(n, dtype=bool)
+            is_src[src] = True
+            out_of_src = is_src[senders] if senders is not None else np.repeat(is_src, np.diff(indptr))
+            fires = np.any(delay[out_of_src] <= limit)
+        if not fires:
+            if quick_none:
+                return None
             times = np.full(n, np.inf)
             times[src] = 0.0
             return FirstPassage(times, np.full(n, -1, dtype=np.int64))

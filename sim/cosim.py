@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from rhcast import records as rec
-from rhcast.comms import moment_closure
+from rhcast.comms import _jit, moment_closure
 from rhcast.control.decision import Decision
 from rhcast.control.mapping import FormationMapping, MotionMapping, PatrolMapping, coverage_anchors, coverage_fraction
 from rhcast.control.policy import Topology
@@ -357,20 +357,6 @@ def _policy_name(policy) -> str:
     return getattr(policy, "name", type(policy).__name__)
 
 
-def _time_calls(obj, name: str, clock: "_Clock", part: str) -> None:
-    """Wrap ``obj.name`` (an instance's method) so its wall time adds to ``clock.s[part]``."""
-    fn = getattr(obj, name)
-
-    def timed(*args, **kwargs):
-        t = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            clock.s[part] += time.perf_counter() - t
-
-    setattr(obj, name, timed)
-
-
 class _Clock:
     """Wall-clock seconds by part."""
 
@@ -461,7 +447,9 @@ class CoSimulation:
             superset = candidate_adjacency(n, _pairs_within(P, near)) if near is not None else None
             policy = build_policy(cfg, n, candidate_adjacency(n, pairs0), superset=superset)
         policy.reset()
-        _time_calls(world.links, "update", clock, "los")
+        los_start = world.link_seconds  # the world times its link layer (cheaper than a wrapper here)
+        ledger = _jit.kernel("ledger_add")  # None: the numpy ledger
+        same_points = _jit.kernel("points_equal") or np.array_equal
         predicts = self._policy is None and cfg.policy.kind == "rhc"
         # the bounds only go into DecisionRecords: skip them when nobody listens
         bounds_on = bool(obs) and cfg.run.informed_bounds and not isinstance(policy, CoveragePolicy)
@@ -483,6 +471,7 @@ class CoSimulation:
         n_tx = 0
         step_index = 0
         last_targets: np.ndarray | None = None
+        last_given: np.ndarray | None = None  # the mapping's array last_targets copies
         last_modes: list[str] | None = None
         t_end = 0.0
         informed = np.asarray(info.informed, dtype=bool).copy()
@@ -546,6 +535,8 @@ class CoSimulation:
                 seen = np.zeros(rows.size)  # realised already passed to mapping.observe
                 t_seen = t0
                 start_state = informed.copy()
+                # the physics steps' own timings add up here, into the clock once per interval
+                s_map = s_phys = s_chan = 0.0
                 for s in range(S):
                     t = t0 + s * h
                     t_m = tick()
@@ -554,46 +545,59 @@ class CoSimulation:
                         mapping.replan(t, P)
                         seen, t_seen = realised.copy(), t
                     targets, modes = mapping.targets(t, P)
-                    changed = last_targets is None or not np.array_equal(targets, last_targets)
-                    clock.s["mapping"] += tick() - t_m
+                    # a read-only array handed out again cannot have changed
+                    changed = last_targets is None or not (
+                        (targets is last_given and not targets.flags.writeable) or same_points(targets, last_targets))
+                    t_x = tick()
+                    s_map += t_x - t_m
                     if changed:
-                        t_w = tick()
                         world.set_targets(targets)
                         last_targets = np.array(targets, copy=True)
-                        clock.s["physics"] += tick() - t_w
-                    if obs and (s == 0 or modes != last_modes):
-                        emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
+                        last_given = targets
+                        t_w = tick()
+                        s_phys += t_w - t_x
+                        t_x = t_w
+                    # the links of t (info.link_state) are held over [t, t + h): the world's
+                    # transmissions use them
+                    links = info.link_state
+                    if obs:
+                        if s == 0 or modes != last_modes:
+                            emit(rec.Targets(t=t, targets=last_targets.copy(), mode=list(modes)))
+                        if step_index % rec_every == 0:
+                            emit(rec.Poses(t=t, positions=P, velocities=info.velocities))
+                            emit(links.to_record(t))
+                        t_x = tick()
                     last_modes = modes
-                    # the links of t are held over [t, t + h): the world's transmissions use them
-                    links = world.link_state
-                    if obs and step_index % rec_every == 0:
-                        emit(rec.Poses(t=t, positions=P, velocities=info.velocities))
-                        emit(links.to_record(t))
-                    t_x = tick()
                     lp = links.pairs
                     if lp.size and edge_code.size:
-                        # the link layer hands out the same state while nobody moves, and the
-                        # same pairs array while its pair list stands: reuse what depends on them
-                        if links is not ledger_links:
-                            if lp is not ledger_pairs:
-                                codes = lp[:, 0] * n + lp[:, 1]
-                                ledger_pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
-                                ledger_hit = codes[ledger_pos] == edge_code
-                                ledger_pairs = lp
-                            ledger_add = np.where(ledger_hit, links.rate[ledger_pos], 0.0) * h
-                            ledger_links = links
-                        realised += ledger_add
-                    clock.s["channel"] += tick() - t_x
+                        # the link layer hands out the same pairs array while the pairs stand
+                        # (and the same state while nothing changed): reuse what depends on them
+                        if lp is not ledger_pairs:
+                            codes = lp[:, 0] * n + lp[:, 1]
+                            ledger_pos = np.minimum(np.searchsorted(codes, edge_code), codes.size - 1)
+                            ledger_hit = codes[ledger_pos] == edge_code
+                            ledger_pairs = lp
+                        if ledger is not None:  # compiled: the same operations in one call
+                            ledger(realised, links.rate, ledger_pos, ledger_hit, h)
+                        else:
+                            if links is not ledger_links:
+                                ledger_add = np.where(ledger_hit, links.rate[ledger_pos], 0.0) * h
+                                ledger_links = links
+                            realised += ledger_add
                     t_w = tick()
+                    s_chan += t_w - t_x
                     info = world.step()
+                    s_phys += tick() - t_w
                     P = info.positions
-                    clock.s["physics"] += tick() - t_w
                     if info.transmissions:
                         n_tx += len(info.transmissions)
                         if obs:
                             for tr in info.transmissions:
                                 emit(tr)
                     step_index += 1
+                clock.s["mapping"] += s_map
+                clock.s["physics"] += s_phys
+                clock.s["channel"] += s_chan
                 informed = np.asarray(info.informed, dtype=bool).copy()
                 t_end = t0 + dt
                 interval = rec.IntervalRates(t0=t0, t1=t_end, edges=edges, desired=omega * dt, realised=realised,
@@ -623,6 +627,7 @@ class CoSimulation:
         T = world.informed_times
         timings = dict(clock.s)
         timings["cpu"] = cpu
+        timings["los"] = world.link_seconds - los_start
         timings["physics"] -= timings["los"]  # the world's step runs its link layer: report it apart
         result = CosimResult(
             scenario=cfg.name, policy=self.policy_name, seed=seed, n=n, informed_times=T,
@@ -669,6 +674,15 @@ def prime_kernels() -> float:
         "robots": {"count": 4}, "channel": {"range": 8.0},
         "run": {"duration": 3.0, "stop_when_informed": False, "informed_bounds": False}})
     CoSimulation(tiny).run(seed=0)
+    # the tiny run need not inform anyone: one step of the world's transmission draw that
+    # surely does (the search after the quick test), with the argument types of a world's
+    # (a link state's arrays are read-only)
+    from rhcast.comms.channel import _transmit
+
+    pairs, rate = np.array([[0, 1], [1, 2]], dtype=np.int64), np.array([1e9, 0.0])
+    pairs.setflags(write=False)
+    rate.setflags(write=False)
+    _transmit(np.array([True, False, False]), pairs, rate, float(tiny.h), np.random.default_rng(0))
     return time.perf_counter() - start
 
 

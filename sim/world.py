@@ -18,6 +18,7 @@ reseeds.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from time import perf_counter
 from typing import Any
 
 import numpy as np
@@ -45,7 +46,7 @@ class ResetNeeded(RhcastError, RuntimeError):
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, copy=True)
+    a = a.copy()
     a.setflags(write=False)
     return a
 
@@ -82,6 +83,15 @@ class StepInfo:
         """:attr:`link_state` as a :class:`rhcast.records.Links` record at :attr:`t` (built on
         demand: most steps are never recorded)."""
         return self.link_state.to_record(self.t)
+
+
+def _step_info(t, step, positions, velocities, contacts, informed, link_state, transmissions) -> StepInfo:
+    """``StepInfo(...)`` at every physics step, for half the cost: the fields set directly, as
+    the frozen dataclass's ``__init__`` would (it has no checks and no ``__post_init__``)."""
+    info = object.__new__(StepInfo)
+    info.__dict__.update(t=t, step=step, positions=positions, velocities=velocities, contacts=contacts,
+                         informed=informed, link_state=link_state, transmissions=transmissions)
+    return info
 
 
 def _seed_sequence(seed: Any) -> np.random.SeedSequence:
@@ -153,9 +163,11 @@ class World:
         self._step = 0
         self._t = 0.0
         self._quiet: LinkState | None = None  # a state on which no transmission can happen
-        self._views: dict[str, tuple[Any, np.ndarray]] = {}  # read-only copies of unchanged arrays
+        # read-only copies of the team's positions, velocities and contacts: (its array, the copy)
+        self._views: list[tuple[Any, np.ndarray]] = [(None, None)] * 3
         self._informed_view: np.ndarray | None = None
         self._state = self._links.update(self._team._p)
+        self._link_seconds = 0.0
         return self._info(np.zeros(n, dtype=bool), ())
 
     def step(self) -> StepInfo:
@@ -175,23 +187,24 @@ class World:
         # The check is skipped when it already found nothing on this same link state (the link
         # layer returns the same object while nobody moves) and nobody was informed since.
         records_ = ()
-        st, x = self._state, self._informed
-        if st.pairs.size and st is not self._quiet:
-            pi, pj = st.pairs[:, 0], st.pairs[:, 1]
-            if np.any((st.rate > 0) & (x[pi] != x[pj])):
-                tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng)  # the link layer's checked pairs
-                if len(tx):
-                    x[tx.receiver] = True
-                    self._informed_time[tx.receiver] = t0 + tx.time
-                    records_ = tuple(tx.records(t0))
-                    self._informed_view = None
-            else:
+        st = self._state
+        if st is not self._quiet:
+            x = self._informed
+            tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng)  # the link layer's checked pairs
+            if tx is None:  # no live frontier link: nothing to draw until the state or x changes
                 self._quiet = st
+            elif tx.receiver.size:
+                x[tx.receiver] = True
+                self._informed_time[tx.receiver] = t0 + tx.time
+                records_ = tuple(tx.records(t0))
+                self._informed_view = None
         contacts = team.step()
         self._step += 1
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
+        t_l = perf_counter()
         self._state = self._links.update(team._p, check=False)
+        self._link_seconds += perf_counter() - t_l
         return self._info(contacts, records_)
 
     def set_targets(self, points) -> None:
@@ -291,6 +304,13 @@ class World:
         return self._links
 
     @property
+    def link_seconds(self) -> float:
+        """Wall-clock seconds the steps since reset spent in the link layer (part of what
+        :meth:`step` costs; the co-simulation reports it apart, as line of sight)."""
+        self._require()
+        return self._link_seconds
+
+    @property
     def source(self) -> int:
         """The robot that holds the message at ``t = 0``."""
         return self._config.source
@@ -335,13 +355,15 @@ class World:
             raise ResetNeeded("call World.reset(seed=...) before using the world")
         return self._ss
 
-    def _view(self, key: str, a: np.ndarray) -> np.ndarray:
+    def _view(self, key: int, a: np.ndarray) -> np.ndarray:
         """A read-only copy of the team's array ``a``, reused while the team keeps the same
-        array object (it replaces, never mutates, its state arrays)."""
-        last = self._views.get(key)
-        if last is not None and last[0] is a:
+        array object (it replaces, never mutates, its state arrays); ``key`` 0 positions, 1
+        velocities, 2 contacts."""
+        last = self._views[key]
+        if last[0] is a:
             return last[1]
-        v = _frozen(a)
+        v = a.copy()
+        v.setflags(write=False)
         self._views[key] = (a, v)
         return v
 
@@ -349,6 +371,6 @@ class World:
         team = self._team
         if self._informed_view is None:
             self._informed_view = _frozen(self._informed)
-        return StepInfo(t=self._t, step=self._step, positions=self._view("p", team._p),
-                        velocities=self._view("v", team._v), contacts=self._view("c", contacts),
-                        informed=self._informed_view, link_state=self._state, transmissions=transmissions)
+        view = self._view
+        return _step_info(self._t, self._step, view(0, team._p), view(1, team._v), view(2, contacts),
+                          self._informed_view, self._state, transmissions)
