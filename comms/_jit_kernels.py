@@ -1954,15 +1954,15 @@ def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
 def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2,
                 R, planning_range, prev_pairs, prev_d, prev_ir, prev_los, beta_code, beta0, beta_len, need, pairs):
     """One ``LinkLayer`` update in one call: ``_update``'s tests and per-pair arithmetic in
-    its order, and the reported state.
+    its order, and the reported state (the caller has found that some robot moved since
+    ``last_p``, the positions of the last update if ``has_last``).
 
-    ``stage`` 0 runs every test; 1 (after a rebuild) skips the "nobody moved" and rebuild
-    tests; 2 (after a refresh of the candidates) also the refresh test. ``need`` and
-    ``pairs`` are work arrays of the caller, ``(V,)`` bool and ``(V, 2)`` int64 for the
-    ``V`` listed pairs (written, not returned: fewer arrays to hand back to Python). Returns
-    ``(code, n_in, d, in_range, los, rate)`` with ``code``:
+    ``stage`` 0 runs every test; 1 (after a rebuild) skips the rebuild test; 2 (after a
+    refresh of the candidates) also the refresh test. ``need`` and ``pairs`` are work arrays
+    of the caller, ``(V,)`` bool and ``(V, 2)`` int64 for the ``V`` listed pairs (written,
+    not returned: fewer arrays to hand back to Python). Returns ``(code, n_in, d, in_range,
+    los, rate)`` with ``code``:
 
-    - 0: ``P`` equals ``last_p`` (nobody moved: the last state stands);
     - 1: some robot moved ``sqrt(m2)`` from ``ref`` (rebuild the pair list, then stage 1);
     - 2: some in-range pair needs its candidates (in ``need``; refresh, then stage 2);
     - 3: a new state (``d``, ``in_range``, ``los``, ``rate`` of the reported pairs, which
@@ -1978,17 +1978,8 @@ def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row,
     n = P.shape[0]
     e_f = np.zeros(0)
     e_b = np.zeros(0, dtype=np.bool_)
-    if stage == 0:
-        if has_last:
-            same = True
-            for k in range(n):
-                if P[k, 0] != last_p[k, 0] or P[k, 1] != last_p[k, 1]:
-                    same = False
-                    break
-            if same:
-                return 0, 0, e_f, e_b, e_b, e_f
-        if moved_beyond(P, ref, m2):
-            return 1, 0, e_f, e_b, e_b, e_f
+    if stage == 0 and moved_beyond(P, ref, m2):
+        return 1, 0, e_f, e_b, e_b, e_f
     d, in_range, nd, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
     if any_need and stage < 2:
         need[:] = nd

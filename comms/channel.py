@@ -901,6 +901,14 @@ class LinkLayer:
         last = self._last
         if last is not None:
             last_p, prev = last[0], last[1]
+            if _jit.kernel("points_equal")(P, last_p):
+                # nobody moved: the same state and the same counts as computing it (a
+                # two-argument call: a resting team's step costs little more than this)
+                st = self._stats
+                st[0] += 1
+                st[2] += last[2]
+                st[4] += last[3]
+                return prev
         else:
             last_p, prev = np.empty_like(P), _NO_STATE
         stage = 0
@@ -914,7 +922,7 @@ class LinkLayer:
             code, n_in, d, ir, los, rate = kern(
                 P, last_p, last is not None, self._ref, m2, stage, self._vi, self._vj, self._anc, self._has,
                 self._cand_row, self._cand_cx, self._cand_cy, self._cand_r2, self.R, self.planning_range,
-                prev.pairs, prev.distance, prev.in_range, prev.los, code_b, beta0, beta_len, work[0], work[1])
+                prev.pairs, prev.distance, prev.in_range, prev.los, code_b, beta0, beta_len, *work)
             if code == 1:
                 self._rebuild(P)
                 stage = 1
@@ -925,10 +933,6 @@ class LinkLayer:
                 break
         st = self._stats
         st[0] += 1
-        if code == 0:  # nobody moved: the same state and the same counts as computing it
-            st[2] += last[2]
-            st[4] += last[3]
-            return prev
         n_cand = self._cand_row.size
         st[2] += n_in
         st[3] += n_fresh
@@ -949,7 +953,10 @@ class LinkLayer:
             ir.setflags(write=False)
             los.setflags(write=False)
             rate.setflags(write=False)
-            state = LinkState(pairs, d, ir, los, rate)
+            # LinkState(pairs, d, ir, los, rate) for half the cost (a frozen dataclass without
+            # checks: its __init__ sets these fields and nothing else)
+            state = object.__new__(LinkState)
+            state.__dict__.update(pairs=pairs, distance=d, in_range=ir, los=los, rate=rate)
         self._last = (last_p, state, n_in, n_cand)
         return state
 

@@ -162,6 +162,7 @@ class World:
         self._informed_time[cfg.source] = 0.0
         self._step = 0
         self._t = 0.0
+        self._h = cfg.h
         self._quiet: LinkState | None = None  # a state on which no transmission can happen
         # read-only copies of the team's positions, velocities and contacts: (its array, the copy)
         self._views: list[tuple[Any, np.ndarray]] = [(None, None)] * 3
@@ -179,13 +180,15 @@ class World:
         Raises:
             ResetNeeded: before the first :meth:`reset`.
         """
-        team = self._require()
-        t0, h = self._t, self._config.h
+        team = self._team
+        if team is None:
+            self._require()
+        t0, h = self._t, self._h
         # Transmissions over [t0, t0 + h) with the links of t0 held (rates fixed on the step).
         # transmit() draws nothing when no up link joins an informed and an uninformed robot,
         # so skipping it then changes no draw.
         # The check is skipped when it already found nothing on this same link state (the link
-        # layer returns the same object while nobody moves) and nobody was informed since.
+        # layer returns the same object while nothing changed) and nobody was informed since.
         records_ = ()
         st = self._state
         if st is not self._quiet:
