@@ -89,6 +89,7 @@ def _compile() -> dict:
             "link_update": _jit_kernels.link_update,
             "gather_refresh": _jit_kernels.gather_refresh,
             "fp_delays": _jit_kernels.fp_delays,
+            "fp_search": _jit_kernels.fp_search,
             "frontier_size": _jit_kernels.frontier_size,
             "frontier_fires": _jit_kernels.frontier_fires,
             "ledger_add": _jit_kernels.ledger_add,

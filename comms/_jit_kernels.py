@@ -971,7 +971,6 @@ def transmit_edges(x, pairs, rate):
     indptr = np.zeros(n + 1, dtype=np.int32)
     if not frontier:
         return frontier, snd, rcv.astype(np.int32), w, indptr
-    key = np.empty(E, dtype=np.int64)
     e = 0
     for q in range(L):  # the numpy code's order: j -> i edges first, then i -> j
         if rate[q] > 0 and not x[pairs[q, 0]]:
@@ -985,20 +984,28 @@ def transmit_edges(x, pairs, rate):
             rcv[e] = pairs[q, 1]
             w[e] = rate[q]
             e += 1
+    # the order of the distinct keys snd * n + rcv (np.argsort's), by a bucket sort on the
+    # sender and an insertion sort on the receiver within each (few) sender's edges
     for e in range(E):
-        key[e] = snd[e] * n + rcv[e]
-    order = np.argsort(key)  # distinct keys: the one sorted order
+        indptr[snd[e] + 1] += 1
+    for k in range(n):
+        indptr[k + 1] += indptr[k]
+    fill = indptr[:n].copy()
     snd_s = np.empty(E, dtype=np.int64)
     rcv_s = np.empty(E, dtype=np.int32)
     w_s = np.empty(E)
     for e in range(E):
-        o = order[e]
-        snd_s[e] = snd[o]
-        rcv_s[e] = rcv[o]
-        w_s[e] = w[o]
-        indptr[snd[o] + 1] += 1
-    for k in range(n):
-        indptr[k + 1] += indptr[k]
+        j = snd[e]
+        p = fill[j]
+        fill[j] += 1
+        snd_s[p] = j  # every slot of the bucket holds sender j
+        r = rcv[e]
+        while p > indptr[j] and rcv_s[p - 1] > r:
+            rcv_s[p] = rcv_s[p - 1]
+            w_s[p] = w_s[p - 1]
+            p -= 1
+        rcv_s[p] = r
+        w_s[p] = w[e]
     return frontier, snd_s, rcv_s, w_s, indptr
 
 
@@ -2168,6 +2175,97 @@ def fp_delays(e, data, indptr, src, limit):
     """
     delay = _delays(e, data)
     return delay, _fires_from(delay, indptr, src, limit)
+
+
+@_njit
+def _heap_push(hk, hv, size, key, v):
+    """Push ``(key, v)`` on the binary min-heap ``hk``/``hv`` of ``size`` entries."""
+    i = size
+    while i > 0:
+        parent = (i - 1) // 2
+        if hk[parent] <= key:
+            break
+        hk[i] = hk[parent]
+        hv[i] = hv[parent]
+        i = parent
+    hk[i] = key
+    hv[i] = v
+    return size + 1
+
+
+@_njit
+def _heap_pop(hk, hv, size):
+    """Remove the root of the binary min-heap (the caller has read it); the new size."""
+    size -= 1
+    key = hk[size]
+    v = hv[size]
+    i = 0
+    while True:
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and hk[c + 1] < hk[c]:
+            c += 1
+        if key <= hk[c]:
+            break
+        hk[i] = hk[c]
+        hv[i] = hv[c]
+        i = c
+    if size > 0:
+        hk[i] = key
+        hv[i] = v
+    return size
+
+
+@_njit
+def fp_search(indptr, indices, delay, n, src, limit):
+    """``_first_passage``'s search: csgraph's multi-source Dijkstra (``min_only``, ``limit``)
+    on the CSR arrays with weights ``delay``, with a binary heap.
+
+    The sources are settled at 0 first; a node is labelled ``dist[v] + w`` from the node ``v``
+    being settled when that is ``<= limit`` and less than its label (csgraph's rules, the
+    same additions), so the distances are csgraph's, and so is every predecessor unless two
+    relaxations of a node give exactly the same value: then the predecessor depends on the
+    order in which nodes of equal distance leave the heap, which differs between heaps, and
+    ``tie`` is returned True (the caller asks csgraph).
+
+    Returns ``(dist, pred, tie)``: ``inf`` and ``-1`` for nodes not reached within the limit.
+    """
+    dist = np.full(n, np.inf)
+    pred = np.full(n, -1, dtype=np.int64)
+    state = np.zeros(n, dtype=np.int8)  # 0 unlabelled, 1 labelled, 2 settled (sources from the start)
+    cap = delay.size + src.size + 1
+    hk = np.empty(cap)
+    hv = np.empty(cap, dtype=np.int64)
+    size = 0
+    for s in range(src.size):
+        v = src[s]
+        if state[v] != 2:
+            state[v] = 2
+            dist[v] = 0.0
+            size = _heap_push(hk, hv, size, 0.0, v)
+    tie = False
+    while size > 0:
+        key = hk[0]
+        v = hv[0]
+        size = _heap_pop(hk, hv, size)
+        if key > dist[v]:
+            continue  # an older label of v
+        state[v] = 2
+        for q in range(indptr[v], indptr[v + 1]):
+            u = indices[q]
+            if state[u] == 2:
+                continue
+            nxt = key + delay[q]
+            if nxt <= limit:
+                if state[u] == 0 or nxt < dist[u]:
+                    state[u] = 1
+                    dist[u] = nxt
+                    pred[u] = v
+                    size = _heap_push(hk, hv, size, nxt, u)
+                elif nxt == dist[u]:
+                    tie = True
+    return dist, pred, tie
 
 
 @_njit

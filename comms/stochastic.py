@@ -109,7 +109,9 @@ def _first_passage(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, n:
     per stored entry, in storage order: what this function would draw).
 
     The delays and the quick test are one compiled call when the kernels are on
-    (``fp_delays``, the same numbers)."""
+    (``fp_delays``, the same numbers), and so is the search (``fp_search``: csgraph's
+    Dijkstra, the same distances and predecessors; csgraph itself in the rare case of an
+    exact tie, whose predecessor depends on the heap)."""
     e = gen.standard_exponential(data.size) if draws is None else draws
     # Exp(rate) = standard exponential / rate; the clip keeps every weight strictly positive
     # (csgraph would read a weight of exactly 0 as a missing edge).
@@ -135,6 +137,10 @@ def _first_passage(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, n:
             times = np.full(n, np.inf)
             times[src] = 0.0
             return FirstPassage(times, np.full(n, -1, dtype=np.int64))
+    if kern is not None:
+        dist, pred, tie = _jit.kernel("fp_search")(indptr, indices, delay, n, src, limit)
+        if not tie:  # the same distances and predecessors as csgraph's
+            return FirstPassage(dist, pred)
     G = sp.csr_matrix((delay, indices, indptr), shape=(n, n))
     dist, pred, _ = dijkstra(G, directed=True, indices=src, min_only=True, limit=limit,
                              return_predecessors=True)
