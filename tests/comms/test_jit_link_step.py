@@ -12,11 +12,12 @@ import numpy as np
 import pymunk
 import pytest
 import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from rhcast.comms import _jit
 from rhcast.comms.channel import (TREE_FILTER, ConstantBeta, ExponentialBeta, InverseSquareBeta, LinkLayer,
                                   _transmit, link_state, transmit)
-from rhcast.comms.stochastic import first_passage
+from rhcast.comms.stochastic import _first_passage, first_passage
 
 pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="numba is not available")
 
@@ -316,3 +317,38 @@ def test_first_passage_delays_are_clipped_like_numpy():
     assert not fires  # row 0's only delay is 4 / 3
     assert k(e, w, indptr, np.array([1], dtype=np.int64), 0.5)[1]
     assert not k(e, w, indptr, np.zeros(0, dtype=np.int64), 0.5)[1]
+
+
+def test_the_compiled_search_is_csgraphs_dijkstra():
+    # random graphs, some with weights on a coarse grid (exact ties between paths): the
+    # distances are always csgraph's; so are the predecessors unless the kernel reports a
+    # tie, and first_passage then asks csgraph, so its result is csgraph's in every case
+    search = _jit.kernel("fp_search")
+    rng = np.random.default_rng(4)
+    ties = plain = 0
+    for trial in range(600):
+        n = int(rng.integers(1, 30))
+        A = (rng.random((n, n)) < rng.uniform(0.05, 0.5)) * rng.exponential(1.0, (n, n))
+        if trial % 3 == 0:
+            A = np.ceil(A * 4) / 4
+        np.fill_diagonal(A, 0.0)
+        G = sp.csr_matrix(A)
+        src = rng.choice(n, size=int(rng.integers(1, min(n, 4) + 1)), replace=True)
+        limit = float(rng.choice([0.3, 1.0, np.inf]))
+        d0, p0, _ = dijkstra(G, directed=True, indices=src, min_only=True, limit=limit, return_predecessors=True)
+        p0 = np.where(p0 < 0, -1, p0)
+        d1, p1, tie = search(G.indptr, G.indices, G.data, n, src.astype(np.int64), limit)
+        np.testing.assert_array_equal(d1, d0)
+        if tie:
+            ties += 1
+        else:
+            plain += 1
+            np.testing.assert_array_equal(p1, p0)
+        class _Fixed:  # a generator whose standard exponentials give the weights of G
+            def standard_exponential(self, k):
+                return G.data.copy()
+
+        fp = _first_passage(G.indptr, G.indices, np.ones(G.nnz), n, src.astype(np.int64), _Fixed(), limit)
+        np.testing.assert_array_equal(fp.times, d0)
+        np.testing.assert_array_equal(fp.predecessors, p0)
+    assert ties > 20 and plain > 300
