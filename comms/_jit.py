@@ -88,6 +88,7 @@ def _compile() -> dict:
             "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
             "link_update": _jit_kernels.link_update,
             "gather_refresh": _jit_kernels.gather_refresh,
+            "rebuild_pairs": _jit_kernels.rebuild_pairs,
             "fp_delays": _jit_kernels.fp_delays,
             "fp_search": _jit_kernels.fp_search,
             "frontier_size": _jit_kernels.frontier_size,

@@ -2038,6 +2038,114 @@ def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row,
 
 
 @_njit
+def rebuild_pairs(P, r, old_codes, old_has, old_anc, cand_row, cand_tree, tcx, tcy, r2):
+    """``LinkLayer._rebuild``: the pairs ``i < j`` with ``hypot(p_j - p_i) <= r`` (the same
+    distance as ``_candidate_pairs``), sorted, found with a grid of the robots (cells of
+    side a hair above ``r``: a pair within ``r`` lies in neighbouring cells) instead of a
+    kd-tree, and the caches of the pairs that stay listed carried over in their order.
+
+    Returns ``(vi, vj, codes, has, anc, cand_row, cand_tree, cand_cx, cand_cy, cand_r2)``.
+    """
+    n = P.shape[0]
+    # the grid: cells of about r, at most ~4 n of them (robots spread far apart)
+    x0 = np.inf
+    y0 = np.inf
+    x1 = -np.inf
+    y1 = -np.inf
+    for i in range(n):
+        x0 = min(x0, P[i, 0])
+        y0 = min(y0, P[i, 1])
+        x1 = max(x1, P[i, 0])
+        y1 = max(y1, P[i, 1])
+    cell = r * (1.0 + 1e-9) + 1e-12
+    if n:
+        cell = max(cell, max(x1 - x0, y1 - y0) / (2.0 * math.sqrt(n) + 1.0))
+    nx = int((x1 - x0) // cell) + 1 if n else 1
+    ny = int((y1 - y0) // cell) + 1 if n else 1
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    ptr = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        cx[i] = _cell_index(P[i, 0], x0, cell, nx)
+        cy[i] = _cell_index(P[i, 1], y0, cell, ny)
+        ptr[cy[i] * nx + cx[i] + 1] += 1
+    for c in range(nx * ny):
+        ptr[c + 1] += ptr[c]
+    fill = ptr[:-1].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):  # robots in index order within a cell
+        c = cy[i] * nx + cx[i]
+        members[fill[c]] = i
+        fill[c] += 1
+    cap = 4 * n + 16
+    vi = np.empty(cap, dtype=np.int64)
+    vj = np.empty(cap, dtype=np.int64)
+    V = 0
+    for i in range(n):
+        start = V
+        for gy in range(max(cy[i] - 1, 0), min(cy[i] + 1, ny - 1) + 1):
+            for gx in range(max(cx[i] - 1, 0), min(cx[i] + 1, nx - 1) + 1):
+                c = gy * nx + gx
+                for s in range(ptr[c], ptr[c + 1]):
+                    j = members[s]
+                    if j <= i or math.hypot(P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]) > r:
+                        continue
+                    if V == cap:  # grow the buffers
+                        cap *= 2
+                        vi2 = np.empty(cap, dtype=np.int64)
+                        vj2 = np.empty(cap, dtype=np.int64)
+                        vi2[:V] = vi[:V]
+                        vj2[:V] = vj[:V]
+                        vi = vi2
+                        vj = vj2
+                    q = V  # insertion in ascending j
+                    while q > start and vj[q - 1] > j:
+                        vj[q] = vj[q - 1]
+                        q -= 1
+                    vj[q] = j
+                    vi[V] = i
+                    V += 1
+    vi = vi[:V].copy()
+    vj = vj[:V].copy()
+    codes = vi * n + vj
+    # carry the caches of pairs listed before (both code lists are sorted)
+    K = old_codes.size
+    has = np.zeros(V, dtype=np.bool_)
+    anc = np.zeros((V, 4))
+    old_to_new = np.full(K, -1, dtype=np.int64)
+    o = 0
+    for k in range(V):
+        while o < K and old_codes[o] < codes[k]:
+            o += 1
+        if o < K and old_codes[o] == codes[k]:
+            has[k] = old_has[o]
+            for t in range(4):
+                anc[k, t] = old_anc[o, t]
+            old_to_new[o] = k
+    C = 0
+    for c in range(cand_row.size):
+        if old_to_new[cand_row[c]] >= 0:
+            C += 1
+    rows = np.empty(C, dtype=np.int64)
+    trees = np.empty(C, dtype=np.int64)
+    ccx = np.empty(C)
+    ccy = np.empty(C)
+    cr2 = np.empty(C)
+    p = 0
+    for c in range(cand_row.size):
+        k = old_to_new[cand_row[c]]
+        if k >= 0:
+            t = cand_tree[c]
+            rows[p] = k
+            trees[p] = t
+            ccx[p] = tcx[t]
+            ccy[p] = tcy[t]
+            cr2[p] = r2[t]
+            p += 1
+    return vi, vj, codes, has, anc, rows, trees, ccx, ccy, cr2
+
+
+@_njit
 def gather_refresh(P, vi, vj, need, anc, has, cand_row, cand_tree, cell_ptr, cell_tree, x0, y0, cell, nx, ny,
                    tcx, tcy, radii, r2, reach, rmax):
     """``LinkLayer``'s refresh of the candidate trees of the pairs ``need``, with a grid of

@@ -744,6 +744,17 @@ class LinkLayer:
 
     def _rebuild(self, P: np.ndarray) -> None:
         """New pair list at ``P``; the candidate caches of pairs that stay listed are kept."""
+        kern = _jit.kernel("rebuild_pairs")
+        if kern is not None:  # the same pairs and caches, compiled (a grid of the robots)
+            (self._vi, self._vj, self._codes, self._has, self._anc, self._cand_row, self._cand_tree,
+             self._cand_cx, self._cand_cy, self._cand_r2) = kern(
+                P, self.planning_range + 2.0 * self.margin + self._pad, self._codes, self._has, self._anc,
+                self._cand_row, self._cand_tree, self._cx, self._cy, self._r2)
+            V = self._vi.size
+            self._work = (np.zeros(V, dtype=bool), np.zeros((V, 2), dtype=np.int64))
+            self._ref = P.copy()
+            self._stats[1] += 1
+            return
         n = P.shape[0]
         pairs, _ = _candidate_pairs(P, self.planning_range + 2.0 * self.margin + self._pad)
         codes = pairs[:, 0] * n + pairs[:, 1]

@@ -22,7 +22,7 @@ from rhcast.comms.stochastic import _first_passage, first_passage
 pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="numba is not available")
 
 FIELDS = ("pairs", "distance", "in_range", "los", "rate")
-CACHES = ("_vi", "_vj", "_anc", "_has", "_cand_row", "_cand_tree", "_cand_cx", "_cand_cy", "_cand_r2")
+CACHES = ("_vi", "_vj", "_codes", "_anc", "_has", "_cand_row", "_cand_tree", "_cand_cx", "_cand_cy", "_cand_r2")
 
 
 def _with(flag: bool, fn, *args, **kwargs):
@@ -352,3 +352,28 @@ def test_the_compiled_search_is_csgraphs_dijkstra():
         np.testing.assert_array_equal(fp.times, d0)
         np.testing.assert_array_equal(fp.predecessors, p0)
     assert ties > 20 and plain > 300
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 5, 40, 150])
+def test_a_rebuild_lists_the_same_pairs_as_the_kd_tree(n):
+    # clustered, spread-out and coincident robots: the compiled rebuild's robot grid lists
+    # the numpy path's pairs (kd-tree, then the exact distance), with the caches carried over
+    rng = np.random.default_rng(n)
+    trees = rng.uniform(0.0, 400.0, (300, 2))
+    layers = {flag: LinkLayer(trees, 0.5, R=15.0, beta=1.0, planning_range=18.0, margin=1.0)
+              for flag in (True, False)}
+    for layout in range(4):
+        if layout == 0:
+            P = rng.uniform(0.0, 400.0, (n, 2))  # spread (cells grow beyond the range)
+        elif layout == 1:
+            P = rng.normal(50.0, 6.0, (n, 2))  # a cluster: many pairs
+        elif layout == 2:
+            P = np.repeat(rng.uniform(0, 40, (max(n // 2, 1), 2)), 2, axis=0)[:n]  # coincident robots
+        else:
+            P = np.column_stack([np.arange(n) * 20.0, np.zeros(n)])  # exactly at the range, in a row
+        for flag, layer in layers.items():
+            _with(flag, layer.update, P)
+            _with(flag, layer._rebuild, P)  # and again, carrying the caches over
+        for name in CACHES:
+            np.testing.assert_array_equal(getattr(layers[True], name), getattr(layers[False], name))
+    assert layers[True].stats == layers[False].stats
