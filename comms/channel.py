@@ -800,19 +800,22 @@ class LinkLayer:
     def update(self, positions, *, check: bool = True) -> LinkState:
         """Link state at robot ``positions`` (``(n, 2)``, m); updates the caches.
 
-        When no robot has moved since the last update, the last state is returned (the same
-        object; its arrays are read-only).
+        A state equal to the last update's (same pairs, distances, range and line-of-sight
+        flags: nobody moved, or only robots without listed pairs) is the last state, the
+        same object, and a state on the same pairs as the last one shares its ``pairs``
+        array; the arrays of every state are read-only.
 
         Args:
             positions: ``(n, 2)`` robot centres, m.
-            check: validate ``positions``; ``False`` skips it for callers that pass a finite
-                ``(n, 2)`` float64 array they own (the world, at every physics step).
+            check: validate ``positions``; ``False`` skips it for callers that pass a finite,
+                C-contiguous ``(n, 2)`` float64 array they own (the world, at every physics
+                step).
 
         Returns:
             A :class:`LinkState`, identical to ``link_state(space, positions, ...)`` on the
             space the trees came from.
         """
-        return self._update(_positions(positions) if check else positions)
+        return self._update(np.ascontiguousarray(_positions(positions)) if check else positions)
 
     def _update(self, P: np.ndarray) -> LinkState:
         """:meth:`update` on validated ``(n, 2)`` float64 positions."""
@@ -983,15 +986,15 @@ class LinkLayer:
         return int(n_fresh)
 
 
-def _frozen_empty(a: np.ndarray) -> np.ndarray:
+def _read_only(a: np.ndarray) -> np.ndarray:
     a.setflags(write=False)
     return a
 
 
 #: The "previous state" of a layer's first update (read-only, as every handed-out state).
-_NO_STATE = LinkState(pairs=_frozen_empty(np.zeros((0, 2), dtype=np.int64)), distance=_frozen_empty(np.zeros(0)),
-                      in_range=_frozen_empty(np.zeros(0, dtype=bool)), los=_frozen_empty(np.zeros(0, dtype=bool)),
-                      rate=_frozen_empty(np.zeros(0)))
+_NO_STATE = LinkState(pairs=_read_only(np.zeros((0, 2), dtype=np.int64)), distance=_read_only(np.zeros(0)),
+                      in_range=_read_only(np.zeros(0, dtype=bool)), los=_read_only(np.zeros(0, dtype=bool)),
+                      rate=_read_only(np.zeros(0)))
 
 
 def _tree_grid(C: np.ndarray, reach: float) -> tuple:
@@ -1048,11 +1051,6 @@ class Transmissions:
 
 def _no_transmissions() -> Transmissions:
     return Transmissions(time=np.zeros(0), receiver=np.zeros(0, dtype=np.int64), sender=np.zeros(0, dtype=np.int64))
-
-
-def _read_only(a: np.ndarray) -> np.ndarray:
-    a.setflags(write=False)
-    return a
 
 
 #: What :func:`_transmit` returns for a step with a live frontier link on which nothing fired

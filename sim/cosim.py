@@ -545,9 +545,13 @@ class CoSimulation:
                         mapping.replan(t, P)
                         seen, t_seen = realised.copy(), t
                     targets, modes = mapping.targets(t, P)
-                    # a read-only array handed out again cannot have changed
-                    changed = last_targets is None or not (
-                        (targets is last_given and not targets.flags.writeable) or same_points(targets, last_targets))
+                    if last_targets is None:
+                        changed = True
+                    elif type(targets) is np.ndarray and targets.ndim == 2:  # a read-only array handed out again cannot have changed
+                        changed = not ((targets is last_given and not targets.flags.writeable)
+                                       or same_points(targets, last_targets))
+                    else:
+                        changed = not np.array_equal(targets, last_targets)
                     t_x = tick()
                     s_map += t_x - t_m
                     if changed:
