@@ -727,7 +727,8 @@ class LinkLayer:
         self._vi, self._vj, self._codes = empty, empty, empty  # pair list, sorted by (i, j)
         self._anc = np.zeros((0, 4))  # per listed pair: anchor (xi, yi, xj, yj) of its candidates
         self._has = np.zeros(0, dtype=bool)  # per listed pair: candidates gathered
-        self._work = (np.zeros(0, dtype=bool), np.zeros((0, 2), dtype=np.int64))  # per listed pair: the compiled update's
+        # per listed pair: the compiled update's work arrays (refresh needs, reported pairs)
+        self._work = (np.zeros(0, dtype=bool), np.zeros((0, 2), dtype=np.int64))
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
         self._set_cand_trees()
         self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update

@@ -547,7 +547,8 @@ class CoSimulation:
                     targets, modes = mapping.targets(t, P)
                     if last_targets is None:
                         changed = True
-                    elif type(targets) is np.ndarray and targets.ndim == 2:  # a read-only array handed out again cannot have changed
+                    elif type(targets) is np.ndarray and targets.ndim == 2:
+                        # a read-only array handed out again cannot have changed
                         changed = not ((targets is last_given and not targets.flags.writeable)
                                        or same_points(targets, last_targets))
                     else:
