@@ -816,7 +816,9 @@ class LinkLayer:
             A :class:`LinkState`, identical to ``link_state(space, positions, ...)`` on the
             space the trees came from.
         """
-        return self._update(np.ascontiguousarray(_positions(positions)) if check else positions)
+        # a checked array is copied into one fresh C-contiguous writable array: the compiled
+        # update then sees one array type whatever the caller passed (read-only views too)
+        return self._update(np.array(_positions(positions), order="C") if check else positions)
 
     def _update(self, P: np.ndarray) -> LinkState:
         """:meth:`update` on validated ``(n, 2)`` float64 positions."""
