@@ -1915,8 +1915,9 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
 
 @_njit
 def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
-    """The first loop of :func:`pair_state` (distances, range flags, refresh needs, the
-    reported rows) without its line-of-sight test."""
+    """``LinkLayer._update``'s per-pair scan (distances, range flags, refresh needs with the
+    half-margin batch, the reported rows), shared by :func:`pair_state` and
+    :func:`link_update`: ``(d, in_range, need, any_need, out, n_in)``."""
     V = vi.size
     d = np.empty(V)
     in_range = np.empty(V, dtype=np.bool_)
