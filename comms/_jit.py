@@ -95,7 +95,17 @@ def _compile() -> dict:
             "formation_bounds": _jit_kernels.formation_bounds if _jit_kernels.NUMPY_BLAS else None,
             "observe_sums": _jit_kernels.observe_sums,
             "motion_control": _jit_kernels.motion_control, "motion_push": _jit_kernels.motion_push,
-            "motion_settle": _jit_kernels.motion_settle, "project_discs": _jit_kernels.project_discs}
+            "motion_settle": _jit_kernels.motion_settle, "project_discs": _jit_kernels.project_discs,
+            "link_update": _jit_kernels.link_update,
+            "gather_refresh": _jit_kernels.gather_refresh,
+            "rebuild_pairs": _jit_kernels.rebuild_pairs,
+            "fp_delays": _jit_kernels.fp_delays,
+            "fp_search": _jit_kernels.fp_search,
+            "frontier_size": _jit_kernels.frontier_size,
+            "frontier_fires": _jit_kernels.frontier_fires,
+            "ledger_add": _jit_kernels.ledger_add,
+            "points_equal": _jit_kernels.points_equal,
+            }
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -675,46 +675,11 @@ def pair_state(P, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2, R, plan
     meaningful when ``any_need`` is False (otherwise the caller refreshes the candidates
     and calls :func:`pairs_blocked`).
     """
-    V = vi.size
-    d = np.empty(V)
-    in_range = np.empty(V, dtype=np.bool_)
-    need = np.zeros(V, dtype=np.bool_)
-    drift = np.empty(V)
-    any_need = False
-    n_in = 0
-    n_out = 0
-    for k in range(V):
-        ax = P[vi[k], 0]
-        ay = P[vi[k], 1]
-        bx = P[vj[k], 0]
-        by = P[vj[k], 1]
-        d[k] = math.hypot(bx - ax, by - ay)
-        ir = d[k] <= R
-        in_range[k] = ir
-        if ir:
-            n_in += 1
-        if d[k] <= planning_range:
-            n_out += 1
-        d1 = (ax - anc[k, 0]) ** 2 + (ay - anc[k, 1]) ** 2
-        d2 = (bx - anc[k, 2]) ** 2 + (by - anc[k, 3]) ** 2
-        drift[k] = d1 if d1 >= d2 else d2
-        if ir and ((not has[k]) or drift[k] >= m2):
-            need[k] = True
-            any_need = True
-    if any_need:  # batch: pairs half-way to a refresh are refreshed with it
-        q = 0.25 * m2
-        for k in range(V):
-            if in_range[k] and drift[k] >= q:
-                need[k] = True
+    d, in_range, need, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
+    if any_need:
         blocked = np.zeros(0, dtype=np.bool_)
     else:
         blocked = pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2)
-    out = np.empty(n_out, dtype=np.int64)
-    p = 0
-    for k in range(V):
-        if d[k] <= planning_range:
-            out[p] = k
-            p += 1
     return d, in_range, need, any_need, blocked, out, n_in
 
 
@@ -1019,7 +984,6 @@ def transmit_edges(x, pairs, rate):
     indptr = np.zeros(n + 1, dtype=np.int32)
     if not frontier:
         return frontier, snd, rcv.astype(np.int32), w, indptr
-    key = np.empty(E, dtype=np.int64)
     e = 0
     for q in range(L):  # the numpy code's order: j -> i edges first, then i -> j
         if rate[q] > 0 and not x[pairs[q, 0]]:
@@ -1033,20 +997,28 @@ def transmit_edges(x, pairs, rate):
             rcv[e] = pairs[q, 1]
             w[e] = rate[q]
             e += 1
+    # the order of the distinct keys snd * n + rcv (np.argsort's), by a bucket sort on the
+    # sender and an insertion sort on the receiver within each (few) sender's edges
     for e in range(E):
-        key[e] = snd[e] * n + rcv[e]
-    order = np.argsort(key)  # distinct keys: the one sorted order
+        indptr[snd[e] + 1] += 1
+    for k in range(n):
+        indptr[k + 1] += indptr[k]
+    fill = indptr[:n].copy()
     snd_s = np.empty(E, dtype=np.int64)
     rcv_s = np.empty(E, dtype=np.int32)
     w_s = np.empty(E)
     for e in range(E):
-        o = order[e]
-        snd_s[e] = snd[o]
-        rcv_s[e] = rcv[o]
-        w_s[e] = w[o]
-        indptr[snd[o] + 1] += 1
-    for k in range(n):
-        indptr[k + 1] += indptr[k]
+        j = snd[e]
+        p = fill[j]
+        fill[j] += 1
+        snd_s[p] = j  # every slot of the bucket holds sender j
+        r = rcv[e]
+        while p > indptr[j] and rcv_s[p - 1] > r:
+            rcv_s[p] = rcv_s[p - 1]
+            w_s[p] = w_s[p - 1]
+            p -= 1
+        rcv_s[p] = r
+        w_s[p] = w[e]
     return frontier, snd_s, rcv_s, w_s, indptr
 
 
@@ -3899,3 +3871,521 @@ def motion_settle(rec, rows, v, vd, prev, budget, vmax, lo, hi, table, inv, nx, 
             still = False
             break
     return 0, p, flags, check, idx, nb, still
+
+
+# --- linkk: link layer, transmissions and first passage per physics step ---
+
+@_njit
+def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
+    """``LinkLayer._update``'s per-pair scan (distances, range flags, refresh needs with the
+    half-margin batch, the reported rows), shared by :func:`pair_state` and
+    :func:`link_update`: ``(d, in_range, need, any_need, out, n_in)``."""
+    V = vi.size
+    d = np.empty(V)
+    in_range = np.empty(V, dtype=np.bool_)
+    need = np.zeros(V, dtype=np.bool_)
+    drift = np.empty(V)
+    any_need = False
+    n_in = 0
+    n_out = 0
+    for k in range(V):
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        d[k] = math.hypot(bx - ax, by - ay)
+        ir = d[k] <= R
+        in_range[k] = ir
+        if ir:
+            n_in += 1
+        if d[k] <= planning_range:
+            n_out += 1
+        d1 = (ax - anc[k, 0]) ** 2 + (ay - anc[k, 1]) ** 2
+        d2 = (bx - anc[k, 2]) ** 2 + (by - anc[k, 3]) ** 2
+        drift[k] = d1 if d1 >= d2 else d2
+        if ir and ((not has[k]) or drift[k] >= m2):
+            need[k] = True
+            any_need = True
+    if any_need:  # batch: pairs half-way to a refresh are refreshed with it
+        q = 0.25 * m2
+        for k in range(V):
+            if in_range[k] and drift[k] >= q:
+                need[k] = True
+    out = np.empty(n_out, dtype=np.int64)
+    p = 0
+    for k in range(V):
+        if d[k] <= planning_range:
+            out[p] = k
+            p += 1
+    return d, in_range, need, any_need, out, n_in
+
+
+@_njit
+def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2,
+                R, planning_range, prev_pairs, prev_d, prev_ir, prev_los, beta_code, beta0, beta_len, need, pairs):
+    """One ``LinkLayer`` update in one call: ``_update``'s tests and per-pair arithmetic in
+    its order, and the reported state (the caller has found that some robot moved since
+    ``last_p``, the positions of the last update if ``has_last``).
+
+    ``stage`` 0 runs every test; 1 (after a rebuild) skips the rebuild test; 2 (after a
+    refresh of the candidates) also the refresh test. ``need`` and ``pairs`` are work arrays
+    of the caller, ``(V,)`` bool and ``(V, 2)`` int64 for the ``V`` listed pairs (written,
+    not returned: fewer arrays to hand back to Python). Returns ``(code, n_in, d, in_range,
+    los, rate)`` with ``code``:
+
+    - 1: some robot moved ``sqrt(m2)`` from ``ref`` (rebuild the pair list, then stage 1);
+    - 2: some in-range pair needs its candidates (in ``need``; refresh, then stage 2);
+    - 3: a new state (``d``, ``in_range``, ``los``, ``rate`` of the reported pairs, which
+      are ``pairs[:L]``), on other pairs than ``prev_pairs``;
+    - 4: a new state on the same pairs as ``prev_pairs``;
+    - 5: the same state as ``prev_*`` (no arrays returned).
+
+    ``rate`` is ``beta(d)`` on up links for ``beta_code`` 0 (constant ``beta0``) and 1
+    (``beta0 / (1 + (d / beta_len)^2)``), the operations of ``ConstantBeta`` and
+    ``InverseSquareBeta``; for other codes it is left 0 (the caller evaluates its model).
+    With codes 3-5, ``P`` is copied into ``last_p``.
+    """
+    n = P.shape[0]
+    e_f = np.zeros(0)
+    e_b = np.zeros(0, dtype=np.bool_)
+    if stage == 0 and moved_beyond(P, ref, m2):
+        return 1, 0, e_f, e_b, e_b, e_f
+    d, in_range, nd, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
+    if any_need and stage < 2:
+        need[:] = nd
+        return 2, n_in, e_f, e_b, e_b, e_f
+    # only in-range pairs' line of sight is reported (pairs_blocked also tests the others)
+    blocked = np.zeros(vi.size, dtype=np.bool_)
+    for c in range(cand_row.size):
+        k = cand_row[c]
+        if blocked[k] or not in_range[k]:
+            continue
+        a = vi[k]
+        b = vj[k]
+        if _seg_dist2(P[a, 0], P[a, 1], P[b, 0], P[b, 1], cand_cx[c], cand_cy[c]) <= cand_r2[c]:
+            blocked[k] = True
+    L = out.size
+    dd = np.empty(L)
+    ir = np.empty(L, dtype=np.bool_)
+    los = np.empty(L, dtype=np.bool_)
+    same_pairs = prev_pairs.shape[0] == L
+    same_state = same_pairs and has_last and prev_d.size == L
+    for q in range(L):
+        k = out[q]
+        a = vi[k]
+        b = vj[k]
+        pairs[q, 0] = a
+        pairs[q, 1] = b
+        dd[q] = d[k]
+        ir[q] = in_range[k]
+        los[q] = in_range[k] and not blocked[k]
+        if same_pairs and (prev_pairs[q, 0] != a or prev_pairs[q, 1] != b):
+            same_pairs = False
+            same_state = False
+        if same_state and (prev_d[q] != dd[q] or prev_ir[q] != ir[q] or prev_los[q] != los[q]):
+            same_state = False
+    for k in range(n):
+        last_p[k, 0] = P[k, 0]
+        last_p[k, 1] = P[k, 1]
+    if same_state:
+        return 5, n_in, e_f, e_b, e_b, e_f
+    rate = np.zeros(L)
+    for q in range(L):
+        if ir[q] and los[q]:
+            if beta_code == 0:
+                rate[q] = beta0
+            elif beta_code == 1:
+                u = dd[q] / beta_len
+                rate[q] = beta0 / (1.0 + u * u)
+    return 4 if same_pairs else 3, n_in, dd, ir, los, rate
+
+
+@_njit
+def rebuild_pairs(P, r, old_codes, old_has, old_anc, cand_row, cand_tree, tcx, tcy, r2):
+    """``LinkLayer._rebuild``: the pairs ``i < j`` with ``hypot(p_j - p_i) <= r`` (the same
+    distance as ``_candidate_pairs``), sorted, found with a grid of the robots (cells of
+    side a hair above ``r``: a pair within ``r`` lies in neighbouring cells) instead of a
+    kd-tree, and the caches of the pairs that stay listed carried over in their order.
+
+    Returns ``(vi, vj, codes, has, anc, cand_row, cand_tree, cand_cx, cand_cy, cand_r2)``.
+    """
+    n = P.shape[0]
+    # the grid: cells of about r, at most ~4 n of them (robots spread far apart)
+    x0 = np.inf
+    y0 = np.inf
+    x1 = -np.inf
+    y1 = -np.inf
+    for i in range(n):
+        x0 = min(x0, P[i, 0])
+        y0 = min(y0, P[i, 1])
+        x1 = max(x1, P[i, 0])
+        y1 = max(y1, P[i, 1])
+    cell = r * (1.0 + 1e-9) + 1e-12
+    if n:
+        cell = max(cell, max(x1 - x0, y1 - y0) / (2.0 * math.sqrt(n) + 1.0))
+    nx = int((x1 - x0) // cell) + 1 if n else 1
+    ny = int((y1 - y0) // cell) + 1 if n else 1
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    ptr = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(n):
+        cx[i] = _cell_index(P[i, 0], x0, cell, nx)
+        cy[i] = _cell_index(P[i, 1], y0, cell, ny)
+        ptr[cy[i] * nx + cx[i] + 1] += 1
+    for c in range(nx * ny):
+        ptr[c + 1] += ptr[c]
+    fill = ptr[:-1].copy()
+    members = np.empty(n, dtype=np.int64)
+    for i in range(n):  # robots in index order within a cell
+        c = cy[i] * nx + cx[i]
+        members[fill[c]] = i
+        fill[c] += 1
+    cap = 4 * n + 16
+    vi = np.empty(cap, dtype=np.int64)
+    vj = np.empty(cap, dtype=np.int64)
+    V = 0
+    for i in range(n):
+        start = V
+        for gy in range(max(cy[i] - 1, 0), min(cy[i] + 1, ny - 1) + 1):
+            for gx in range(max(cx[i] - 1, 0), min(cx[i] + 1, nx - 1) + 1):
+                c = gy * nx + gx
+                for s in range(ptr[c], ptr[c + 1]):
+                    j = members[s]
+                    if j <= i or math.hypot(P[j, 0] - P[i, 0], P[j, 1] - P[i, 1]) > r:
+                        continue
+                    if V == cap:  # grow the buffers
+                        cap *= 2
+                        vi2 = np.empty(cap, dtype=np.int64)
+                        vj2 = np.empty(cap, dtype=np.int64)
+                        vi2[:V] = vi[:V]
+                        vj2[:V] = vj[:V]
+                        vi = vi2
+                        vj = vj2
+                    q = V  # insertion in ascending j
+                    while q > start and vj[q - 1] > j:
+                        vj[q] = vj[q - 1]
+                        q -= 1
+                    vj[q] = j
+                    vi[V] = i
+                    V += 1
+    vi = vi[:V].copy()
+    vj = vj[:V].copy()
+    codes = vi * n + vj
+    # carry the caches of pairs listed before (both code lists are sorted)
+    K = old_codes.size
+    has = np.zeros(V, dtype=np.bool_)
+    anc = np.zeros((V, 4))
+    old_to_new = np.full(K, -1, dtype=np.int64)
+    o = 0
+    for k in range(V):
+        while o < K and old_codes[o] < codes[k]:
+            o += 1
+        if o < K and old_codes[o] == codes[k]:
+            has[k] = old_has[o]
+            for t in range(4):
+                anc[k, t] = old_anc[o, t]
+            old_to_new[o] = k
+    C = 0
+    for c in range(cand_row.size):
+        if old_to_new[cand_row[c]] >= 0:
+            C += 1
+    rows = np.empty(C, dtype=np.int64)
+    trees = np.empty(C, dtype=np.int64)
+    ccx = np.empty(C)
+    ccy = np.empty(C)
+    cr2 = np.empty(C)
+    p = 0
+    for c in range(cand_row.size):
+        k = old_to_new[cand_row[c]]
+        if k >= 0:
+            t = cand_tree[c]
+            rows[p] = k
+            trees[p] = t
+            ccx[p] = tcx[t]
+            ccy[p] = tcy[t]
+            cr2[p] = r2[t]
+            p += 1
+    return vi, vj, codes, has, anc, rows, trees, ccx, ccy, cr2
+
+
+@_njit
+def gather_refresh(P, vi, vj, need, anc, has, cand_row, cand_tree, cell_ptr, cell_tree, x0, y0, cell, nx, ny,
+                   tcx, tcy, radii, r2, reach, rmax):
+    """``LinkLayer``'s refresh of the candidate trees of the pairs ``need``, with a grid of
+    the trees (``cell_ptr``/``cell_tree``: CSR of the trees by cell ``iy * nx + ix`` of side
+    ``cell`` from ``(x0, y0)``) instead of the kd-tree.
+
+    The candidates of a refreshed pair are the trees whose disc grown by ``reach`` meets its
+    segment (``_segment_point_dist2 <= (radius + reach)^2``, the numpy path's test on the
+    same numbers), in ascending tree order; the grid cells searched cover the segment's box
+    grown by ``rmax + reach`` (and a hair), a superset of them, as the kd-tree's ball is.
+    Kept candidates come first, then the new ones by pair; the anchors and ``has`` of the
+    refreshed pairs are set in place.
+
+    Returns ``(cand_row, cand_tree, cand_cx, cand_cy, cand_r2, n_fresh)``.
+    """
+    V = vi.size
+    C = cand_row.size
+    n_keep = 0
+    for c in range(C):
+        if not need[cand_row[c]]:
+            n_keep += 1
+    ext = (rmax + reach) * (1.0 + 1e-9) + 1e-9
+    # first pass: an upper bound on the new candidates (the trees of the searched cells)
+    bound = 0
+    n_fresh = 0
+    for k in range(V):
+        if not need[k]:
+            continue
+        n_fresh += 1
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        ix0, ix1, iy0, iy1 = _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny)
+        for iy in range(iy0, iy1 + 1):
+            bound += cell_ptr[iy * nx + ix1 + 1] - cell_ptr[iy * nx + ix0]
+    rows = np.empty(n_keep + bound, dtype=np.int64)
+    trees = np.empty(n_keep + bound, dtype=np.int64)
+    p = 0
+    for c in range(C):
+        if not need[cand_row[c]]:
+            rows[p] = cand_row[c]
+            trees[p] = cand_tree[c]
+            p += 1
+    for k in range(V):
+        if not need[k]:
+            continue
+        ax = P[vi[k], 0]
+        ay = P[vi[k], 1]
+        bx = P[vj[k], 0]
+        by = P[vj[k], 1]
+        ix0, ix1, iy0, iy1 = _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny)
+        start = p
+        for iy in range(iy0, iy1 + 1):
+            for s in range(cell_ptr[iy * nx + ix0], cell_ptr[iy * nx + ix1 + 1]):
+                t = cell_tree[s]
+                g = radii[t] + reach
+                if _seg_dist2(ax, ay, bx, by, tcx[t], tcy[t]) <= g ** 2:
+                    # insertion in ascending tree order (a few candidates per pair)
+                    q = p
+                    while q > start and trees[q - 1] > t:
+                        trees[q] = trees[q - 1]
+                        q -= 1
+                    trees[q] = t
+                    rows[p] = k
+                    p += 1
+        anc[k, 0] = ax
+        anc[k, 1] = ay
+        anc[k, 2] = bx
+        anc[k, 3] = by
+        has[k] = True
+    rows = rows[:p].copy()
+    trees = trees[:p].copy()
+    cx = np.empty(p)
+    cy = np.empty(p)
+    cr2 = np.empty(p)
+    for c in range(p):
+        t = trees[c]
+        cx[c] = tcx[t]
+        cy[c] = tcy[t]
+        cr2[c] = r2[t]
+    return rows, trees, cx, cy, cr2, n_fresh
+
+
+@_njit
+def _cells(ax, ay, bx, by, ext, x0, y0, cell, nx, ny):
+    """Grid cells ``ix0..ix1``, ``iy0..iy1`` (clipped) of the box of ``[a, b]`` grown by ``ext``."""
+    lox = (ax if ax < bx else bx) - ext
+    hix = (ax if ax > bx else bx) + ext
+    loy = (ay if ay < by else by) - ext
+    hiy = (ay if ay > by else by) + ext
+    return (_cell_index(lox, x0, cell, nx), _cell_index(hix, x0, cell, nx),
+            _cell_index(loy, y0, cell, ny), _cell_index(hiy, y0, cell, ny))
+
+
+@_njit
+def _cell_index(v, v0, cell, m):
+    """``clip(floor((v - v0) / cell), 0, m - 1)``: monotone in ``v`` (every operation is)."""
+    f = np.floor((v - v0) / cell)
+    if f < 0.0:
+        return 0
+    if f > m - 1:
+        return m - 1
+    return int(f)
+
+
+@_njit
+def _delays(e, data):
+    """``max(e / data, tiny)``: ``_first_passage``'s edge delays."""
+    tiny = np.finfo(np.float64).tiny
+    delay = np.empty(data.size)
+    for q in range(data.size):
+        v = e[q] / data[q]
+        delay[q] = v if v > tiny else tiny
+    return delay
+
+
+@_njit
+def _fires_from(delay, indptr, rows, limit):
+    """Whether an edge out of one of ``rows`` (CSR arrays by sender) has ``delay <= limit``."""
+    for s in range(rows.size):
+        r = rows[s]
+        for q in range(indptr[r], indptr[r + 1]):
+            if delay[q] <= limit:
+                return True
+    return False
+
+
+@_njit
+def fp_delays(e, data, indptr, src, limit):
+    """``_first_passage``'s delays ``max(e / data, tiny)`` and its quick test: whether some
+    edge out of a source (rows ``src`` of the CSR arrays) fires within ``limit``.
+
+    Returns ``(delay, fires)``.
+    """
+    delay = _delays(e, data)
+    return delay, _fires_from(delay, indptr, src, limit)
+
+
+@_njit
+def _heap_push(hk, hv, size, key, v):
+    """Push ``(key, v)`` on the binary min-heap ``hk``/``hv`` of ``size`` entries."""
+    i = size
+    while i > 0:
+        parent = (i - 1) // 2
+        if hk[parent] <= key:
+            break
+        hk[i] = hk[parent]
+        hv[i] = hv[parent]
+        i = parent
+    hk[i] = key
+    hv[i] = v
+    return size + 1
+
+
+@_njit
+def _heap_pop(hk, hv, size):
+    """Remove the root of the binary min-heap (the caller has read it); the new size."""
+    size -= 1
+    key = hk[size]
+    v = hv[size]
+    i = 0
+    while True:
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and hk[c + 1] < hk[c]:
+            c += 1
+        if key <= hk[c]:
+            break
+        hk[i] = hk[c]
+        hv[i] = hv[c]
+        i = c
+    if size > 0:
+        hk[i] = key
+        hv[i] = v
+    return size
+
+
+@_njit
+def fp_search(indptr, indices, delay, n, src, limit):
+    """``_first_passage``'s search: csgraph's multi-source Dijkstra (``min_only``, ``limit``)
+    on the CSR arrays with weights ``delay``, with a binary heap.
+
+    The sources are settled at 0 first; a node is labelled ``dist[v] + w`` from the node ``v``
+    being settled when that is ``<= limit`` and less than its label (csgraph's rules, the
+    same additions), so the distances are csgraph's, and so is every predecessor unless two
+    relaxations of a node give exactly the same value: then the predecessor depends on the
+    order in which nodes of equal distance leave the heap, which differs between heaps, and
+    ``tie`` is returned True (the caller asks csgraph).
+
+    Returns ``(dist, pred, tie)``: ``inf`` and ``-1`` for nodes not reached within the limit.
+    """
+    dist = np.full(n, np.inf)
+    pred = np.full(n, -1, dtype=np.int64)
+    state = np.zeros(n, dtype=np.int8)  # 0 unlabelled, 1 labelled, 2 settled (sources from the start)
+    cap = delay.size + src.size + 1
+    hk = np.empty(cap)
+    hv = np.empty(cap, dtype=np.int64)
+    size = 0
+    for s in range(src.size):
+        v = src[s]
+        if state[v] != 2:
+            state[v] = 2
+            dist[v] = 0.0
+            size = _heap_push(hk, hv, size, 0.0, v)
+    tie = False
+    while size > 0:
+        key = hk[0]
+        v = hv[0]
+        size = _heap_pop(hk, hv, size)
+        if key > dist[v]:
+            continue  # an older label of v
+        state[v] = 2
+        for q in range(indptr[v], indptr[v + 1]):
+            u = indices[q]
+            if state[u] == 2:
+                continue
+            nxt = key + delay[q]
+            if nxt <= limit:
+                if state[u] == 0 or nxt < dist[u]:
+                    state[u] = 1
+                    dist[u] = nxt
+                    pred[u] = v
+                    size = _heap_push(hk, hv, size, nxt, u)
+                elif nxt == dist[u]:
+                    tie = True
+    return dist, pred, tie
+
+
+@_njit
+def frontier_size(x, pairs, rate):
+    """The number of edges ``channel._transmit`` draws (an up link's direction into an
+    uninformed node), or -1 when no up link joins an informed and an uninformed node
+    (nothing is drawn); ``transmit_edges``'s first loop."""
+    frontier = False
+    E = 0
+    for q in range(rate.size):
+        if rate[q] > 0:
+            xi = x[pairs[q, 0]]
+            xj = x[pairs[q, 1]]
+            if xi != xj:
+                frontier = True
+            if not xi:
+                E += 1
+            if not xj:
+                E += 1
+    return E if frontier else -1
+
+
+@_njit
+def frontier_fires(x, pairs, rate, e, limit):
+    """Whether ``_first_passage`` on the edges of :func:`transmit_edges` with the standard
+    exponentials ``e`` (one per edge, in their order) has an edge out of an informed node
+    that fires within ``limit``: its quick test (:func:`fp_delays`), without handing the
+    edges back (when it is False, as at most physics steps, nothing is reached)."""
+    frontier, snd, rcv, w, indptr = transmit_edges(x, pairs, rate)
+    delay = _delays(e, w)
+    return _fires_from(delay, indptr, np.flatnonzero(x), limit)
+
+
+@_njit
+def ledger_add(realised, rate, pos, hit, h):
+    """The co-simulation's rate ledger over one physics step, in place:
+    ``realised += where(hit, rate[pos], 0) * h`` (the numpy loop's operations)."""
+    for e in range(realised.size):
+        v = rate[pos[e]] if hit[e] else 0.0
+        realised[e] = realised[e] + v * h
+
+
+@_njit
+def points_equal(a, b):
+    """``np.array_equal`` of two 2-D float arrays."""
+    if a.shape[0] != b.shape[0] or a.shape[1] != b.shape[1]:
+        return False
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if a[i, j] != b[i, j]:
+                return False
+    return True
