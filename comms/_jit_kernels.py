@@ -3832,9 +3832,7 @@ def motion_settle(rec, rows, v, vd, prev, budget, vmax, lo, hi, table, inv, nx, 
                     x = x if x <= hi[c] else hi[c]
                     q[a, c] = x
                 moved[a] = q[a, 0] != sub[a, 0] or q[a, 1] != sub[a, 1]
-    # The numpy code writes the corrections into the array it read (``p = raw``), so its
-    # correction ``c = p - raw`` is zero; mirrored as is.
-    p = raw
+    p = raw.copy()
     nm = 0
     for c in range(nc):
         k = check[c]

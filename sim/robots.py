@@ -603,7 +603,7 @@ class RobotTeam:
         """The rest of :meth:`_settle` once the budgets are spent: project the robots
         ``check`` whose budget is used up, the contact update, the step's bookkeeping."""
         moved = np.zeros(self.n, bool)
-        p = raw
+        p = raw.copy()  # raw stays what pymunk gave: the correction p - raw sets the contact's normal
         if check.size:
             q, mv, bad, gmin = self._project_out(raw[check])
             if bad.any():
@@ -615,9 +615,6 @@ class RobotTeam:
             idx = check[mv | bad]
             if idx.size:
                 moved[idx] = True
-                # p is raw (the same array, corrected in place above), so c is zero and the
-                # two updates below leave v and vd as they are; the compiled twin
-                # (motion_settle) repeats this exactly.
                 c = p[idx] - raw[idx]
                 u = c / np.maximum(np.hypot(c[:, 0], c[:, 1]), 1e-300)[:, None]
                 vn = np.minimum((self._v[idx] * u).sum(axis=1), 0.0)

@@ -29,10 +29,10 @@ def _events(seed, steps=500):
 
 
 def test_same_config_and_seed_same_transmissions_bit_for_bit():
-    a, _ = _events(3)
-    b, _ = _events(3)
+    a, _ = _events(3, steps=800)
+    b, _ = _events(3, steps=800)
     assert len(a) > 3 and a == b
-    c, _ = _events(4)
+    c, _ = _events(4, steps=800)
     assert c != a
 
 

@@ -1,8 +1,9 @@
-"""``rhcast compare`` on the sweep machinery gives the numbers of the comparison code it replaced.
+"""``rhcast compare`` on the sweep machinery reproduces its seeded golden numbers.
 
-The golden file ``golden/compare_forest_formation_small.json`` was computed by the previous
-``compare_policies`` (its own process pool, commit 3822c6a) with
-``golden/make_compare_golden.py``: ``forest-formation`` with 6 robots and a 20 s run, seeds
+The golden file ``golden/compare_forest_formation_small.json`` was first computed by the
+comparison code the sweep replaced (``compare_policies``, commit 3822c6a), and is
+regenerated on purpose by ``golden/make_compare_golden.py`` when results change (its
+docstring lists when and why): ``forest-formation`` with 6 robots and a 20 s run, seeds
 0..3, the three policies. The same case as a sweep of ``scenario`` trials over the shipped
 ``compare.toml`` must give the same summary (broadcast times, paired 95 % intervals, coverage,
 pooled rate ratios, status counts, pooled reliability), float for float, and the same per-run
@@ -32,11 +33,7 @@ def _golden_case():
 
 
 @pytest.mark.slow
-def test_compare_on_the_sweep_reproduces_the_golden_numbers(tmp_path, monkeypatch):
-    # the golden numbers were computed with one rmc tangent column per direction; one column
-    # per link pair (control/_program.py, PAIR_COLUMNS) moves the rhc rates by ~1e-8 relative
-    # (same broadcast times and statuses), so the sweep's workers are pinned to the former
-    monkeypatch.setenv("RHCAST_PAIR_COLUMNS", "0")
+def test_compare_on_the_sweep_reproduces_the_golden_numbers(tmp_path):
     case = _golden_case()
     golden = json.loads(case.FILE.read_text())
     spec = compare_spec([case.SCENARIO], seeds=case.SEEDS,

@@ -1,9 +1,12 @@
 """Regenerate the golden output of ``rhcast compare`` pinned by ``tests/tools/test_compare_sweep.py``.
 
 ``compare_forest_formation_small.json`` was first produced at commit 3822c6a by the comparison
-code of that commit (``compare_policies``, its own process pool), and regenerated when the
-link-budget subproblems moved to their interior-point solver (``control/_link_qp.py``) through
-the sweep machinery that ``rhcast compare`` runs on::
+code of that commit (``compare_policies``, its own process pool). It has since been
+regenerated on purpose, through the sweep machinery that ``rhcast compare`` runs on, when
+results changed: the link-budget subproblems moved to their interior-point solver
+(``control/_link_qp.py``), and (2026-12-13) robot-tree contacts became inelastic as
+documented (the velocity into the tree is removed; before, an aliasing bug left it) and the
+Jacobian got one tangent column per link pair::
 
     .venv/bin/python tests/tools/golden/make_compare_golden.py
 
@@ -27,14 +30,8 @@ SEEDS = (0, 1, 2, 3)
 FILE = HERE / "compare_forest_formation_small.json"
 
 if __name__ == "__main__":
-    # regenerated (2026-12-13, the link-budget QP solver of control/_link_qp.py: the rhc
-    # decisions move within the QP's tolerance) through the sweep machinery that replaced
-    # compare_policies, as tests/tools/test_compare_sweep.py runs it (one tangent column per
-    # direction, RHCAST_PAIR_COLUMNS=0)
-    import os
     import tempfile
 
-    os.environ["RHCAST_PAIR_COLUMNS"] = "0"
     from rhcast.tools.compare import compare_groups, compare_spec, compare_summary
     from rhcast.tools.sweep import LocalPool, run_sweep
 
