@@ -1096,6 +1096,23 @@ def _bucket_ptr(keys, m, n):
 
 
 @_njit
+def _link_leads(act, pair):
+    """The active edges that lead their link pair (``e < pair[e]``), in ``act`` order: one
+    variable per pair of a ``link`` budget."""
+    V = 0
+    for t in range(act.size):
+        if act[t] < pair[act[t]]:
+            V += 1
+    lead = np.empty(V, dtype=np.int64)
+    v = 0
+    for t in range(act.size):
+        if act[t] < pair[act[t]]:
+            lead[v] = act[t]
+            v += 1
+    return lead
+
+
+@_njit
 def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight, g, tot):
     """The QP of ``control._qp.solve_qp`` (its variables, rows and classification, in its
     operations and order) as canonical CSC arrays.
@@ -1115,16 +1132,8 @@ def qp_assemble(act, lb, ub, center, radius, link, pair, jac, off, slack_weight,
         hi[e] = ub[e] if ub[e] <= b else b
     var_of = np.full(E, -1, dtype=np.int64)
     if link:
-        V = 0
-        for t in range(act.size):
-            if act[t] < pair[act[t]]:
-                V += 1
-        lead = np.empty(V, dtype=np.int64)
-        v = 0
-        for t in range(act.size):
-            if act[t] < pair[act[t]]:
-                lead[v] = act[t]
-                v += 1
+        lead = _link_leads(act, pair)
+        V = lead.size
         lo_v = np.empty(V)
         hi_v = np.empty(V)
         Jv = np.empty((k, V))
@@ -2936,16 +2945,8 @@ def qp_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, to
     k = jac.shape[0]
     n = mu.size
     # --- reduce_link
-    V = 0
-    for t in range(act.size):
-        if act[t] < pair[act[t]]:
-            V += 1
-    lead = np.empty(V, dtype=np.int64)
-    v = 0
-    for t in range(act.size):
-        if act[t] < pair[act[t]]:
-            lead[v] = act[t]
-            v += 1
+    lead = _link_leads(act, pair)
+    V = lead.size
     lo = np.empty(V)
     hi = np.empty(V)
     Jv = np.empty((k, V))

@@ -409,16 +409,8 @@ class RobotTeam:
             contacts = self._settle_end(p, p0, check, flags)
             still = not (self._v.any() or self._vd.any() or contacts.any() or not np.array_equal(self._p, p0))
         else:
-            for i in idx.tolist():
-                self.bodies[i].position = (float(p[i, 0]), float(p[i, 1]))
-                self.bodies[i].velocity = (float(self._v[i, 0]), float(self._v[i, 1]))
-            self._p = p
-            self._steps += 1
-            if self._steps % self._hist_every == 0:
-                self._hist[self._hist_count % HISTORY_LENGTH] = p
-                self._hist_count += 1
-            self.corrections_total += idx.size
-            self.bumps_total += n_bumped
+            self._sync_bodies(p, idx)
+            self._end_step(p, idx.size, n_bumped)
             contacts = flags
         if still:
             self._rest += 1
@@ -620,17 +612,25 @@ class RobotTeam:
                 vn = np.minimum((self._v[idx] * u).sum(axis=1), 0.0)
                 self._v[idx] -= vn[:, None] * u
                 self._vd[idx] -= np.minimum((self._vd[idx] * u).sum(axis=1), 0.0)[:, None] * u
-                for i in idx.tolist():
-                    self.bodies[i].position = (float(p[i, 0]), float(p[i, 1]))
-                    self.bodies[i].velocity = (float(self._v[i, 0]), float(self._v[i, 1]))
+                self._sync_bodies(p, idx)
+        self._end_step(p, int(moved.sum()), int(bumped.sum()))
+        return moved | bumped
+
+    def _sync_bodies(self, p: np.ndarray, idx: np.ndarray) -> None:
+        """Hand the corrected positions and velocities of robots ``idx`` back to pymunk."""
+        for i in idx.tolist():
+            self.bodies[i].position = (float(p[i, 0]), float(p[i, 1]))
+            self.bodies[i].velocity = (float(self._v[i, 0]), float(self._v[i, 1]))
+
+    def _end_step(self, p: np.ndarray, corrections: int, bumps: int) -> None:
+        """The step's bookkeeping: new positions, step count, track history, counters."""
         self._p = p
         self._steps += 1
         if self._steps % self._hist_every == 0:
             self._hist[self._hist_count % HISTORY_LENGTH] = p
             self._hist_count += 1
-        self.corrections_total += int(moved.sum())
-        self.bumps_total += int(bumped.sum())
-        return moved | bumped
+        self.corrections_total += corrections
+        self.bumps_total += bumps
 
     # --- geometry ------------------------------------------------------------------------
     def _geometry(self, p: np.ndarray) -> tuple[np.ndarray, ...]:
