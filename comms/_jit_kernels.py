@@ -1937,3 +1937,468 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
         F = Fn
         it += 1
     return False, y.copy(), it
+
+
+# --- jacfuse: the rmc Jacobian's set-up and its three passes over the whole horizon, q on edges ---
+
+
+@_njit
+def _jf_unique_inverse(a):
+    """``np.unique(a, return_inverse=True)`` of an integer array (sorted distinct values and
+    the position of every entry among them)."""
+    u = np.unique(a)
+    return u, np.searchsorted(u, a)
+
+
+@_njit
+def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
+    """The arrays of ``closure_sensitivity._Propagator.__init__`` (integer index work and the
+    products ``coef[g] * w[e]``, so the same values as the numpy set-up).
+
+    ``wr, wc, wv``: the stored entries of ``W`` in CSR order; ``er, ec``: the decision edges;
+    ``columns`` (used when ``shared``): their tangent column ids.
+    """
+    m = 0
+    for i in range(n):
+        if not x[i]:
+            m += 1
+    D = 4 * m
+    unin = np.empty(m, dtype=np.int64)
+    loc = np.full(n, -1, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if not x[i]:
+            unin[k] = i
+            loc[i] = k
+            k += 1
+
+    # edges: W's and the decision edges, receivers uninformed, sorted by (receiver, sender)
+    nw = wr.size
+    nd = er.size
+    both = np.empty(nw + nd, dtype=np.int64)
+    for e in range(nw):
+        both[e] = wr[e] * n + wc[e]
+    keys_d = np.empty(nd, dtype=np.int64)
+    for e in range(nd):
+        keys_d[e] = er[e] * n + ec[e]
+        both[nw + e] = keys_d[e]
+    allk = np.unique(both)
+    M = 0
+    for q in range(allk.size):
+        if not x[allk[q] // n]:
+            M += 1
+    keys = np.empty(M, dtype=np.int64)
+    M = 0
+    for q in range(allk.size):
+        if not x[allk[q] // n]:
+            keys[M] = allk[q]
+            M += 1
+    r = np.empty(M, dtype=np.int64)
+    c = np.empty(M, dtype=np.int64)
+    for e in range(M):
+        r[e] = keys[e] // n
+        c[e] = keys[e] % n
+    w = np.zeros(M)
+    for e in range(nw):
+        if not x[wr[e]]:
+            w[np.searchsorted(keys, both[e])] = wv[e]
+
+    if not shared:
+        ud, inv = _jf_unique_inverse(keys_d)
+        K = 0
+        for q in range(ud.size):
+            if not x[ud[q] // n]:
+                K += 1
+        live_pos = np.full(ud.size, -1, dtype=np.int64)
+        dir_edge = np.empty(K, dtype=np.int64)
+        dir_col = np.empty(K, dtype=np.int64)
+        p = 0
+        for q in range(ud.size):
+            if not x[ud[q] // n]:
+                live_pos[q] = p
+                dir_edge[p] = np.searchsorted(keys, ud[q])
+                dir_col[p] = p
+                p += 1
+        out_src = np.empty(nd, dtype=np.int64)
+        for e in range(nd):
+            out_src[e] = live_pos[inv[e]]
+    else:
+        C = 0
+        for e in range(nd):
+            if columns[e] + 1 > C:
+                C = columns[e] + 1
+        Cm = C if C > 1 else 1
+        pk_all = np.empty(nd, dtype=np.int64)
+        for e in range(nd):
+            pk_all[e] = keys_d[e] * Cm + columns[e]
+        pk = np.unique(pk_all)
+        nl = 0
+        for q in range(pk.size):
+            if not x[(pk[q] // Cm) // n]:
+                nl += 1
+        pkey = np.empty(nl, dtype=np.int64)
+        pcol = np.empty(nl, dtype=np.int64)
+        p = 0
+        for q in range(pk.size):
+            if not x[(pk[q] // Cm) // n]:
+                pkey[p] = pk[q] // Cm
+                pcol[p] = pk[q] % Cm
+                p += 1
+        tcols = np.unique(pcol)
+        K = tcols.size
+        out_src = np.full(C, -1, dtype=np.int64)
+        for q in range(K):
+            out_src[tcols[q]] = q
+        dir_edge = np.empty(nl, dtype=np.int64)
+        dir_col = np.empty(nl, dtype=np.int64)
+        for q in range(nl):
+            dir_edge[q] = np.searchsorted(keys, pkey[q])
+            dir_col[q] = np.searchsorted(tcols, pcol[q])
+
+    lr = np.empty(M, dtype=np.int64)
+    UIc = np.empty(M, dtype=np.int64)
+    LIc = np.empty(M, dtype=np.int64)
+    for e in range(M):
+        lr[e] = loc[r[e]]
+        lc = loc[c[e]]
+        UIc[e] = lc if lc >= 0 else D
+        LIc[e] = m + lc if lc >= 0 else D
+    LIr = lr + m
+    UNr = lr + 2 * m
+    LNr = lr + 3 * m
+
+    # the stage Jacobian's fixed pattern: 10 entry groups of one entry per edge
+    key = np.empty(10 * M, dtype=np.int64)
+    for e in range(M):
+        key[e] = lr[e] * (D + 1) + lr[e]
+        key[M + e] = lr[e] * (D + 1) + UNr[e]
+        key[2 * M + e] = lr[e] * (D + 1) + UIc[e]
+        key[3 * M + e] = LIr[e] * (D + 1) + LIr[e]
+        key[4 * M + e] = LIr[e] * (D + 1) + LNr[e]
+        key[5 * M + e] = LIr[e] * (D + 1) + LIc[e]
+        key[6 * M + e] = UNr[e] * (D + 1) + UNr[e]
+        key[7 * M + e] = UNr[e] * (D + 1) + LIc[e]
+        key[8 * M + e] = LNr[e] * (D + 1) + LNr[e]
+        key[9 * M + e] = LNr[e] * (D + 1) + UIc[e]
+    uk, slot = _jf_unique_inverse(key)
+    nnz = uk.size
+    pat_row = np.empty(nnz, dtype=np.int64)
+    pat_col = np.empty(nnz, dtype=np.int64)
+    for s in range(nnz):
+        pat_row[s] = uk[s] // (D + 1)
+        pat_col[s] = uk[s] % (D + 1)
+    wcoef = np.empty((10, M))
+    for g in range(10):
+        for e in range(M):
+            wcoef[g, e] = coef[g] * w[e]
+
+    full_of_local = np.empty(D, dtype=np.int64)
+    for b in range(4):
+        for q in range(m):
+            full_of_local[b * m + q] = b * n + unin[q]
+    nde = dir_edge.size
+    dir_rows = np.empty(4 * nde, dtype=np.int64)
+    dir_cols = np.empty(4 * nde, dtype=np.int64)
+    for q in range(nde):
+        de = dir_edge[q]
+        dir_rows[q] = lr[de]
+        dir_rows[nde + q] = LIr[de]
+        dir_rows[2 * nde + q] = UNr[de]
+        dir_rows[3 * nde + q] = LNr[de]
+        for b in range(4):
+            dir_cols[b * nde + q] = dir_col[q]
+    flat = np.empty(4 * nde, dtype=np.int64)
+    Kf = K if K > 1 else 1
+    for q in range(4 * nde):
+        flat[q] = dir_rows[q] * Kf + dir_cols[q]
+    repeats = np.unique(flat).size < flat.size
+    return (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col,
+            wcoef, full_of_local, dir_rows, dir_cols, repeats)
+
+
+@_njit
+def _jf_or(a, b):
+    out = np.empty(a.size, dtype=np.bool_)
+    for i in range(a.size):
+        out[i] = a[i] or b[i]
+    return out
+
+
+@_njit
+def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row, pat_col,
+            wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol, p0, p1, p2, p3, p4):
+    """``(q, J)`` of ``closure_sensitivity._Propagator.run`` in one call: the values pass
+    (``stage_record`` per stage), the need pass (``packed_dep``) and the tangent pass
+    (``rk4_tangent_step`` per step) over the whole horizon, then the final clip and
+    ``min(un, 1 - li)``, with the numpy code's operations in its order.
+
+    ``p0 .. p4``: flat work arrays of at least ``(4 m + 1) * K`` elements (the tangent's
+    buffers; kept by the caller between calls).
+    """
+    D = 4 * m
+    hh = dt / steps
+    y = np.empty(4 * n)
+    for i in range(n):
+        v = 1.0 if x[i] else 0.0
+        y[i] = v
+        y[n + i] = v
+        y[2 * n + i] = 1.0 - v
+        y[3 * n + i] = 1.0 - v
+    locn = np.full(n, -1, dtype=np.int64)
+    for k in range(m):
+        locn[unin[k]] = k
+    nw = 0
+    for i in range(nodes.size):
+        if locn[nodes[i]] >= 0:
+            nw += 1
+    want = np.empty(nw, dtype=np.int64)  # positions in nodes
+    kw = np.empty(nw, dtype=np.int64)  # their local node
+    p = 0
+    for i in range(nodes.size):
+        if locn[nodes[i]] >= 0:
+            want[p] = i
+            kw[p] = locn[nodes[i]]
+            p += 1
+    record = K > 0 and nw > 0
+
+    # pass 1: values (recording every stage when a tangent is wanted)
+    recs = []
+    if not record:
+        y = closure_rk4(y, n, r, c, w, hh, steps)
+    else:
+        half = hh / 2
+        sixth = hh / 6
+        f1 = np.empty(4 * n)
+        f2 = np.empty(4 * n)
+        f3 = np.empty(4 * n)
+        f4 = np.empty(4 * n)
+        tmp = np.empty(4 * n)
+        nzS = np.zeros(D + 1, dtype=np.bool_)
+        for _ in range(steps):
+            a = stage_record(y, nzS, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot,
+                             nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f1)
+            for i in range(4 * n):
+                tmp[i] = y[i] + half * f1[i]
+            b = stage_record(tmp, _jf_or(nzS, a[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
+                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f2)
+            for i in range(4 * n):
+                tmp[i] = y[i] + half * f2[i]
+            g = stage_record(tmp, _jf_or(nzS, b[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
+                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f3)
+            for i in range(4 * n):
+                tmp[i] = y[i] + hh * f3[i]
+            d = stage_record(tmp, _jf_or(nzS, g[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
+                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f4)
+            for i in range(4 * n):
+                y[i] = y[i] + sixth * (f1[i] + 2.0 * f2[i] + 2.0 * f3[i] + f4[i])
+            for i in range(D + 1):
+                nzS[i] = nzS[i] or a[5][i] or b[5][i] or g[5][i] or d[5][i]
+            recs.append((a[0], a[1], a[2], a[3], a[4]))
+            recs.append((b[0], b[1], b[2], b[3], b[4]))
+            recs.append((g[0], g[1], g[2], g[3], g[4]))
+            recs.append((d[0], d[1], d[2], d[3], d[4]))
+
+    q = np.zeros(n)
+    un_f = np.empty(m)
+    oml_f = np.empty(m)
+    for k in range(m):
+        u = unin[k]
+        yu = y[2 * n + u]
+        yl = y[n + u]
+        un_f[k] = 0.0 if yu < 0.0 else (1.0 if yu > 1.0 else yu)
+        oml_f[k] = 1.0 - (0.0 if yl < 0.0 else (1.0 if yl > 1.0 else yl))
+        q[u] = un_f[k] if un_f[k] < oml_f[k] else oml_f[k]  # np.minimum: the second at equality
+    J = np.zeros((nodes.size, out_src.size))
+    if not record:
+        return q, J
+
+    # pass 2: need, backwards
+    keep = np.zeros((steps, D + 1), dtype=np.bool_)
+    N = np.zeros(D + 1, dtype=np.bool_)
+    for k in range(nw):
+        N[2 * m + kw[k]] = True
+        N[m + kw[k]] = True
+    for s in range(steps - 1, -1, -1):
+        r1 = recs[4 * s]
+        r2 = recs[4 * s + 1]
+        r3 = recs[4 * s + 2]
+        r4 = recs[4 * s + 3]
+        in4 = packed_dep(r4[0], r4[1], r4[2], r4[3], N, m)
+        in3 = packed_dep(r3[0], r3[1], r3[2], r3[3], _jf_or(N, in4), m)
+        in2 = packed_dep(r2[0], r2[1], r2[2], r2[3], _jf_or(N, in3), m)
+        in1 = packed_dep(r1[0], r1[1], r1[2], r1[3], _jf_or(N, in2), m)
+        for i in range(D + 1):
+            N[i] = N[i] or in1[i] or in2[i] or in3[i] or in4[i]
+            keep[s, i] = N[i]
+
+    # pass 3: the forward tangent, rows only ever dropping out
+    bufs = [p0, p1, p2, p3, p4]
+    pos = np.empty(D + 1, dtype=np.int32)
+    pos_prev = np.empty(D + 1, dtype=np.int32)
+    S = p0[:K].reshape(1, K)
+    R = 0
+    for s in range(steps):
+        dummy = 0
+        for i in range(D):
+            if keep[s, i]:
+                dummy += 1
+        for i in range(D + 1):
+            pos[i] = dummy
+        idx = np.empty(dummy, dtype=np.int64)
+        p = 0
+        for i in range(D):
+            if keep[s, i]:
+                pos[i] = p
+                idx[p] = i
+                p += 1
+        nd = 0
+        for q_ in range(dir_rows.size):
+            if pos[dir_rows[q_]] != dummy:
+                nd += 1
+        dsel = np.empty(nd, dtype=np.int64)
+        flat = np.empty(nd, dtype=np.int64)
+        p = 0
+        for q_ in range(dir_rows.size):
+            pd = pos[dir_rows[q_]]
+            if pd != dummy:
+                dsel[p] = q_
+                flat[p] = np.int64(pd) * K + dir_cols[q_]
+                p += 1
+        size = (dummy + 1) * K
+        if s == 0:
+            S = bufs[0][:size].reshape(dummy + 1, K)
+            S[:, :] = 0.0
+        elif dummy + 1 != R:
+            S_new = bufs[1][:size].reshape(dummy + 1, K)
+            for i in range(dummy):
+                src = pos_prev[idx[i]]
+                for j in range(K):
+                    S_new[i, j] = S[src, j]
+            src = pos_prev[D]
+            for j in range(K):
+                S_new[dummy, j] = S[src, j]
+            t = bufs[0]
+            bufs[0] = bufs[1]
+            bufs[1] = t
+            S = S_new
+        R = dummy + 1
+        S_alt = bufs[1][:size].reshape(dummy + 1, K)
+        buf = bufs[2][:size].reshape(dummy + 1, K)
+        acc = bufs[3][:size].reshape(dummy + 1, K)
+        P = bufs[4][:size].reshape(dummy + 1, K)
+        for i in range(D + 1):
+            pos_prev[i] = pos[i]
+        r1 = recs[4 * s]
+        r2 = recs[4 * s + 1]
+        r3 = recs[4 * s + 2]
+        r4 = recs[4 * s + 3]
+        rk4_tangent_step(r1[0], r1[1], r1[2], r1[3], r1[4], r2[0], r2[1], r2[2], r2[3], r2[4],
+                         r3[0], r3[1], r3[2], r3[3], r3[4], r4[0], r4[1], r4[2], r4[3], r4[4],
+                         S, pos, dsel, flat, hh, acc, buf, P, S_alt, m)
+
+    # the final clip (directional, in place) and min(un, 1 - li), ties by the smaller tangent
+    dummy = R - 1
+    for k in range(D):
+        pr = pos[k]
+        if pr == dummy:
+            continue
+        v = y[full_of_local[k]]
+        if v < -tol or v > 1.0 + tol:
+            for j in range(K):
+                S[pr, j] = 0.0
+        elif abs(v) <= tol:  # rows with a tangent out of [0, 1] get np.maximum(S, 0.0)
+            out = False
+            for j in range(K):
+                if S[pr, j] < 0.0:
+                    out = True
+            if out:
+                for j in range(K):
+                    t = S[pr, j]
+                    S[pr, j] = t if (t > 0.0 or t != t) else 0.0
+        elif abs(v - 1.0) <= tol:  # and np.minimum(S, 0.0)
+            out = False
+            for j in range(K):
+                if S[pr, j] > 0.0:
+                    out = True
+            if out:
+                for j in range(K):
+                    t = S[pr, j]
+                    S[pr, j] = t if (t < 0.0 or t != t) else 0.0
+    for i in range(nw):
+        k = kw[i]
+        pu = pos[2 * m + k]
+        pl = pos[m + k]
+        diff = oml_f[k] - un_f[k]
+        for e in range(out_src.size):
+            j = out_src[e]
+            if j < 0:
+                continue
+            tun = S[pu, j]
+            tli = S[pl, j] * -1.0
+            if diff < -tol:
+                t = tli
+            elif abs(diff) <= tol:
+                t = tun if (tun < tli or tun != tun) else tli  # np.minimum
+            else:
+                t = tun
+            J[want[i], e] = t
+    return q, J
+
+
+@_njit
+def rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps):
+    """``closure_sensitivity.q_upper_on_edges`` in one call: the edges of non-zero rate into
+    uninformed nodes, the default step count from their receivers' total rates (summed as
+    ``np.add.reduceat`` sums a segment: its first value plus numpy's pairwise sum of the
+    rest), the RK4 steps of ``closure_rk4`` and ``min(un, 1 - li)`` of the clipped state."""
+    q = np.zeros(n)
+    all_in = True
+    for i in range(n):
+        if not x[i]:
+            all_in = False
+            q[i] = 1.0
+    if dt == 0.0 or all_in:
+        return q
+    M = 0
+    for e in range(rows.size):
+        if w[e] != 0.0 and not x[rows[e]]:
+            M += 1
+    r = np.empty(M, dtype=np.int64)
+    c = np.empty(M, dtype=np.int64)
+    wk = np.empty(M)
+    p = 0
+    for e in range(rows.size):
+        if w[e] != 0.0 and not x[rows[e]]:
+            r[p] = rows[e]
+            c[p] = cols[e]
+            wk[p] = w[e]
+            p += 1
+    lam = 0.0
+    lo = 0
+    while lo < M:
+        hi = lo + 1
+        while hi < M and r[hi] == r[lo]:
+            hi += 1
+        tot = wk[lo] + _pairwise_sum(wk, lo + 1, hi - lo - 1) if hi - lo > 1 else wk[lo]
+        if tot > lam:
+            lam = tot
+        lo = hi
+    steps = int(math.ceil(dt * lam / rate_step - 1e-12))
+    if steps < min_steps:
+        steps = min_steps
+    y = np.empty(4 * n)
+    for i in range(n):
+        v = 1.0 if x[i] else 0.0
+        y[i] = v
+        y[n + i] = v
+        y[2 * n + i] = 1.0 - v
+        y[3 * n + i] = 1.0 - v
+    y = closure_rk4(y, n, r, c, wk, dt / steps, steps)
+    for i in range(n):
+        if not x[i]:
+            yu = y[2 * n + i]
+            yl = y[n + i]
+            un = 0.0 if yu < 0.0 else (1.0 if yu > 1.0 else yu)
+            oml = 1.0 - (0.0 if yl < 0.0 else (1.0 if yl > 1.0 else yl))
+            q[i] = un if un < oml else oml
+    return q

@@ -213,25 +213,60 @@ def q_upper_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray, 
                      dt: float) -> np.ndarray | None:
     """``q`` of :func:`q_upper_jacobian` (no Jacobian, default step) from an edge list, or None.
 
-    For callers that hold the rates as edges (the controller): ``rows``/``cols`` sorted by
-    ``(row, col)`` without repeats or self-loops, ``w >= 0``, ``x`` boolean, ``dt >= 0``, all
-    trusted (not validated). The result equals ``q_upper_jacobian(W, x, dt, [], [])[0]`` for
-    the matrix ``W`` of these edges bit for bit: the same edges (non-zero rates into
-    uninformed nodes, in CSR order), the same row sums for the step count (as scipy's
-    ``csr_matrix.sum(axis=1)`` forms them) and the same compiled RK4. ``None`` when the
-    compiled kernels are off or unavailable (use :func:`q_upper_jacobian`).
+    For callers that hold the rates as edges (the controller): ``rows``/``cols`` int64, sorted
+    by ``(row, col)`` without repeats or self-loops, ``w >= 0`` float64, ``x`` boolean,
+    ``dt >= 0``, all trusted (not validated). The result equals
+    ``q_upper_jacobian(W, x, dt, [], [])[0]`` for the matrix ``W`` of these edges bit for bit:
+    the same edges (non-zero rates into uninformed nodes, in CSR order), the same row sums for
+    the step count (as scipy's ``csr_matrix.sum(axis=1)`` forms them: ``np.add.reduceat``) and
+    the same RK4, all in one compiled call (``rmc_q_edges``). ``None`` when the compiled
+    kernels are off or unavailable (use :func:`q_upper_jacobian`).
     """
+    kern = _jit.kernel("rmc_q_edges")
+    if kern is None:
+        return None
+    return kern(n, rows, cols, w, x, float(dt), DEFAULT_RATE_STEP, MIN_STEPS)
+
+
+def q_upper_jacobian_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray, x: np.ndarray,
+                              dt: float, er: np.ndarray, ec: np.ndarray, *, nodes: np.ndarray | None = None,
+                              columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(q, J)`` of :func:`q_upper_jacobian` (default step) from an edge list, bit for bit.
+
+    For callers that hold the rates as edges (the controller's Jacobian at every decision):
+    no dense ``W``, no scipy matrix, no validation. ``rows``/``cols``/``w`` as in
+    :func:`q_upper_on_edges` (int64 sorted by ``(row, col)``, float64 rates >= 0); ``er``/``ec``
+    int64 decision edges (receiver, sender) without self-loops; ``nodes`` int64 node indices
+    or None; ``columns`` non-negative int64 column ids (one per decision edge) or None;
+    ``x`` boolean with at least one True, ``dt >= 0``. Equals
+    ``q_upper_jacobian(W, x, dt, er, ec, nodes=nodes, columns=columns)`` for the matrix ``W``
+    of these edges: the same stored entries (the non-zero rates, in CSR order), the same step
+    count (the row sums of :func:`q_upper_on_edges`) and the same passes.
+    """
+    ncols = er.size if columns is None else (int(columns.max()) + 1 if columns.size else 0)
+    nrows = n if nodes is None else nodes.size
     if dt == 0.0 or x.all():
-        return np.where(x, 0.0, 1.0)
-    keep = (w != 0.0) & ~x[rows]
-    r, c, wk = rows[keep], cols[keep], w[keep]
+        return np.where(x, 0.0, 1.0), np.zeros((nrows, ncols))
+    stored = w != 0.0
+    wr, wc, wv = rows[stored], cols[stored], w[stored]
+    if er.size == 0 or nrows == 0:
+        q = q_upper_on_edges(n, wr, wc, wv, x, dt)
+        if q is not None:
+            return q, np.zeros((nrows, ncols))
+    into = ~x[wr]
+    steps = _edge_steps(wr[into], wv[into], float(dt))
+    return _Propagator.on_edges(n, wr, wc, wv, x, er, ec, columns).run(dt, steps, nodes)
+
+
+def _edge_steps(r: np.ndarray, w: np.ndarray, dt: float) -> int:
+    """:func:`default_steps` from the edges into uninformed nodes (receivers ``r`` sorted, rates
+    ``w``): their receivers' totals as ``np.add.reduceat`` (scipy's row sums) forms them."""
     if r.size:
         starts = np.flatnonzero(np.concatenate(([True], r[1:] != r[:-1])))
-        lam = float(np.add.reduceat(wk, starts).max())
+        lam = float(np.add.reduceat(w, starts).max())
     else:
         lam = 0.0
-    steps = max(MIN_STEPS, int(math.ceil(dt * lam / DEFAULT_RATE_STEP - 1e-12)))
-    return _compiled_q(n, r, c, wk, x, dt, steps)
+    return max(MIN_STEPS, int(math.ceil(dt * lam / DEFAULT_RATE_STEP - 1e-12)))
 
 
 # --------------------------------------------------------------------------------------
@@ -338,6 +373,92 @@ class _PackedStage(NamedTuple):
     any_nz: bool
 
 
+_NO_COLUMNS = np.zeros(0, dtype=np.int64)
+
+
+def _setup_arrays(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, er: np.ndarray,
+                  ec: np.ndarray, columns: np.ndarray | None) -> tuple:
+    """The index arrays of :class:`_Propagator` (numpy; the compiled ``rmc_setup`` is its twin).
+
+    Returns ``(unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz,
+    pat_row, pat_col, wcoef, full_of_local, dir_rows, dir_cols, dir_repeats)``.
+    """
+    unin = np.flatnonzero(~x)
+    m = unin.size
+    D = 4 * m
+    loc = np.full(n, -1, dtype=np.int64)
+    loc[unin] = np.arange(m)
+
+    # Edge set: positive rates of W and the decision edges, receivers uninformed only (a
+    # term into an informed node is exactly 0). Sorted by (receiver, sender) like the CSR
+    # order Closure uses, so the right-hand side sums in the same order.
+    keys_w = wr * n + wc
+    keys_d = er * n + ec
+    keys = np.union1d(keys_w, keys_d)
+    keys = keys[~x[keys // n]]
+    r = keys // n
+    c = keys % n
+    w = np.zeros(keys.size)
+    kw = ~x[wr]
+    w[np.searchsorted(keys, keys_w[kw])] = wv[kw]
+
+    if columns is None:
+        # Decision columns: unique decision edges into uninformed nodes.
+        ud, inv = np.unique(keys_d, return_inverse=True)
+        live = ~x[ud // n]
+        live_cols = np.flatnonzero(live)  # columns of ud that get a tangent
+        K = live_cols.size
+        # Output column e is tangent column out_src[e] (-1: edge into an informed node,
+        # derivative 0).
+        live_pos = np.full(ud.size, -1, dtype=np.int64)
+        live_pos[live_cols] = np.arange(K)
+        out_src = live_pos[inv.reshape(-1)]
+        # one direct entry per tangent column: its edge
+        dir_edge = np.searchsorted(keys, ud[live])
+        dir_col = np.arange(K)
+    else:
+        # Shared columns: the tangent of column k is seeded with the sum of e_(r, c) over
+        # the distinct rates W[r, c] listed with column k (a rate listed twice in one
+        # column counts once), so a column has one direct entry per such rate.
+        C = int(columns.max()) + 1 if columns.size else 0
+        pk = np.unique(keys_d * max(C, 1) + columns)
+        pkey, pcol = pk // max(C, 1), pk % max(C, 1)
+        live = ~x[pkey // n]
+        pkey, pcol = pkey[live], pcol[live]
+        tcols = np.unique(pcol)  # column ids with a live entry get a tangent
+        K = tcols.size
+        out_src = np.full(C, -1, dtype=np.int64)
+        out_src[tcols] = np.arange(K)
+        dir_edge = np.searchsorted(keys, pkey)
+        dir_col = np.searchsorted(tcols, pcol)
+
+    lr = loc[r]
+    lc = loc[c]
+    cin = lc >= 0
+    UIr, LIr, UNr, LNr = lr, m + lr, 2 * m + lr, 3 * m + lr
+    UIc = np.where(cin, lc, D)
+    LIc = np.where(cin, m + lc, D)
+
+    # Fixed sparsity pattern of the stage Jacobian (linear part): 10 entry groups.
+    grp_rows = [UIr, UIr, UIr, LIr, LIr, LIr, UNr, UNr, LNr, LNr]
+    grp_cols = [UIr, UNr, UIc, LIr, LNr, LIc, UNr, LIc, LNr, UIc]
+    key = np.concatenate(grp_rows) * (D + 1) + np.concatenate(grp_cols)
+    uk, slot = np.unique(key, return_inverse=True)
+    wcoef = _COEF[:, None] * w[None, :]  # (10, M)
+
+    # Local tangent row -> index into the full stacked state [ui, li, un, ln].
+    full_of_local = (np.arange(4)[:, None] * n + unin[None, :]).ravel()
+    # Direct-part entries: the receiver's ui, li, un, ln rows of every column.
+    de = dir_edge
+    dir_rows = np.concatenate([UIr[de], LIr[de], UNr[de], LNr[de]])
+    dir_cols = np.tile(dir_col, 4)
+    # two edges of one column into the same receiver put two direct entries on one slot
+    flat = dir_rows.astype(np.int64) * max(K, 1) + dir_cols
+    dir_repeats = np.unique(flat).size < flat.size
+    return (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot.reshape(-1), uk.size,
+            uk // (D + 1), uk % (D + 1), wcoef, full_of_local, dir_rows, dir_cols, dir_repeats)
+
+
 class _Propagator:
     """State and tangent of the RK4 map for one rate matrix, informed set and decision set.
 
@@ -356,95 +477,35 @@ class _Propagator:
 
     def __init__(self, Ws: sp.csr_matrix, x: np.ndarray, er: np.ndarray, ec: np.ndarray,
                  columns: np.ndarray | None = None):
-        n = Ws.shape[0]
+        coo = Ws.tocoo()
+        self._build(Ws.shape[0], coo.row, coo.col, coo.data, x, er, ec, columns)
+
+    @classmethod
+    def on_edges(cls, n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, er: np.ndarray,
+                 ec: np.ndarray, columns: np.ndarray | None = None) -> "_Propagator":
+        """The propagator of the matrix whose stored entries are ``wv`` at ``(wr, wc)`` (CSR order)."""
+        self = cls.__new__(cls)
+        self._build(n, wr, wc, wv, x, er, ec, columns)
+        return self
+
+    def _build(self, n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, er: np.ndarray,
+               ec: np.ndarray, columns: np.ndarray | None) -> None:
         self.n = n
         self.x = x
-        unin = np.flatnonzero(~x)
-        self.unin = unin
-        m = unin.size
-        self.m = m
-        D = 4 * m
-        self.D = D
-        loc = np.full(n, -1, dtype=np.int64)
-        loc[unin] = np.arange(m)
-
-        # Edge set: positive rates of W and the decision edges, receivers uninformed only (a
-        # term into an informed node is exactly 0). Sorted by (receiver, sender) like the CSR
-        # order Closure uses, so the right-hand side sums in the same order.
-        coo = Ws.tocoo()
-        keys_w = coo.row.astype(np.int64) * n + coo.col
-        keys_d = er * n + ec
-        keys = np.union1d(keys_w, keys_d)
-        keys = keys[~x[keys // n]]
-        self.r = keys // n
-        self.c = keys % n
-        w = np.zeros(keys.size)
-        kw = ~x[coo.row]
-        w[np.searchsorted(keys, keys_w[kw])] = coo.data[kw]
-        self.w = w
-        self.M = keys.size
-
-        if columns is None:
-            # Decision columns: unique decision edges into uninformed nodes.
-            ud, inv = np.unique(keys_d, return_inverse=True)
-            live = ~x[ud // n]
-            live_cols = np.flatnonzero(live)  # columns of ud that get a tangent
-            K = live_cols.size
-            # Output column e is tangent column out_src[e] (-1: edge into an informed node,
-            # derivative 0).
-            live_pos = np.full(ud.size, -1, dtype=np.int64)
-            live_pos[live_cols] = np.arange(K)
-            self.out_src = live_pos[inv.reshape(-1)]
-            # one direct entry per tangent column: its edge
-            self.dir_edge = np.searchsorted(keys, ud[live])
-            dir_col = np.arange(K)
+        wr = np.asarray(wr, dtype=np.int64)
+        wc = np.asarray(wc, dtype=np.int64)
+        kern = _jit.kernel("rmc_setup")
+        if kern is not None:  # the same integer work and products, compiled
+            out = kern(n, wr, wc, np.asarray(wv, dtype=np.float64), x, er, ec,
+                       _NO_COLUMNS if columns is None else columns, columns is not None, _COEF)
         else:
-            # Shared columns: the tangent of column k is seeded with the sum of e_(r, c) over
-            # the distinct rates W[r, c] listed with column k (a rate listed twice in one
-            # column counts once), so a column has one direct entry per such rate.
-            C = int(columns.max()) + 1 if columns.size else 0
-            pk = np.unique(keys_d * max(C, 1) + columns)
-            pkey, pcol = pk // max(C, 1), pk % max(C, 1)
-            live = ~x[pkey // n]
-            pkey, pcol = pkey[live], pcol[live]
-            tcols = np.unique(pcol)  # column ids with a live entry get a tangent
-            K = tcols.size
-            self.out_src = np.full(C, -1, dtype=np.int64)
-            self.out_src[tcols] = np.arange(K)
-            self.dir_edge = np.searchsorted(keys, pkey)
-            dir_col = np.searchsorted(tcols, pcol)
-        self.K = K
-
-        lr = loc[self.r]
-        self.lr = lr
-        lc = loc[self.c]
-        cin = lc >= 0
-        self.UIr, self.LIr, self.UNr, self.LNr = lr, m + lr, 2 * m + lr, 3 * m + lr
-        self.UIc = np.where(cin, lc, D)
-        self.LIc = np.where(cin, m + lc, D)
-
-        # Fixed sparsity pattern of the stage Jacobian (linear part): 10 entry groups.
-        grp_rows = [self.UIr, self.UIr, self.UIr, self.LIr, self.LIr, self.LIr, self.UNr, self.UNr,
-                    self.LNr, self.LNr]
-        grp_cols = [self.UIr, self.UNr, self.UIc, self.LIr, self.LNr, self.LIc, self.UNr, self.LIc,
-                    self.LNr, self.UIc]
-        key = np.concatenate(grp_rows) * (D + 1) + np.concatenate(grp_cols)
-        uk, slot = np.unique(key, return_inverse=True)
-        self.slot = slot.reshape(-1)
-        self.nnz = uk.size
-        self.pat_row = uk // (D + 1)
-        self.pat_col = uk % (D + 1)
-        self.wcoef = _COEF[:, None] * w[None, :]  # (10, M)
-
-        # Local tangent row -> index into the full stacked state [ui, li, un, ln].
-        self.full_of_local = (np.arange(4)[:, None] * n + unin[None, :]).ravel()
-        # Direct-part entries: the receiver's ui, li, un, ln rows of every column.
-        de = self.dir_edge
-        self.dir_rows = np.concatenate([self.UIr[de], self.LIr[de], self.UNr[de], self.LNr[de]])
-        self.dir_cols = np.tile(dir_col, 4)
-        # two edges of one column into the same receiver put two direct entries on one slot
-        flat = self.dir_rows.astype(np.int64) * max(K, 1) + self.dir_cols
-        self.dir_repeats = np.unique(flat).size < flat.size
+            out = _setup_arrays(n, wr, wc, wv, x, er, ec, columns)
+        (self.unin, self.m, self.r, self.c, self.w, self.K, self.out_src, self.dir_edge, self.lr, self.LIr,
+         self.UNr, self.LNr, self.UIc, self.LIc, self.slot, self.nnz, self.pat_row, self.pat_col, self.wcoef,
+         self.full_of_local, self.dir_rows, self.dir_cols, self.dir_repeats) = out
+        self.UIr = self.lr
+        self.D = 4 * self.m
+        self.M = self.r.size
 
     # ----------------------------------------------------------------------------------
 
@@ -452,6 +513,14 @@ class _Propagator:
             ) -> tuple[np.ndarray, np.ndarray]:
         """``q`` for every node and ``J`` for the rows ``out_nodes`` (all nodes if None)."""
         n, m, D = self.n, self.m, self.D
+        kern = _jit.kernel("rmc_run")
+        if kern is not None:  # the three passes below in one compiled call (the same numbers)
+            nodes = np.arange(n) if out_nodes is None else out_nodes
+            pool = _workspace(5, (D + 1) * max(self.K, 1))
+            return kern(n, m, self.r, self.c, self.w, self.lr, self.UIr, self.LIr, self.UNr, self.LNr, self.UIc,
+                        self.LIc, self.unin, self.full_of_local, self.slot, self.nnz, self.pat_row, self.pat_col,
+                        self.wcoef, self.dir_edge, self.dir_rows, self.dir_cols, self.K, self.out_src, self.x,
+                        nodes, float(dt), int(steps), TIE_TOL, *pool)
         record = self.K > 0
         stages, y = self._values(dt, steps, record)
         yc = np.clip(y, 0.0, 1.0)

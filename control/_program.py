@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
-from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_on_edges
+from rhcast.comms.closure_sensitivity import q_upper_jacobian_on_edges, q_upper_on_edges
 from rhcast.control._qp import solve_qp
 from rhcast.control.budget import Budget
 from rhcast.control.predictors import PREDICTORS, onehop_q, predict_q
@@ -173,7 +173,9 @@ class _Base:
         On a capped budget the predictor only sees the edges that may carry a rate; the
         Jacobian columns of the others are 0 (their rates are pinned to 0).
         """
-        if not jacobian and self.predictor == "rmc":
+        if self.predictor == "rmc":
+            if jacobian:
+                return self._rmc_jacobian(bud, omega, x)
             # straight from the edge list (the same q as through W, bit for bit)
             q = q_upper_on_edges(self.n, bud.rows, bud.cols, omega, x, self.dt)
             if q is not None:
@@ -183,27 +185,49 @@ class _Base:
             return onehop_q(W, x, self.dt), None
         if not jacobian:
             return predict_q(self.predictor, W, x, self.dt), None
-        # only edges whose sender can be informed within the horizon (along positive rates)
-        # and whose receiver is uninformed have a nonzero column, and only their receivers
-        # and the nodes downstream of them along positive rates a nonzero row: the rest of
-        # the Jacobian is exactly 0 and is not computed
+        cols, rows = self._live(bud, omega, x)
+        if cols.size == bud.n_edges and rows.size == self.n - int(x.sum()):
+            return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
+        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows)
+        J = np.zeros((self.n, bud.n_edges))
+        J[np.ix_(rows, cols)] = Ja
+        return q, J
+
+    def _live(self, bud: Budget, omega: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The edges with a nonzero Jacobian column and the nodes with a nonzero row.
+
+        Only edges whose sender can be informed within the horizon (along positive rates)
+        and whose receiver is uninformed have a nonzero column, and only their receivers and
+        the nodes downstream of them along positive rates a nonzero row: the rest of the
+        Jacobian is exactly 0 and is not computed.
+        """
         reach = _reached(x, bud.rows, bud.cols, omega)
         cols = np.flatnonzero(bud.active & reach[bud.cols] & ~x[bud.rows])
         seed = np.zeros(self.n, dtype=bool)
         seed[bud.rows[cols]] = True
         rows = np.flatnonzero(_reached(seed, bud.rows, bud.cols, omega) & ~x)
+        return cols, rows
+
+    def _rmc_jacobian(self, bud: Budget, omega: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(q, J)`` of the ``rmc`` predictor from the edge list (no rate matrix).
+
+        The Jacobian of :func:`~rhcast.comms.closure_sensitivity.q_upper_jacobian` on the
+        live columns and rows (:meth:`_live`), by its edge-list form (the same numbers).
+        With pair columns the column id of an edge is its pair's first edge: ``J[:, lead]``
+        is the derivative along ``e_lead + e_reverse``, ``J[:, reverse] = 0``, so the QP's
+        pair sum is that derivative.
+        """
+        cols, rows = self._live(bud, omega, x)
+        J = np.zeros((self.n, bud.n_edges))
         if self._pair_columns(bud):
-            # column id = the pair's first edge: J[:, lead] is the derivative along
-            # e_lead + e_reverse, J[:, reverse] = 0, so the QP's pair sum is that derivative
             lead = np.minimum(cols, bud.pair[cols])
-            q, Jp = q_upper_jacobian(W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows, columns=lead)
-            J = np.zeros((self.n, bud.n_edges))
+            q, Jp = q_upper_jacobian_on_edges(self.n, bud.rows, bud.cols, omega, x, self.dt, bud.rows[cols],
+                                              bud.cols[cols], nodes=rows, columns=lead)
             J[rows, : Jp.shape[1]] = Jp
             return q, J
-        if cols.size == bud.n_edges and rows.size == self.n - int(x.sum()):
-            return PREDICTORS[self.predictor](W, x, self.dt, bud.rows, bud.cols)
-        q, Ja = PREDICTORS[self.predictor](W, x, self.dt, bud.rows[cols], bud.cols[cols], nodes=rows)
-        J = np.zeros((self.n, bud.n_edges))
+        # (all rows and columns live: the same passes as without ``nodes``, the same numbers)
+        q, Ja = q_upper_jacobian_on_edges(self.n, bud.rows, bud.cols, omega, x, self.dt, bud.rows[cols],
+                                          bud.cols[cols], nodes=rows)
         J[np.ix_(rows, cols)] = Ja
         return q, J
 
