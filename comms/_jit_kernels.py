@@ -110,276 +110,17 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
 
     Writes ``f(y)`` into ``f`` and returns the arrays of the stage's record and the support
     of its tangent, computed with the numpy code's operations in its order (equal bit for
-    bit; the tests compare both).
+    bit; the tests compare both). The edges are sorted by receiver (as the propagator's
+    are). A stage of :func:`rmc_run` without its work arrays (:func:`_jf_stage`).
     """
-    D = 4 * m
     M = r.size
-    # values: the closure's right-hand side (closure_rhs), keeping the edge terms
-    yc = np.empty(4 * n)
-    _clip_state(y, yc)
-    for i in range(4 * n):
-        f[i] = 0.0
-    omu = np.empty(n)
-    oml = np.empty(n)
-    for i in range(n):
-        omu[i] = 1.0 - yc[i]
-        oml[i] = 1.0 - yc[n + i]
-    a_in = np.empty(M)
-    a3 = np.empty(M)
-    ga = np.empty(M)
-    xb = np.empty(M)
-    gb = np.empty(M)
-    xc = np.empty(M)
-    gc = np.empty(M)
-    d1 = np.empty(M)
-    gd = np.empty(M)
-    for e in range(M):
-        i = r[e]
-        _, _, a_in[e], a3[e], ga[e], _, d1[e], _, xb[e], gb[e], xc[e], gc[e], gd[e] = _edge_terms(yc, n, i, c[e])
-        we = w[e]
-        f[i] += we * ga[e]
-        f[n + i] += we * gb[e]
-        f[2 * n + i] += we * gc[e]
-        f[3 * n + i] += we * gd[e]
-    for i in range(2 * n, 4 * n):
-        f[i] = -f[i]
-
-    # clip status of the local rows (unclipped y), restricted to the input support
-    nz = nz_in.copy()
-    clip_out = np.empty(D, dtype=np.int64)
-    clip_lo = np.empty(D, dtype=np.int64)
-    clip_hi = np.empty(D, dtype=np.int64)
-    no = nl = nh = 0
-    for k in range(D):
-        if not nz_in[k]:
-            continue
-        v = y[full_of_local[k]]
-        if v < -tol or v > 1.0 + tol:
-            clip_out[no] = k
-            no += 1
-        if abs(v) <= tol:
-            clip_lo[nl] = k
-            nl += 1
-        if abs(v - 1.0) <= tol:
-            clip_hi[nh] = k
-            nh += 1
-    for k in range(no):
-        nz[clip_out[k]] = False
-
-    # inner ties per receiver node
-    ta_node = np.empty(m, dtype=np.bool_)
-    tb_node = np.empty(m, dtype=np.bool_)
-    for k in range(m):
-        u = unin[k]
-        ta_node[k] = abs(omu[u] - yc[2 * n + u]) <= tol and (nz[k] or nz[2 * m + k])
-        tb_node[k] = abs(oml[u] - yc[3 * n + u]) <= tol and (nz[m + k] or nz[3 * m + k])
-
-    # branch selections, edge-level ties, and the linear part's masks (10, M) times the rates
-    sel_a2 = np.empty(M, dtype=np.bool_)
-    sel_b2 = np.empty(M, dtype=np.bool_)
-    ia = np.empty(M, dtype=np.int64)
-    ib = np.empty(M, dtype=np.int64)
-    ic = np.empty(M, dtype=np.int64)
-    id_ = np.empty(M, dtype=np.int64)
-    na = nb = ncc = nd = 0
-    mask = np.empty((10, M))
-    for e in range(M):
-        i = r[e]
-        k = lr[e]
-        a1 = omu[i]
-        a2 = yc[2 * n + i]
-        b1 = oml[i]
-        b2 = yc[3 * n + i]
-        s_a2 = (a2 < a1) and not ta_node[k]
-        s_b2 = (b2 > b1) and not tb_node[k]
-        sel_a2[e] = s_a2
-        sel_b2[e] = s_b2
-        s_a3 = a3[e] < a_in[e]
-        act_b = xb[e] > 0.0
-        act_c = xc[e] > 0.0
-        s_d2 = a3[e] < d1[e]
-        nz_ui = nz[k]
-        nz_li = nz[m + k]
-        nz_un = nz[2 * m + k]
-        nz_ln = nz[3 * m + k]
-        a_nz = (nz_un if s_a2 else nz_ui) or (ta_node[k] and nz_un)
-        b_nz = (nz_ln if s_b2 else nz_li) or (tb_node[k] and nz_ln)
-        tie_a = abs(a3[e] - a_in[e]) <= tol and (a_nz or nz[UIc[e]])
-        tie_b = abs(xb[e]) <= tol and (b_nz or nz[LIc[e]])
-        tie_c = abs(xc[e]) <= tol and (nz_un or nz[LIc[e]])
-        tie_d = abs(d1[e] - a3[e]) <= tol and (nz_ln or nz[UIc[e]])
-        if tie_a:
-            ia[na] = e
-            na += 1
-        if tie_b:
-            ib[nb] = e
-            nb += 1
-        if tie_c:
-            ic[ncc] = e
-            ncc += 1
-        if tie_d:
-            id_[nd] = e
-            nd += 1
-        a_not3 = not s_a3
-        mask[0, e] = 0.0 if tie_a else (1.0 if (a_not3 and not s_a2) else 0.0)
-        mask[1, e] = 0.0 if tie_a else (1.0 if (a_not3 and s_a2) else 0.0)
-        mask[2, e] = 0.0 if tie_a else (1.0 if s_a3 else 0.0)
-        mask[3, e] = 0.0 if tie_b else (1.0 if (act_b and not s_b2) else 0.0)
-        mask[4, e] = 0.0 if tie_b else (1.0 if (act_b and s_b2) else 0.0)
-        mask[5, e] = 0.0 if tie_b else (1.0 if act_b else 0.0)
-        mask[6, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
-        mask[7, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
-        mask[8, e] = 0.0 if tie_d else (1.0 if not s_d2 else 0.0)
-        mask[9, e] = 0.0 if tie_d else (1.0 if s_d2 else 0.0)
-    for g in range(10):
-        for e in range(M):
-            mask[g, e] = mask[g, e] * wcoef[g, e]
-    acc = np.zeros(nnz)
-    for g in range(10):
-        for e in range(M):
-            acc[slot[g * M + e]] += mask[g, e]
-    nkeep = 0
-    for s in range(nnz):
-        if acc[s] != 0.0:
-            nkeep += 1
-    krow = np.empty(nkeep, dtype=np.int64)
-    kcol = np.empty(nkeep, dtype=np.int64)
-    data = np.empty(nkeep)
-    p = 0
-    for s in range(nnz):
-        if acc[s] != 0.0:
-            krow[p] = pat_row[s]
-            kcol[p] = pat_col[s]
-            data[p] = acc[s]
-            p += 1
-
-    # node ties and the rate of the edges that use the tied inner value
-    suma = np.zeros(m)
-    sumb = np.zeros(m)
-    for e in range(M):
-        suma[lr[e]] += mask[0, e]
-        sumb[lr[e]] += mask[3, e]
-    nta = 0
-    ntb = 0
-    for k in range(m):
-        if ta_node[k]:
-            nta += 1
-        if tb_node[k]:
-            ntb += 1
-    ta_n = np.empty(nta, dtype=np.int64)
-    ta_w = np.empty(nta)
-    tb_n = np.empty(ntb, dtype=np.int64)
-    tb_w = np.empty(ntb)
-    pa = pb = 0
-    for k in range(m):
-        if ta_node[k]:
-            ta_n[pa] = k
-            ta_w[pa] = -suma[k]
-            pa += 1
-        if tb_node[k]:
-            tb_n[pb] = k
-            tb_w[pb] = -sumb[k]
-            pb += 1
-
-    K = col_edge.size
-    nzK = np.zeros(D + 1, dtype=np.bool_)
-    for p in range(nkeep):
-        if nz[kcol[p]]:
-            nzK[krow[p]] = True
-    for q in range(K):
-        e = col_edge[q]
-        if ga[e] != 0.0:
-            nzK[dir_rows[q]] = True
-        if gb[e] != 0.0:
-            nzK[dir_rows[K + q]] = True
-        if -gc[e] != 0.0:
-            nzK[dir_rows[2 * K + q]] = True
-        if -gd[e] != 0.0:
-            nzK[dir_rows[3 * K + q]] = True
-    for q in range(nta):
-        nzK[ta_n[q]] = True
-    for q in range(ntb):
-        nzK[m + tb_n[q]] = True
-    for q in range(na):
-        nzK[UIr[ia[q]]] = True
-    for q in range(nb):
-        nzK[LIr[ib[q]]] = True
-    for q in range(ncc):
-        nzK[UNr[ic[q]]] = True
-    for q in range(nd):
-        nzK[LNr[id_[q]]] = True
-    nzK[D] = False
-    any_nz = False
-    for k in range(D + 1):
-        if nz[k]:
-            any_nz = True
-            break
-
-    # the packed record: one array per dtype, segments in the order of _offsets
-    counts = np.empty(11, dtype=np.int64)
-    counts[0] = nkeep
-    counts[1] = nta
-    counts[2] = ntb
-    counts[3] = na
-    counts[4] = nb
-    counts[5] = ncc
-    counts[6] = nd
-    counts[7] = no
-    counts[8] = nl
-    counts[9] = nh
-    counts[10] = K
-    io, fo, bo = _offsets(counts)
-    ints = np.empty(io[17], dtype=np.int64)
-    floats = np.empty(fo[8])
-    bools = np.empty(bo[4], dtype=np.bool_)
-    for p in range(nkeep):
-        ints[io[0] + p] = krow[p]
-        ints[io[1] + p] = kcol[p]
-        floats[fo[0] + p] = data[p]
-    for q in range(nta):
-        ints[io[2] + q] = ta_n[q]
-        floats[fo[2] + q] = ta_w[q]
-    for q in range(ntb):
-        ints[io[3] + q] = tb_n[q]
-        floats[fo[3] + q] = tb_w[q]
-    for q in range(na):
-        e = ia[q]
-        ints[io[4] + q] = UIr[e]
-        ints[io[5] + q] = UNr[e]
-        ints[io[6] + q] = UIc[e]
-        floats[fo[4] + q] = w[e]
-        bools[bo[0] + q] = sel_a2[e]
-        bools[bo[1] + q] = ta_node[lr[e]]
-    for q in range(nb):
-        e = ib[q]
-        ints[io[7] + q] = LIr[e]
-        ints[io[8] + q] = LNr[e]
-        ints[io[9] + q] = LIc[e]
-        floats[fo[5] + q] = w[e]
-        bools[bo[2] + q] = sel_b2[e]
-        bools[bo[3] + q] = tb_node[lr[e]]
-    for q in range(ncc):
-        e = ic[q]
-        ints[io[10] + q] = UNr[e]
-        ints[io[11] + q] = LIc[e]
-        floats[fo[6] + q] = w[e]
-    for q in range(nd):
-        e = id_[q]
-        ints[io[12] + q] = LNr[e]
-        ints[io[13] + q] = UIc[e]
-        floats[fo[7] + q] = w[e]
-    for q in range(no):
-        ints[io[14] + q] = clip_out[q]
-    for q in range(nl):
-        ints[io[15] + q] = clip_lo[q]
-    for q in range(nh):
-        ints[io[16] + q] = clip_hi[q]
-    for q in range(K):
-        e = col_edge[q]
-        floats[fo[1] + q] = ga[e]
-        floats[fo[1] + K + q] = gb[e]
-        floats[fo[1] + 2 * K + q] = -gc[e]
-        floats[fo[1] + 3 * K + q] = -gd[e]
+    seg = _jf_segments(lr, m)
+    nzK = np.empty(4 * m + 1, dtype=np.bool_)
+    ints, floats, bools, counts, any_nz = _jf_stage(
+        y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+        pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, np.empty(4 * n), np.empty((7, M)), np.empty(nnz),
+        np.empty((5, m)), np.empty(4 * M + 3 * 4 * m, dtype=np.int64), np.empty(4 * m + 1, dtype=np.bool_),
+        np.empty((2, m), dtype=np.bool_))
     return ints, floats, bools, counts, any_nz, nzK
 
 
@@ -2163,40 +1904,47 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
 
     # pass 1: values (recording every stage when a tangent is wanted)
     recs = []
+    seg = _jf_segments(lr, m)
     if not record:
-        y = closure_rk4(y, n, r, c, w, hh, steps)
+        y = _jf_rk4(y, n, c, w, hh, steps, unin, seg)
     else:
         half = hh / 2
         sixth = hh / 6
-        f1 = np.empty(4 * n)
-        f2 = np.empty(4 * n)
-        f3 = np.empty(4 * n)
-        f4 = np.empty(4 * n)
+        M = r.size
+        fk = np.empty((4, 4 * n))
+        zk = np.empty((4, D + 1), dtype=np.bool_)
+        nz_in = np.empty(D + 1, dtype=np.bool_)
         tmp = np.empty(4 * n)
         nzS = np.zeros(D + 1, dtype=np.bool_)
+        yc = np.empty(4 * n)
+        ev = np.empty((7, M))
+        accs = np.empty(nnz)
+        nodev = np.empty((5, m))
+        ties = np.empty(4 * M + 3 * D, dtype=np.int64)
+        nzw = np.empty(D + 1, dtype=np.bool_)
+        tnode = np.empty((2, m), dtype=np.bool_)
+        coef = (half, half, hh)
         for _ in range(steps):
-            a = stage_record(y, nzS, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot,
-                             nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f1)
+            # stage i's input is y + c_i k_(i-1), its tangent support the step's plus stage i-1's
+            for st in range(4):
+                if st == 0:
+                    src = y
+                    for i in range(D + 1):
+                        nz_in[i] = nzS[i]
+                else:
+                    cst = coef[st - 1]
+                    for i in range(4 * n):
+                        tmp[i] = y[i] + cst * fk[st - 1, i]
+                    src = tmp
+                    for i in range(D + 1):
+                        nz_in[i] = nzS[i] or zk[st - 1, i]
+                recs.append(_jf_stage(src, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
+                                      full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol,
+                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode))
             for i in range(4 * n):
-                tmp[i] = y[i] + half * f1[i]
-            b = stage_record(tmp, _jf_or(nzS, a[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
-                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f2)
-            for i in range(4 * n):
-                tmp[i] = y[i] + half * f2[i]
-            g = stage_record(tmp, _jf_or(nzS, b[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
-                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f3)
-            for i in range(4 * n):
-                tmp[i] = y[i] + hh * f3[i]
-            d = stage_record(tmp, _jf_or(nzS, g[5]), n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
-                             full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol, f4)
-            for i in range(4 * n):
-                y[i] = y[i] + sixth * (f1[i] + 2.0 * f2[i] + 2.0 * f3[i] + f4[i])
+                y[i] = y[i] + sixth * (fk[0, i] + 2.0 * fk[1, i] + 2.0 * fk[2, i] + fk[3, i])
             for i in range(D + 1):
-                nzS[i] = nzS[i] or a[5][i] or b[5][i] or g[5][i] or d[5][i]
-            recs.append((a[0], a[1], a[2], a[3], a[4]))
-            recs.append((b[0], b[1], b[2], b[3], b[4]))
-            recs.append((g[0], g[1], g[2], g[3], g[4]))
-            recs.append((d[0], d[1], d[2], d[3], d[4]))
+                nzS[i] = nzS[i] or zk[0, i] or zk[1, i] or zk[2, i] or zk[3, i]
 
     q = np.zeros(n)
     un_f = np.empty(m)
@@ -2393,7 +2141,21 @@ def rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps):
         y[n + i] = v
         y[2 * n + i] = 1.0 - v
         y[3 * n + i] = 1.0 - v
-    y = closure_rk4(y, n, r, c, wk, dt / steps, steps)
+    # receivers in sorted order: their edge segments
+    nseg = 0
+    for e in range(M):
+        if e == 0 or r[e] != r[e - 1]:
+            nseg += 1
+    node = np.empty(nseg, dtype=np.int64)
+    seg = np.empty(nseg + 1, dtype=np.int64)
+    p = 0
+    for e in range(M):
+        if e == 0 or r[e] != r[e - 1]:
+            node[p] = r[e]
+            seg[p] = e
+            p += 1
+    seg[nseg] = M
+    y = _jf_rk4(y, n, c, wk, dt / steps, steps, node, seg)
     for i in range(n):
         if not x[i]:
             yu = y[2 * n + i]
@@ -2402,3 +2164,364 @@ def rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps):
             oml = 1.0 - (0.0 if yl < 0.0 else (1.0 if yl > 1.0 else yl))
             q[i] = un if un < oml else oml
     return q
+
+
+@_njit
+def _jf_segments(lr, m):
+    """``seg`` with the edges into local node ``k`` at ``seg[k]:seg[k + 1]`` (``lr`` sorted)."""
+    seg = np.zeros(m + 1, dtype=np.int64)
+    for e in range(lr.size):
+        seg[lr[e] + 1] += 1
+    for k in range(m):
+        seg[k + 1] += seg[k]
+    return seg
+
+
+@_njit
+def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode):
+    """One recorded stage (``_Propagator._stage``): ``f(y)`` into ``f``, the tangent's support
+    into ``nzK``, and the packed record ``(ints, floats, bools, counts, any_nz)``.
+
+    The numpy code's operations in its order, arranged per receiver (the edges into local
+    node ``k`` are ``seg[k]:seg[k + 1]``, sorted as the propagator sorts them): a receiver's
+    sums run in edge order from 0.0 as ``np.bincount`` adds them, and the linear part's
+    entries are summed per pattern slot in edge order, as ``np.bincount`` over the
+    ``(10, M)`` masks sums them (each slot belongs to one of the ten groups, and adding a
+    zero term to a sum that starts at 0.0 changes nothing, so zero terms are skipped). Work
+    arrays: ``yc`` (4n), ``ev`` (7, M), ``acc`` (nnz), ``nodev`` (5, m), ``ties``
+    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool).
+    """
+    D = 4 * m
+    M = r.size
+    _clip_state(y, yc)
+    for i in range(4 * n):
+        f[i] = 0.0
+    # values: node terms, edge terms (ev: a3, ga, xb, gb, xc, gc, gd) and the receivers' sums
+    for k in range(m):
+        i = unin[k]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        a_in = omu if omu < un_i else un_i
+        bmax = oml if oml > ln_i else ln_i
+        nodev[0, k] = omu
+        nodev[1, k] = un_i
+        nodev[2, k] = oml
+        nodev[3, k] = ln_i
+        nodev[4, k] = a_in
+        sa = 0.0
+        sb = 0.0
+        sc = 0.0
+        sd = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            j = c[e]
+            a3 = yc[j]
+            ga = a_in if a_in < a3 else a3
+            lic = yc[n + j]
+            xb = bmax + lic - 1.0
+            gb = xb if xb > 0.0 else 0.0
+            xc = un_i + lic - 1.0
+            gc = xc if xc > 0.0 else 0.0
+            gd = ln_i if ln_i < a3 else a3
+            ev[0, e] = a3
+            ev[1, e] = ga
+            ev[2, e] = xb
+            ev[3, e] = gb
+            ev[4, e] = xc
+            ev[5, e] = gc
+            ev[6, e] = gd
+            we = w[e]
+            sa += we * ga
+            sb += we * gb
+            sc += we * gc
+            sd += we * gd
+        f[i] = sa
+        f[n + i] = sb
+        f[2 * n + i] = sc
+        f[3 * n + i] = sd
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+    # clip status of the local rows (unclipped y), restricted to the input support
+    ia0, ib0, ic0, id0, co0, cl0, ch0 = 0, M, 2 * M, 3 * M, 4 * M, 4 * M + D, 4 * M + 2 * D
+    no = nl = nh = 0
+    for k in range(D + 1):
+        nz[k] = nz_in[k]
+    for k in range(D):
+        if not nz_in[k]:
+            continue
+        v = y[full_of_local[k]]
+        if v < -tol or v > 1.0 + tol:
+            ties[co0 + no] = k
+            no += 1
+            nz[k] = False
+        if abs(v) <= tol:
+            ties[cl0 + nl] = k
+            nl += 1
+        if abs(v - 1.0) <= tol:
+            ties[ch0 + nh] = k
+            nh += 1
+
+    # inner ties per receiver node
+    nta = ntb = 0
+    for k in range(m):
+        ta = abs(nodev[0, k] - nodev[1, k]) <= tol and (nz[k] or nz[2 * m + k])
+        tb = abs(nodev[2, k] - nodev[3, k]) <= tol and (nz[m + k] or nz[3 * m + k])
+        tnode[0, k] = ta
+        tnode[1, k] = tb
+        nta += ta
+        ntb += tb
+
+    # branch selections, edge-level ties, and the linear part's entries per pattern slot
+    for s in range(nnz):
+        acc[s] = 0.0
+    ta_n = np.empty(nta, dtype=np.int64)
+    ta_w = np.empty(nta)
+    tb_n = np.empty(ntb, dtype=np.int64)
+    tb_w = np.empty(ntb)
+    pa = pb = 0
+    na = nb = ncc = nd = 0
+    for k in range(m):
+        ta = tnode[0, k]
+        tb = tnode[1, k]
+        s_a2 = (nodev[1, k] < nodev[0, k]) and not ta
+        s_b2 = (nodev[3, k] > nodev[2, k]) and not tb
+        nz_ui = nz[k]
+        nz_li = nz[m + k]
+        nz_un = nz[2 * m + k]
+        nz_ln = nz[3 * m + k]
+        a_nz = (nz_un if s_a2 else nz_ui) or (ta and nz_un)
+        b_nz = (nz_ln if s_b2 else nz_li) or (tb and nz_ln)
+        a_in = nodev[4, k]
+        d1 = nodev[3, k]
+        suma = 0.0
+        sumb = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            a3 = ev[0, e]
+            xb = ev[2, e]
+            xc = ev[4, e]
+            tie_a = abs(a3 - a_in) <= tol and (a_nz or nz[UIc[e]])
+            tie_b = abs(xb) <= tol and (b_nz or nz[LIc[e]])
+            tie_c = abs(xc) <= tol and (nz_un or nz[LIc[e]])
+            tie_d = abs(d1 - a3) <= tol and (nz_ln or nz[UIc[e]])
+            if tie_a:
+                ties[ia0 + na] = e
+                na += 1
+            elif a3 < a_in:
+                acc[slot[2 * M + e]] += wcoef[2, e]
+            elif s_a2:
+                acc[slot[M + e]] += wcoef[1, e]
+            else:
+                acc[slot[e]] += wcoef[0, e]
+                suma += wcoef[0, e]
+            if tie_b:
+                ties[ib0 + nb] = e
+                nb += 1
+            elif xb > 0.0:
+                if s_b2:
+                    acc[slot[4 * M + e]] += wcoef[4, e]
+                else:
+                    acc[slot[3 * M + e]] += wcoef[3, e]
+                    sumb += wcoef[3, e]
+                acc[slot[5 * M + e]] += wcoef[5, e]
+            if tie_c:
+                ties[ic0 + ncc] = e
+                ncc += 1
+            elif xc > 0.0:
+                acc[slot[6 * M + e]] += wcoef[6, e]
+                acc[slot[7 * M + e]] += wcoef[7, e]
+            if tie_d:
+                ties[id0 + nd] = e
+                nd += 1
+            elif a3 < d1:
+                acc[slot[9 * M + e]] += wcoef[9, e]
+            else:
+                acc[slot[8 * M + e]] += wcoef[8, e]
+        if ta:
+            ta_n[pa] = k
+            ta_w[pa] = -suma
+            pa += 1
+        if tb:
+            tb_n[pb] = k
+            tb_w[pb] = -sumb
+            pb += 1
+    nkeep = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            nkeep += 1
+
+    K = col_edge.size
+    counts = np.empty(11, dtype=np.int64)
+    counts[0] = nkeep
+    counts[1] = nta
+    counts[2] = ntb
+    counts[3] = na
+    counts[4] = nb
+    counts[5] = ncc
+    counts[6] = nd
+    counts[7] = no
+    counts[8] = nl
+    counts[9] = nh
+    counts[10] = K
+    io, fo, bo = _offsets(counts)
+    ints = np.empty(io[17], dtype=np.int64)
+    floats = np.empty(fo[8])
+    bools = np.empty(bo[4], dtype=np.bool_)
+
+    # the packed record (segments in the order of _offsets) and the support of the tangent
+    for k in range(D + 1):
+        nzK[k] = False
+    p = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            ints[io[0] + p] = pat_row[s]
+            ints[io[1] + p] = pat_col[s]
+            floats[fo[0] + p] = acc[s]
+            if nz[pat_col[s]]:
+                nzK[pat_row[s]] = True
+            p += 1
+    for q in range(K):
+        e = col_edge[q]
+        ga = ev[1, e]
+        gb = ev[3, e]
+        gc = ev[5, e]
+        gd = ev[6, e]
+        if ga != 0.0:
+            nzK[dir_rows[q]] = True
+        if gb != 0.0:
+            nzK[dir_rows[K + q]] = True
+        if -gc != 0.0:
+            nzK[dir_rows[2 * K + q]] = True
+        if -gd != 0.0:
+            nzK[dir_rows[3 * K + q]] = True
+        floats[fo[1] + q] = ga
+        floats[fo[1] + K + q] = gb
+        floats[fo[1] + 2 * K + q] = -gc
+        floats[fo[1] + 3 * K + q] = -gd
+    for q in range(nta):
+        ints[io[2] + q] = ta_n[q]
+        floats[fo[2] + q] = ta_w[q]
+        nzK[ta_n[q]] = True
+    for q in range(ntb):
+        ints[io[3] + q] = tb_n[q]
+        floats[fo[3] + q] = tb_w[q]
+        nzK[m + tb_n[q]] = True
+    for q in range(na):
+        e = ties[ia0 + q]
+        k = lr[e]
+        ints[io[4] + q] = UIr[e]
+        ints[io[5] + q] = UNr[e]
+        ints[io[6] + q] = UIc[e]
+        floats[fo[4] + q] = w[e]
+        bools[bo[0] + q] = (nodev[1, k] < nodev[0, k]) and not tnode[0, k]
+        bools[bo[1] + q] = tnode[0, k]
+        nzK[UIr[e]] = True
+    for q in range(nb):
+        e = ties[ib0 + q]
+        k = lr[e]
+        ints[io[7] + q] = LIr[e]
+        ints[io[8] + q] = LNr[e]
+        ints[io[9] + q] = LIc[e]
+        floats[fo[5] + q] = w[e]
+        bools[bo[2] + q] = (nodev[3, k] > nodev[2, k]) and not tnode[1, k]
+        bools[bo[3] + q] = tnode[1, k]
+        nzK[LIr[e]] = True
+    for q in range(ncc):
+        e = ties[ic0 + q]
+        ints[io[10] + q] = UNr[e]
+        ints[io[11] + q] = LIc[e]
+        floats[fo[6] + q] = w[e]
+        nzK[UNr[e]] = True
+    for q in range(nd):
+        e = ties[id0 + q]
+        ints[io[12] + q] = LNr[e]
+        ints[io[13] + q] = UIc[e]
+        floats[fo[7] + q] = w[e]
+        nzK[LNr[e]] = True
+    for q in range(no):
+        ints[io[14] + q] = ties[co0 + q]
+    for q in range(nl):
+        ints[io[15] + q] = ties[cl0 + q]
+    for q in range(nh):
+        ints[io[16] + q] = ties[ch0 + q]
+    nzK[D] = False
+    any_nz = False
+    for k in range(D + 1):
+        if nz[k]:
+            any_nz = True
+            break
+    return ints, floats, bools, counts, any_nz
+
+
+@_njit
+def _jf_rhs(y, n, c, w, node, seg, yc, f):
+    """``closure_rhs`` on edges grouped by receiver (the edges into ``node[k]`` are
+    ``seg[k]:seg[k + 1]``, senders ``c``, rates ``w``): the same terms, each receiver's sums in
+    edge order from 0.0 (as ``np.bincount`` adds them), the ``un``/``ln`` rows negated after."""
+    _clip_state(y, yc)
+    for i in range(4 * n):
+        f[i] = 0.0
+    for k in range(node.size):
+        i = node[k]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        a_in = omu if omu < un_i else un_i
+        bmax = oml if oml > ln_i else ln_i
+        sa = 0.0
+        sb = 0.0
+        sc = 0.0
+        sd = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            j = c[e]
+            a3 = yc[j]
+            ga = a_in if a_in < a3 else a3
+            lic = yc[n + j]
+            xb = bmax + lic - 1.0
+            gb = xb if xb > 0.0 else 0.0
+            xc = un_i + lic - 1.0
+            gc = xc if xc > 0.0 else 0.0
+            gd = ln_i if ln_i < a3 else a3
+            we = w[e]
+            sa += we * ga
+            sb += we * gb
+            sc += we * gc
+            sd += we * gd
+        f[i] = sa
+        f[n + i] = sb
+        f[2 * n + i] = sc
+        f[3 * n + i] = sd
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+
+@_njit
+def _jf_rk4(y0, n, c, w, hh, steps, node, seg):
+    """``closure_rk4`` on edges grouped by receiver (:func:`_jf_rhs`): the same map, bit for bit."""
+    D = 4 * n
+    y = y0.copy()
+    k1 = np.empty(D)
+    k2 = np.empty(D)
+    k3 = np.empty(D)
+    k4 = np.empty(D)
+    tmp = np.empty(D)
+    yc = np.empty(D)
+    half = hh / 2
+    sixth = hh / 6
+    for _ in range(steps):
+        _jf_rhs(y, n, c, w, node, seg, yc, k1)
+        for i in range(D):
+            tmp[i] = y[i] + half * k1[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k2)
+        for i in range(D):
+            tmp[i] = y[i] + half * k2[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k3)
+        for i in range(D):
+            tmp[i] = y[i] + hh * k3[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k4)
+        for i in range(D):
+            y[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return y
