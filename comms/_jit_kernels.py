@@ -1684,11 +1684,74 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
 
 
 @_njit
+def _jf_unique(a):
+    """``np.unique(a)`` of a 1-D integer array: its distinct values, sorted."""
+    b = np.sort(a)
+    k = 0
+    for i in range(b.size):
+        if i == 0 or b[i] != b[i - 1]:
+            b[k] = b[i]
+            k += 1
+    return b[:k].copy()
+
+
+@_njit
 def _jf_unique_inverse(a):
     """``np.unique(a, return_inverse=True)`` of an integer array (sorted distinct values and
     the position of every entry among them)."""
-    u = np.unique(a)
+    u = _jf_unique(a)
     return u, np.searchsorted(u, a)
+
+
+@_njit
+def _jf_pattern(key_rows, key_cols, D):
+    """``np.unique(key_rows * (D + 1) + key_cols, return_inverse=True)`` for rows in
+    ``[0, D)`` and columns in ``[0, D]``, by rows (a counting pass) and, per row, its few
+    distinct columns sorted: ``(pat_row, pat_col, slot)``."""
+    P = key_rows.size
+    cnt = np.zeros(D + 1, dtype=np.int64)
+    for q in range(P):
+        cnt[key_rows[q] + 1] += 1
+    for r in range(D):
+        cnt[r + 1] += cnt[r]
+    order = np.empty(P, dtype=np.int64)  # entries by row, stable
+    fill = cnt[:D].copy()
+    for q in range(P):
+        r = key_rows[q]
+        order[fill[r]] = q
+        fill[r] += 1
+    mark = np.full(D + 1, -1, dtype=np.int64)  # column -> its slot, for the current row
+    cols = np.empty(D + 1, dtype=np.int64)
+    pat_row = np.empty(P, dtype=np.int64)
+    pat_col = np.empty(P, dtype=np.int64)
+    slot = np.empty(P, dtype=np.int64)
+    nnz = 0
+    for r in range(D):
+        nc = 0
+        for t in range(cnt[r], cnt[r + 1]):
+            col = key_cols[order[t]]
+            if mark[col] < 0:
+                mark[col] = 0
+                cols[nc] = col
+                nc += 1
+        for a in range(1, nc):  # insertion sort of the row's few columns
+            v = cols[a]
+            b = a - 1
+            while b >= 0 and cols[b] > v:
+                cols[b + 1] = cols[b]
+                b -= 1
+            cols[b + 1] = v
+        for a in range(nc):
+            mark[cols[a]] = nnz + a
+            pat_row[nnz + a] = r
+            pat_col[nnz + a] = cols[a]
+        for t in range(cnt[r], cnt[r + 1]):
+            q = order[t]
+            slot[q] = mark[key_cols[q]]
+        for a in range(nc):
+            mark[cols[a]] = -1
+        nnz += nc
+    return pat_row[:nnz].copy(), pat_col[:nnz].copy(), slot
 
 
 @_njit
@@ -1723,7 +1786,7 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
     for e in range(nd):
         keys_d[e] = er[e] * n + ec[e]
         both[nw + e] = keys_d[e]
-    allk = np.unique(both)
+    allk = _jf_unique(both)
     M = 0
     for q in range(allk.size):
         if not x[allk[q] // n]:
@@ -1772,7 +1835,7 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
         pk_all = np.empty(nd, dtype=np.int64)
         for e in range(nd):
             pk_all[e] = keys_d[e] * Cm + columns[e]
-        pk = np.unique(pk_all)
+        pk = _jf_unique(pk_all)
         nl = 0
         for q in range(pk.size):
             if not x[(pk[q] // Cm) // n]:
@@ -1785,7 +1848,7 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
                 pkey[p] = pk[q] // Cm
                 pcol[p] = pk[q] % Cm
                 p += 1
-        tcols = np.unique(pcol)
+        tcols = _jf_unique(pcol)
         K = tcols.size
         out_src = np.full(C, -1, dtype=np.int64)
         for q in range(K):
@@ -1809,25 +1872,28 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
     LNr = lr + 3 * m
 
     # the stage Jacobian's fixed pattern: 10 entry groups of one entry per edge
-    key = np.empty(10 * M, dtype=np.int64)
-    for e in range(M):
-        key[e] = lr[e] * (D + 1) + lr[e]
-        key[M + e] = lr[e] * (D + 1) + UNr[e]
-        key[2 * M + e] = lr[e] * (D + 1) + UIc[e]
-        key[3 * M + e] = LIr[e] * (D + 1) + LIr[e]
-        key[4 * M + e] = LIr[e] * (D + 1) + LNr[e]
-        key[5 * M + e] = LIr[e] * (D + 1) + LIc[e]
-        key[6 * M + e] = UNr[e] * (D + 1) + UNr[e]
-        key[7 * M + e] = UNr[e] * (D + 1) + LIc[e]
-        key[8 * M + e] = LNr[e] * (D + 1) + LNr[e]
-        key[9 * M + e] = LNr[e] * (D + 1) + UIc[e]
-    uk, slot = _jf_unique_inverse(key)
-    nnz = uk.size
-    pat_row = np.empty(nnz, dtype=np.int64)
-    pat_col = np.empty(nnz, dtype=np.int64)
-    for s in range(nnz):
-        pat_row[s] = uk[s] // (D + 1)
-        pat_col[s] = uk[s] % (D + 1)
+    key_rows = np.empty(10 * M, dtype=np.int64)
+    key_cols = np.empty(10 * M, dtype=np.int64)
+    for e in range(M):  # rows: ui ui ui li li li un un ln ln; columns: ui un ui_j li ln li_j un li_j ln ui_j
+        for g in range(3):
+            key_rows[g * M + e] = lr[e]
+            key_rows[(3 + g) * M + e] = LIr[e]
+        key_rows[6 * M + e] = UNr[e]
+        key_rows[7 * M + e] = UNr[e]
+        key_rows[8 * M + e] = LNr[e]
+        key_rows[9 * M + e] = LNr[e]
+        key_cols[e] = lr[e]
+        key_cols[M + e] = UNr[e]
+        key_cols[2 * M + e] = UIc[e]
+        key_cols[3 * M + e] = LIr[e]
+        key_cols[4 * M + e] = LNr[e]
+        key_cols[5 * M + e] = LIc[e]
+        key_cols[6 * M + e] = UNr[e]
+        key_cols[7 * M + e] = LIc[e]
+        key_cols[8 * M + e] = LNr[e]
+        key_cols[9 * M + e] = UIc[e]
+    pat_row, pat_col, slot = _jf_pattern(key_rows, key_cols, D)
+    nnz = pat_row.size
     wcoef = np.empty((10, M))
     for g in range(10):
         for e in range(M):
@@ -1852,7 +1918,7 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
     Kf = K if K > 1 else 1
     for q in range(4 * nde):
         flat[q] = dir_rows[q] * Kf + dir_cols[q]
-    repeats = np.unique(flat).size < flat.size
+    repeats = _jf_unique(flat).size < flat.size
     return (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col,
             wcoef, full_of_local, dir_rows, dir_cols, repeats)
 
@@ -1868,10 +1934,11 @@ def _jf_or(a, b):
 @_njit
 def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row, pat_col,
             wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol, p0, p1, p2, p3, p4):
-    """``(q, J)`` of ``closure_sensitivity._Propagator.run`` in one call: the values pass
-    (``stage_record`` per stage), the need pass (``packed_dep``) and the tangent pass
-    (``rk4_tangent_step`` per step) over the whole horizon, then the final clip and
-    ``min(un, 1 - li)``, with the numpy code's operations in its order.
+    """``(q, J)`` of ``closure_sensitivity._Propagator.run`` from the arrays of
+    :func:`rmc_setup`: the values pass (:func:`_jf_stage` per stage), the need pass
+    (``packed_dep``) and the tangent pass (``rk4_tangent_step`` per step) over the whole
+    horizon, then the final clip and ``min(un, 1 - li)``, with the numpy code's operations in
+    its order.
 
     ``p0 .. p4``: flat work arrays of at least ``(4 m + 1) * K`` elements (the tangent's
     buffers; kept by the caller between calls).
@@ -2091,6 +2158,19 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
                 t = tun
             J[want[i], e] = t
     return q, J
+
+
+@_njit
+def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, steps, tol, p0, p1, p2, p3, p4):
+    """``(q, J)`` of ``closure_sensitivity.q_upper_jacobian`` in one call: :func:`rmc_setup`
+    then :func:`rmc_run` (no arrays cross into Python between them). ``p0 .. p4``: flat work
+    arrays of at least ``(4 m + 1) * K`` elements (``m`` uninformed nodes, ``K`` tangent
+    columns; ``K <= er.size``)."""
+    (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col, wcoef,
+     full_of_local, dir_rows, dir_cols, _) = rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef)
+    return rmc_run(n, m, r, c, w, lr, lr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+                   pat_col, wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol,
+                   p0, p1, p2, p3, p4)
 
 
 @_njit

@@ -75,7 +75,6 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -178,7 +177,8 @@ def q_upper_jacobian(W, x0, dt: float, rows, cols, *, step: float | None = None,
         qc = _q_only(Ws, x, dt, steps)
         if qc is not None:
             return qc, np.zeros((n if out_nodes is None else out_nodes.size, ncols))
-    return _Propagator(Ws, x, er, ec, cid).run(dt, steps, out_nodes)
+    coo = Ws.tocoo()
+    return _jacobian(n, coo.row, coo.col, coo.data, x, dt, steps, er, ec, out_nodes, cid)
 
 
 def _q_only(Ws: sp.csr_matrix, x: np.ndarray, dt: float, steps: int) -> np.ndarray | None:
@@ -255,7 +255,23 @@ def q_upper_jacobian_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.
             return q, np.zeros((nrows, ncols))
     into = ~x[wr]
     steps = _edge_steps(wr[into], wv[into], float(dt))
-    return _Propagator.on_edges(n, wr, wc, wv, x, er, ec, columns).run(dt, steps, nodes)
+    return _jacobian(n, wr, wc, wv, x, dt, steps, er, ec, nodes, columns)
+
+
+def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, dt: float, steps: int,
+              er: np.ndarray, ec: np.ndarray, nodes: np.ndarray | None, columns: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """``(q, J)`` for the matrix with the stored entries ``wv`` at ``(wr, wc)`` (CSR order):
+    one call of the compiled ``rmc_jacobian`` (set-up and the three passes), or the numpy
+    passes of :class:`_Propagator` (its twin) when the kernels are off."""
+    kern = _jit.kernel("rmc_jacobian")
+    if kern is None:
+        return _Propagator.on_edges(n, wr, wc, wv, x, er, ec, columns).run(dt, steps, nodes)
+    m = n - int(np.count_nonzero(x))
+    pool = _workspace(5, (4 * m + 1) * max(er.size, 1))  # K <= er.size tangent columns
+    return kern(n, np.asarray(wr, dtype=np.int64), np.asarray(wc, dtype=np.int64), wv, x, er, ec,
+                _NO_COLUMNS if columns is None else columns, columns is not None, _COEF,
+                np.arange(n) if nodes is None else nodes, float(dt), int(steps), TIE_TOL, *pool)
 
 
 def _edge_steps(r: np.ndarray, w: np.ndarray, dt: float) -> int:
@@ -359,17 +375,6 @@ class _Stage:
     clip_out: np.ndarray
     clip_lo: np.ndarray
     clip_hi: np.ndarray
-    any_nz: bool
-
-
-class _PackedStage(NamedTuple):
-    """A :class:`_Stage` as the compiled kernels write it (:func:`rhcast.comms._jit_kernels.stage_record`):
-    its integer, float and boolean arrays each packed into one, with the segment lengths."""
-
-    ints: np.ndarray
-    floats: np.ndarray
-    bools: np.ndarray
-    counts: np.ndarray
     any_nz: bool
 
 
@@ -492,14 +497,7 @@ class _Propagator:
                ec: np.ndarray, columns: np.ndarray | None) -> None:
         self.n = n
         self.x = x
-        wr = np.asarray(wr, dtype=np.int64)
-        wc = np.asarray(wc, dtype=np.int64)
-        kern = _jit.kernel("rmc_setup")
-        if kern is not None:  # the same integer work and products, compiled
-            out = kern(n, wr, wc, np.asarray(wv, dtype=np.float64), x, er, ec,
-                       _NO_COLUMNS if columns is None else columns, columns is not None, _COEF)
-        else:
-            out = _setup_arrays(n, wr, wc, wv, x, er, ec, columns)
+        out = _setup_arrays(n, np.asarray(wr, dtype=np.int64), np.asarray(wc, dtype=np.int64), wv, x, er, ec, columns)
         (self.unin, self.m, self.r, self.c, self.w, self.K, self.out_src, self.dir_edge, self.lr, self.LIr,
          self.UNr, self.LNr, self.UIc, self.LIc, self.slot, self.nnz, self.pat_row, self.pat_col, self.wcoef,
          self.full_of_local, self.dir_rows, self.dir_cols, self.dir_repeats) = out
@@ -513,14 +511,6 @@ class _Propagator:
             ) -> tuple[np.ndarray, np.ndarray]:
         """``q`` for every node and ``J`` for the rows ``out_nodes`` (all nodes if None)."""
         n, m, D = self.n, self.m, self.D
-        kern = _jit.kernel("rmc_run")
-        if kern is not None:  # the three passes below in one compiled call (the same numbers)
-            nodes = np.arange(n) if out_nodes is None else out_nodes
-            pool = _workspace(5, (D + 1) * max(self.K, 1))
-            return kern(n, m, self.r, self.c, self.w, self.lr, self.UIr, self.LIr, self.UNr, self.LNr, self.UIc,
-                        self.LIc, self.unin, self.full_of_local, self.slot, self.nnz, self.pat_row, self.pat_col,
-                        self.wcoef, self.dir_edge, self.dir_rows, self.dir_cols, self.K, self.out_src, self.x,
-                        nodes, float(dt), int(steps), TIE_TOL, *pool)
         record = self.K > 0
         stages, y = self._values(dt, steps, record)
         yc = np.clip(y, 0.0, 1.0)
@@ -604,14 +594,6 @@ class _Propagator:
         """One right-hand-side evaluation ``f(y)``, the record its tangent needs, and the
         (conservative) support of that tangent given the support ``nz`` of the input's."""
         n, m, r, c, w, D = self.n, self.m, self.r, self.c, self.w, self.D
-        if record:
-            kern = _jit.kernel("stage_record")
-            if kern is not None:
-                f = np.empty(4 * n)
-                out = kern(y, nz, n, m, r, c, w, self.lr, self.UIr, self.LIr, self.UNr, self.LNr, self.UIc,
-                           self.LIc, self.unin, self.full_of_local, self.slot, self.nnz, self.pat_row,
-                           self.pat_col, self.wcoef, self.dir_edge, self.dir_rows, TIE_TOL, f)
-                return f, _PackedStage(*out[:5]), out[5]
         yc = np.clip(y, 0.0, 1.0)
         un, ln = yc[2 * n : 3 * n], yc[3 * n :]
 
@@ -715,8 +697,6 @@ class _Propagator:
     def _dep(self, st: _Stage, need: np.ndarray) -> np.ndarray:
         """Rows of a stage input that the tangent rows ``need`` of its output depend on."""
         m, D = self.m, self.D
-        if isinstance(st, _PackedStage):
-            return _jit.kernel("packed_dep")(st.ints, st.floats, st.bools, st.counts, need, m)
         out = np.zeros(D + 1, dtype=bool)
         out[st.kcol[need[st.krow]]] = True
         # Inner ties: both operands (ui and un, li and ln rows of the node).
@@ -782,10 +762,6 @@ class _Propagator:
                 S = S_new
             S_alt, buf, acc, P = (b[:size].reshape(dummy + 1, K) for b in pool[1:])
             pos_prev = pos
-            if isinstance(s1, _PackedStage):  # the same step compiled (the same numbers)
-                _jit.kernel("rk4_tangent_step")(*s1, *s2, *s3, *s4, S, pos, direct[0], direct[1], hh, acc, buf, P,
-                                                S_alt, self.m)
-                continue
             # Stage i gives P_i = c_i K_i (c = h/2, h/2, h, h/6): stage inputs are S + P_i and
             # S_next = S + (P1 + 2 P2 + P3) / 3 + P4.
             self._stage_tangent(s1, S, pos, direct, hh / 2, acc, S_alt)
