@@ -86,7 +86,8 @@ def _compile() -> dict:
             "settle_begin": _jit_kernels.settle_begin, "project_first": _jit_kernels.project_first,
             "qp_assemble": _jit_kernels.qp_assemble, "qp_dual": _jit_kernels.qp_dual,
             "rk4_tangent_step": _jit_kernels.rk4_tangent_step, "jac_accumulate": _jit_kernels.jac_accumulate,
-            "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges}
+            "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
+            "rmc_live": _jit_kernels.rmc_live}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -2161,11 +2161,47 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
 
 
 @_njit
-def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, steps, tol, p0, p1, p2, p3, p4):
+def _jf_steps(r, w, dt, rate_step, min_steps):
+    """``closure_sensitivity._edge_steps``: ``max(min_steps, ceil(dt * lam / rate_step))`` with
+    ``lam`` the largest total rate into a receiver (``r`` sorted), each total summed as
+    ``np.add.reduceat`` sums a segment (its first value plus numpy's pairwise sum of the rest)."""
+    M = r.size
+    lam = 0.0
+    lo = 0
+    while lo < M:
+        hi = lo + 1
+        while hi < M and r[hi] == r[lo]:
+            hi += 1
+        tot = w[lo] + _pairwise_sum(w, lo + 1, hi - lo - 1) if hi - lo > 1 else w[lo]
+        if tot > lam:
+            lam = tot
+        lo = hi
+    steps = int(math.ceil(dt * lam / rate_step - 1e-12))
+    return steps if steps > min_steps else min_steps
+
+
+@_njit
+def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, steps, tol, p0, p1, p2, p3, p4,
+                 rate_step, min_steps):
     """``(q, J)`` of ``closure_sensitivity.q_upper_jacobian`` in one call: :func:`rmc_setup`
     then :func:`rmc_run` (no arrays cross into Python between them). ``p0 .. p4``: flat work
     arrays of at least ``(4 m + 1) * K`` elements (``m`` uninformed nodes, ``K`` tangent
-    columns; ``K <= er.size``)."""
+    columns; ``K <= er.size``). ``steps <= 0``: the default step count from the stored
+    entries (:func:`_jf_steps` on those into uninformed nodes)."""
+    if steps <= 0:
+        M = 0
+        for e in range(wr.size):
+            if not x[wr[e]]:
+                M += 1
+        r_in = np.empty(M, dtype=np.int64)
+        w_in = np.empty(M)
+        p = 0
+        for e in range(wr.size):
+            if not x[wr[e]]:
+                r_in[p] = wr[e]
+                w_in[p] = wv[e]
+                p += 1
+        steps = _jf_steps(r_in, w_in, dt, rate_step, min_steps)
     (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col, wcoef,
      full_of_local, dir_rows, dir_cols, _) = rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef)
     return rmc_run(n, m, r, c, w, lr, lr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
@@ -2201,19 +2237,7 @@ def rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps):
             c[p] = cols[e]
             wk[p] = w[e]
             p += 1
-    lam = 0.0
-    lo = 0
-    while lo < M:
-        hi = lo + 1
-        while hi < M and r[hi] == r[lo]:
-            hi += 1
-        tot = wk[lo] + _pairwise_sum(wk, lo + 1, hi - lo - 1) if hi - lo > 1 else wk[lo]
-        if tot > lam:
-            lam = tot
-        lo = hi
-    steps = int(math.ceil(dt * lam / rate_step - 1e-12))
-    if steps < min_steps:
-        steps = min_steps
+    steps = _jf_steps(r, wk, dt, rate_step, min_steps)
     y = np.empty(4 * n)
     for i in range(n):
         v = 1.0 if x[i] else 0.0
@@ -2605,3 +2629,51 @@ def _jf_rk4(y0, n, c, w, hh, steps, node, seg):
         for i in range(D):
             y[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
     return y
+
+
+@_njit
+def rmc_live(rows, cols, omega, active, x):
+    """``control._program._Base._live``: the edges with a nonzero Jacobian column (active,
+    sender reachable from the informed nodes along positive rates, receiver uninformed) and
+    the uninformed nodes reachable from their receivers along positive rates (the rows),
+    both as sorted indices."""
+    n = x.size
+    E = rows.size
+    reach = x.copy()
+    changed = True
+    while changed:
+        changed = False
+        for e in range(E):
+            if omega[e] > 0 and reach[cols[e]] and not reach[rows[e]]:
+                reach[rows[e]] = True
+                changed = True
+    nc = 0
+    for e in range(E):
+        if active[e] and reach[cols[e]] and not x[rows[e]]:
+            nc += 1
+    live = np.empty(nc, dtype=np.int64)
+    seed = np.zeros(n, dtype=np.bool_)
+    p = 0
+    for e in range(E):
+        if active[e] and reach[cols[e]] and not x[rows[e]]:
+            live[p] = e
+            seed[rows[e]] = True
+            p += 1
+    changed = True
+    while changed:
+        changed = False
+        for e in range(E):
+            if omega[e] > 0 and seed[cols[e]] and not seed[rows[e]]:
+                seed[rows[e]] = True
+                changed = True
+    nr = 0
+    for i in range(n):
+        if seed[i] and not x[i]:
+            nr += 1
+    out = np.empty(nr, dtype=np.int64)
+    p = 0
+    for i in range(n):
+        if seed[i] and not x[i]:
+            out[p] = i
+            p += 1
+    return live, out

@@ -253,9 +253,10 @@ def q_upper_jacobian_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.
         q = q_upper_on_edges(n, wr, wc, wv, x, dt)
         if q is not None:
             return q, np.zeros((nrows, ncols))
+    if _jit.jit_active():  # the kernel counts the steps itself
+        return _jacobian(n, wr, wc, wv, x, dt, 0, er, ec, nodes, columns)
     into = ~x[wr]
-    steps = _edge_steps(wr[into], wv[into], float(dt))
-    return _jacobian(n, wr, wc, wv, x, dt, steps, er, ec, nodes, columns)
+    return _jacobian(n, wr, wc, wv, x, dt, _edge_steps(wr[into], wv[into], float(dt)), er, ec, nodes, columns)
 
 
 def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, dt: float, steps: int,
@@ -263,7 +264,8 @@ def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndar
               ) -> tuple[np.ndarray, np.ndarray]:
     """``(q, J)`` for the matrix with the stored entries ``wv`` at ``(wr, wc)`` (CSR order):
     one call of the compiled ``rmc_jacobian`` (set-up and the three passes), or the numpy
-    passes of :class:`_Propagator` (its twin) when the kernels are off."""
+    passes of :class:`_Propagator` (its twin) when the kernels are off. ``steps = 0`` (with
+    the kernels only): the kernel counts the default steps (:func:`_edge_steps`)."""
     kern = _jit.kernel("rmc_jacobian")
     if kern is None:
         return _Propagator.on_edges(n, wr, wc, wv, x, er, ec, columns).run(dt, steps, nodes)
@@ -271,7 +273,8 @@ def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndar
     pool = _workspace(5, (4 * m + 1) * max(er.size, 1))  # K <= er.size tangent columns
     return kern(n, np.asarray(wr, dtype=np.int64), np.asarray(wc, dtype=np.int64), wv, x, er, ec,
                 _NO_COLUMNS if columns is None else columns, columns is not None, _COEF,
-                np.arange(n) if nodes is None else nodes, float(dt), int(steps), TIE_TOL, *pool)
+                np.arange(n) if nodes is None else nodes, float(dt), int(steps), TIE_TOL, *pool,
+                DEFAULT_RATE_STEP, MIN_STEPS)
 
 
 def _edge_steps(r: np.ndarray, w: np.ndarray, dt: float) -> int:

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import shortest_path
 
+from rhcast.comms import _jit
 from rhcast.comms.closure_sensitivity import q_upper_jacobian_on_edges, q_upper_on_edges
 from rhcast.control._qp import solve_qp
 from rhcast.control.budget import Budget
@@ -201,6 +202,9 @@ class _Base:
         the nodes downstream of them along positive rates a nonzero row: the rest of the
         Jacobian is exactly 0 and is not computed.
         """
+        kern = _jit.kernel("rmc_live")
+        if kern is not None:  # the same sets, compiled
+            return kern(bud.rows, bud.cols, omega, bud.active, x)
         reach = _reached(x, bud.rows, bud.cols, omega)
         cols = np.flatnonzero(bud.active & reach[bud.cols] & ~x[bud.rows])
         seed = np.zeros(self.n, dtype=bool)
