@@ -117,8 +117,8 @@ def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: n
 def kernel(name: str):
     """The compiled kernel ``name`` of :mod:`rhcast.comms._jit_kernels`, or ``None`` (numpy path).
 
-    For callers that pass their own arrays (the closure's tangent pass: ``stage_record``,
-    ``rk4_tangent_step``, ``packed_dep``).
+    For callers that pass their own arrays (the closure's Jacobian: ``rmc_jacobian``,
+    ``rmc_q_edges``; the controller: ``rmc_live``).
     """
     if not _STATE["enabled"]:
         return None
@@ -139,9 +139,16 @@ def warm_up() -> bool:
     if _STATE["warm"]:  # once per process
         return True
     _STATE["warm"] = True
-    from rhcast.comms.closure_sensitivity import q_upper_jacobian
+    from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_jacobian_on_edges, q_upper_on_edges
 
     W = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
     q_upper_jacobian(W, [1, 0, 0], 0.5, [1, 2, 0], [0, 1, 2])
     q_upper_jacobian(W, [1, 0, 0], 0.5, [], [])
+    # the controller's forms: from its edge list, and its live columns and rows
+    rows, cols = np.array([1, 2], dtype=np.int64), np.array([0, 1], dtype=np.int64)
+    x = np.array([True, False, False])
+    w = np.array([1.0, 0.5])
+    q_upper_on_edges(3, rows, cols, w, x, 0.5)
+    q_upper_jacobian_on_edges(3, rows, cols, w, x, 0.5, rows, cols, nodes=np.array([1, 2]), columns=np.array([0, 1]))
+    kernel("rmc_live")(rows, cols, w, np.ones(2, dtype=bool), x)
     return True

@@ -1940,8 +1940,9 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
     horizon, then the final clip and ``min(un, 1 - li)``, with the numpy code's operations in
     its order.
 
-    ``p0 .. p4``: flat work arrays of at least ``(4 m + 1) * K`` elements (the tangent's
-    buffers; kept by the caller between calls).
+    ``p0 .. p4``: flat work arrays for the tangent, kept by the caller between calls (fresh
+    ones are used if any holds fewer than ``(rows + 1) * K`` elements, ``rows`` the tangent
+    rows of the first step).
     """
     D = 4 * m
     hh = dt / steps
@@ -2047,6 +2048,13 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
             keep[s, i] = N[i]
 
     # pass 3: the forward tangent, rows only ever dropping out
+    size0 = 0
+    for i in range(D):
+        if keep[0, i]:
+            size0 += 1
+    size0 = (size0 + 1) * K
+    if p0.size < size0 or p1.size < size0 or p2.size < size0 or p3.size < size0 or p4.size < size0:
+        p0, p1, p2, p3, p4 = np.empty(size0), np.empty(size0), np.empty(size0), np.empty(size0), np.empty(size0)
     bufs = [p0, p1, p2, p3, p4]
     pos = np.empty(D + 1, dtype=np.int32)
     pos_prev = np.empty(D + 1, dtype=np.int32)
@@ -2184,10 +2192,10 @@ def _jf_steps(r, w, dt, rate_step, min_steps):
 def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, steps, tol, p0, p1, p2, p3, p4,
                  rate_step, min_steps):
     """``(q, J)`` of ``closure_sensitivity.q_upper_jacobian`` in one call: :func:`rmc_setup`
-    then :func:`rmc_run` (no arrays cross into Python between them). ``p0 .. p4``: flat work
-    arrays of at least ``(4 m + 1) * K`` elements (``m`` uninformed nodes, ``K`` tangent
-    columns; ``K <= er.size``). ``steps <= 0``: the default step count from the stored
-    entries (:func:`_jf_steps` on those into uninformed nodes)."""
+    then :func:`rmc_run` (no arrays cross into Python between them). ``p0 .. p4``: the
+    tangent's work arrays (:func:`rmc_run`; ``(4 m + 1) * er.size`` elements always suffice,
+    ``m`` uninformed nodes). ``steps <= 0``: the default step count from the stored entries
+    (:func:`_jf_steps` on those into uninformed nodes)."""
     if steps <= 0:
         M = 0
         for e in range(wr.size):

@@ -66,8 +66,14 @@ against the adaptive solution ``q`` is then good to ~1e-6 absolute (for one link
 
 **Cost.** ``4 * steps`` stages, each O(|E|) vector work plus one sparse-by-dense product with
 ``E`` columns (one per distinct ``columns`` id when given: a column per link pair halves
-the tangent's width); forward mode, so the work grows with ``n * E``. Receiver-split network with
-100 nodes, ~530 directed edges, ``dt = 0.1`` (4 steps): ~10 ms.
+the tangent's width); forward mode, so the work grows with ``n * E``. With the compiled
+kernels (:mod:`rhcast.comms._jit`) the set-up and the three passes over the whole horizon
+are one call (``rmc_jacobian``; the numpy passes of :class:`_Propagator` are its twin, equal
+bit for bit), and :func:`q_upper_jacobian_on_edges` / :func:`q_upper_on_edges` take the
+rates as an edge list (no matrix, no validation) for the controller. Measured on recorded
+co-simulation calls (docs/models.md, "Compiled kernels"): 15 robots, ~60 edges, 18 steps,
+~0.35 ms; 100 robots, ~500 edges, ~260 pair columns, 20 steps, ~10 ms (the tangent's
+products).
 """
 
 from __future__ import annotations
@@ -253,28 +259,28 @@ def q_upper_jacobian_on_edges(n: int, rows: np.ndarray, cols: np.ndarray, w: np.
         q = q_upper_on_edges(n, wr, wc, wv, x, dt)
         if q is not None:
             return q, np.zeros((nrows, ncols))
-    if _jit.jit_active():  # the kernel counts the steps itself
-        return _jacobian(n, wr, wc, wv, x, dt, 0, er, ec, nodes, columns)
-    into = ~x[wr]
-    return _jacobian(n, wr, wc, wv, x, dt, _edge_steps(wr[into], wv[into], float(dt)), er, ec, nodes, columns)
+    return _jacobian(n, wr, wc, wv, x, dt, None, er, ec, nodes, columns)
 
 
-def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, dt: float, steps: int,
-              er: np.ndarray, ec: np.ndarray, nodes: np.ndarray | None, columns: np.ndarray | None
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _jacobian(n: int, wr: np.ndarray, wc: np.ndarray, wv: np.ndarray, x: np.ndarray, dt: float,
+              steps: int | None, er: np.ndarray, ec: np.ndarray, nodes: np.ndarray | None,
+              columns: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """``(q, J)`` for the matrix with the stored entries ``wv`` at ``(wr, wc)`` (CSR order):
     one call of the compiled ``rmc_jacobian`` (set-up and the three passes), or the numpy
-    passes of :class:`_Propagator` (its twin) when the kernels are off. ``steps = 0`` (with
-    the kernels only): the kernel counts the default steps (:func:`_edge_steps`)."""
+    passes of :class:`_Propagator` (its twin) when the kernels are off. ``steps=None``: the
+    default step count from these entries (:func:`_edge_steps`; the kernel counts them itself)."""
     kern = _jit.kernel("rmc_jacobian")
     if kern is None:
+        if steps is None:
+            into = ~x[wr]
+            steps = _edge_steps(wr[into], wv[into], float(dt))
         return _Propagator.on_edges(n, wr, wc, wv, x, er, ec, columns).run(dt, steps, nodes)
     m = n - int(np.count_nonzero(x))
     pool = _workspace(5, (4 * m + 1) * max(er.size, 1))  # K <= er.size tangent columns
     return kern(n, np.asarray(wr, dtype=np.int64), np.asarray(wc, dtype=np.int64), wv, x, er, ec,
                 _NO_COLUMNS if columns is None else columns, columns is not None, _COEF,
-                np.arange(n) if nodes is None else nodes, float(dt), int(steps), TIE_TOL, *pool,
-                DEFAULT_RATE_STEP, MIN_STEPS)
+                np.arange(n) if nodes is None else nodes, float(dt), 0 if steps is None else int(steps), TIE_TOL,
+                *pool, DEFAULT_RATE_STEP, MIN_STEPS)
 
 
 def _edge_steps(r: np.ndarray, w: np.ndarray, dt: float) -> int:
