@@ -74,6 +74,14 @@ def hop_mask(n: int, rows: np.ndarray, cols: np.ndarray, hops: int | None, on: n
     if hops is None:
         return np.ones((n, E), dtype=bool)
     on = np.ones(E, dtype=bool) if on is None else on
+    if hops <= 2:
+        # 0 hops: the receiver itself; 1 hop: also the receivers of the edges leaving it.
+        # (Built as the (E, n) array transposed, the layout of the general case below.)
+        near = np.zeros((n, n), dtype=bool)  # near[a, b]: b within hops - 1 of a
+        np.fill_diagonal(near, True)
+        if hops == 2:
+            near[cols[on], rows[on]] = True
+        return near[rows].T
     G = sp.csr_matrix((np.ones(int(on.sum())), (cols[on], rows[on])), shape=(n, n))  # j -> i
     dist = shortest_path(G, directed=True, unweighted=True)  # dist[a, b]: hops a -> b
     return (dist[rows, :] <= hops - 1).T

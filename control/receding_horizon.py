@@ -428,7 +428,8 @@ class RecedingHorizonController:
         iterations, message, solved_once = 0, "max_iter reached", False
         broyden = self.jacobian_updates == "broyden"
         mask, rows = self._model_rows(prog, bud, x)
-        Jm = self._model_jacobian(J, x, mask, rows)
+        pattern = np.nonzero(mask) if mask.flags.c_contiguous else None  # the entries SCP updates
+        Jm = self._model_jacobian(J, x, mask, rows, pattern)
         lin = self._linearization(omega, q, Jm, x, b, rows)
         while iterations < self.max_iter:
             cand, msg = self._solve(prog, bud, lin, radius)
@@ -455,7 +456,7 @@ class RecedingHorizonController:
             if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
                 best = (cost_new, cand, q_new)
             if broyden:  # the model now reproduces q along the trial step
-                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x)
+                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x, pattern)
             if (viol_new > self.feas_tol >= model_viol and iterations < self.max_iter
                     and merit - merit_new < 0.5 * predicted):
                 # second-order correction: shift the rows by the model's error at the
@@ -473,7 +474,7 @@ class RecedingHorizonController:
                             if viol2 <= self.feas_tol and (best is None or cost2 < best[0]):
                                 best = (cost2, cand2, q2)
                             if broyden:
-                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x)
+                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x, pattern)
                             if cost2 + rho * viol2 < merit_new:
                                 cand, q_new, cost_new, viol_new = cand2, q2, cost2, viol2
                                 merit_new = cost2 + rho * viol2
@@ -502,7 +503,7 @@ class RecedingHorizonController:
                         message = "stopped: predictor returned non-finite values"
                         break
                     q = q_exact
-                    Jm = self._model_jacobian(J, x, mask, rows)
+                    Jm = self._model_jacobian(J, x, mask, rows, pattern)
             else:
                 radius *= 0.25
                 if radius < 1e-9 * bud.omega_max:
@@ -524,7 +525,17 @@ class RecedingHorizonController:
             return prog.pattern_mask(bud)[rows], rows
         return bud.active[None, :].copy(), np.zeros(1, dtype=np.int64)
 
-    def _model_jacobian(self, J, x, mask, rows) -> np.ndarray:
+    def _model_jacobian(self, J, x, mask, rows, pattern=None) -> np.ndarray:
+        """The model rows of ``J`` on the pattern ``mask``, +0.0 off it.
+
+        ``pattern``: ``np.nonzero(mask)`` of a C-ordered mask, to copy just those entries
+        (the pattern is sparse at 100 nodes; the same array as through ``np.where``).
+        """
+        if pattern is not None and self.constraint == "per-node":
+            Jm = np.zeros(mask.shape)
+            pr, pc = pattern
+            Jm[pr, pc] = J[rows[pr], pc]
+            return Jm
         Jm = J[rows] if self.constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
         return np.where(mask, Jm, 0.0)
 
@@ -541,20 +552,32 @@ class RecedingHorizonController:
     def _model_violation(self, lin: Linearization, w: np.ndarray) -> float:
         return float(np.maximum(lin.value(w), 0.0).sum())
 
-    def _broyden(self, Jm, mask, rows, s, dq, x) -> np.ndarray:
+    def _broyden(self, Jm, mask, rows, s, dq, x, pattern=None) -> np.ndarray:
         """Broyden's update of the model rows on their pattern: ``Jm s`` becomes ``dq`` exactly.
 
         Row by row (Schubert's sparse form): the residual ``dq_r - Jm_r s`` is spread over the
         pattern entries of the row in proportion to ``s``, the least change that makes the
-        row reproduce the observed change.
+        row reproduce the observed change. ``Jm`` is +0.0 off the pattern (as
+        :meth:`_model_jacobian` makes it) and stays so; ``pattern`` (``np.nonzero`` of a
+        C-ordered ``mask``) computes only the pattern's entries, with the same arithmetic.
         """
         dqr = dq[rows] if self.constraint == "per-node" else np.array([dq[~x].sum()])
-        S = np.where(mask, s[None, :], 0.0)
+        if pattern is None:
+            S = np.where(mask, s[None, :], 0.0)
+        else:
+            pr, pc = pattern
+            S = np.zeros(mask.shape)
+            S[pr, pc] = s[pc]
         norm2 = np.einsum("ij,ij->i", S, S)
         resid = dqr - Jm @ s
         ok = norm2 > 0
         scale = np.where(ok, resid / np.where(ok, norm2, 1.0), 0.0)
-        return Jm + scale[:, None] * S
+        if pattern is None:
+            return Jm + scale[:, None] * S
+        # off the pattern +0.0 + scale * 0.0 is +0.0: only the pattern's entries change
+        out = Jm.copy()
+        out[pr, pc] = Jm[pr, pc] + scale[pr] * S[pr, pc]
+        return out
 
     def _finish(self, prog, bud, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
         if q is None:
