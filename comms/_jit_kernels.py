@@ -1684,9 +1684,47 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
 
 
 @_njit
+def _jf_sort(a):
+    """A sorted copy of a 1-D integer array (bottom-up merge sort).
+
+    Written out rather than ``np.sort``: numba's cached quicksort of ``np.sort`` and the one
+    of ``np.argsort`` in another cached kernel (``transmit_edges``) on the same dtype clash
+    once both are loaded in one process (wrong results, or a crash).
+    """
+    n = a.size
+    src = a.copy()
+    dst = np.empty(n, dtype=a.dtype)
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid = min(lo + width, n)
+            hi = min(lo + 2 * width, n)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if src[j] < src[i]:
+                    dst[k] = src[j]
+                    j += 1
+                else:
+                    dst[k] = src[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                dst[k] = src[i]
+                i += 1
+                k += 1
+            while j < hi:
+                dst[k] = src[j]
+                j += 1
+                k += 1
+        src, dst = dst, src
+        width *= 2
+    return src
+
+
+@_njit
 def _jf_unique(a):
     """``np.unique(a)`` of a 1-D integer array: its distinct values, sorted."""
-    b = np.sort(a)
+    b = _jf_sort(a)
     k = 0
     for i in range(b.size):
         if i == 0 or b[i] != b[i - 1]:

@@ -417,3 +417,39 @@ def test_work_arrays_too_small_are_replaced():
         _assert_same_bits(q1, q0)
         _assert_same_bits(J1, J0)
         assert all(np.isnan(s).all() for s in small)
+
+
+def test_after_the_other_sorting_kernels_in_a_fresh_process():
+    # numba's cached sorts of np.sort and np.argsort clashed once both were loaded in one
+    # process (the set-up's keys came out wrong after transmit_edges had run): the set-up
+    # sorts with its own merge sort, and a fresh process that ran the link layer's
+    # transmissions first still gets the numpy numbers
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from rhcast.comms import _jit\n"
+        "from rhcast.comms.channel import transmit\n"
+        "from rhcast.comms.closure_sensitivity import q_upper_jacobian\n"
+        "transmit([True, False, False], [[0, 1], [1, 2]], [1e3, 2.0], 1.0, rng=0)\n"
+        "rng = np.random.default_rng(0)\n"
+        "ok = True\n"
+        "for _ in range(10):\n"
+        "    n = int(rng.integers(5, 30))\n"
+        "    W = (rng.random((n, n)) < 0.3) * rng.uniform(0.1, 2.0, (n, n))\n"
+        "    np.fill_diagonal(W, 0.0)\n"
+        "    x = np.zeros(n, dtype=int)\n"
+        "    x[rng.integers(n)] = 1\n"
+        "    r, c = np.nonzero(W)\n"
+        "    a = q_upper_jacobian(W, x, 0.5, r, c, columns=np.arange(r.size) // 2)\n"
+        "    _jit.use_jit(False)\n"
+        "    b = q_upper_jacobian(W, x, 0.5, r, c, columns=np.arange(r.size) // 2)\n"
+        "    _jit.use_jit(True)\n"
+        "    ok = ok and all(np.array_equal(u.view(np.int64), v.view(np.int64)) for u, v in zip(a, b))\n"
+        "print(_jit.jit_active(), ok)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RHCAST_NO_JIT="")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True"], out.stdout + out.stderr
