@@ -1687,9 +1687,10 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
 def _jf_sort(a):
     """A sorted copy of a 1-D integer array (bottom-up merge sort).
 
-    Written out rather than ``np.sort``: numba's cached quicksort of ``np.sort`` and the one
-    of ``np.argsort`` in another cached kernel (``transmit_edges``) on the same dtype clash
-    once both are loaded in one process (wrong results, or a crash).
+    Written out rather than ``np.sort``: with ``np.sort`` here, the set-up was once seen to
+    return wrong keys, then crash, in a process where ``transmit_edges`` (numba's cached
+    ``np.argsort`` on the same dtype) had run first, both loaded from numba's cache; it did
+    not happen again after a recompile, and a sort of our own cannot meet it.
     """
     n = a.size
     src = a.copy()
