@@ -1,11 +1,11 @@
 """The rmc Jacobian's whole-horizon kernels compute the numpy passes bit for bit.
 
 ``rmc_jacobian`` (the set-up and the values, need and tangent passes over the whole
-horizon in one compiled call), ``rmc_q_edges`` (``q`` from an edge list), ``rmc_live`` (the
-live columns and rows of the controller's Jacobian) and the per-stage record they are built
-from, each against its numpy twin in ``comms/closure_sensitivity.py`` and
-``control/_program.py`` run with the kernels off. Equality is of the bits (signed zeros
-included), on inputs with the ties, kinks and clip cases the tie rule exists for.
+horizon in one compiled call), ``rmc_q_edges`` (``q`` from an edge list) and the per-stage
+record they are built from, each against its numpy twin in ``comms/closure_sensitivity.py``
+run with the kernels off. Equality is of the bits (signed zeros included), on inputs with
+the ties, kinks and clip cases the tie rule exists for. The controller's side (its live
+columns and rows, whole decisions) is in ``tests/control/test_jit_controller.py``.
 """
 
 from __future__ import annotations
@@ -335,69 +335,6 @@ def test_a_recorded_stage_equals_the_numpy_stage(seed):
                     np.testing.assert_array_equal(value, ref, err_msg=name)
                     if np.asarray(ref).dtype.kind == "f":
                         _assert_same_bits(value, ref)
-
-
-def test_live_columns_and_rows_equal_the_numpy_sets():
-    from rhcast.control._program import _Base, hop_mask  # noqa: F401 - the module under test
-    from rhcast.control.budget import Budget
-
-    rng = np.random.default_rng(11)
-
-    class _Prog(_Base):
-        pass
-
-    for trial in range(40):
-        n = int(rng.integers(2, 25))
-        A = np.triu(rng.random((n, n)) < rng.uniform(0.1, 0.5), 1)
-        A = A | A.T
-        if not A.any():
-            continue
-        bud = Budget.build(A, mu=2.0, kind="link")
-        caps = np.where(rng.random(bud.n_edges) < 0.8, rng.uniform(0.0, 2.0, bud.n_edges), 0.0)
-        bud = bud.capped(caps)
-        omega = np.where(rng.random(bud.n_edges) < 0.6, rng.uniform(0.0, 1.0, bud.n_edges), 0.0)
-        x = rng.random(n) < 0.25
-        x[rng.integers(n)] = True
-        prog = _Prog()
-        prog.n = n
-        got = prog._live(bud, omega, x)
-        ref = _numpy(prog._live, bud, omega, x)
-        for a, b in zip(got, ref):
-            assert a.dtype == np.int64
-            np.testing.assert_array_equal(a, b)
-
-
-def test_controller_decisions_are_the_same_with_and_without_the_kernels():
-    # a moving team (a new topology at every step, link budget, rmc predictor, pair
-    # columns): every decision equal bit for bit with the kernels on and off
-    from rhcast.comms.stochastic import broadcast_times
-    from rhcast.control import RecedingHorizonController
-    from rhcast.tools.bench_controller import moving_team
-
-    n = 12
-    topologies = moving_team(n, 5.0, rng=np.random.default_rng(4), steps=6, cap=2.0)
-    runs = {}
-    for on in (True, False):
-        _jit.use_jit(on)
-        try:
-            ctrl = RecedingHorizonController(np.zeros((n, n)), mu=2.0, r=0.22, dt=1.0, predictor="rmc",
-                                             budget="link")
-            rng = np.random.default_rng(7)
-            x = np.eye(n, dtype=bool)[0]
-            out = []
-            for k, topo in enumerate(topologies):
-                d = ctrl.decide(float(k), x, topology=topo)
-                out.append(d)
-                x = x | (broadcast_times(d.W, x, rng=rng) <= 1.0)
-            runs[on] = out
-        finally:
-            _jit.use_jit(True)
-    assert len(runs[True]) == len(runs[False])
-    for a, b in zip(runs[True], runs[False]):
-        _assert_same_bits(a.omega, b.omega)
-        _assert_same_bits(a.q, b.q)
-        assert (a.status, a.iterations, a.message) == (b.status, b.iterations, b.message)
-    assert sum(d.iterations for d in runs[True]) > len(runs[True])  # SCP iterated (Broyden, merits)
 
 
 def test_work_arrays_too_small_are_replaced():
