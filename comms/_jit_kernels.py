@@ -110,276 +110,17 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
 
     Writes ``f(y)`` into ``f`` and returns the arrays of the stage's record and the support
     of its tangent, computed with the numpy code's operations in its order (equal bit for
-    bit; the tests compare both).
+    bit; the tests compare both). The edges are sorted by receiver (as the propagator's
+    are). A stage of :func:`rmc_run` without its work arrays (:func:`_jf_stage`).
     """
-    D = 4 * m
     M = r.size
-    # values: the closure's right-hand side (closure_rhs), keeping the edge terms
-    yc = np.empty(4 * n)
-    _clip_state(y, yc)
-    for i in range(4 * n):
-        f[i] = 0.0
-    omu = np.empty(n)
-    oml = np.empty(n)
-    for i in range(n):
-        omu[i] = 1.0 - yc[i]
-        oml[i] = 1.0 - yc[n + i]
-    a_in = np.empty(M)
-    a3 = np.empty(M)
-    ga = np.empty(M)
-    xb = np.empty(M)
-    gb = np.empty(M)
-    xc = np.empty(M)
-    gc = np.empty(M)
-    d1 = np.empty(M)
-    gd = np.empty(M)
-    for e in range(M):
-        i = r[e]
-        _, _, a_in[e], a3[e], ga[e], _, d1[e], _, xb[e], gb[e], xc[e], gc[e], gd[e] = _edge_terms(yc, n, i, c[e])
-        we = w[e]
-        f[i] += we * ga[e]
-        f[n + i] += we * gb[e]
-        f[2 * n + i] += we * gc[e]
-        f[3 * n + i] += we * gd[e]
-    for i in range(2 * n, 4 * n):
-        f[i] = -f[i]
-
-    # clip status of the local rows (unclipped y), restricted to the input support
-    nz = nz_in.copy()
-    clip_out = np.empty(D, dtype=np.int64)
-    clip_lo = np.empty(D, dtype=np.int64)
-    clip_hi = np.empty(D, dtype=np.int64)
-    no = nl = nh = 0
-    for k in range(D):
-        if not nz_in[k]:
-            continue
-        v = y[full_of_local[k]]
-        if v < -tol or v > 1.0 + tol:
-            clip_out[no] = k
-            no += 1
-        if abs(v) <= tol:
-            clip_lo[nl] = k
-            nl += 1
-        if abs(v - 1.0) <= tol:
-            clip_hi[nh] = k
-            nh += 1
-    for k in range(no):
-        nz[clip_out[k]] = False
-
-    # inner ties per receiver node
-    ta_node = np.empty(m, dtype=np.bool_)
-    tb_node = np.empty(m, dtype=np.bool_)
-    for k in range(m):
-        u = unin[k]
-        ta_node[k] = abs(omu[u] - yc[2 * n + u]) <= tol and (nz[k] or nz[2 * m + k])
-        tb_node[k] = abs(oml[u] - yc[3 * n + u]) <= tol and (nz[m + k] or nz[3 * m + k])
-
-    # branch selections, edge-level ties, and the linear part's masks (10, M) times the rates
-    sel_a2 = np.empty(M, dtype=np.bool_)
-    sel_b2 = np.empty(M, dtype=np.bool_)
-    ia = np.empty(M, dtype=np.int64)
-    ib = np.empty(M, dtype=np.int64)
-    ic = np.empty(M, dtype=np.int64)
-    id_ = np.empty(M, dtype=np.int64)
-    na = nb = ncc = nd = 0
-    mask = np.empty((10, M))
-    for e in range(M):
-        i = r[e]
-        k = lr[e]
-        a1 = omu[i]
-        a2 = yc[2 * n + i]
-        b1 = oml[i]
-        b2 = yc[3 * n + i]
-        s_a2 = (a2 < a1) and not ta_node[k]
-        s_b2 = (b2 > b1) and not tb_node[k]
-        sel_a2[e] = s_a2
-        sel_b2[e] = s_b2
-        s_a3 = a3[e] < a_in[e]
-        act_b = xb[e] > 0.0
-        act_c = xc[e] > 0.0
-        s_d2 = a3[e] < d1[e]
-        nz_ui = nz[k]
-        nz_li = nz[m + k]
-        nz_un = nz[2 * m + k]
-        nz_ln = nz[3 * m + k]
-        a_nz = (nz_un if s_a2 else nz_ui) or (ta_node[k] and nz_un)
-        b_nz = (nz_ln if s_b2 else nz_li) or (tb_node[k] and nz_ln)
-        tie_a = abs(a3[e] - a_in[e]) <= tol and (a_nz or nz[UIc[e]])
-        tie_b = abs(xb[e]) <= tol and (b_nz or nz[LIc[e]])
-        tie_c = abs(xc[e]) <= tol and (nz_un or nz[LIc[e]])
-        tie_d = abs(d1[e] - a3[e]) <= tol and (nz_ln or nz[UIc[e]])
-        if tie_a:
-            ia[na] = e
-            na += 1
-        if tie_b:
-            ib[nb] = e
-            nb += 1
-        if tie_c:
-            ic[ncc] = e
-            ncc += 1
-        if tie_d:
-            id_[nd] = e
-            nd += 1
-        a_not3 = not s_a3
-        mask[0, e] = 0.0 if tie_a else (1.0 if (a_not3 and not s_a2) else 0.0)
-        mask[1, e] = 0.0 if tie_a else (1.0 if (a_not3 and s_a2) else 0.0)
-        mask[2, e] = 0.0 if tie_a else (1.0 if s_a3 else 0.0)
-        mask[3, e] = 0.0 if tie_b else (1.0 if (act_b and not s_b2) else 0.0)
-        mask[4, e] = 0.0 if tie_b else (1.0 if (act_b and s_b2) else 0.0)
-        mask[5, e] = 0.0 if tie_b else (1.0 if act_b else 0.0)
-        mask[6, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
-        mask[7, e] = 0.0 if tie_c else (1.0 if act_c else 0.0)
-        mask[8, e] = 0.0 if tie_d else (1.0 if not s_d2 else 0.0)
-        mask[9, e] = 0.0 if tie_d else (1.0 if s_d2 else 0.0)
-    for g in range(10):
-        for e in range(M):
-            mask[g, e] = mask[g, e] * wcoef[g, e]
-    acc = np.zeros(nnz)
-    for g in range(10):
-        for e in range(M):
-            acc[slot[g * M + e]] += mask[g, e]
-    nkeep = 0
-    for s in range(nnz):
-        if acc[s] != 0.0:
-            nkeep += 1
-    krow = np.empty(nkeep, dtype=np.int64)
-    kcol = np.empty(nkeep, dtype=np.int64)
-    data = np.empty(nkeep)
-    p = 0
-    for s in range(nnz):
-        if acc[s] != 0.0:
-            krow[p] = pat_row[s]
-            kcol[p] = pat_col[s]
-            data[p] = acc[s]
-            p += 1
-
-    # node ties and the rate of the edges that use the tied inner value
-    suma = np.zeros(m)
-    sumb = np.zeros(m)
-    for e in range(M):
-        suma[lr[e]] += mask[0, e]
-        sumb[lr[e]] += mask[3, e]
-    nta = 0
-    ntb = 0
-    for k in range(m):
-        if ta_node[k]:
-            nta += 1
-        if tb_node[k]:
-            ntb += 1
-    ta_n = np.empty(nta, dtype=np.int64)
-    ta_w = np.empty(nta)
-    tb_n = np.empty(ntb, dtype=np.int64)
-    tb_w = np.empty(ntb)
-    pa = pb = 0
-    for k in range(m):
-        if ta_node[k]:
-            ta_n[pa] = k
-            ta_w[pa] = -suma[k]
-            pa += 1
-        if tb_node[k]:
-            tb_n[pb] = k
-            tb_w[pb] = -sumb[k]
-            pb += 1
-
-    K = col_edge.size
-    nzK = np.zeros(D + 1, dtype=np.bool_)
-    for p in range(nkeep):
-        if nz[kcol[p]]:
-            nzK[krow[p]] = True
-    for q in range(K):
-        e = col_edge[q]
-        if ga[e] != 0.0:
-            nzK[dir_rows[q]] = True
-        if gb[e] != 0.0:
-            nzK[dir_rows[K + q]] = True
-        if -gc[e] != 0.0:
-            nzK[dir_rows[2 * K + q]] = True
-        if -gd[e] != 0.0:
-            nzK[dir_rows[3 * K + q]] = True
-    for q in range(nta):
-        nzK[ta_n[q]] = True
-    for q in range(ntb):
-        nzK[m + tb_n[q]] = True
-    for q in range(na):
-        nzK[UIr[ia[q]]] = True
-    for q in range(nb):
-        nzK[LIr[ib[q]]] = True
-    for q in range(ncc):
-        nzK[UNr[ic[q]]] = True
-    for q in range(nd):
-        nzK[LNr[id_[q]]] = True
-    nzK[D] = False
-    any_nz = False
-    for k in range(D + 1):
-        if nz[k]:
-            any_nz = True
-            break
-
-    # the packed record: one array per dtype, segments in the order of _offsets
-    counts = np.empty(11, dtype=np.int64)
-    counts[0] = nkeep
-    counts[1] = nta
-    counts[2] = ntb
-    counts[3] = na
-    counts[4] = nb
-    counts[5] = ncc
-    counts[6] = nd
-    counts[7] = no
-    counts[8] = nl
-    counts[9] = nh
-    counts[10] = K
-    io, fo, bo = _offsets(counts)
-    ints = np.empty(io[17], dtype=np.int64)
-    floats = np.empty(fo[8])
-    bools = np.empty(bo[4], dtype=np.bool_)
-    for p in range(nkeep):
-        ints[io[0] + p] = krow[p]
-        ints[io[1] + p] = kcol[p]
-        floats[fo[0] + p] = data[p]
-    for q in range(nta):
-        ints[io[2] + q] = ta_n[q]
-        floats[fo[2] + q] = ta_w[q]
-    for q in range(ntb):
-        ints[io[3] + q] = tb_n[q]
-        floats[fo[3] + q] = tb_w[q]
-    for q in range(na):
-        e = ia[q]
-        ints[io[4] + q] = UIr[e]
-        ints[io[5] + q] = UNr[e]
-        ints[io[6] + q] = UIc[e]
-        floats[fo[4] + q] = w[e]
-        bools[bo[0] + q] = sel_a2[e]
-        bools[bo[1] + q] = ta_node[lr[e]]
-    for q in range(nb):
-        e = ib[q]
-        ints[io[7] + q] = LIr[e]
-        ints[io[8] + q] = LNr[e]
-        ints[io[9] + q] = LIc[e]
-        floats[fo[5] + q] = w[e]
-        bools[bo[2] + q] = sel_b2[e]
-        bools[bo[3] + q] = tb_node[lr[e]]
-    for q in range(ncc):
-        e = ic[q]
-        ints[io[10] + q] = UNr[e]
-        ints[io[11] + q] = LIc[e]
-        floats[fo[6] + q] = w[e]
-    for q in range(nd):
-        e = id_[q]
-        ints[io[12] + q] = LNr[e]
-        ints[io[13] + q] = UIc[e]
-        floats[fo[7] + q] = w[e]
-    for q in range(no):
-        ints[io[14] + q] = clip_out[q]
-    for q in range(nl):
-        ints[io[15] + q] = clip_lo[q]
-    for q in range(nh):
-        ints[io[16] + q] = clip_hi[q]
-    for q in range(K):
-        e = col_edge[q]
-        floats[fo[1] + q] = ga[e]
-        floats[fo[1] + K + q] = gb[e]
-        floats[fo[1] + 2 * K + q] = -gc[e]
-        floats[fo[1] + 3 * K + q] = -gd[e]
+    seg = _jf_segments(lr, m)
+    nzK = np.empty(4 * m + 1, dtype=np.bool_)
+    ints, floats, bools, counts, any_nz = _jf_stage(
+        y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+        pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, np.empty(4 * n), np.empty((7, M)), np.empty(nnz),
+        np.empty((5, m)), np.empty(4 * M + 3 * 4 * m, dtype=np.int64), np.empty(4 * m + 1, dtype=np.bool_),
+        np.empty((2, m), dtype=np.bool_))
     return ints, floats, bools, counts, any_nz, nzK
 
 
@@ -1933,7 +1674,7 @@ def qp_dual(Jv, off, rho, lo, hi, grp, totals, tol, max_iter, reg, armijo, halvi
     return False, y.copy(), it
 
 
-# --- mapk: separation targets (the whole Newton loop) and coverage ---
+# --- the separation targets (the whole Newton loop) and coverage ---
 # The Newton loop of ``control.mapping.formation_targets`` solves its dense systems with
 # ``np.linalg.solve`` and forms its slope with ``@``: LAPACK ``dgesv`` and CBLAS ``ddot`` of
 # the library numpy is linked against, whose bits a hand-written LU or dot would not match
@@ -2675,7 +2416,7 @@ def observe_sums(inv, desired, realised, L, floor_tau):
 
 
 
-# --- linkdual: the SCP subproblem with link budgets (interior point, control/_link_qp.py) ---
+# --- the SCP subproblem with link budgets (interior point, control/_link_qp.py) ---
 
 
 @_njit
@@ -3250,7 +2991,7 @@ def qp_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, to
 
 
 
-# --- motionk: the robots' motion controller and physics step ---
+# --- the robots' motion controller and physics step ---
 #
 # Twins of ``sim.robots.RobotTeam``'s numpy code (``_control`` with ``_tree_push``,
 # ``_robot_push``, ``_brake``; ``step`` and ``_settle``). Two conventions of numpy's that the
@@ -3872,7 +3613,7 @@ def motion_settle(rec, rows, v, vd, prev, budget, vmax, lo, hi, table, inv, nx, 
     return 0, p, flags, check, idx, nb, still
 
 
-# --- linkk: link layer, transmissions and first passage per physics step ---
+# --- the link layer, transmissions and first passage per physics step ---
 
 @_njit
 def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
@@ -4388,3 +4129,1049 @@ def points_equal(a, b):
             if a[i, j] != b[i, j]:
                 return False
     return True
+
+
+# --- the rmc Jacobian's set-up and its three passes over the whole horizon, q on edges ---
+
+
+@_njit
+def _jf_sort(a):
+    """A sorted copy of a 1-D integer array (bottom-up merge sort).
+
+    Written out rather than ``np.sort``: with ``np.sort`` here, the set-up was once seen to
+    return wrong keys, then crash, in a process where ``transmit_edges`` (numba's cached
+    ``np.argsort`` on the same dtype) had run first, both loaded from numba's cache; it did
+    not happen again after a recompile, and a sort of our own cannot meet it.
+    """
+    n = a.size
+    src = a.copy()
+    dst = np.empty(n, dtype=a.dtype)
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid = min(lo + width, n)
+            hi = min(lo + 2 * width, n)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if src[j] < src[i]:
+                    dst[k] = src[j]
+                    j += 1
+                else:
+                    dst[k] = src[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                dst[k] = src[i]
+                i += 1
+                k += 1
+            while j < hi:
+                dst[k] = src[j]
+                j += 1
+                k += 1
+        src, dst = dst, src
+        width *= 2
+    return src
+
+
+@_njit
+def _jf_unique(a):
+    """``np.unique(a)`` of a 1-D integer array: its distinct values, sorted."""
+    b = _jf_sort(a)
+    k = 0
+    for i in range(b.size):
+        if i == 0 or b[i] != b[i - 1]:
+            b[k] = b[i]
+            k += 1
+    return b[:k].copy()
+
+
+@_njit
+def _jf_unique_inverse(a):
+    """``np.unique(a, return_inverse=True)`` of an integer array (sorted distinct values and
+    the position of every entry among them)."""
+    u = _jf_unique(a)
+    return u, np.searchsorted(u, a)
+
+
+@_njit
+def _jf_pattern(key_rows, key_cols, D):
+    """``np.unique(key_rows * (D + 1) + key_cols, return_inverse=True)`` for rows in
+    ``[0, D)`` and columns in ``[0, D]``, by rows (a counting pass) and, per row, its few
+    distinct columns sorted: ``(pat_row, pat_col, slot)``."""
+    P = key_rows.size
+    cnt = np.zeros(D + 1, dtype=np.int64)
+    for q in range(P):
+        cnt[key_rows[q] + 1] += 1
+    for r in range(D):
+        cnt[r + 1] += cnt[r]
+    order = np.empty(P, dtype=np.int64)  # entries by row, stable
+    fill = cnt[:D].copy()
+    for q in range(P):
+        r = key_rows[q]
+        order[fill[r]] = q
+        fill[r] += 1
+    mark = np.full(D + 1, -1, dtype=np.int64)  # column -> its slot, for the current row
+    cols = np.empty(D + 1, dtype=np.int64)
+    pat_row = np.empty(P, dtype=np.int64)
+    pat_col = np.empty(P, dtype=np.int64)
+    slot = np.empty(P, dtype=np.int64)
+    nnz = 0
+    for r in range(D):
+        nc = 0
+        for t in range(cnt[r], cnt[r + 1]):
+            col = key_cols[order[t]]
+            if mark[col] < 0:
+                mark[col] = 0
+                cols[nc] = col
+                nc += 1
+        for a in range(1, nc):  # insertion sort of the row's few columns
+            v = cols[a]
+            b = a - 1
+            while b >= 0 and cols[b] > v:
+                cols[b + 1] = cols[b]
+                b -= 1
+            cols[b + 1] = v
+        for a in range(nc):
+            mark[cols[a]] = nnz + a
+            pat_row[nnz + a] = r
+            pat_col[nnz + a] = cols[a]
+        for t in range(cnt[r], cnt[r + 1]):
+            q = order[t]
+            slot[q] = mark[key_cols[q]]
+        for a in range(nc):
+            mark[cols[a]] = -1
+        nnz += nc
+    return pat_row[:nnz].copy(), pat_col[:nnz].copy(), slot
+
+
+@_njit
+def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
+    """The arrays of ``closure_sensitivity._Propagator.__init__`` (integer index work and the
+    products ``coef[g] * w[e]``, so the same values as the numpy set-up).
+
+    ``wr, wc, wv``: the stored entries of ``W`` in CSR order; ``er, ec``: the decision edges;
+    ``columns`` (used when ``shared``): their tangent column ids.
+    """
+    m = 0
+    for i in range(n):
+        if not x[i]:
+            m += 1
+    D = 4 * m
+    unin = np.empty(m, dtype=np.int64)
+    loc = np.full(n, -1, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        if not x[i]:
+            unin[k] = i
+            loc[i] = k
+            k += 1
+
+    # edges: W's and the decision edges, receivers uninformed, sorted by (receiver, sender)
+    nw = wr.size
+    nd = er.size
+    both = np.empty(nw + nd, dtype=np.int64)
+    for e in range(nw):
+        both[e] = wr[e] * n + wc[e]
+    keys_d = np.empty(nd, dtype=np.int64)
+    for e in range(nd):
+        keys_d[e] = er[e] * n + ec[e]
+        both[nw + e] = keys_d[e]
+    allk = _jf_unique(both)
+    M = 0
+    for q in range(allk.size):
+        if not x[allk[q] // n]:
+            M += 1
+    keys = np.empty(M, dtype=np.int64)
+    M = 0
+    for q in range(allk.size):
+        if not x[allk[q] // n]:
+            keys[M] = allk[q]
+            M += 1
+    r = np.empty(M, dtype=np.int64)
+    c = np.empty(M, dtype=np.int64)
+    for e in range(M):
+        r[e] = keys[e] // n
+        c[e] = keys[e] % n
+    w = np.zeros(M)
+    for e in range(nw):
+        if not x[wr[e]]:
+            w[np.searchsorted(keys, both[e])] = wv[e]
+
+    if not shared:
+        ud, inv = _jf_unique_inverse(keys_d)
+        K = 0
+        for q in range(ud.size):
+            if not x[ud[q] // n]:
+                K += 1
+        live_pos = np.full(ud.size, -1, dtype=np.int64)
+        dir_edge = np.empty(K, dtype=np.int64)
+        dir_col = np.empty(K, dtype=np.int64)
+        p = 0
+        for q in range(ud.size):
+            if not x[ud[q] // n]:
+                live_pos[q] = p
+                dir_edge[p] = np.searchsorted(keys, ud[q])
+                dir_col[p] = p
+                p += 1
+        out_src = np.empty(nd, dtype=np.int64)
+        for e in range(nd):
+            out_src[e] = live_pos[inv[e]]
+    else:
+        C = 0
+        for e in range(nd):
+            if columns[e] + 1 > C:
+                C = columns[e] + 1
+        Cm = C if C > 1 else 1
+        pk_all = np.empty(nd, dtype=np.int64)
+        for e in range(nd):
+            pk_all[e] = keys_d[e] * Cm + columns[e]
+        pk = _jf_unique(pk_all)
+        nl = 0
+        for q in range(pk.size):
+            if not x[(pk[q] // Cm) // n]:
+                nl += 1
+        pkey = np.empty(nl, dtype=np.int64)
+        pcol = np.empty(nl, dtype=np.int64)
+        p = 0
+        for q in range(pk.size):
+            if not x[(pk[q] // Cm) // n]:
+                pkey[p] = pk[q] // Cm
+                pcol[p] = pk[q] % Cm
+                p += 1
+        tcols = _jf_unique(pcol)
+        K = tcols.size
+        out_src = np.full(C, -1, dtype=np.int64)
+        for q in range(K):
+            out_src[tcols[q]] = q
+        dir_edge = np.empty(nl, dtype=np.int64)
+        dir_col = np.empty(nl, dtype=np.int64)
+        for q in range(nl):
+            dir_edge[q] = np.searchsorted(keys, pkey[q])
+            dir_col[q] = np.searchsorted(tcols, pcol[q])
+
+    lr = np.empty(M, dtype=np.int64)
+    UIc = np.empty(M, dtype=np.int64)
+    LIc = np.empty(M, dtype=np.int64)
+    for e in range(M):
+        lr[e] = loc[r[e]]
+        lc = loc[c[e]]
+        UIc[e] = lc if lc >= 0 else D
+        LIc[e] = m + lc if lc >= 0 else D
+    LIr = lr + m
+    UNr = lr + 2 * m
+    LNr = lr + 3 * m
+
+    # the stage Jacobian's fixed pattern: 10 entry groups of one entry per edge
+    key_rows = np.empty(10 * M, dtype=np.int64)
+    key_cols = np.empty(10 * M, dtype=np.int64)
+    for e in range(M):  # rows: ui ui ui li li li un un ln ln; columns: ui un ui_j li ln li_j un li_j ln ui_j
+        for g in range(3):
+            key_rows[g * M + e] = lr[e]
+            key_rows[(3 + g) * M + e] = LIr[e]
+        key_rows[6 * M + e] = UNr[e]
+        key_rows[7 * M + e] = UNr[e]
+        key_rows[8 * M + e] = LNr[e]
+        key_rows[9 * M + e] = LNr[e]
+        key_cols[e] = lr[e]
+        key_cols[M + e] = UNr[e]
+        key_cols[2 * M + e] = UIc[e]
+        key_cols[3 * M + e] = LIr[e]
+        key_cols[4 * M + e] = LNr[e]
+        key_cols[5 * M + e] = LIc[e]
+        key_cols[6 * M + e] = UNr[e]
+        key_cols[7 * M + e] = LIc[e]
+        key_cols[8 * M + e] = LNr[e]
+        key_cols[9 * M + e] = UIc[e]
+    pat_row, pat_col, slot = _jf_pattern(key_rows, key_cols, D)
+    nnz = pat_row.size
+    wcoef = np.empty((10, M))
+    for g in range(10):
+        for e in range(M):
+            wcoef[g, e] = coef[g] * w[e]
+
+    full_of_local = np.empty(D, dtype=np.int64)
+    for b in range(4):
+        for q in range(m):
+            full_of_local[b * m + q] = b * n + unin[q]
+    nde = dir_edge.size
+    dir_rows = np.empty(4 * nde, dtype=np.int64)
+    dir_cols = np.empty(4 * nde, dtype=np.int64)
+    for q in range(nde):
+        de = dir_edge[q]
+        dir_rows[q] = lr[de]
+        dir_rows[nde + q] = LIr[de]
+        dir_rows[2 * nde + q] = UNr[de]
+        dir_rows[3 * nde + q] = LNr[de]
+        for b in range(4):
+            dir_cols[b * nde + q] = dir_col[q]
+    flat = np.empty(4 * nde, dtype=np.int64)
+    Kf = K if K > 1 else 1
+    for q in range(4 * nde):
+        flat[q] = dir_rows[q] * Kf + dir_cols[q]
+    repeats = _jf_unique(flat).size < flat.size
+    return (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col,
+            wcoef, full_of_local, dir_rows, dir_cols, repeats)
+
+
+@_njit
+def _jf_or(a, b):
+    out = np.empty(a.size, dtype=np.bool_)
+    for i in range(a.size):
+        out[i] = a[i] or b[i]
+    return out
+
+
+@_njit
+def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row, pat_col,
+            wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol, p0, p1, p2, p3, p4):
+    """``(q, J)`` of ``closure_sensitivity._Propagator.run`` from the arrays of
+    :func:`rmc_setup`: the values pass (:func:`_jf_stage` per stage), the need pass
+    (``packed_dep``) and the tangent pass (``rk4_tangent_step`` per step) over the whole
+    horizon, then the final clip and ``min(un, 1 - li)``, with the numpy code's operations in
+    its order.
+
+    ``p0 .. p4``: flat work arrays for the tangent, kept by the caller between calls (fresh
+    ones are used if any holds fewer than ``(rows + 1) * K`` elements, ``rows`` the tangent
+    rows of the first step).
+    """
+    D = 4 * m
+    hh = dt / steps
+    y = np.empty(4 * n)
+    for i in range(n):
+        v = 1.0 if x[i] else 0.0
+        y[i] = v
+        y[n + i] = v
+        y[2 * n + i] = 1.0 - v
+        y[3 * n + i] = 1.0 - v
+    locn = np.full(n, -1, dtype=np.int64)
+    for k in range(m):
+        locn[unin[k]] = k
+    nw = 0
+    for i in range(nodes.size):
+        if locn[nodes[i]] >= 0:
+            nw += 1
+    want = np.empty(nw, dtype=np.int64)  # positions in nodes
+    kw = np.empty(nw, dtype=np.int64)  # their local node
+    p = 0
+    for i in range(nodes.size):
+        if locn[nodes[i]] >= 0:
+            want[p] = i
+            kw[p] = locn[nodes[i]]
+            p += 1
+    record = K > 0 and nw > 0
+
+    # pass 1: values (recording every stage when a tangent is wanted)
+    recs = []
+    seg = _jf_segments(lr, m)
+    if not record:
+        y = _jf_rk4(y, n, c, w, hh, steps, unin, seg)
+    else:
+        half = hh / 2
+        sixth = hh / 6
+        M = r.size
+        fk = np.empty((4, 4 * n))
+        zk = np.empty((4, D + 1), dtype=np.bool_)
+        nz_in = np.empty(D + 1, dtype=np.bool_)
+        tmp = np.empty(4 * n)
+        nzS = np.zeros(D + 1, dtype=np.bool_)
+        yc = np.empty(4 * n)
+        ev = np.empty((7, M))
+        accs = np.empty(nnz)
+        nodev = np.empty((5, m))
+        ties = np.empty(4 * M + 3 * D, dtype=np.int64)
+        nzw = np.empty(D + 1, dtype=np.bool_)
+        tnode = np.empty((2, m), dtype=np.bool_)
+        coef = (half, half, hh)
+        for _ in range(steps):
+            # stage i's input is y + c_i k_(i-1), its tangent support the step's plus stage i-1's
+            for st in range(4):
+                if st == 0:
+                    src = y
+                    for i in range(D + 1):
+                        nz_in[i] = nzS[i]
+                else:
+                    cst = coef[st - 1]
+                    for i in range(4 * n):
+                        tmp[i] = y[i] + cst * fk[st - 1, i]
+                    src = tmp
+                    for i in range(D + 1):
+                        nz_in[i] = nzS[i] or zk[st - 1, i]
+                recs.append(_jf_stage(src, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
+                                      full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol,
+                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode))
+            for i in range(4 * n):
+                y[i] = y[i] + sixth * (fk[0, i] + 2.0 * fk[1, i] + 2.0 * fk[2, i] + fk[3, i])
+            for i in range(D + 1):
+                nzS[i] = nzS[i] or zk[0, i] or zk[1, i] or zk[2, i] or zk[3, i]
+
+    q = np.zeros(n)
+    un_f = np.empty(m)
+    oml_f = np.empty(m)
+    for k in range(m):
+        u = unin[k]
+        yu = y[2 * n + u]
+        yl = y[n + u]
+        un_f[k] = 0.0 if yu < 0.0 else (1.0 if yu > 1.0 else yu)
+        oml_f[k] = 1.0 - (0.0 if yl < 0.0 else (1.0 if yl > 1.0 else yl))
+        q[u] = un_f[k] if un_f[k] < oml_f[k] else oml_f[k]  # np.minimum: the second at equality
+    J = np.zeros((nodes.size, out_src.size))
+    if not record:
+        return q, J
+
+    # pass 2: need, backwards
+    keep = np.zeros((steps, D + 1), dtype=np.bool_)
+    N = np.zeros(D + 1, dtype=np.bool_)
+    for k in range(nw):
+        N[2 * m + kw[k]] = True
+        N[m + kw[k]] = True
+    for s in range(steps - 1, -1, -1):
+        r1 = recs[4 * s]
+        r2 = recs[4 * s + 1]
+        r3 = recs[4 * s + 2]
+        r4 = recs[4 * s + 3]
+        in4 = packed_dep(r4[0], r4[1], r4[2], r4[3], N, m)
+        in3 = packed_dep(r3[0], r3[1], r3[2], r3[3], _jf_or(N, in4), m)
+        in2 = packed_dep(r2[0], r2[1], r2[2], r2[3], _jf_or(N, in3), m)
+        in1 = packed_dep(r1[0], r1[1], r1[2], r1[3], _jf_or(N, in2), m)
+        for i in range(D + 1):
+            N[i] = N[i] or in1[i] or in2[i] or in3[i] or in4[i]
+            keep[s, i] = N[i]
+
+    # pass 3: the forward tangent, rows only ever dropping out
+    size0 = 0
+    for i in range(D):
+        if keep[0, i]:
+            size0 += 1
+    size0 = (size0 + 1) * K
+    if p0.size < size0 or p1.size < size0 or p2.size < size0 or p3.size < size0 or p4.size < size0:
+        p0, p1, p2, p3, p4 = np.empty(size0), np.empty(size0), np.empty(size0), np.empty(size0), np.empty(size0)
+    bufs = [p0, p1, p2, p3, p4]
+    pos = np.empty(D + 1, dtype=np.int32)
+    pos_prev = np.empty(D + 1, dtype=np.int32)
+    S = p0[:K].reshape(1, K)
+    R = 0
+    for s in range(steps):
+        dummy = 0
+        for i in range(D):
+            if keep[s, i]:
+                dummy += 1
+        for i in range(D + 1):
+            pos[i] = dummy
+        idx = np.empty(dummy, dtype=np.int64)
+        p = 0
+        for i in range(D):
+            if keep[s, i]:
+                pos[i] = p
+                idx[p] = i
+                p += 1
+        nd = 0
+        for q_ in range(dir_rows.size):
+            if pos[dir_rows[q_]] != dummy:
+                nd += 1
+        dsel = np.empty(nd, dtype=np.int64)
+        flat = np.empty(nd, dtype=np.int64)
+        p = 0
+        for q_ in range(dir_rows.size):
+            pd = pos[dir_rows[q_]]
+            if pd != dummy:
+                dsel[p] = q_
+                flat[p] = np.int64(pd) * K + dir_cols[q_]
+                p += 1
+        size = (dummy + 1) * K
+        if s == 0:
+            S = bufs[0][:size].reshape(dummy + 1, K)
+            S[:, :] = 0.0
+        elif dummy + 1 != R:
+            S_new = bufs[1][:size].reshape(dummy + 1, K)
+            for i in range(dummy):
+                src = pos_prev[idx[i]]
+                for j in range(K):
+                    S_new[i, j] = S[src, j]
+            src = pos_prev[D]
+            for j in range(K):
+                S_new[dummy, j] = S[src, j]
+            t = bufs[0]
+            bufs[0] = bufs[1]
+            bufs[1] = t
+            S = S_new
+        R = dummy + 1
+        S_alt = bufs[1][:size].reshape(dummy + 1, K)
+        buf = bufs[2][:size].reshape(dummy + 1, K)
+        acc = bufs[3][:size].reshape(dummy + 1, K)
+        P = bufs[4][:size].reshape(dummy + 1, K)
+        for i in range(D + 1):
+            pos_prev[i] = pos[i]
+        r1 = recs[4 * s]
+        r2 = recs[4 * s + 1]
+        r3 = recs[4 * s + 2]
+        r4 = recs[4 * s + 3]
+        rk4_tangent_step(r1[0], r1[1], r1[2], r1[3], r1[4], r2[0], r2[1], r2[2], r2[3], r2[4],
+                         r3[0], r3[1], r3[2], r3[3], r3[4], r4[0], r4[1], r4[2], r4[3], r4[4],
+                         S, pos, dsel, flat, hh, acc, buf, P, S_alt, m)
+
+    # the final clip (directional, in place) and min(un, 1 - li), ties by the smaller tangent
+    dummy = R - 1
+    for k in range(D):
+        pr = pos[k]
+        if pr == dummy:
+            continue
+        v = y[full_of_local[k]]
+        if v < -tol or v > 1.0 + tol:
+            for j in range(K):
+                S[pr, j] = 0.0
+        elif abs(v) <= tol:  # rows with a tangent out of [0, 1] get np.maximum(S, 0.0)
+            out = False
+            for j in range(K):
+                if S[pr, j] < 0.0:
+                    out = True
+            if out:
+                for j in range(K):
+                    t = S[pr, j]
+                    S[pr, j] = t if (t > 0.0 or t != t) else 0.0
+        elif abs(v - 1.0) <= tol:  # and np.minimum(S, 0.0)
+            out = False
+            for j in range(K):
+                if S[pr, j] > 0.0:
+                    out = True
+            if out:
+                for j in range(K):
+                    t = S[pr, j]
+                    S[pr, j] = t if (t < 0.0 or t != t) else 0.0
+    for i in range(nw):
+        k = kw[i]
+        pu = pos[2 * m + k]
+        pl = pos[m + k]
+        diff = oml_f[k] - un_f[k]
+        for e in range(out_src.size):
+            j = out_src[e]
+            if j < 0:
+                continue
+            tun = S[pu, j]
+            tli = S[pl, j] * -1.0
+            if diff < -tol:
+                t = tli
+            elif abs(diff) <= tol:
+                t = tun if (tun < tli or tun != tun) else tli  # np.minimum
+            else:
+                t = tun
+            J[want[i], e] = t
+    return q, J
+
+
+@_njit
+def _jf_steps(r, w, dt, rate_step, min_steps):
+    """``closure_sensitivity._edge_steps``: ``max(min_steps, ceil(dt * lam / rate_step))`` with
+    ``lam`` the largest total rate into a receiver (``r`` sorted), each total summed as
+    ``np.add.reduceat`` sums a segment (its first value plus numpy's pairwise sum of the rest)."""
+    M = r.size
+    lam = 0.0
+    lo = 0
+    while lo < M:
+        hi = lo + 1
+        while hi < M and r[hi] == r[lo]:
+            hi += 1
+        tot = w[lo] + _pairwise_sum(w, lo + 1, hi - lo - 1) if hi - lo > 1 else w[lo]
+        if tot > lam:
+            lam = tot
+        lo = hi
+    steps = int(math.ceil(dt * lam / rate_step - 1e-12))
+    return steps if steps > min_steps else min_steps
+
+
+@_njit
+def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, steps, tol, p0, p1, p2, p3, p4,
+                 rate_step, min_steps):
+    """``(q, J)`` of ``closure_sensitivity.q_upper_jacobian`` in one call: :func:`rmc_setup`
+    then :func:`rmc_run` (no arrays cross into Python between them). ``p0 .. p4``: the
+    tangent's work arrays (:func:`rmc_run`; ``(4 m + 1) * er.size`` elements always suffice,
+    ``m`` uninformed nodes). ``steps <= 0``: the default step count from the stored entries
+    (:func:`_jf_steps` on those into uninformed nodes)."""
+    if steps <= 0:
+        M = 0
+        for e in range(wr.size):
+            if not x[wr[e]]:
+                M += 1
+        r_in = np.empty(M, dtype=np.int64)
+        w_in = np.empty(M)
+        p = 0
+        for e in range(wr.size):
+            if not x[wr[e]]:
+                r_in[p] = wr[e]
+                w_in[p] = wv[e]
+                p += 1
+        steps = _jf_steps(r_in, w_in, dt, rate_step, min_steps)
+    (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col, wcoef,
+     full_of_local, dir_rows, dir_cols, _) = rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef)
+    return rmc_run(n, m, r, c, w, lr, lr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+                   pat_col, wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol,
+                   p0, p1, p2, p3, p4)
+
+
+@_njit
+def rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps):
+    """``closure_sensitivity.q_upper_on_edges`` in one call: the edges of non-zero rate into
+    uninformed nodes, the default step count from their receivers' total rates (summed as
+    ``np.add.reduceat`` sums a segment: its first value plus numpy's pairwise sum of the
+    rest), the RK4 steps of ``closure_rk4`` and ``min(un, 1 - li)`` of the clipped state."""
+    q = np.zeros(n)
+    all_in = True
+    for i in range(n):
+        if not x[i]:
+            all_in = False
+            q[i] = 1.0
+    if dt == 0.0 or all_in:
+        return q
+    M = 0
+    for e in range(rows.size):
+        if w[e] != 0.0 and not x[rows[e]]:
+            M += 1
+    r = np.empty(M, dtype=np.int64)
+    c = np.empty(M, dtype=np.int64)
+    wk = np.empty(M)
+    p = 0
+    for e in range(rows.size):
+        if w[e] != 0.0 and not x[rows[e]]:
+            r[p] = rows[e]
+            c[p] = cols[e]
+            wk[p] = w[e]
+            p += 1
+    steps = _jf_steps(r, wk, dt, rate_step, min_steps)
+    y = np.empty(4 * n)
+    for i in range(n):
+        v = 1.0 if x[i] else 0.0
+        y[i] = v
+        y[n + i] = v
+        y[2 * n + i] = 1.0 - v
+        y[3 * n + i] = 1.0 - v
+    # receivers in sorted order: their edge segments
+    nseg = 0
+    for e in range(M):
+        if e == 0 or r[e] != r[e - 1]:
+            nseg += 1
+    node = np.empty(nseg, dtype=np.int64)
+    seg = np.empty(nseg + 1, dtype=np.int64)
+    p = 0
+    for e in range(M):
+        if e == 0 or r[e] != r[e - 1]:
+            node[p] = r[e]
+            seg[p] = e
+            p += 1
+    seg[nseg] = M
+    y = _jf_rk4(y, n, c, wk, dt / steps, steps, node, seg)
+    for i in range(n):
+        if not x[i]:
+            yu = y[2 * n + i]
+            yl = y[n + i]
+            un = 0.0 if yu < 0.0 else (1.0 if yu > 1.0 else yu)
+            oml = 1.0 - (0.0 if yl < 0.0 else (1.0 if yl > 1.0 else yl))
+            q[i] = un if un < oml else oml
+    return q
+
+
+@_njit
+def _jf_segments(lr, m):
+    """``seg`` with the edges into local node ``k`` at ``seg[k]:seg[k + 1]`` (``lr`` sorted)."""
+    seg = np.zeros(m + 1, dtype=np.int64)
+    for e in range(lr.size):
+        seg[lr[e] + 1] += 1
+    for k in range(m):
+        seg[k + 1] += seg[k]
+    return seg
+
+
+@_njit
+def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
+              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode):
+    """One recorded stage (``_Propagator._stage``): ``f(y)`` into ``f``, the tangent's support
+    into ``nzK``, and the packed record ``(ints, floats, bools, counts, any_nz)``.
+
+    The numpy code's operations in its order, arranged per receiver (the edges into local
+    node ``k`` are ``seg[k]:seg[k + 1]``, sorted as the propagator sorts them): a receiver's
+    sums run in edge order from 0.0 as ``np.bincount`` adds them, and the linear part's
+    entries are summed per pattern slot in edge order, as ``np.bincount`` over the
+    ``(10, M)`` masks sums them (each slot belongs to one of the ten groups, and adding a
+    zero term to a sum that starts at 0.0 changes nothing, so zero terms are skipped). Work
+    arrays: ``yc`` (4n), ``ev`` (7, M), ``acc`` (nnz), ``nodev`` (5, m), ``ties``
+    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool).
+    """
+    D = 4 * m
+    M = r.size
+    _clip_state(y, yc)
+    for i in range(4 * n):
+        f[i] = 0.0
+    # values: node terms, edge terms (ev: a3, ga, xb, gb, xc, gc, gd) and the receivers' sums
+    for k in range(m):
+        i = unin[k]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        a_in = omu if omu < un_i else un_i
+        bmax = oml if oml > ln_i else ln_i
+        nodev[0, k] = omu
+        nodev[1, k] = un_i
+        nodev[2, k] = oml
+        nodev[3, k] = ln_i
+        nodev[4, k] = a_in
+        sa = 0.0
+        sb = 0.0
+        sc = 0.0
+        sd = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            j = c[e]
+            a3 = yc[j]
+            ga = a_in if a_in < a3 else a3
+            lic = yc[n + j]
+            xb = bmax + lic - 1.0
+            gb = xb if xb > 0.0 else 0.0
+            xc = un_i + lic - 1.0
+            gc = xc if xc > 0.0 else 0.0
+            gd = ln_i if ln_i < a3 else a3
+            ev[0, e] = a3
+            ev[1, e] = ga
+            ev[2, e] = xb
+            ev[3, e] = gb
+            ev[4, e] = xc
+            ev[5, e] = gc
+            ev[6, e] = gd
+            we = w[e]
+            sa += we * ga
+            sb += we * gb
+            sc += we * gc
+            sd += we * gd
+        f[i] = sa
+        f[n + i] = sb
+        f[2 * n + i] = sc
+        f[3 * n + i] = sd
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+    # clip status of the local rows (unclipped y), restricted to the input support
+    ia0, ib0, ic0, id0, co0, cl0, ch0 = 0, M, 2 * M, 3 * M, 4 * M, 4 * M + D, 4 * M + 2 * D
+    no = nl = nh = 0
+    for k in range(D + 1):
+        nz[k] = nz_in[k]
+    for k in range(D):
+        if not nz_in[k]:
+            continue
+        v = y[full_of_local[k]]
+        if v < -tol or v > 1.0 + tol:
+            ties[co0 + no] = k
+            no += 1
+            nz[k] = False
+        if abs(v) <= tol:
+            ties[cl0 + nl] = k
+            nl += 1
+        if abs(v - 1.0) <= tol:
+            ties[ch0 + nh] = k
+            nh += 1
+
+    # inner ties per receiver node
+    nta = ntb = 0
+    for k in range(m):
+        ta = abs(nodev[0, k] - nodev[1, k]) <= tol and (nz[k] or nz[2 * m + k])
+        tb = abs(nodev[2, k] - nodev[3, k]) <= tol and (nz[m + k] or nz[3 * m + k])
+        tnode[0, k] = ta
+        tnode[1, k] = tb
+        nta += ta
+        ntb += tb
+
+    # branch selections, edge-level ties, and the linear part's entries per pattern slot
+    for s in range(nnz):
+        acc[s] = 0.0
+    ta_n = np.empty(nta, dtype=np.int64)
+    ta_w = np.empty(nta)
+    tb_n = np.empty(ntb, dtype=np.int64)
+    tb_w = np.empty(ntb)
+    pa = pb = 0
+    na = nb = ncc = nd = 0
+    for k in range(m):
+        ta = tnode[0, k]
+        tb = tnode[1, k]
+        s_a2 = (nodev[1, k] < nodev[0, k]) and not ta
+        s_b2 = (nodev[3, k] > nodev[2, k]) and not tb
+        nz_ui = nz[k]
+        nz_li = nz[m + k]
+        nz_un = nz[2 * m + k]
+        nz_ln = nz[3 * m + k]
+        a_nz = (nz_un if s_a2 else nz_ui) or (ta and nz_un)
+        b_nz = (nz_ln if s_b2 else nz_li) or (tb and nz_ln)
+        a_in = nodev[4, k]
+        d1 = nodev[3, k]
+        suma = 0.0
+        sumb = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            a3 = ev[0, e]
+            xb = ev[2, e]
+            xc = ev[4, e]
+            tie_a = abs(a3 - a_in) <= tol and (a_nz or nz[UIc[e]])
+            tie_b = abs(xb) <= tol and (b_nz or nz[LIc[e]])
+            tie_c = abs(xc) <= tol and (nz_un or nz[LIc[e]])
+            tie_d = abs(d1 - a3) <= tol and (nz_ln or nz[UIc[e]])
+            if tie_a:
+                ties[ia0 + na] = e
+                na += 1
+            elif a3 < a_in:
+                acc[slot[2 * M + e]] += wcoef[2, e]
+            elif s_a2:
+                acc[slot[M + e]] += wcoef[1, e]
+            else:
+                acc[slot[e]] += wcoef[0, e]
+                suma += wcoef[0, e]
+            if tie_b:
+                ties[ib0 + nb] = e
+                nb += 1
+            elif xb > 0.0:
+                if s_b2:
+                    acc[slot[4 * M + e]] += wcoef[4, e]
+                else:
+                    acc[slot[3 * M + e]] += wcoef[3, e]
+                    sumb += wcoef[3, e]
+                acc[slot[5 * M + e]] += wcoef[5, e]
+            if tie_c:
+                ties[ic0 + ncc] = e
+                ncc += 1
+            elif xc > 0.0:
+                acc[slot[6 * M + e]] += wcoef[6, e]
+                acc[slot[7 * M + e]] += wcoef[7, e]
+            if tie_d:
+                ties[id0 + nd] = e
+                nd += 1
+            elif a3 < d1:
+                acc[slot[9 * M + e]] += wcoef[9, e]
+            else:
+                acc[slot[8 * M + e]] += wcoef[8, e]
+        if ta:
+            ta_n[pa] = k
+            ta_w[pa] = -suma
+            pa += 1
+        if tb:
+            tb_n[pb] = k
+            tb_w[pb] = -sumb
+            pb += 1
+    nkeep = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            nkeep += 1
+
+    K = col_edge.size
+    counts = np.empty(11, dtype=np.int64)
+    counts[0] = nkeep
+    counts[1] = nta
+    counts[2] = ntb
+    counts[3] = na
+    counts[4] = nb
+    counts[5] = ncc
+    counts[6] = nd
+    counts[7] = no
+    counts[8] = nl
+    counts[9] = nh
+    counts[10] = K
+    io, fo, bo = _offsets(counts)
+    ints = np.empty(io[17], dtype=np.int64)
+    floats = np.empty(fo[8])
+    bools = np.empty(bo[4], dtype=np.bool_)
+
+    # the packed record (segments in the order of _offsets) and the support of the tangent
+    for k in range(D + 1):
+        nzK[k] = False
+    p = 0
+    for s in range(nnz):
+        if acc[s] != 0.0:
+            ints[io[0] + p] = pat_row[s]
+            ints[io[1] + p] = pat_col[s]
+            floats[fo[0] + p] = acc[s]
+            if nz[pat_col[s]]:
+                nzK[pat_row[s]] = True
+            p += 1
+    for q in range(K):
+        e = col_edge[q]
+        ga = ev[1, e]
+        gb = ev[3, e]
+        gc = ev[5, e]
+        gd = ev[6, e]
+        if ga != 0.0:
+            nzK[dir_rows[q]] = True
+        if gb != 0.0:
+            nzK[dir_rows[K + q]] = True
+        if -gc != 0.0:
+            nzK[dir_rows[2 * K + q]] = True
+        if -gd != 0.0:
+            nzK[dir_rows[3 * K + q]] = True
+        floats[fo[1] + q] = ga
+        floats[fo[1] + K + q] = gb
+        floats[fo[1] + 2 * K + q] = -gc
+        floats[fo[1] + 3 * K + q] = -gd
+    for q in range(nta):
+        ints[io[2] + q] = ta_n[q]
+        floats[fo[2] + q] = ta_w[q]
+        nzK[ta_n[q]] = True
+    for q in range(ntb):
+        ints[io[3] + q] = tb_n[q]
+        floats[fo[3] + q] = tb_w[q]
+        nzK[m + tb_n[q]] = True
+    for q in range(na):
+        e = ties[ia0 + q]
+        k = lr[e]
+        ints[io[4] + q] = UIr[e]
+        ints[io[5] + q] = UNr[e]
+        ints[io[6] + q] = UIc[e]
+        floats[fo[4] + q] = w[e]
+        bools[bo[0] + q] = (nodev[1, k] < nodev[0, k]) and not tnode[0, k]
+        bools[bo[1] + q] = tnode[0, k]
+        nzK[UIr[e]] = True
+    for q in range(nb):
+        e = ties[ib0 + q]
+        k = lr[e]
+        ints[io[7] + q] = LIr[e]
+        ints[io[8] + q] = LNr[e]
+        ints[io[9] + q] = LIc[e]
+        floats[fo[5] + q] = w[e]
+        bools[bo[2] + q] = (nodev[3, k] > nodev[2, k]) and not tnode[1, k]
+        bools[bo[3] + q] = tnode[1, k]
+        nzK[LIr[e]] = True
+    for q in range(ncc):
+        e = ties[ic0 + q]
+        ints[io[10] + q] = UNr[e]
+        ints[io[11] + q] = LIc[e]
+        floats[fo[6] + q] = w[e]
+        nzK[UNr[e]] = True
+    for q in range(nd):
+        e = ties[id0 + q]
+        ints[io[12] + q] = LNr[e]
+        ints[io[13] + q] = UIc[e]
+        floats[fo[7] + q] = w[e]
+        nzK[LNr[e]] = True
+    for q in range(no):
+        ints[io[14] + q] = ties[co0 + q]
+    for q in range(nl):
+        ints[io[15] + q] = ties[cl0 + q]
+    for q in range(nh):
+        ints[io[16] + q] = ties[ch0 + q]
+    nzK[D] = False
+    any_nz = False
+    for k in range(D + 1):
+        if nz[k]:
+            any_nz = True
+            break
+    return ints, floats, bools, counts, any_nz
+
+
+@_njit
+def _jf_rhs(y, n, c, w, node, seg, yc, f):
+    """``closure_rhs`` on edges grouped by receiver (the edges into ``node[k]`` are
+    ``seg[k]:seg[k + 1]``, senders ``c``, rates ``w``): the same terms, each receiver's sums in
+    edge order from 0.0 (as ``np.bincount`` adds them), the ``un``/``ln`` rows negated after."""
+    _clip_state(y, yc)
+    for i in range(4 * n):
+        f[i] = 0.0
+    for k in range(node.size):
+        i = node[k]
+        omu = 1.0 - yc[i]
+        un_i = yc[2 * n + i]
+        oml = 1.0 - yc[n + i]
+        ln_i = yc[3 * n + i]
+        a_in = omu if omu < un_i else un_i
+        bmax = oml if oml > ln_i else ln_i
+        sa = 0.0
+        sb = 0.0
+        sc = 0.0
+        sd = 0.0
+        for e in range(seg[k], seg[k + 1]):
+            j = c[e]
+            a3 = yc[j]
+            ga = a_in if a_in < a3 else a3
+            lic = yc[n + j]
+            xb = bmax + lic - 1.0
+            gb = xb if xb > 0.0 else 0.0
+            xc = un_i + lic - 1.0
+            gc = xc if xc > 0.0 else 0.0
+            gd = ln_i if ln_i < a3 else a3
+            we = w[e]
+            sa += we * ga
+            sb += we * gb
+            sc += we * gc
+            sd += we * gd
+        f[i] = sa
+        f[n + i] = sb
+        f[2 * n + i] = sc
+        f[3 * n + i] = sd
+    for i in range(2 * n, 4 * n):
+        f[i] = -f[i]
+
+
+@_njit
+def _jf_rk4(y0, n, c, w, hh, steps, node, seg):
+    """``closure_rk4`` on edges grouped by receiver (:func:`_jf_rhs`): the same map, bit for bit."""
+    D = 4 * n
+    y = y0.copy()
+    k1 = np.empty(D)
+    k2 = np.empty(D)
+    k3 = np.empty(D)
+    k4 = np.empty(D)
+    tmp = np.empty(D)
+    yc = np.empty(D)
+    half = hh / 2
+    sixth = hh / 6
+    for _ in range(steps):
+        _jf_rhs(y, n, c, w, node, seg, yc, k1)
+        for i in range(D):
+            tmp[i] = y[i] + half * k1[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k2)
+        for i in range(D):
+            tmp[i] = y[i] + half * k2[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k3)
+        for i in range(D):
+            tmp[i] = y[i] + hh * k3[i]
+        _jf_rhs(tmp, n, c, w, node, seg, yc, k4)
+        for i in range(D):
+            y[i] = y[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+    return y
+
+
+@_njit
+def rmc_live(rows, cols, omega, active, x):
+    """``control._program._Base._live``: the edges with a nonzero Jacobian column (active,
+    sender reachable from the informed nodes along positive rates, receiver uninformed) and
+    the uninformed nodes reachable from their receivers along positive rates (the rows),
+    both as sorted indices."""
+    n = x.size
+    E = rows.size
+    reach = x.copy()
+    changed = True
+    while changed:
+        changed = False
+        for e in range(E):
+            if omega[e] > 0 and reach[cols[e]] and not reach[rows[e]]:
+                reach[rows[e]] = True
+                changed = True
+    nc = 0
+    for e in range(E):
+        if active[e] and reach[cols[e]] and not x[rows[e]]:
+            nc += 1
+    live = np.empty(nc, dtype=np.int64)
+    seed = np.zeros(n, dtype=np.bool_)
+    p = 0
+    for e in range(E):
+        if active[e] and reach[cols[e]] and not x[rows[e]]:
+            live[p] = e
+            seed[rows[e]] = True
+            p += 1
+    changed = True
+    while changed:
+        changed = False
+        for e in range(E):
+            if omega[e] > 0 and seed[cols[e]] and not seed[rows[e]]:
+                seed[rows[e]] = True
+                changed = True
+    nr = 0
+    for i in range(n):
+        if seed[i] and not x[i]:
+            nr += 1
+    out = np.empty(nr, dtype=np.int64)
+    p = 0
+    for i in range(n):
+        if seed[i] and not x[i]:
+            out[p] = i
+            p += 1
+    return live, out

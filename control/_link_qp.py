@@ -36,7 +36,7 @@ predictor-corrector) with one slack ``t_r >= max(a_r . y + o_r, 0)`` per row of 
 order (``np.bincount`` over entries listed by variable, then row; the Cholesky
 factorisation and its solves entry by entry), so the compiled kernel ``qp_link`` of
 :mod:`rhcast.comms._jit_kernels` repeats the same floating-point operations in the same
-order and returns the same bits (``tests/comms/test_jit_linkdual.py``).
+order and returns the same bits (``tests/comms/test_jit_link_qp.py``).
 """
 
 from __future__ import annotations
