@@ -479,7 +479,17 @@ def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
 KERNEL_NAMES = ("stage_record", "packed_dep", "pair_state", "pairs_blocked", "moved_beyond", "min_disc_gap",
                 "arrival_velocity", "closure_rhs_codes", "formation_parts", "formation_system",
                 "transmit_edges", "settle_begin", "project_first", "qp_assemble", "qp_dual", "rk4_tangent_step",
-                "jac_accumulate")
+                "jac_accumulate", "qp_link", "pair_max", "feedback_gains", "coverage_count", "table_separations",
+                "pair_index", "observe_sums", "motion_control", "motion_push", "motion_settle", "project_discs",
+                "link_update", "gather_refresh", "rebuild_pairs", "fp_delays", "fp_search", "frontier_size",
+                "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live")
+#: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
+BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds")
+
+
+def test_every_registered_kernel_is_named_here():
+    # a kernel added to the loader without a name here would escape the fresh-process check
+    assert set(_jit._kernels()) == set(KERNEL_NAMES) | set(BLAS_KERNEL_NAMES) | {"rk4"}
 
 
 def test_a_fresh_process_loads_every_kernel_by_name():

@@ -96,7 +96,8 @@ def _check_every_trial_once(table: Path, n: int) -> list[dict]:
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_a_killed_sweep_resumes_with_every_trial_exactly_once(tmp_path, sig):
-    n = 24
+    # enough trials left after the kill (~4 s of work) that it lands mid-run on a busy machine
+    n = 48
     spec_file = tmp_path / "cal.toml"
     spec_file.write_text(CALIBRATION.format(n=n, work=0.1))
     table = tmp_path / "cal.csv"
