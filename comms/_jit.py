@@ -20,7 +20,7 @@ runs the numpy path, e.g. ``RHCAST_NO_JIT=1 rhcast bench controller`` for the sp
 (it costs a few tenths of a second to import), and if it cannot be imported or a kernel
 cannot be compiled, the numpy path is used and :func:`jit_available` says so. Compiled code
 is cached on disk (numba's ``cache=True``), so only the first process on a machine pays the
-compile (15-30 s for all of them; later processes load them in ~0.4 s). :func:`use_jit`
+compile (about a minute for all of them on 2 cores; later processes load them in ~1 s). :func:`use_jit`
 ``(False)`` forces the numpy path (the tests use it to compare both).
 """
 
@@ -149,7 +149,7 @@ def warm_up() -> bool:
     """Load (compiling on a machine's first use) every kernel now, not at the first call.
 
     A controller with the ``rmc`` predictor calls this when it is built, so the time of
-    loading numba (~0.4 s, or 10-30 s to compile the first time on a machine) is set-up,
+    loading numba (~1 s, or about a minute to compile the first time on a machine) is set-up,
     not the first decision's; later calls in the process return at once. Returns
     :func:`jit_available`.
     """
