@@ -21,3 +21,16 @@ def random_rates(rng: np.random.Generator, n: int, p: float, scale: float = 2.0)
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture
+def kernels_on():
+    """The compiled kernels on for the test (also when ``RHCAST_NO_JIT=1`` started the session
+    with them off), and the switch put back as it was afterwards (tests flip it to compare the
+    kernels with the numpy path)."""
+    from rhcast.comms import _jit
+
+    before = _jit._STATE["enabled"]
+    _jit.use_jit(True)
+    yield
+    _jit.use_jit(before)

@@ -12,14 +12,8 @@ from tests.conftest import random_rates
 
 
 @pytest.fixture(autouse=True)
-def _kernels_on():
-    """Every test starts with the kernels on (they are what this file tests, also when
-    ``RHCAST_NO_JIT=1`` started the session with them off) and leaves the switch as it
-    found it (the tests flip it to compare both paths)."""
-    before = _jit._STATE["enabled"]
-    _jit.use_jit(True)
-    yield
-    _jit.use_jit(before)
+def _kernels_on(kernels_on):
+    """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
 @pytest.fixture

@@ -25,11 +25,8 @@ pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="needs the comp
 
 
 @pytest.fixture(autouse=True)
-def _kernels_on():
-    before = _jit._STATE["enabled"]
-    _jit.use_jit(True)
-    yield
-    _jit.use_jit(before)
+def _kernels_on(kernels_on):
+    """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
 def _bits(a) -> np.ndarray:

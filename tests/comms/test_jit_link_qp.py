@@ -11,11 +11,8 @@ from tests.control.test_link_qp import _box, _instance
 
 
 @pytest.fixture(autouse=True)
-def _kernels_on():
-    before = _jit._STATE["enabled"]
-    _jit.use_jit(True)
-    yield
-    _jit.use_jit(before)
+def _kernels_on(kernels_on):
+    """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
 def _both(bud, center, radius, jac, off, rho, **kw):

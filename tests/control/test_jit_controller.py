@@ -22,11 +22,8 @@ needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the c
 
 
 @pytest.fixture(autouse=True)
-def _kernels_on():
-    before = _jit._STATE["enabled"]
-    _jit.use_jit(True)
-    yield
-    _jit.use_jit(before)
+def _kernels_on(kernels_on):
+    """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
 def _numpy(fn, *args, **kwargs):

@@ -23,12 +23,8 @@ from rhcast.control.mapping import FormationMapping, coverage_fraction, formatio
 
 
 @pytest.fixture(autouse=True)
-def _kernels_on():
-    """Start every test with the kernels on (also under ``RHCAST_NO_JIT=1``) and restore the switch."""
-    before = _jit._STATE["enabled"]
-    _jit.use_jit(True)
-    yield
-    _jit.use_jit(before)
+def _kernels_on(kernels_on):
+    """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
 def _both(f, *args, **kwargs):
