@@ -78,7 +78,6 @@ def _compile() -> dict:
 
     return {"rk4": _jit_kernels.closure_rk4, "stage_record": _jit_kernels.stage_record,
             "packed_dep": _jit_kernels.packed_dep,
-            "pair_state": _jit_kernels.pair_state, "pairs_blocked": _jit_kernels.pairs_blocked,
             "moved_beyond": _jit_kernels.moved_beyond, "min_disc_gap": _jit_kernels.min_disc_gap,
             "arrival_velocity": _jit_kernels.arrival_velocity, "closure_rhs_codes": _jit_kernels.closure_rhs_codes,
             "formation_parts": _jit_kernels.formation_parts, "formation_system": _jit_kernels.formation_system,

@@ -393,35 +393,19 @@ def _seg_dist2(ax, ay, bx, by, cx, cy):
 
 
 @_njit
-def pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2):
-    """Per listed pair, whether a candidate tree meets its segment (``LinkLayer``'s test)."""
+def pairs_blocked(P, vi, vj, in_range, cand_row, cand_cx, cand_cy, cand_r2):
+    """Per listed pair in range, whether a candidate tree meets its segment (``LinkLayer``'s
+    test; pairs out of range are not tested and stay False)."""
     blocked = np.zeros(vi.size, dtype=np.bool_)
     for c in range(cand_row.size):
         k = cand_row[c]
-        if blocked[k]:
+        if blocked[k] or not in_range[k]:
             continue
         a = vi[k]
         b = vj[k]
         if _seg_dist2(P[a, 0], P[a, 1], P[b, 0], P[b, 1], cand_cx[c], cand_cy[c]) <= cand_r2[c]:
             blocked[k] = True
     return blocked
-
-
-@_njit
-def pair_state(P, vi, vj, anc, has, cand_row, cand_cx, cand_cy, cand_r2, R, planning_range, m2):
-    """Distances, range flags and refresh needs of the listed pairs, and (when nothing
-    needs a refresh) which are blocked: ``LinkLayer._update``'s arithmetic in its order.
-
-    Returns ``(d, in_range, need, any_need, blocked, out, n_in)``; ``blocked`` is only
-    meaningful when ``any_need`` is False (otherwise the caller refreshes the candidates
-    and calls :func:`pairs_blocked`).
-    """
-    d, in_range, need, any_need, out, n_in = _pair_scan(P, vi, vj, anc, has, R, planning_range, m2)
-    if any_need:
-        blocked = np.zeros(0, dtype=np.bool_)
-    else:
-        blocked = pairs_blocked(P, vi, vj, cand_row, cand_cx, cand_cy, cand_r2)
-    return d, in_range, need, any_need, blocked, out, n_in
 
 
 @_njit
@@ -705,18 +689,8 @@ def transmit_edges(x, pairs, rate):
     """
     n = x.size
     L = rate.size
-    frontier = False
-    E = 0
-    for q in range(L):
-        if rate[q] > 0:
-            xi = x[pairs[q, 0]]
-            xj = x[pairs[q, 1]]
-            if xi != xj:
-                frontier = True
-            if not xi:
-                E += 1
-            if not xj:
-                E += 1
+    E = frontier_size(x, pairs, rate)
+    frontier = E >= 0
     if not frontier:
         E = 0
     snd = np.empty(E, dtype=np.int64)
@@ -1393,12 +1367,10 @@ def _qp_newton_matrix(free, pos, nfr, V, ng, vptr, er, ex, grp, slot, sup_ptr, s
 
 
 @_njit
-def _qp_cholesky_solve(A, n, b, x):
-    """``x = A^-1 b`` for the ``n x n`` matrix whose upper triangle ``A`` holds (overwritten by
-    ``L^T``), as ``control._dual_qp._cholesky_solve``: right-looking, the same subtraction per
-    entry and step, column-oriented solves. Returns False if a pivot is not > 0."""
-    for i in range(n):
-        x[i] = b[i]
+def _chol_factor(A, n):
+    """Cholesky of the ``n x n`` matrix whose upper triangle ``A`` holds (``L^T`` in place), as
+    ``control._dual_qp._cholesky_factor``: right-looking, the same subtraction per entry and
+    step. False if a pivot is not > 0."""
     for j in range(n):
         piv = A[j, j]
         if not piv > 0.0:
@@ -1411,6 +1383,15 @@ def _qp_cholesky_solve(A, n, b, x):
             lc = A[j, c]
             for a in range(c, n):
                 A[c, a] = A[c, a] - A[j, a] * lc
+    return True
+
+
+@_njit
+def _chol_solve(A, n, b, x):
+    """``x = (L L^T)^-1 b`` with ``L^T`` in the upper triangle of ``A``, by column-oriented
+    solves (``control._dual_qp._solve_factored``)."""
+    for i in range(n):
+        x[i] = b[i]
     for j in range(n):  # L w = b
         x[j] = x[j] / A[j, j]
         xj = x[j]
@@ -1421,6 +1402,15 @@ def _qp_cholesky_solve(A, n, b, x):
         xj = x[j]
         for i in range(j):
             x[i] = x[i] - A[i, j] * xj
+
+
+@_njit
+def _qp_cholesky_solve(A, n, b, x):
+    """``x = A^-1 b`` for the ``n x n`` matrix whose upper triangle ``A`` holds (overwritten by
+    ``L^T``), as ``control._dual_qp._cholesky_solve``. Returns False if a pivot is not > 0."""
+    if not _chol_factor(A, n):
+        return False
+    _chol_solve(A, n, b, x)
     return True
 
 
@@ -2438,14 +2428,6 @@ def _ld_CT(V, ev, er, ex, u, out):
 
 
 @_njit
-def _ld_seq(x, n):
-    acc = 0.0
-    for i in range(n):
-        acc += x[i]
-    return acc
-
-
-@_njit
 def _ld_certificate(V, K, nbb, R, lo, hi, c, c0, o, mu_b, rho, m, ev, er, ex, y, lam_b, lam_a,
                     yp, sc, tot, room, cy, uu, u, ys, tmp):
     """``_Link.certificate``: ``(F, D)`` and the feasible point ``yp``."""
@@ -2519,42 +2501,6 @@ def _ld_certificate(V, K, nbb, R, lo, hi, c, c0, o, mu_b, rho, m, ev, er, ex, y,
 
 
 @_njit
-def _ld_factor(A, n):
-    """Cholesky of the matrix whose upper triangle ``A`` holds (``L^T`` in place), as
-    ``_link_qp._factor`` (and ``_qp_cholesky_solve``). False if a pivot is not > 0."""
-    for j in range(n):
-        piv = A[j, j]
-        if not piv > 0.0:
-            return False
-        d = math.sqrt(piv)
-        A[j, j] = d
-        for a in range(j + 1, n):
-            A[j, a] = A[j, a] / d
-        for cc in range(j + 1, n):
-            lc = A[j, cc]
-            for a in range(cc, n):
-                A[cc, a] = A[cc, a] - A[j, a] * lc
-    return True
-
-
-@_njit
-def _ld_solve(A, n, b, x):
-    """``x = (L L^T)^-1 b`` with ``L^T`` in the upper triangle of ``A`` (``_solve_factored``)."""
-    for i in range(n):
-        x[i] = b[i]
-    for j in range(n):
-        x[j] = x[j] / A[j, j]
-        xj = x[j]
-        for a in range(j + 1, n):
-            x[a] = x[a] - A[j, a] * xj
-    for j in range(n - 1, -1, -1):
-        x[j] = x[j] / A[j, j]
-        xj = x[j]
-        for i in range(j):
-            x[i] = x[i] - A[i, j] * xj
-
-
-@_njit
 def _ld_direction(V, K, nbb, R, mc, ev, er, ex, lam, s, rp, rc, w, rd_y, rd_t, dinv, ob, oa, ot, S,
                   zeta, gy, zt, rhs, dlc, tmpV, tmpR, cdy, dy, dt, ds, dl):
     """One Newton direction of ``solve_reduced_numpy`` (its ``direction``)."""
@@ -2576,7 +2522,7 @@ def _ld_direction(V, K, nbb, R, mc, ev, er, ex, lam, s, rp, rc, w, rd_y, rd_t, d
         rhs[b] = rhs[b] - (-(zeta[ib + b] * ob[b]))
     for q in range(K):
         rhs[nbb + q] = rhs[nbb + q] - (zt[q] * ot[q] - zeta[ia + q] * oa[q])
-    _ld_solve(S, R, rhs, dlc)
+    _chol_solve(S, R, rhs, dlc)
     _ld_CT(V, ev, er, ex, dlc, tmpV)
     for v in range(V):
         dy[v] = dinv[v] * (gy[v] - tmpV[v])
@@ -2661,9 +2607,9 @@ def _ld_polish(V, K, nbb, R, rho, m, lo, hi, c, o, mu_b, ev, er, ex, npair, p_r,
                 S[q, p] = 0.0
             S[p, p] = 1.0
             rhs[p] = 0.0
-    if not _ld_factor(S, R):
+    if not _chol_factor(S, R):
         return False
-    _ld_solve(S, R, rhs, nu)
+    _chol_solve(S, R, rhs, nu)
     _ld_CT(V, ev, er, ex, nu, tmpV)
     for v in range(V):
         yv[v] = (-(g[v] + tmpV[v])) / (2.0 * m) if free[v] else (hi[v] if up[v] else (lo[v] if down[v] else 0.0))
@@ -2959,7 +2905,7 @@ def qp_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, to
             S[b, b] += ob[b]
         for q in range(K):
             S[nbb + q, nbb + q] += oa[q] + ot[q]
-        if not _ld_factor(S, R):
+        if not _chol_factor(S, R):
             break
         for i in range(mc):
             sl[i] = s[i] * lam[i]
@@ -2980,8 +2926,6 @@ def qp_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, to
         al = step * _ld_max_step(mc, s, ds, lam, dl)
         for v in range(V):
             y[v] = y[v] + al * dy[v]
-        for q in range(K):
-            tt[q] = tt[q] + al * dt[q]
         for i in range(mc):
             s[i] = s[i] + al * ds[i]
             lam[i] = lam[i] + al * dl[i]
@@ -3618,8 +3562,8 @@ def motion_settle(rec, rows, v, vd, prev, budget, vmax, lo, hi, table, inv, nx, 
 @_njit
 def _pair_scan(P, vi, vj, anc, has, R, planning_range, m2):
     """``LinkLayer._update``'s per-pair scan (distances, range flags, refresh needs with the
-    half-margin batch, the reported rows), shared by :func:`pair_state` and
-    :func:`link_update`: ``(d, in_range, need, any_need, out, n_in)``."""
+    half-margin batch, the reported rows) of :func:`link_update`:
+    ``(d, in_range, need, any_need, out, n_in)``."""
     V = vi.size
     d = np.empty(V)
     in_range = np.empty(V, dtype=np.bool_)
@@ -3694,16 +3638,7 @@ def link_update(P, last_p, has_last, ref, m2, stage, vi, vj, anc, has, cand_row,
     if any_need and stage < 2:
         need[:] = nd
         return 2, n_in, e_f, e_b, e_b, e_f
-    # only in-range pairs' line of sight is reported (pairs_blocked also tests the others)
-    blocked = np.zeros(vi.size, dtype=np.bool_)
-    for c in range(cand_row.size):
-        k = cand_row[c]
-        if blocked[k] or not in_range[k]:
-            continue
-        a = vi[k]
-        b = vj[k]
-        if _seg_dist2(P[a, 0], P[a, 1], P[b, 0], P[b, 1], cand_cx[c], cand_cy[c]) <= cand_r2[c]:
-            blocked[k] = True
+    blocked = pairs_blocked(P, vi, vj, in_range, cand_row, cand_cx, cand_cy, cand_r2)
     L = out.size
     dd = np.empty(L)
     ir = np.empty(L, dtype=np.bool_)
@@ -4083,7 +4018,7 @@ def fp_search(indptr, indices, delay, n, src, limit):
 def frontier_size(x, pairs, rate):
     """The number of edges ``channel._transmit`` draws (an up link's direction into an
     uninformed node), or -1 when no up link joins an informed and an uninformed node
-    (nothing is drawn); ``transmit_edges``'s first loop."""
+    (nothing is drawn); also ``transmit_edges``'s first pass."""
     frontier = False
     E = 0
     for q in range(rate.size):
@@ -4404,13 +4339,8 @@ def rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef):
         dir_rows[3 * nde + q] = LNr[de]
         for b in range(4):
             dir_cols[b * nde + q] = dir_col[q]
-    flat = np.empty(4 * nde, dtype=np.int64)
-    Kf = K if K > 1 else 1
-    for q in range(4 * nde):
-        flat[q] = dir_rows[q] * Kf + dir_cols[q]
-    repeats = _jf_unique(flat).size < flat.size
     return (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col,
-            wcoef, full_of_local, dir_rows, dir_cols, repeats)
+            wcoef, full_of_local, dir_rows, dir_cols)
 
 
 @_njit
@@ -4701,7 +4631,7 @@ def rmc_jacobian(n, wr, wc, wv, x, er, ec, columns, shared, coef, nodes, dt, ste
                 p += 1
         steps = _jf_steps(r_in, w_in, dt, rate_step, min_steps)
     (unin, m, r, c, w, K, out_src, dir_edge, lr, LIr, UNr, LNr, UIc, LIc, slot, nnz, pat_row, pat_col, wcoef,
-     full_of_local, dir_rows, dir_cols, _) = rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef)
+     full_of_local, dir_rows, dir_cols) = rmc_setup(n, wr, wc, wv, x, er, ec, columns, shared, coef)
     return rmc_run(n, m, r, c, w, lr, lr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
                    pat_col, wcoef, dir_edge, dir_rows, dir_cols, K, out_src, x, nodes, dt, steps, tol,
                    p0, p1, p2, p3, p4)

@@ -202,30 +202,40 @@ class _Problem:
         return (M1 - M2).reshape(k, k)
 
 
-def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """``A^-1 b`` for symmetric positive definite ``A`` (overwritten), or None if a pivot is not > 0.
-
-    Right-looking Cholesky and column-oriented triangular solves, every entry updated by
-    one subtraction per step in a fixed order.
-    """
-    n = b.size
-    x = b.copy()
+def _cholesky_factor(A: np.ndarray) -> bool:
+    """Right-looking Cholesky of the symmetric positive definite ``A`` in place (lower
+    triangle: ``L``), every entry updated by one subtraction per step in a fixed order; False
+    if a pivot is not > 0."""
+    n = A.shape[0]
     for j in range(n):
         piv = A[j, j]
         if not piv > 0.0:
-            return None
+            return False
         d = np.sqrt(piv)
         A[j, j] = d
         A[j + 1:, j] = A[j + 1:, j] / d
         col = A[j + 1:, j]
         A[j + 1:, j + 1:] -= np.outer(col, col)
+    return True
+
+
+def _solve_factored(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(L L^T)^-1 b`` for the factor of :func:`_cholesky_factor`, by column-oriented
+    triangular solves."""
+    n = b.size
+    x = b.copy()
     for j in range(n):  # L w = b
-        x[j] = x[j] / A[j, j]
-        x[j + 1:] -= A[j + 1:, j] * x[j]
+        x[j] = x[j] / L[j, j]
+        x[j + 1:] -= L[j + 1:, j] * x[j]
     for j in range(n - 1, -1, -1):  # L^T x = w
-        x[j] = x[j] / A[j, j]
-        x[:j] -= A[j, :j] * x[j]
+        x[j] = x[j] / L[j, j]
+        x[:j] -= L[j, :j] * x[j]
     return x
+
+
+def _cholesky_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """``A^-1 b`` for symmetric positive definite ``A`` (overwritten), or None if a pivot is not > 0."""
+    return _solve_factored(A, b) if _cholesky_factor(A) else None
 
 
 def _check_shapes(Jv, off, lo, hi, grp, totals) -> None:

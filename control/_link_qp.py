@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 
 from rhcast.comms import _jit
-from rhcast.control._dual_qp import _seq_sum
+from rhcast.control._dual_qp import _cholesky_factor, _run_pairs, _seq_sum, _solve_factored
 
 __all__ = ["solve_link", "TOL", "MAX_ITER"]
 
@@ -134,15 +134,7 @@ class _Link:
         self.R = nbb + o_K.size
         # pairs (p <= q) of every variable's entries, by variable then p then q: the upper
         # triangle of C diag(.) C^T in a fixed order
-        pa, pb = [], []
-        start = np.searchsorted(ent_var, np.arange(self.V + 1))
-        for v in range(self.V):
-            for a in range(start[v], start[v + 1]):
-                for b in range(a, start[v + 1]):
-                    pa.append(a)
-                    pb.append(b)
-        pa = np.array(pa, dtype=np.int64)
-        pb = np.array(pb, dtype=np.int64)
+        pa, pb = _run_pairs(ent_var)
         self.p_flat = ent_row[pa] * self.R + ent_row[pb]
         self.p_w = ent_val[pa] * ent_val[pb]
         self.p_v = ent_var[pa]
@@ -210,40 +202,11 @@ def _polish(pb, s, lam):
     S[off, off] = 1.0
     rhs[off] = 0.0
     S = np.triu(S) + np.triu(S, 1).T
-    if not _factor(S):
+    if not _cholesky_factor(S):
         return None
     nu = _solve_factored(S, rhs)
     y = np.where(free, (-(g + pb.CT(nu))) / (2.0 * m), yfix)
     return y, nu[:nbb], np.where(kink, nu[nbb:], np.where(plus, rho, 0.0))
-
-
-def _factor(S: np.ndarray) -> bool:
-    """Cholesky factor of the symmetric ``S`` in place (lower triangle: ``L``), as
-    ``control._dual_qp._cholesky_solve`` factorises; False if a pivot is not > 0."""
-    n = S.shape[0]
-    for j in range(n):
-        piv = S[j, j]
-        if not piv > 0.0:
-            return False
-        d = np.sqrt(piv)
-        S[j, j] = d
-        S[j + 1:, j] = S[j + 1:, j] / d
-        col = S[j + 1:, j]
-        S[j + 1:, j + 1:] -= np.outer(col, col)
-    return True
-
-
-def _solve_factored(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(L L^T)^-1 b`` by column-oriented triangular solves (as ``_cholesky_solve``)."""
-    n = b.size
-    x = b.copy()
-    for j in range(n):
-        x[j] = x[j] / L[j, j]
-        x[j + 1:] -= L[j + 1:, j] * x[j]
-    for j in range(n - 1, -1, -1):
-        x[j] = x[j] / L[j, j]
-        x[:j] -= L[j, :j] * x[j]
-    return x
 
 
 def _max_step(s, ds, lam, dl) -> float:
@@ -317,7 +280,7 @@ def solve_reduced_numpy(lo, hi, c, c0, o_K, ent_var, ent_row, ent_val, mu_b, nbb
         S = _bincount(pb.p_flat, pb.p_w * dinv[pb.p_v], R * R).reshape(R, R)
         S[np.diag_indices(R)] += np.concatenate([ob, oa + ot])
         S = np.triu(S) + np.triu(S, 1).T
-        if not _factor(S):
+        if not _cholesky_factor(S):
             break
 
         def direction(rc):
@@ -347,7 +310,6 @@ def solve_reduced_numpy(lo, hi, c, c0, o_K, ent_var, ent_row, ent_val, mu_b, nbb
         dy, dt, ds, dl = direction((sl + ds * dl) - sigma * mu)
         a = STEP * _max_step(s, ds, lam, dl)
         y = y + a * dy
-        t = t + a * dt
         s = s + a * ds
         lam = lam + a * dl
         rp = (1.0 - a) * rp

@@ -365,8 +365,7 @@ class World:
         last = self._views[key]
         if last[0] is a:
             return last[1]
-        v = a.copy()
-        v.setflags(write=False)
+        v = _frozen(a)
         self._views[key] = (a, v)
         return v
 

@@ -34,3 +34,19 @@ def kernels_on():
     _jit.use_jit(True)
     yield
     _jit.use_jit(before)
+
+
+def on_numpy_path(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` on the numpy path (kernels off), the kernels back on afterwards."""
+    from rhcast.comms import _jit
+
+    _jit.use_jit(False)
+    try:
+        return fn(*args, **kwargs)
+    finally:
+        _jit.use_jit(True)
+
+
+def float_bits(a) -> np.ndarray:
+    """The float64 bit patterns of ``a`` (compares NaNs and signed zeros exactly)."""
+    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)

@@ -8,7 +8,7 @@ import pytest
 from rhcast.comms import _jit
 from rhcast.comms import moment_closure as mc
 from rhcast.comms.closure_sensitivity import q_upper_jacobian
-from tests.conftest import random_rates
+from tests.conftest import on_numpy_path, random_rates
 
 
 @pytest.fixture(autouse=True)
@@ -470,7 +470,7 @@ def test_exact_jacobian_equals_the_numpy_path_bit_for_bit():
 
 #: Every kernel name its callers ask :func:`rhcast.comms._jit.kernel` for (written out here,
 #: from the call sites in comms/, control/ and sim/).
-KERNEL_NAMES = ("stage_record", "packed_dep", "pair_state", "pairs_blocked", "moved_beyond", "min_disc_gap",
+KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "arrival_velocity", "closure_rhs_codes", "formation_parts", "formation_system",
                 "transmit_edges", "settle_begin", "project_first", "qp_assemble", "qp_dual", "rk4_tangent_step",
                 "jac_accumulate", "qp_link", "pair_max", "feedback_gains", "coverage_count", "table_separations",
@@ -680,13 +680,7 @@ def _dual_both(args, **kw):
     from rhcast.control._dual_qp import solve_groups
 
     assert _jit.kernel("qp_dual") is not None
-    fast = solve_groups(*args, **kw)
-    _jit.use_jit(False)
-    try:
-        slow = solve_groups(*args, **kw)
-    finally:
-        _jit.use_jit(True)
-    return fast, slow
+    return solve_groups(*args, **kw), on_numpy_path(solve_groups, *args, **kw)
 
 
 def _assert_same_solve(fast, slow):

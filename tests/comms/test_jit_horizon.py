@@ -19,6 +19,8 @@ from rhcast.comms import _jit
 from rhcast.comms import closure_sensitivity as cs
 from rhcast.comms._validate import check_rates
 from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_jacobian_on_edges, q_upper_on_edges
+from tests.conftest import float_bits as _bits
+from tests.conftest import on_numpy_path as _numpy
 from tests.conftest import random_rates
 
 pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="needs the compiled kernels")
@@ -29,22 +31,10 @@ def _kernels_on(kernels_on):
     """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
 
 
-def _bits(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
-
-
 def _assert_same_bits(a, b) -> None:
     a, b = np.asarray(a), np.asarray(b)
     assert a.shape == b.shape
     np.testing.assert_array_equal(_bits(a), _bits(b))
-
-
-def _numpy(fn, *args, **kwargs):
-    _jit.use_jit(False)
-    try:
-        return fn(*args, **kwargs)
-    finally:
-        _jit.use_jit(True)
 
 
 def _symmetric_case(rng, n, p, zero_frac):
@@ -252,7 +242,7 @@ def test_setup_kernel_equals_the_numpy_setup():
     from rhcast.comms import _jit_kernels as K
 
     names = ("unin", "m", "r", "c", "w", "K", "out_src", "dir_edge", "lr", "LIr", "UNr", "LNr", "UIc", "LIc",
-             "slot", "nnz", "pat_row", "pat_col", "wcoef", "full_of_local", "dir_rows", "dir_cols", "dir_repeats")
+             "slot", "nnz", "pat_row", "pat_col", "wcoef", "full_of_local", "dir_rows", "dir_cols")
     for W, x0, dt, rows, cols, kwargs in _cases(500, 36):
         for columns in (None, kwargs.get("columns", np.arange(rows.size) // 2)):
             n, wr, wc, wv, x, er, ec, cid = _propagator_inputs(W, x0, rows, cols, columns)

@@ -17,6 +17,8 @@ import pytest
 from rhcast.comms import _jit
 from rhcast.control import RecedingHorizonController
 from rhcast.control._program import hop_mask
+from tests.conftest import float_bits as _bits
+from tests.conftest import on_numpy_path as _numpy
 
 needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the compiled kernels")
 
@@ -24,18 +26,6 @@ needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the c
 @pytest.fixture(autouse=True)
 def _kernels_on(kernels_on):
     """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
-
-
-def _numpy(fn, *args, **kwargs):
-    _jit.use_jit(False)
-    try:
-        return fn(*args, **kwargs)
-    finally:
-        _jit.use_jit(True)
-
-
-def _bits(a) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
 
 
 def _assert_same_bits(a, b) -> None:

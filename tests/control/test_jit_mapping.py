@@ -20,6 +20,7 @@ import pytest
 from rhcast.comms import _jit
 from rhcast.control import mapping as M
 from rhcast.control.mapping import FormationMapping, coverage_fraction, formation_objective, formation_targets
+from tests.conftest import on_numpy_path
 
 
 @pytest.fixture(autouse=True)
@@ -29,13 +30,7 @@ def _kernels_on(kernels_on):
 
 def _both(f, *args, **kwargs):
     """``f(*args, **kwargs)`` with the kernels on, then with the numpy path."""
-    fast = f(*args, **kwargs)
-    _jit.use_jit(False)
-    try:
-        slow = f(*args, **kwargs)
-    finally:
-        _jit.use_jit(True)
-    return fast, slow
+    return f(*args, **kwargs), on_numpy_path(f, *args, **kwargs)
 
 
 def _kernels():
