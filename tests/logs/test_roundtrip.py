@@ -218,7 +218,16 @@ def test_topic_filter_and_writer_stats(small_run, tmp_path):
     assert lean.path.stat().st_size < small_run.path.stat().st_size
 
 
-def test_ctrl_c_inside_a_write_is_delivered_after_the_record(tmp_path):
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler for the test (a test runner may have installed its own,
+    which need not raise KeyboardInterrupt), the runner's put back afterwards."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
+def test_ctrl_c_inside_a_write_is_delivered_after_the_record(tmp_path, python_sigint):
     """A SIGINT that arrives mid-write is held back: the record is complete, then KeyboardInterrupt."""
     log = McapLogger(tmp_path / "sigint.mcap")
     original = log._mcap.add_message
