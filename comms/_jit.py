@@ -33,7 +33,7 @@ import numpy as np
 
 from rhcast.errors import is_interrupt
 
-__all__ = ["jit_available", "jit_active", "use_jit", "closure_rk4", "kernel", "warm_up"]
+__all__ = ["jit_available", "jit_active", "use_jit", "closure_rk4", "kernel", "kernels", "warm_up"]
 
 #: ``RHCAST_NO_JIT=1`` in the environment starts with the kernels off (the numpy path): an
 #: escape hatch, and the way to time both paths with the same command.
@@ -105,7 +105,9 @@ def _compile() -> dict:
             "ledger_add": _jit_kernels.ledger_add,
             "points_equal": _jit_kernels.points_equal,
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
-            "rmc_live": _jit_kernels.rmc_live}
+            "rmc_live": _jit_kernels.rmc_live,
+            "settle_step": _jit_kernels.settle_step,
+            "link_step": _jit_kernels.link_step}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,
@@ -142,6 +144,14 @@ def kernel(name: str):
         return None
     k = _kernels()
     return None if k is None else k[name]
+
+
+def kernels() -> dict | None:
+    """Every compiled kernel by name, or ``None`` (numpy path): one look-up for callers that
+    use several kernels per call (the world's physics step)."""
+    if not _STATE["enabled"]:
+        return None
+    return _kernels()
 
 
 def warm_up() -> bool:

@@ -5105,3 +5105,82 @@ def rmc_live(rows, cols, omega, active, x):
             out[p] = i
             p += 1
     return live, out
+
+
+# --- the physics step's glue: one call per part, long-lived arguments packed ---
+# The world calls these once per physics step. They run the kernels above (the same
+# operations in the same order, so the same numbers), but take the long-lived arrays packed
+# by kind (a numba call costs ~0.1 us per argument and ~0.3 us per new array handed back)
+# and write what the caller only sometimes needs into its work buffers.
+
+
+@_njit
+def settle_step(rec, rows, v, vd, prev, budget, par, box, table, trees, check_buf, idx_buf):
+    """:func:`motion_settle` with packed arguments and fewer returned arrays.
+
+    ``par`` is ``(vmax, reach, margin, has_trees, inv, nx, ny)`` (the grid's ``inv``, ``nx``,
+    ``ny``; flags and counts as floats), ``box`` the rows ``lo``, ``hi``, ``trees`` the rows
+    ``cx``, ``cy``, ``rr``. The robots whose budget was used up are written to
+    ``check_buf[:n_check]``, those moved by the check to ``idx_buf[:n_idx]``.
+
+    Returns:
+        ``(status, p, flags, n_check, n_idx, n_bumped, still)`` as :func:`motion_settle`'s
+        ``(status, p, flags, check, idx, n_bumped, still)``.
+    """
+    status, p, flags, check, idx, nb, still = motion_settle(
+        rec, rows, v, vd, prev, budget, par[0], box[0], box[1], table, par[4], int(par[5]), int(par[6]),
+        trees[0], trees[1], trees[2], par[1], par[3] != 0.0, par[2])
+    for c in range(check.size):
+        check_buf[c] = check[c]
+    for c in range(idx.size):
+        idx_buf[c] = idx[c]
+    return status, p, flags, check.size, idx.size, nb, still
+
+
+@_njit
+def link_step(P, last_p, has_last, ref, stage, par, vij, anc, has, cand_row, cand_c, need, pairs, prev_pairs,
+              prev_fl, prev_bl, stats):
+    """One ``LinkLayer`` update: ``points_equal(P, last_p)`` (when ``has_last`` and ``stage``
+    is 0), then :func:`link_update`, with packed arguments and two arrays handed back.
+
+    ``par`` is ``(m2, R, planning_range, beta_code, beta0, beta_len)``; ``vij`` the rows
+    ``vi``, ``vj``; ``cand_c`` the rows ``cand_cx``, ``cand_cy``, ``cand_r2``; ``prev_fl`` the
+    rows distance, rate and ``prev_bl`` the rows in_range, los of the previous state.
+    ``stats`` (int64) counts as ``LinkLayer._stats``: updates, rebuilds, LOS pairs,
+    refreshes, candidates, and (slots 5, 6) the last update's LOS pairs and candidates; the
+    counts of updates that end (codes 3-6) are added here.
+
+    Returns:
+        ``(code, fl, bl)``: ``code`` 1-5 of :func:`link_update`, or 6 when nobody moved since
+        ``last_p`` (the previous state again); for codes 3 and 4 the new state's rows
+        distance, rate (``fl``) and in_range, los (``bl``), on the pairs ``pairs[:L]``.
+    """
+    e_f = np.zeros((2, 0))
+    e_b = np.zeros((2, 0), dtype=np.bool_)
+    if has_last and stage == 0 and points_equal(P, last_p):
+        stats[0] += 1
+        stats[2] += stats[5]
+        stats[4] += stats[6]
+        return 6, e_f, e_b
+    code, n_in, d, ir, los, rate = link_update(
+        P, last_p, has_last, ref, par[0], stage, vij[0], vij[1], anc, has, cand_row, cand_c[0], cand_c[1],
+        cand_c[2], par[1], par[2], prev_pairs, prev_fl[0], prev_bl[0], prev_bl[1], int(par[3]), par[4], par[5],
+        need, pairs)
+    if code <= 2:
+        return code, e_f, e_b
+    stats[0] += 1
+    stats[2] += n_in
+    stats[4] += cand_row.size
+    stats[5] = n_in
+    stats[6] = cand_row.size
+    if code == 5:
+        return code, e_f, e_b
+    L = d.size
+    fl = np.empty((2, L))
+    bl = np.empty((2, L), dtype=np.bool_)
+    for q in range(L):
+        fl[0, q] = d[q]
+        fl[1, q] = rate[q]
+        bl[0, q] = ir[q]
+        bl[1, q] = los[q]
+    return code, fl, bl

@@ -705,7 +705,7 @@ class LinkLayer:
         # gathering a hair wider than the validity tests keeps rounding on the safe side
         self._pad = 1e-6
         self._grid = _tree_grid(C, self._rmax + self.margin + self._pad)
-        self._beta_of: BetaModel | None = None  # the model _beta_code describes
+        self._par_of: tuple = (None, None)  # the (beta, margin) that _par describes (see _link_par)
         self.reset()
 
     @classmethod
@@ -718,7 +718,10 @@ class LinkLayer:
     def reset(self) -> None:
         """Forget both caches and the counters (the next update rebuilds everything)."""
         self._clear()
-        self._stats = [0, 0, 0, 0, 0]
+        # updates, rebuilds, LOS pairs, refreshes, candidates (the CacheStats), then the last
+        # update's LOS pairs and candidates (what an update on unmoved robots adds again);
+        # an int64 array, so that the compiled update counts in place
+        self._stats = np.zeros(7, dtype=np.int64)
 
     def _clear(self) -> None:
         empty = np.zeros(0, dtype=np.int64)
@@ -731,17 +734,19 @@ class LinkLayer:
         self._work = (np.zeros(0, dtype=bool), np.zeros((0, 2), dtype=np.int64))
         self._cand_row, self._cand_tree = empty, empty  # candidate (listed pair, tree)
         self._set_cand_trees()
-        self._last: tuple | None = None  # (positions, state, in-range pairs, candidates) of the last update
+        self._last: tuple | None = None  # (positions, state, packed rows or None) of the last update
+        self._pack: tuple | None = None  # the pair list and candidates packed for link_step
 
     def _set_cand_trees(self) -> None:
         """Centre and squared radius of every candidate's tree, aligned with the candidates."""
         t = self._cand_tree
         self._cand_cx, self._cand_cy, self._cand_r2 = self._cx[t], self._cy[t], self._r2[t]
+        self._pack = None
 
     @property
     def stats(self) -> CacheStats:
         """Counters since construction or the last :meth:`reset`."""
-        return CacheStats(*self._stats)
+        return CacheStats(*(int(v) for v in self._stats[:5]))
 
     def _rebuild(self, P: np.ndarray) -> None:
         """New pair list at ``P``; the candidate caches of pairs that stay listed are kept."""
@@ -755,6 +760,7 @@ class LinkLayer:
             self._work = (np.zeros(V, dtype=bool), np.zeros((V, 2), dtype=np.int64))
             self._ref = P.copy()
             self._stats[1] += 1
+            self._pack = None
             return
         n = P.shape[0]
         pairs, _ = _candidate_pairs(P, self.planning_range + 2.0 * self.margin + self._pad)
@@ -780,6 +786,7 @@ class LinkLayer:
         self._work = (np.zeros(V, dtype=bool), np.zeros((V, 2), dtype=np.int64))  # the compiled update's
         self._ref = P.copy()
         self._stats[1] += 1
+        self._pack = None
 
     def _gather(self, ax, ay, bx, by) -> tuple[np.ndarray, np.ndarray]:
         """(row, tree) of the trees within ``radius + margin`` of each segment ``row``."""
@@ -826,17 +833,17 @@ class LinkLayer:
         if n != self._n:  # robots are indexed anew: the caches start over
             self._clear()
             self._n = n
+        K = _jit.kernels()
+        if K is not None:
+            return self._update_compiled(P, K)
         m2 = self.margin * self.margin
-        kern = _jit.kernel("link_update")
-        if kern is not None:
-            return self._update_compiled(P, m2, kern)
         last = self._last
         if last is not None and np.array_equal(P, last[0]):
             # nobody moved: the same state (bit for bit) and the same counts as computing it
             st = self._stats
             st[0] += 1
-            st[2] += last[2]
-            st[4] += last[3]
+            st[2] += st[5]
+            st[4] += st[6]
             return last[1]
         if self._ref is None or np.max(np.sum((P - self._ref) ** 2, axis=1), initial=0.0) >= m2:
             self._rebuild(P)
@@ -873,9 +880,10 @@ class LinkLayer:
         st[2] += n_in
         st[3] += int(fresh.size)
         st[4] += int(row.size)
-        return self._state(P, d, in_range, blocked, out, n_in)
+        st[5], st[6] = n_in, int(row.size)
+        return self._state(P, d, in_range, blocked, out)
 
-    def _state(self, P, d, in_range, blocked, out, n_in) -> LinkState:
+    def _state(self, P, d, in_range, blocked, out) -> LinkState:
         """The reported state of the pairs ``out`` (and the cache of the last update)."""
         vi, vj = self._vi, self._vj
         pairs = np.column_stack([vi[out], vj[out]])
@@ -886,7 +894,7 @@ class LinkLayer:
             if (np.array_equal(prev.distance, d_out) and np.array_equal(prev.in_range, ir_out)
                     and np.array_equal(prev.los, los)):
                 # the same state: the same object, so callers can cache by it
-                self._last = (P.copy(), prev, n_in, int(self._cand_row.size))
+                self._last = (P.copy(), prev, None)
                 return prev
             pairs = prev.pairs  # the same pairs: the same (read-only) array, so callers can cache by it
         else:
@@ -894,87 +902,88 @@ class LinkLayer:
         state = _finish(pairs, d_out, ir_out, los, self.beta)
         for a in (state.distance, state.in_range, state.los, state.rate):
             a.setflags(write=False)  # the state may be handed out again (nobody moved)
-        self._last = (P.copy(), state, n_in, int(self._cand_row.size))
+        self._last = (P.copy(), state, None)
         return state
 
-    def _beta_code(self) -> tuple[int, float, float]:
-        """How :func:`~rhcast.comms._jit_kernels.link_update` evaluates ``self.beta``: the code
-        of a model whose arithmetic it repeats (constant, inverse-square), else -1."""
+    def _link_par(self) -> np.ndarray:
+        """The constants of :func:`~rhcast.comms._jit_kernels.link_step`: ``(m2, R,
+        planning_range, beta_code, beta0, beta_len)``, with the code of a beta model whose
+        arithmetic the kernel repeats (0 constant, 1 inverse-square), else -1 (the caller
+        evaluates the model)."""
         b = self.beta
-        if b is not self._beta_of:
-            if type(b) is ConstantBeta:
-                self._beta_args = (0, b.beta0, 1.0)
-            elif type(b) is InverseSquareBeta:
-                self._beta_args = (1, b.beta0, b.length)
-            else:
-                self._beta_args = (-1, 0.0, 1.0)
-            self._beta_of = b
-        return self._beta_args
+        if type(b) is ConstantBeta:
+            code, beta0, length = 0, b.beta0, 1.0
+        elif type(b) is InverseSquareBeta:
+            code, beta0, length = 1, b.beta0, b.length
+        else:
+            code, beta0, length = -1, 0.0, 1.0
+        self._par = np.array([self.margin * self.margin, self.R, self.planning_range, code, beta0, length])
+        self._par_of = (b, self.margin)
+        return self._par
 
-    def _update_compiled(self, P: np.ndarray, m2: float, kern) -> LinkState:
+    def _packed(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pair list ``(2, V)`` (``vi``, ``vj``) and the candidates ``(3, C)`` (``cand_cx``,
+        ``cand_cy``, ``cand_r2``) as :func:`~rhcast.comms._jit_kernels.link_step` takes them;
+        rebuilt after a rebuild or refresh only."""
+        self._pack = (np.stack([self._vi, self._vj]), np.stack([self._cand_cx, self._cand_cy, self._cand_r2]))
+        return self._pack
+
+    def _update_compiled(self, P: np.ndarray, K: dict) -> LinkState:
         """:meth:`_update` in one compiled call per update (:mod:`rhcast.comms._jit_kernels`,
-        ``link_update``): the same tests and arithmetic in the same order, so the same state
-        bit for bit; the rare rebuild and refresh run in between and call it again."""
+        ``link_step``, which runs ``link_update``): the same tests and arithmetic in the same
+        order, so the same state bit for bit; the rare rebuild and refresh run in between and
+        call it again. The new state's arrays are rows of two read-only arrays the kernel
+        returns (distance, rate; in_range, los), so they cannot be made writable."""
         last = self._last
         if last is not None:
-            last_p, prev = last[0], last[1]
-            if _jit.kernel("points_equal")(P, last_p):
-                # nobody moved: the same state and the same counts as computing it (a
-                # two-argument call: a resting team's step costs little more than this)
-                st = self._stats
-                st[0] += 1
-                st[2] += last[2]
-                st[4] += last[3]
-                return prev
+            last_p, prev, packed = last
+            if packed is None:  # the last state came from the numpy path
+                packed = _pack_state(prev)
         else:
-            last_p, prev = np.empty_like(P), _NO_STATE
+            last_p, prev, packed = np.empty_like(P), _NO_STATE, _NO_PACKED
         stage = 0
         if self._ref is None:
             self._rebuild(P)
             stage = 1
-        code_b, beta0, beta_len = self._beta_code()
-        n_fresh = 0
+        par = self._par if self._par_of[0] is self.beta and self._par_of[1] == self.margin else self._link_par()
+        pack = self._pack or self._packed()
+        kern = K["link_step"]
         while True:
             work = self._work
-            code, n_in, d, ir, los, rate = kern(
-                P, last_p, last is not None, self._ref, m2, stage, self._vi, self._vj, self._anc, self._has,
-                self._cand_row, self._cand_cx, self._cand_cy, self._cand_r2, self.R, self.planning_range,
-                prev.pairs, prev.distance, prev.in_range, prev.los, code_b, beta0, beta_len, *work)
+            code, fl, bl = kern(P, last_p, last is not None, self._ref, stage, par, pack[0], self._anc, self._has,
+                                self._cand_row, pack[1], work[0], work[1], prev.pairs, packed[0], packed[1],
+                                self._stats)
             if code == 1:
                 self._rebuild(P)
                 stage = 1
             elif code == 2:
-                n_fresh = self._refresh_compiled(P, work[0])
+                self._stats[3] += self._refresh_compiled(P, work[0])
                 stage = 2
+            elif code == 6:  # nobody moved: the same state (the kernel counted the update)
+                return prev
             else:
                 break
-        st = self._stats
-        st[0] += 1
-        n_cand = self._cand_row.size
-        st[2] += n_in
-        st[3] += n_fresh
-        st[4] += n_cand
+            pack = self._pack or self._packed()
         if code == 5:
             state = prev
         else:
             if code == 4:
                 pairs = prev.pairs
             else:
-                pairs = work[1][:d.size].copy()
+                pairs = work[1][:fl.shape[1]].copy()
                 pairs.setflags(write=False)
-            if code_b < 0:
-                up = ir & los
+            if par[3] < 0:
+                up = bl[0] & bl[1]
                 if up.any():
-                    rate[up] = self.beta(d[up])
-            d.setflags(write=False)
-            ir.setflags(write=False)
-            los.setflags(write=False)
-            rate.setflags(write=False)
-            # LinkState(pairs, d, ir, los, rate) for half the cost (a frozen dataclass without
-            # checks: its __init__ sets these fields and nothing else)
+                    fl[1][up] = self.beta(fl[0][up])
+            fl.setflags(write=False)
+            bl.setflags(write=False)
+            packed = (fl, bl)
+            # LinkState(pairs, ...) for half the cost (a frozen dataclass without checks: its
+            # __init__ sets these fields and nothing else)
             state = object.__new__(LinkState)
-            state.__dict__.update(pairs=pairs, distance=d, in_range=ir, los=los, rate=rate)
-        self._last = (last_p, state, n_in, n_cand)
+            state.__dict__.update(pairs=pairs, distance=fl[0], in_range=bl[0], los=bl[1], rate=fl[1])
+        self._last = (last_p, state, packed)
         return state
 
     def _refresh_compiled(self, P: np.ndarray, need: np.ndarray) -> int:
@@ -986,6 +995,7 @@ class LinkLayer:
             P, self._vi, self._vj, need, self._anc, self._has, self._cand_row, self._cand_tree, cell_ptr,
             cell_tree, x0, y0, cell, nx, ny, self._cx, self._cy, self.radii, self._r2, self.margin + self._pad,
             self._rmax)
+        self._pack = None
         return int(n_fresh)
 
 
@@ -998,6 +1008,14 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 _NO_STATE = LinkState(pairs=_read_only(np.zeros((0, 2), dtype=np.int64)), distance=_read_only(np.zeros(0)),
                       in_range=_read_only(np.zeros(0, dtype=bool)), los=_read_only(np.zeros(0, dtype=bool)),
                       rate=_read_only(np.zeros(0)))
+
+
+def _pack_state(state: LinkState) -> tuple[np.ndarray, np.ndarray]:
+    """A state's rows as ``link_step`` takes them: distance, rate; in_range, los (read-only)."""
+    return (_read_only(np.stack([state.distance, state.rate])), _read_only(np.stack([state.in_range, state.los])))
+
+
+_NO_PACKED = _pack_state(_NO_STATE)
 
 
 def _tree_grid(C: np.ndarray, reach: float) -> tuple:
