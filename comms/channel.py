@@ -827,6 +827,14 @@ class LinkLayer:
         # update then sees one array type whatever the caller passed (read-only views too)
         return self._update(np.array(_positions(positions), order="C") if check else positions)
 
+    def _step(self, P: np.ndarray, K: dict | None) -> LinkState:
+        """:meth:`update` ``(P, check=False)`` for a caller that has the compiled kernels ``K``
+        (:func:`rhcast.comms._jit.kernels`; ``None``: the numpy path) at hand: the world, at
+        every physics step."""
+        if K is None or P.shape[0] != self._n:
+            return self._update(P)
+        return self._update_compiled(P, K)
+
     def _update(self, P: np.ndarray) -> LinkState:
         """:meth:`update` on validated ``(n, 2)`` float64 positions."""
         n = P.shape[0]
@@ -1152,24 +1160,27 @@ def transmit(informed, pairs, rate, h: float, *, rng) -> Transmissions:
 
 
 def _transmit(x: np.ndarray, pairs: np.ndarray, rate: np.ndarray, h: float,
-              gen: np.random.Generator) -> Transmissions | None:
+              gen: np.random.Generator, K: dict | None | bool = False) -> Transmissions | None:
     """:func:`transmit` on checked input: ``x`` boolean, ``pairs`` ``(L, 2)`` int64 of valid
     distinct pairs, ``rate`` ``(L,)`` finite >= 0, ``h > 0``, ``gen`` a Generator.
 
     Returns ``None`` when no up link joins an informed and an uninformed node (nothing is
     drawn: the world skips the next steps on the same link state), and :data:`_QUIET` (read
-    only, shared) when some does but nothing fires within ``h``.
+    only, shared) when some does but nothing fires within ``h``. ``K``: the compiled kernels
+    (:func:`rhcast.comms._jit.kernels`, ``None`` for the numpy path) when the caller has
+    them at hand; ``False`` looks them up.
     """
     n = x.size
-    size = _jit.kernel("frontier_size")
-    if size is not None:  # the same edges, draws and quick test, compiled
-        E = size(x, pairs, rate)
+    if K is False:
+        K = _jit.kernels()
+    if K is not None:  # the same edges, draws and quick test, compiled
+        E = K["frontier_size"](x, pairs, rate)
         if E < 0:
             return None
         e = gen.standard_exponential(E)  # the draws of _first_passage on these edges
-        if not _jit.kernel("frontier_fires")(x, pairs, rate, e, h):
+        if not K["frontier_fires"](x, pairs, rate, e, h):
             return _QUIET  # its quick test: no edge out of an informed node fires within h
-        frontier, snd_s, rcv_s, w_s, indptr = _jit.kernel("transmit_edges")(x, pairs, rate)
+        frontier, snd_s, rcv_s, w_s, indptr = K["transmit_edges"](x, pairs, rate)
         fp = _first_passage(indptr, rcv_s, w_s, n, np.flatnonzero(x), gen, h, senders=snd_s, draws=e)
         new = np.flatnonzero(~x & (fp.times < h))
         new = new[np.argsort(fp.times[new], kind="stable")]

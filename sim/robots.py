@@ -51,6 +51,20 @@ try:  # the batch API (pymunk >= 7) moves all robot states in one call
 except ImportError:  # pragma: no cover - older pymunk
     _HAS_BATCH = False
 
+# What pymunk.batch's get/set_space_bodies and Space.step do, without their per-call set-up
+# (a new C struct per call, the Python-side queues of a step): the per-step transfer is then
+# three C calls. Used only where pymunk (7.x) has these internals, and a step only while the
+# space's Python-side queues are empty (see RobotTeam._fast_pymunk); else the public calls.
+try:
+    _ffi, _lib = _batch.ffi, _batch.lib
+    _GET_FN = _ffi.addressof(_lib, "pmSpaceBodyGetIteratorFuncBatched")
+    _SET_FN = _ffi.addressof(_lib, "pmSpaceBodySetIteratorFuncBatched")
+    _FAST_PYMUNK = _HAS_BATCH and all(hasattr(pymunk.Space(), a) for a in (
+        "_space", "_bodies_to_check", "_add_later", "_remove_later", "_post_step_callbacks", "_removed_shapes",
+        "_locked", "threaded"))
+except Exception:  # noqa: BLE001 - another pymunk: the public calls  # pragma: no cover
+    _FAST_PYMUNK = False
+
 __all__ = ["RobotTeam", "arrival_time"]
 
 #: Distance (m) a projected robot is put beyond the touching distance, so that the
@@ -256,6 +270,27 @@ class RobotTeam:
         self._pos_buf = _batch.Buffer()
         self._f_vel = _batch.BodyFields.VELOCITY
         self._f_pos_vel = _batch.BodyFields.POSITION | _batch.BodyFields.VELOCITY
+        self._fast = _FAST_PYMUNK
+        if self._fast:
+            # the C structs the batch calls would make at every call, made once
+            self._set_data = _ffi.new("pmBatchedData *")
+            self._set_data.fields = self._f_vel.value
+            self._set_data.floatArray = self._vel_buf._float_arr
+            self._set_data.intArray = self._vel_buf._int_arr
+            self._get_data = _ffi.new("pmBatchedData *")
+            self._get_data.fields = self._f_pos_vel.value
+            self._get_data.floatArray = self._pos_buf._float_arr
+            self._get_data.intArray = self._pos_buf._int_arr
+            self._vel_num = self._vel_rec.size
+            self._pos_view: tuple | None = None  # (pymunk's array size, a numpy view of its records)
+        # constants of the compiled settle (settle_step), packed
+        g = self.grid
+        self._settle_par = np.array([self._vmax, self._A_reach, PROJECTION_MARGIN, float(self._trees), g._inv,
+                                     g._nx, g._ny])
+        self._box = np.stack([self._lo, self._hi])
+        self._tree_rows = np.stack([self._cx, self._cy, self._rr])
+        self._check_buf = np.zeros(self.n, dtype=np.int64)
+        self._idx_buf = np.zeros(self.n, dtype=np.int64)
 
     def _push_velocities(self, v: np.ndarray) -> None:
         if self._batch:
@@ -350,9 +385,9 @@ class RobotTeam:
         """
         if self._resting():
             return self._rest_step()
-        settle = _jit.kernel("motion_settle") if self._batch else None
-        if settle is not None:
-            return self._step_compiled(settle)
+        K = _jit.kernels() if self._batch else None
+        if K is not None:
+            return self._step_compiled(K)
         p0 = self._p
         if self._steps % self._every == 0:
             self._control()
@@ -381,42 +416,78 @@ class RobotTeam:
             self._rest += 1
         return contacts
 
-    def _step_compiled(self, settle: Callable[..., tuple]) -> np.ndarray:
-        """:meth:`step` through the compiled kernels (``motion_push``, ``motion_settle``; the
-        controller's ``motion_control``): the same operations, with the velocities written
+    def _step_compiled(self, K: dict) -> np.ndarray:
+        """:meth:`step` through the compiled kernels ``K`` (``motion_push``, ``settle_step``;
+        the controller's ``motion_control``): the same operations, with the velocities written
         straight into pymunk's batch records and the positions read from them. The rare
         cases (a checked robot inside a tree, a stalled robot, a planned path) run the numpy
         code."""
         p0 = self._p
         if self._steps % self._every == 0:
             self._control()
-        self._v = _jit.kernel("motion_push")(p0, self._goal, self._beyond, self._vd, self._v, self._amax, self.h,
-                                             self._dv_max, self._vel_rec, self._rows)
-        space = self.space
-        _batch.set_space_bodies(space, self._f_vel, self._vel_buf)
-        dt = self.h / self.substeps
-        for _ in range(self.substeps):
-            space.step(dt)
-        buf = self._pos_buf
-        buf.clear()
-        _batch.get_space_bodies(space, self._f_pos_vel, buf)
-        g = self.grid
-        status, p, flags, check, idx, n_bumped, still = settle(
-            np.frombuffer(buf.float_buf(), dtype=np.float64), self._rows, self._v, self._vd, p0, self._budget,
-            self._vmax, self._lo, self._hi, g._table, g._inv, g._nx, g._ny, self._cx, self._cy, self._rr,
-            self._A_reach, self._trees, PROJECTION_MARGIN)
+        self._v = K["motion_push"](p0, self._goal, self._beyond, self._vd, self._v, self._amax, self.h,
+                                   self._dv_max, self._vel_rec, self._rows)
+        rec = self._fast_pymunk() if self._fast else None
+        if rec is None:
+            space = self.space
+            _batch.set_space_bodies(space, self._f_vel, self._vel_buf)
+            dt = self.h / self.substeps
+            for _ in range(self.substeps):
+                space.step(dt)
+            buf = self._pos_buf
+            buf.clear()
+            _batch.get_space_bodies(space, self._f_pos_vel, buf)
+            rec = np.frombuffer(buf.float_buf(), dtype=np.float64)
+        status, p, flags, n_check, n_idx, n_bumped, still = K["settle_step"](
+            rec, self._rows, self._v, self._vd, p0, self._budget, self._settle_par, self._box, self.grid._table,
+            self._tree_rows, self._check_buf, self._idx_buf)
         if status:  # a checked robot is wedged in a thicket: the full projection
-            contacts = self._settle_end(p, p0, check, flags)
+            contacts = self._settle_end(p, p0, self._check_buf[:n_check].copy(), flags)
             still = not (self._v.any() or self._vd.any() or contacts.any() or not np.array_equal(self._p, p0))
         else:
-            self._sync_bodies(p, idx)
-            self._end_step(p, idx.size, n_bumped)
-            contacts = flags
+            if n_idx:
+                self._sync_bodies(p, self._idx_buf[:n_idx])
+            self._end_step(p, n_idx, n_bumped)
+            # no contact: the shared read-only flags (the world then need not copy them)
+            contacts = flags if n_idx or n_bumped else self._no_contacts
         if still:
             self._rest += 1
         else:
             self._rest, self._rest_apart = 0, None
         return contacts
+
+    def _fast_pymunk(self) -> np.ndarray | None:
+        """The velocities to pymunk, its steps, and its position and velocity records back
+        (flat, 4 per body, a view of pymunk's memory valid until the next step): what
+        ``set_space_bodies``, ``Space.step`` and ``get_space_bodies`` do, when the space has
+        nothing queued in Python (no bodies to check, adds or removes pending, post-step
+        callbacks, threads). Returns ``None`` (nothing done) otherwise."""
+        space = self.space
+        if (space._bodies_to_check or space._add_later or space._remove_later or space._post_step_callbacks
+                or space.threaded):
+            return None
+        sp = space._space
+        vel = self._set_data.floatArray
+        vel.num = 0  # the set iterates from the first record
+        _lib.cpSpaceEachBody(sp, _SET_FN, self._set_data)
+        vel.num = self._vel_num
+        dt = self.h / self.substeps
+        space._locked = True
+        try:
+            for _ in range(self.substeps):
+                _lib.cpSpaceStep(sp, dt)
+            space._removed_shapes.clear()
+        finally:
+            space._locked = False
+        arr = self._get_data.floatArray
+        arr.num = 0
+        _lib.cpSpaceEachBody(sp, _GET_FN, self._get_data)
+        view = self._pos_view
+        # pymunk's array moves only when it grows: the view of it is kept while its size stands
+        if view is None or view[0] != arr.max or view[2] != arr.num:
+            view = (arr.max, np.frombuffer(_ffi.buffer(arr.arr, 8 * arr.num), dtype=np.float64), arr.num)
+            self._pos_view = view
+        return view[1]
 
     def _resting(self) -> bool:
         """Whether the next step may take the resting-team shortcut (see :meth:`step`)."""

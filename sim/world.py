@@ -25,6 +25,7 @@ import numpy as np
 import pymunk
 
 from rhcast import records
+from rhcast.comms import _jit
 from rhcast.comms.channel import LinkLayer, LinkState, _transmit
 from rhcast.errors import InputError, RhcastError
 from rhcast.sim.config import WorldConfig
@@ -191,9 +192,10 @@ class World:
         # layer returns the same object while nothing changed) and nobody was informed since.
         records_ = ()
         st = self._state
+        K = _jit.kernels()  # once per step (the switch may change between steps)
         if st is not self._quiet:
             x = self._informed
-            tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng)  # the link layer's checked pairs
+            tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng, K)  # the link layer's checked pairs
             if tx is None:  # no live frontier link: nothing to draw until the state or x changes
                 self._quiet = st
             elif tx.receiver.size:
@@ -206,7 +208,7 @@ class World:
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
         t_l = perf_counter()
-        self._state = self._links.update(team._p, check=False)
+        self._state = self._links._step(team._p, K)
         self._link_seconds += perf_counter() - t_l
         return self._info(contacts, records_)
 
