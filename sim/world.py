@@ -375,6 +375,16 @@ class World:
         team = self._team
         if self._informed_view is None:
             self._informed_view = _frozen(self._informed)
-        view = self._view
-        return _step_info(self._t, self._step, view(0, team._p), view(1, team._v), view(2, contacts),
-                          self._informed_view, self._state, transmissions)
+        # _view(0, team._p), _view(1, team._v), _view(2, contacts), inline (every physics step)
+        views = self._views
+        p, v = team._p, team._v
+        last = views[0]
+        pv = last[1] if last[0] is p else self._view(0, p)
+        last = views[1]
+        vv = last[1] if last[0] is v else self._view(1, v)
+        last = views[2]
+        cv = last[1] if last[0] is contacts else self._view(2, contacts)
+        info = object.__new__(StepInfo)  # as _step_info
+        info.__dict__.update(t=self._t, step=self._step, positions=pv, velocities=vv, contacts=cv,
+                             informed=self._informed_view, link_state=self._state, transmissions=transmissions)
+        return info
