@@ -383,10 +383,14 @@ class RobotTeam:
         Returns:
             ``(n,)`` bool: which robots had a contact with a tree or a box edge this step.
         """
+        return self._step(_jit.kernels())
+
+    def _step(self, K: dict | None) -> np.ndarray:
+        """:meth:`step` with the compiled kernels ``K`` (:func:`rhcast.comms._jit.kernels`;
+        ``None``: the numpy path) that the world looked up for this physics step."""
         if self._resting():
             return self._rest_step()
-        K = _jit.kernels() if self._batch else None
-        if K is not None:
+        if K is not None and self._batch:
             return self._step_compiled(K)
         p0 = self._p
         if self._steps % self._every == 0:

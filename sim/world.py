@@ -203,7 +203,7 @@ class World:
                 self._informed_time[tx.receiver] = t0 + tx.time
                 records_ = tuple(tx.records(t0))
                 self._informed_view = None
-        contacts = team.step()
+        contacts = team._step(K)
         self._step += 1
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
