@@ -25,6 +25,7 @@ import numpy as np
 import pymunk
 
 from rhcast import records
+from rhcast.comms import _jit
 from rhcast.comms.channel import LinkLayer, LinkState, _transmit
 from rhcast.errors import InputError, RhcastError
 from rhcast.sim.config import WorldConfig
@@ -191,9 +192,10 @@ class World:
         # layer returns the same object while nothing changed) and nobody was informed since.
         records_ = ()
         st = self._state
+        K = _jit.kernels()  # once per step (the switch may change between steps)
         if st is not self._quiet:
             x = self._informed
-            tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng)  # the link layer's checked pairs
+            tx = _transmit(x, st.pairs, st.rate, h, self._channel_rng, K)  # the link layer's checked pairs
             if tx is None:  # no live frontier link: nothing to draw until the state or x changes
                 self._quiet = st
             elif tx.receiver.size:
@@ -201,12 +203,12 @@ class World:
                 self._informed_time[tx.receiver] = t0 + tx.time
                 records_ = tuple(tx.records(t0))
                 self._informed_view = None
-        contacts = team.step()
+        contacts = team._step(K)
         self._step += 1
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
         t_l = perf_counter()
-        self._state = self._links.update(team._p, check=False)
+        self._state = self._links._step(team._p, K)
         self._link_seconds += perf_counter() - t_l
         return self._info(contacts, records_)
 
@@ -373,6 +375,16 @@ class World:
         team = self._team
         if self._informed_view is None:
             self._informed_view = _frozen(self._informed)
-        view = self._view
-        return _step_info(self._t, self._step, view(0, team._p), view(1, team._v), view(2, contacts),
-                          self._informed_view, self._state, transmissions)
+        # _view(0, team._p), _view(1, team._v), _view(2, contacts), inline (every physics step)
+        views = self._views
+        p, v = team._p, team._v
+        last = views[0]
+        pv = last[1] if last[0] is p else self._view(0, p)
+        last = views[1]
+        vv = last[1] if last[0] is v else self._view(1, v)
+        last = views[2]
+        cv = last[1] if last[0] is contacts else self._view(2, contacts)
+        info = object.__new__(StepInfo)  # as _step_info
+        info.__dict__.update(t=self._t, step=self._step, positions=pv, velocities=vv, contacts=cv,
+                             informed=self._informed_view, link_state=self._state, transmissions=transmissions)
+        return info
