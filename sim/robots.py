@@ -59,9 +59,10 @@ try:
     _ffi, _lib = _batch.ffi, _batch.lib
     _GET_FN = _ffi.addressof(_lib, "pmSpaceBodyGetIteratorFuncBatched")
     _SET_FN = _ffi.addressof(_lib, "pmSpaceBodySetIteratorFuncBatched")
-    _FAST_PYMUNK = _HAS_BATCH and all(hasattr(pymunk.Space(), a) for a in (
-        "_space", "_bodies_to_check", "_add_later", "_remove_later", "_post_step_callbacks", "_removed_shapes",
-        "_locked", "threaded"))
+    # only the major version whose Space.step these calls were checked against
+    _FAST_PYMUNK = _HAS_BATCH and pymunk.version.split(".")[0] == "7" and all(
+        hasattr(pymunk.Space(), a) for a in ("_space", "_bodies_to_check", "_add_later", "_remove_later",
+                                             "_post_step_callbacks", "_removed_shapes", "_locked", "threaded"))
 except Exception:  # noqa: BLE001 - another pymunk: the public calls  # pragma: no cover
     _FAST_PYMUNK = False
 
