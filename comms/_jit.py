@@ -105,7 +105,12 @@ def _compile() -> dict:
             "ledger_add": _jit_kernels.ledger_add,
             "points_equal": _jit_kernels.points_equal,
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
-            "rmc_live": _jit_kernels.rmc_live}
+            "rmc_live": _jit_kernels.rmc_live,
+            "pairs_within": _jit_kernels.pairs_within,
+            "topology_arrays": _jit_kernels.topology_arrays,
+            "observe_feedback": _jit_kernels.observe_feedback,
+            # the Newton loop inside needs numpy's BLAS symbols (else: None)
+            "separation_solve": _jit_kernels.separation_solve if _jit_kernels.NUMPY_BLAS else None}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

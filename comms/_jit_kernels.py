@@ -5105,3 +5105,136 @@ def rmc_live(rows, cols, omega, active, x):
             out[p] = i
             p += 1
     return live, out
+
+
+# --- mapping glue: candidate pairs, the topology's arrays, feedback gains, re-plan solves ---
+
+
+@_njit
+def pairs_within(P, r):
+    """The pairs ``i < j`` of the points ``P`` with ``dx^2 + dy^2 <= r^2`` (the test
+    ``cKDTree.query_pairs(r)`` makes at its leaves), sorted by ``(i, j)``: one pass over all
+    pairs (``control.mapping._pairs_within_numpy`` is its twin)."""
+    n = P.shape[0]
+    r2 = r * r
+    cnt = 0
+    for a in range(n):
+        for b in range(a + 1, n):
+            dx = P[a, 0] - P[b, 0]
+            dy = P[a, 1] - P[b, 1]
+            if dx * dx + dy * dy <= r2:
+                cnt += 1
+    out = np.empty((cnt, 2), dtype=np.int64)
+    t = 0
+    for a in range(n):
+        for b in range(a + 1, n):
+            dx = P[a, 0] - P[b, 0]
+            dy = P[a, 1] - P[b, 1]
+            if dx * dx + dy * dy <= r2:
+                out[t, 0] = a
+                out[t, 1] = b
+                t += 1
+    return out
+
+
+@_njit
+def topology_arrays(P, near, pairs, wmax, n):
+    """The co-simulation's per-sample topology: the candidate ``pairs`` (bounds ``wmax``)
+    followed by the pairs within ``near`` that are not candidates (bound 0, in ``(i, j)``
+    order; ``near < 0``: none), as the directed edges of both directions. Returns ``(rows,
+    cols, ub, edges, edge_code)``: ``rows = [i, j]``, ``cols = [j, i]``, ``ub = [w, w]``,
+    ``edges = [rows, cols]`` column-wise and ``edge_code = min n + max`` of every edge
+    (``sim.cosim._topology_arrays_numpy`` is its twin)."""
+    L0 = pairs.shape[0]
+    extra = np.zeros((0, 2), dtype=np.int64)
+    if near >= 0.0:
+        far = pairs_within(P, near)
+        mark = np.zeros(n * n, dtype=np.bool_)
+        for q in range(L0):
+            mark[pairs[q, 0] * n + pairs[q, 1]] = True
+        keep = 0
+        for q in range(far.shape[0]):
+            if not mark[far[q, 0] * n + far[q, 1]]:
+                keep += 1
+        extra = np.empty((keep, 2), dtype=np.int64)
+        t = 0
+        for q in range(far.shape[0]):
+            if not mark[far[q, 0] * n + far[q, 1]]:
+                extra[t, 0] = far[q, 0]
+                extra[t, 1] = far[q, 1]
+                t += 1
+    L = L0 + extra.shape[0]
+    rows = np.empty(2 * L, dtype=np.int64)
+    cols = np.empty(2 * L, dtype=np.int64)
+    ub = np.empty(2 * L)
+    for q in range(L):
+        if q < L0:
+            a, b, w = pairs[q, 0], pairs[q, 1], wmax[q]
+        else:
+            a, b, w = extra[q - L0, 0], extra[q - L0, 1], 0.0
+        rows[q] = a
+        cols[q] = b
+        rows[L + q] = b
+        cols[L + q] = a
+        ub[q] = w
+        ub[L + q] = w
+    edges = np.empty((2 * L, 2), dtype=np.int64)
+    code = np.empty(2 * L, dtype=np.int64)
+    for e in range(2 * L):
+        a = rows[e]
+        b = cols[e]
+        edges[e, 0] = a
+        edges[e, 1] = b
+        code[e] = a * n + b if a <= b else b * n + a
+    return rows, cols, ub, edges, code
+
+
+@_njit
+def observe_feedback(inv, desired, realised, codes, L, floor_tau, eps, k_tau, g_max, gain, present):
+    """``control.mapping.FormationMapping.observe`` after its argument checks, on the gains
+    held densely (``gain[c]``, ``present[c]`` for the pair code ``c = i n + j``; an absent
+    pair's gain is 0), in place: the pair maxima (``observe_sums``), one ``feedback_gains``
+    step of the pairs asked for at least ``floor_tau``, every other present gain halved and
+    dropped below 1e-3. Returns False, before changing anything, where ``feedback_gains``
+    does (a ratio out of the log's domain)."""
+    act, da, ra = observe_sums(inv, desired, realised, L, floor_tau)
+    old = np.empty(act.size)
+    for t in range(act.size):
+        old[t] = gain[codes[act[t]]]
+    new, ok = feedback_gains(old, da, ra, eps, k_tau, g_max)
+    if not ok:
+        return False
+    for c in range(gain.size):
+        if present[c]:
+            v = gain[c] * 0.5
+            if v < 1e-3:
+                present[c] = False
+                gain[c] = 0.0
+            else:
+                gain[c] = v
+    for t in range(act.size):  # the asked-for pairs were not halved: their new gain overwrites
+        c = codes[act[t]]
+        gain[c] = new[t]
+        present[c] = True
+    return True
+
+
+@_njit
+def separation_solve(asked, tw, td, rate_at_R, rate_max, d_min, R, d_old, start, A, i, j, w_anchor, w_link,
+                     max_iter, gtol, dense):
+    """A re-plan of ``control.mapping.FormationMapping``: the table separations of the asked
+    rates (``table_separations``), and unless they equal ``d_old`` (``np.array_equal``) the
+    Newton solve from ``start`` (``formation_newton``). Returns ``(d_star, P, status)``:
+    status 0 unchanged (``P`` is ``start``), 1 solved, 2 the solve failed (a singular system,
+    where the numpy loop raises)."""
+    d = table_separations(asked, tw, td, rate_at_R, rate_max, d_min, R)
+    if d.size == d_old.size:
+        same = True
+        for k in range(d.size):
+            if d[k] != d_old[k]:
+                same = False
+                break
+        if same:
+            return d, start, 0
+    P, ok = formation_newton(start, A, i, j, d, w_anchor, w_link, max_iter, gtol, dense)
+    return d, P, 1 if ok else 2

@@ -611,6 +611,41 @@ class FormationPlan:
     targets: np.ndarray = field(repr=False)
 
 
+_MODES = ("anchor", "formation")
+_NO_SEPARATIONS = np.zeros(0)  # (writeable: the kernel then sees one array type for d_old)
+
+#: Up to this many robots the candidate pairs come from one pass over all pairs (compiled,
+#: or numpy); above, from a k-d tree.
+_ALL_PAIRS_MAX = 400
+
+
+def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
+    """The pairs ``i < j`` of the points ``P`` (``(n, 2)``, finite) within distance ``r``,
+    sorted: the pairs ``cKDTree(P).query_pairs(r)`` finds (``dx^2 + dy^2 <= r^2``).
+
+    Up to :data:`_ALL_PAIRS_MAX` points one pass over all pairs (the compiled
+    ``pairs_within``, or :func:`_pairs_within_numpy`) is cheaper than building a tree.
+    """
+    n = P.shape[0]
+    if n <= _ALL_PAIRS_MAX:
+        kern = _jit.kernel("pairs_within")
+        if kern is not None:
+            return kern(np.ascontiguousarray(P, dtype=np.float64), float(r))
+        return _pairs_within_numpy(P, float(r))
+    found = cKDTree(P).query_pairs(r, output_type="ndarray").astype(np.int64, copy=False).reshape(-1, 2)
+    return found[np.argsort(found[:, 0] * n + found[:, 1])]
+
+
+def _pairs_within_numpy(P: np.ndarray, r: float) -> np.ndarray:
+    """:func:`_pairs_within` by one vectorised pass over all pairs (the twin of the compiled
+    ``pairs_within``)."""
+    a, b = np.triu_indices(P.shape[0], k=1)  # (i, j) in sorted order
+    dx = P[a, 0] - P[b, 0]
+    dy = P[a, 1] - P[b, 1]
+    hit = dx * dx + dy * dy <= r * r
+    return np.column_stack([a[hit], b[hit]]).astype(np.int64).reshape(-1, 2)
+
+
 class FormationMapping:
     """Separation targets: robots hold their coverage anchors and close in where rates are wanted.
 
@@ -690,17 +725,35 @@ class FormationMapping:
         self._table_w = np.minimum.accumulate(np.asarray(expected_rate(self._table_d), dtype=np.float64))
         self.plan_: FormationPlan | None = None
         self._modes: list[str] = ["anchor"] * self.n
-        self.gain: dict[int, float] = {}
         # the pairs of the last edge list (an interval's plan and observations share one)
         self._edge_pairs: tuple | None = None
-        self._plan_codes: list[int] = []
-        self._plan_ij: tuple[np.ndarray, np.ndarray] | None = None
+        self.reset()
 
     def reset(self) -> None:
         """Targets go back to the anchors; the feedback forgets every pair."""
         self.plan_ = None
-        self.gain: dict[int, float] = {}
-        self._plan_codes, self._plan_ij = [], None
+        # the feedback's log-gains, held densely by pair code i n + j (an absent pair: 0)
+        self._gain = np.zeros(self.n * self.n)
+        self._present = np.zeros(self.n * self.n, dtype=bool)
+        self._plan_codes = np.zeros(0, dtype=np.int64)
+        self._plan_ij: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def gain(self) -> dict[int, float]:
+        """The feedback's log-gain of every pair that holds one, by pair code ``i n + j``
+        (``i < j``), ascending; a copy (see :meth:`observe`)."""
+        codes = np.flatnonzero(self._present)
+        return dict(zip(codes.tolist(), self._gain[codes].tolist()))
+
+    def _asked(self, rate: np.ndarray, codes: np.ndarray) -> np.ndarray:
+        """``rate e^g`` with the pairs' gains (``rate`` itself while no pair holds one).
+
+        numpy's ``exp`` (its SIMD loop, whose last bits differ from the C library's on
+        some inputs), so the compiled paths take the asked rates from here.
+        """
+        if not self._present.any():
+            return rate
+        return rate * np.exp(self._gain[codes])
 
     def planning_range(self, dt: float) -> float:
         """``R + 2 v_max dt``: pairs farther apart cannot come in range within ``dt``."""
@@ -709,10 +762,9 @@ class FormationMapping:
     def candidates(self, positions, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Pairs within the planning range and the rate each can reach within ``dt``."""
         P = _points(positions, "positions", self.n)
-        found = cKDTree(P).query_pairs(self.planning_range(dt), output_type="ndarray").astype(np.int64, copy=False)
-        if found.shape[0] == 0:
+        pairs = _pairs_within(P, self.planning_range(dt))
+        if pairs.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.int64), np.zeros(0)
-        pairs = found[np.argsort(found[:, 0] * self.n + found[:, 1])]  # the pairs i < j in sorted order
         average = self.bound != "endpoint"
         # how much closer the pair gets: by dt (endpoint), by each Gauss-Legendre node s (average)
         closing = (2.0 * self.v_max * (0.5 * float(dt) * (_GL_X + 1.0)) if average
@@ -770,20 +822,17 @@ class FormationMapping:
         rate = _pair_max(inv, self._values(omega, inv.size, "omega"), all_pairs.shape[0])
         keep = rate >= max(self.omega_floor, 1e-300)
         pairs, rate = all_pairs[keep], rate[keep]
-        codes = all_codes[keep].tolist()
-        asked = rate
-        if self.gain:
-            asked = rate * np.exp(np.array([self.gain.get(c, 0.0) for c in codes]))
-        d_star = self.separations(asked)
+        codes = all_codes[keep]
+        asked = self._asked(rate, codes)
         self._plan_codes = codes
         self._plan_ij = (np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1]))
         start = self.plan_.targets if self.plan_ is not None else self.anchors
-        P = self._solve(d_star, start)
+        d_star, P = self._separations_and_targets(asked, None, start)
         self.plan_ = FormationPlan(t=float(t), pairs=pairs, rate=np.minimum(rate, self.rate_max), d_star=d_star,
                                    targets=P)
         linked = np.zeros(self.n, dtype=bool)
         linked[pairs.reshape(-1)] = True
-        self._modes = ["formation" if k else "anchor" for k in linked]
+        self._modes = [_MODES[k] for k in linked.tolist()]
         return self.plan_
 
     def replan(self, t: float, positions) -> FormationPlan | None:
@@ -792,21 +841,42 @@ class FormationMapping:
         Called between samples, after :meth:`observe` of the elapsed part of the interval,
         so a blocked pair closes in without waiting for the next sample.
         """
-        if self.plan_ is None or self.plan_.pairs.shape[0] == 0 or not self.gain:
-            return self.plan_
         p = self.plan_
-        asked = p.rate * np.exp(np.array([self.gain.get(c, 0.0) for c in self._plan_codes]))
-        d_star = self.separations(asked)
-        if np.array_equal(d_star, p.d_star):
+        if p is None or p.pairs.shape[0] == 0 or not self._present.any():
             return p
-        P = self._solve(d_star, p.targets)
+        d_star, P = self._separations_and_targets(self._asked(p.rate, self._plan_codes), p.d_star, p.targets)
+        if P is None:
+            return p
         self.plan_ = FormationPlan(t=p.t, pairs=p.pairs, rate=p.rate, d_star=d_star, targets=P)
         return self.plan_
+
+    def _separations_and_targets(self, asked: np.ndarray, d_old: np.ndarray | None, start: np.ndarray):
+        """``(d_star, P)``: the separations of the asked rates and the targets solved from
+        ``start`` for the plan's pairs; ``P`` is ``None`` when ``d_star`` equals ``d_old``
+        (``np.array_equal``: nothing to re-solve). With the table inverse and the compiled
+        Newton loop, one compiled call (``separation_solve``)."""
+        kern = _jit.kernel("separation_solve") if self.separation_for_rate is None and self._plan_codes.size else None
+        if kern is not None:
+            i, j = self._plan_ij
+            d_star, P, status = kern(np.ascontiguousarray(asked, dtype=np.float64), self._table_w, self._table_d,
+                                     self.rate_at_R, self.rate_max, self.d_min, self.R,
+                                     _NO_SEPARATIONS if d_old is None else d_old, start, self.anchors, i, j,
+                                     self.w_anchor, self.w_link, 50, 1e-9, 2 * self.n <= _DENSE_MAX)
+            if status == 0:
+                return d_star, None
+            if status == 1:
+                P.setflags(write=False)
+                return d_star, P
+            # a singular system: the numpy loop raises as before
+        d_star = self.separations(asked)
+        if d_old is not None and np.array_equal(d_star, d_old):
+            return d_star, None
+        return d_star, self._solve(d_star, start)
 
     def _solve(self, d_star: np.ndarray, start: np.ndarray) -> np.ndarray:
         """:func:`formation_targets` for the plan's pairs (read-only result: targets() hands
         out the same array until the next solve)."""
-        if not self._plan_codes:
+        if not self._plan_codes.size:
             P = self.anchors.copy()
         else:
             i, j = self._plan_ij
@@ -866,24 +936,30 @@ class FormationMapping:
         realised = self._values(realised, inv.size, "realised")
         tau = max(float(t1) - float(t0), 1e-12)
         eps = 1e-3 * tau * max(self.omega_floor, 1e-6)
+        floor_tau, k_tau = self.omega_floor * tau, self.feedback_gain * tau
+        kern = _jit.kernel("observe_feedback")
+        if kern is not None and kern(inv, desired, realised, codes, L, floor_tau, eps, k_tau, self.feedback_max,
+                                     self._gain, self._present):
+            return  # the lines below in one compiled pass, in place
         kern = _jit.kernel("observe_sums")
         if kern is not None:  # the three lines below in one compiled pass
-            active, d_act, r_act = kern(inv, desired, realised, L, self.omega_floor * tau)
+            active, d_act, r_act = kern(inv, desired, realised, L, floor_tau)
         else:
             dsum, rsum = _pair_max(inv, desired, L), _pair_max(inv, realised, L)
-            active = np.flatnonzero(dsum >= self.omega_floor * tau)
+            active = np.flatnonzero(dsum >= floor_tau)
             d_act, r_act = dsum[active], rsum[active]
-        seen = codes[active].tolist()
-        old = np.array([self.gain.get(c, 0.0) for c in seen])
-        new = _feedback_gains(old, d_act, r_act, eps, self.feedback_gain * tau, self.feedback_max)
-        for c, g in zip(seen, new.tolist()):
-            self.gain[c] = g
-        seen = set(seen)
-        for c in list(self.gain):
-            if c not in seen:
-                self.gain[c] *= 0.5
-                if self.gain[c] < 1e-3:
-                    del self.gain[c]
+        seen = codes[active]
+        new = _feedback_gains(self._gain[seen], d_act, r_act, eps, k_tau, self.feedback_max)
+        # every other pair that holds a gain decays; below 1e-3 it is dropped (its gain: 0)
+        rest = self._present.copy()
+        rest[seen] = False
+        rest = np.flatnonzero(rest)
+        half = self._gain[rest] * 0.5
+        drop = half < 1e-3
+        self._gain[rest] = np.where(drop, 0.0, half)
+        self._present[rest[drop]] = False
+        self._gain[seen] = new
+        self._present[seen] = True
 
     def targets(self, t: float, positions) -> tuple[np.ndarray, list[str]]:
         """The last plan's targets (the anchors before the first plan).

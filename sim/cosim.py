@@ -33,6 +33,7 @@ from rhcast import records as rec
 from rhcast.comms import _jit, moment_closure
 from rhcast.control.decision import Decision
 from rhcast.control.mapping import FormationMapping, MotionMapping, PatrolMapping, coverage_anchors, coverage_fraction
+from rhcast.control.mapping import _pairs_within as _mapping_pairs_within
 from rhcast.control.policy import Topology
 from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, reliability_from_intervals
 from rhcast.errors import ConfigError, InputError, is_interrupt
@@ -348,9 +349,37 @@ def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
 
 
 def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
-    from scipy.spatial import cKDTree
+    """The pairs ``i < j`` within ``r`` (``cKDTree.query_pairs``'s), sorted."""
+    return _mapping_pairs_within(np.asarray(P, dtype=np.float64), float(r))
 
-    return np.array(sorted(cKDTree(P).query_pairs(r)), dtype=np.int64).reshape(-1, 2)
+
+def _topology_arrays(P: np.ndarray, near: float | None, pairs: np.ndarray, wmax: np.ndarray, n: int):
+    """A sample's candidate links as the controller's directed edges.
+
+    The candidate ``pairs`` (bounds ``wmax``) come first, then (``near`` not ``None``) the
+    pairs within ``near`` that are not candidates, at bound 0, in ``(i, j)`` order. Every
+    pair gives both directions: ``rows = [i, j]``, ``cols = [j, i]``, ``ub = [w, w]``.
+
+    Returns:
+        ``(rows, cols, ub, edges, edge_code)``: ``edges`` the ``(2L, 2)`` ``[rows, cols]``
+        and ``edge_code`` the unordered pair ``min n + max`` of every edge (the ledger's key).
+    """
+    pairs = np.ascontiguousarray(pairs, dtype=np.int64).reshape(-1, 2)
+    wmax = np.ascontiguousarray(wmax, dtype=np.float64).reshape(-1)
+    kern = _jit.kernel("topology_arrays")
+    if kern is not None:  # the lines below in one compiled pass
+        return kern(np.ascontiguousarray(P, dtype=np.float64), -1.0 if near is None else float(near), pairs,
+                    wmax, int(n))
+    if near is not None:
+        far = _pairs_within(P, near)
+        extra = far[~np.isin(far[:, 0] * n + far[:, 1], pairs[:, 0] * n + pairs[:, 1])]
+        pairs = np.concatenate([pairs, extra])
+        wmax = np.concatenate([wmax, np.zeros(extra.shape[0])])
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    ub = np.concatenate([wmax, wmax])
+    edges = np.column_stack([rows, cols]).astype(np.int64)
+    return rows, cols, ub, edges, np.minimum(rows, cols) * n + np.maximum(rows, cols)
 
 
 def _policy_name(policy) -> str:
@@ -494,15 +523,8 @@ class CoSimulation:
                 t_m = tick()
                 pairs, wmax = mapping.candidates(P, dt)
                 clock.s["mapping"] += tick() - t_m
-                if near is not None:  # list the near future too, at omega_max = 0
-                    far = _pairs_within(P, near)
-                    codes = pairs[:, 0] * n + pairs[:, 1]
-                    extra = far[~np.isin(far[:, 0] * n + far[:, 1], codes)]
-                    pairs = np.concatenate([pairs, extra])
-                    wmax = np.concatenate([wmax, np.zeros(extra.shape[0])])
-                rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
-                cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
-                ub = np.concatenate([wmax, wmax])
+                # the near future listed too, at omega_max = 0; both directions of every pair
+                rows, cols, ub, edges, edge_code = _topology_arrays(P, near, pairs, wmax, n)
                 topo = Topology(n=n, rows=rows, cols=cols, omega_max=ub)
                 t_p = tick()
                 decision = policy.decide(t0, informed.astype(np.int64), topology=topo)
@@ -510,7 +532,6 @@ class CoSimulation:
                 W = np.asarray(decision.W)
                 omega = W[rows, cols] if rows.size else np.zeros(0)
                 status_counts[decision.status] = status_counts.get(decision.status, 0) + 1
-                edges = np.column_stack([rows, cols]).astype(np.int64)
                 bounds = None
                 if bounds_on and not informed.all():
                     t_b = tick()
@@ -529,7 +550,6 @@ class CoSimulation:
                 t_m = tick()
                 mapping.plan(t0, P, edges, omega, dt)
                 clock.s["mapping"] += tick() - t_m
-                edge_code = np.minimum(rows, cols) * n + np.maximum(rows, cols)
                 ledger_links = ledger_pairs = None  # the ledger's cache is per interval (its edges)
                 realised = np.zeros(rows.size)
                 seen = np.zeros(rows.size)  # realised already passed to mapping.observe
