@@ -110,7 +110,8 @@ def _compile() -> dict:
             "topology_arrays": _jit_kernels.topology_arrays,
             "observe_feedback": _jit_kernels.observe_feedback,
             # the Newton loop inside needs numpy's BLAS symbols (else: None)
-            "separation_solve": _jit_kernels.separation_solve if _jit_kernels.NUMPY_BLAS else None}
+            "separation_solve": _jit_kernels.separation_solve if _jit_kernels.NUMPY_BLAS else None,
+            "team_targets": _jit_kernels.team_targets}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

@@ -5238,3 +5238,31 @@ def separation_solve(asked, tw, td, rate_at_R, rate_max, d_min, R, d_old, start,
             return d, start, 0
     P, ok = formation_newton(start, A, i, j, d, w_anchor, w_link, max_iter, gtol, dense)
     return d, P, 1 if ok else 2
+
+
+@_njit
+def team_targets(t, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin, old, step, commit_label, stalls, best,
+                 stuck_for):
+    """``sim.robots.RobotTeam.set_targets`` after its shape check: the finiteness check, the
+    projection out of the box and the trees (``project_discs``), and unless a disc still
+    overlaps a tree, the robots whose target moves by more than ``step``
+    (``np.hypot(...) > step``, the C library's ``hypot``) get their commitment, stall
+    count, best distance and stuck time reset in place. Returns ``(q, rest, status,
+    moved)``: status 0 non-finite targets (nothing done), 1 done, 2 ``rest`` (the discs that
+    still overlap) needs the caller's exact search (no reset done)."""
+    n = t.shape[0]
+    moved = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        if not (math.isfinite(t[k, 0]) and math.isfinite(t[k, 1])):
+            return t, np.empty(0, dtype=np.int64), 0, moved
+    q, _, _, rest = project_discs(t, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin)
+    if rest.size:
+        return q, rest, 2, moved
+    for k in range(n):
+        if math.hypot(q[k, 0] - old[k, 0], q[k, 1] - old[k, 1]) > step:
+            moved[k] = True
+            commit_label[k] = -1
+            stalls[k] = 0
+            best[k] = np.inf
+            stuck_for[k] = 0.0
+    return q, rest, 1, moved

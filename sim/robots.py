@@ -317,6 +317,21 @@ class RobotTeam:
         t = np.array(points, dtype=np.float64)
         if t.shape != (self.n, 2):
             raise InputError(f"targets must have shape (n, 2) = ({self.n}, 2); got {t.shape}")
+        kern = _jit.kernel("team_targets") if self._trees else None
+        if kern is not None:  # the check, the projection and the resets below in one compiled call
+            g = self.grid
+            q, _, status, moved = kern(t, self._lo, self._hi, g._table, g._inv, g._nx, g._ny, self._cx, self._cy,
+                                       self._rr, self._A_reach, PROJECTION_MARGIN, self._targets, PROGRESS_STEP,
+                                       self._commit_label, self._stalls, self._best, self._stuck_for)
+            if status == 0:
+                raise InputError("targets must be finite")
+            if status == 1:
+                if self._paths:
+                    for i in np.flatnonzero(moved).tolist():
+                        self._paths.pop(i, None)
+                self._targets = q
+                return
+            # a target still overlaps a tree: the exact search below (nothing was reset)
         if not np.all(np.isfinite(t)):
             raise InputError("targets must be finite")
         t, _, bad, _ = self._project_out(t)
