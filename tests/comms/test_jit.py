@@ -476,9 +476,12 @@ KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "jac_accumulate", "qp_link", "pair_max", "feedback_gains", "coverage_count", "table_separations",
                 "pair_index", "observe_sums", "motion_control", "motion_push", "motion_settle", "project_discs",
                 "link_update", "gather_refresh", "rebuild_pairs", "fp_delays", "fp_search", "frontier_size",
-                "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live")
+                "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live",
+                # the mapping's glue (tests/control/test_jit_mapglue.py, tests/sim/test_targets_glue.py)
+                "pairs_within", "topology_arrays", "observe_feedback", "team_targets")
 #: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
-BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds")
+BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds",
+                     "separation_solve")
 
 
 def test_every_registered_kernel_is_named_here():
