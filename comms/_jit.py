@@ -107,7 +107,13 @@ def _compile() -> dict:
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
             "rmc_live": _jit_kernels.rmc_live,
             "settle_step": _jit_kernels.settle_step,
-            "link_step": _jit_kernels.link_step}
+            "link_step": _jit_kernels.link_step,
+            "pairs_within": _jit_kernels.pairs_within,
+            "topology_arrays": _jit_kernels.topology_arrays,
+            "observe_feedback": _jit_kernels.observe_feedback,
+            # the Newton loop inside needs numpy's BLAS symbols (else: None)
+            "separation_solve": _jit_kernels.separation_solve if _jit_kernels.NUMPY_BLAS else None,
+            "team_targets": _jit_kernels.team_targets}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,
