@@ -105,7 +105,9 @@ def _compile() -> dict:
             "ledger_add": _jit_kernels.ledger_add,
             "points_equal": _jit_kernels.points_equal,
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
-            "rmc_live": _jit_kernels.rmc_live}
+            "rmc_live": _jit_kernels.rmc_live,
+            "link_caps": _jit_kernels.link_caps, "repair_link_capped": _jit_kernels.repair_link_capped,
+            "unreached": _jit_kernels.unreached}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

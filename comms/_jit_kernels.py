@@ -5105,3 +5105,125 @@ def rmc_live(rows, cols, omega, active, x):
             out[p] = i
             p += 1
     return live, out
+
+
+# --- the controller's per-decision glue (capped link budgets, repair, reachability) ---
+
+
+@_njit
+def _np_min(a, b):
+    """``np.minimum`` of two floats: NaN propagates, the second operand at a tie (so the
+    sign of a zero is numpy's)."""
+    return a if (a < b or a != a) else b
+
+
+@_njit
+def _np_max(a, b):
+    """``np.maximum`` of two floats: NaN propagates, the second operand at a tie."""
+    return a if (a > b or a != a) else b
+
+
+@_njit
+def _np_clip_arr(x, lo, hi):
+    """``np.clip`` of a float with array bounds as numpy's loop: the lower bound only when
+    strictly above ``x`` (``x`` kept at a tie), then the upper bound unless strictly above
+    (the bound at a tie); NaN kept."""
+    if x != x:
+        return x
+    v = lo if lo > x else x
+    return v if v < hi else hi
+
+
+@_njit
+def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omega_min):
+    """``Budget.capped(topology_caps(budget, topology), omega_min)`` of a ``link`` budget in one
+    call: ``(lower, upper)``.
+
+    ``index[i * n + j]``: the budget's edge ``(i, j)``, or -1. The caps are the smallest bound
+    of each listed edge (``np.minimum.at`` in the topology's order), 0 off the list; then the
+    numpy code's operations: ``ub = min(min(c, omega_max), ub[pair])``, the degrees counted
+    as ``np.bincount`` sums the 0/1 weights, ``share = mu / max(deg, 1)`` and
+    ``lb = min(min(omega_min, ub), min(share_i, share_j))`` on the edges with ``ub > 0``.
+    """
+    E = rows.size
+    caps = np.full(E, np.inf)
+    for t in range(trows.size):
+        e = index[trows[t] * n + tcols[t]]
+        if e >= 0:
+            caps[e] = _np_min(caps[e], tub[t])
+    ub0 = np.empty(E)
+    for e in range(E):
+        c = caps[e]
+        c = 0.0 if c == np.inf else c
+        ub0[e] = _np_min(c, omega_max)
+    ub = np.empty(E)
+    deg = np.zeros(n)
+    for e in range(E):
+        ub[e] = _np_min(ub0[e], ub0[pair[e]])
+        deg[rows[e]] += 1.0 if ub[e] > 0 else 0.0
+    share = np.empty(n)
+    for i in range(n):
+        share[i] = mu[i] / _np_max(deg[i], 1.0)
+    lb = np.empty(E)
+    for e in range(E):
+        if ub[e] > 0:
+            lb[e] = _np_min(_np_min(omega_min, ub[e]), _np_min(share[rows[e]], share[cols[e]]))
+        else:
+            lb[e] = 0.0
+    return lb, ub
+
+
+@_njit
+def repair_link_capped(w, lb, ub, pair, rows, cols, mu):
+    """``Budget._repair_capped`` of a ``link`` budget: clip, symmetrise, and shrink the excess
+    over the lower bounds of every row over budget, in the numpy code's operations (the row
+    sums in edge order from 0.0, as ``np.bincount`` adds them)."""
+    E = w.size
+    n = mu.size
+    v = np.empty(E)
+    for e in range(E):
+        v[e] = _np_clip_arr(w[e], lb[e], ub[e])
+    tot = np.zeros(n)
+    low = np.zeros(n)
+    excess = np.empty(E)
+    for e in range(E):
+        s = 0.5 * (v[e] + v[pair[e]])
+        excess[e] = s - lb[e]
+        tot[rows[e]] += excess[e]
+        low[rows[e]] += lb[e]
+    f = np.empty(n)
+    for i in range(n):
+        room = mu[i] - low[i]
+        if tot[i] > room:
+            f[i] = _np_max(room, 0.0) / _np_max(tot[i], 1e-300)
+        else:
+            f[i] = 1.0
+    out = np.empty(E)
+    for e in range(E):
+        out[e] = _np_clip_arr(lb[e] + excess[e] * _np_min(f[rows[e]], f[cols[e]]), lb[e], ub[e])
+    return out
+
+
+@_njit
+def unreached(rows, cols, active, x):
+    """``control._validate.unreachable(rows[active], cols[active], x)`` as an array: the
+    uninformed nodes with no path from the informed ones along the active edges (sorted)."""
+    reach = x.copy()
+    changed = True
+    while changed:
+        changed = False
+        for e in range(rows.size):
+            if active[e] and reach[cols[e]] and not reach[rows[e]]:
+                reach[rows[e]] = True
+                changed = True
+    k = 0
+    for i in range(x.size):
+        if not reach[i]:
+            k += 1
+    out = np.empty(k, dtype=np.int64)
+    k = 0
+    for i in range(x.size):
+        if not reach[i]:
+            out[k] = i
+            k += 1
+    return out

@@ -70,11 +70,11 @@ def check_state(x, n: int) -> np.ndarray:
         raise InputError(f"x must be a 0/1 vector of length n = {n} (1 = informed); got shape {xa.shape}"
                          + (f": {xa.tolist()!r}" if xa.size <= 10 else ""))
     if xa.dtype != bool:
-        if not (np.issubdtype(xa.dtype, np.number)):
+        if xa.dtype.kind not in "iufcm":  # np.issubdtype(dtype, np.number), without its cost
             raise InputError(f"x must hold only 0 and 1 (1 = informed); got dtype {xa.dtype}: {xa.tolist()!r}"[:300])
-        bad = ~((xa == 0) | (xa == 1))
-        if bad.any():
-            raise InputError(f"x must hold only 0 and 1 (1 = informed); got {entries('x', xa, bad)}")
+        ok = (xa == 0) | (xa == 1)
+        if not ok.all():
+            raise InputError(f"x must hold only 0 and 1 (1 = informed); got {entries('x', xa, ~ok)}")
     xb = xa.astype(bool)
     if not xb.any():
         raise InputError("x must have at least one informed node (a 1), the source of the broadcast; "

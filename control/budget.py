@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
+from rhcast.comms import _jit
 from rhcast.control._validate import adjacency_pattern, entries
 from rhcast.errors import ConfigError
 
@@ -115,8 +116,10 @@ class Budget:
         if kind == "link":
             if not np.array_equal(Ad, Ad.T):
                 raise ConfigError("budget 'link' needs a symmetric adjacency (omega_ij = omega_ji)")
-            index = {(int(i), int(j)): e for e, (i, j) in enumerate(zip(rows, cols))}
-            pair = np.array([index[(int(j), int(i))] for i, j in zip(rows, cols)], dtype=np.int64)
+            # the edges are in row-major order, so their codes i * n + j are sorted: the
+            # reverse edge (j, i) of each is found by a binary search
+            code = rows.astype(np.int64) * n + cols
+            pair = np.searchsorted(code, cols.astype(np.int64) * n + rows).astype(np.int64)
         budget = cls(kind=kind, n=n, rows=rows.astype(np.int64), cols=cols.astype(np.int64), mu=mu_arr,
                      omega_min=float(omega_min), omega_max=float(mu_arr.max()), pair=pair)
         budget._check_omega_min()
@@ -366,8 +369,25 @@ class Budget:
         cnt = np.bincount(g, weights=useful, minlength=self.n)
         return self._repair_capped(np.where(cnt[g] > 0, w, self._even_split_capped()))
 
+    def with_bounds(self, lower: np.ndarray, upper: np.ndarray, total: np.ndarray) -> "Budget":
+        """This budget with the per-edge bounds and row totals of a :meth:`capped` budget
+        computed elsewhere (trusted: the same arrays :meth:`capped` would make).
+
+        The copy of :meth:`capped` without ``dataclasses.replace``'s field-by-field rebuild
+        (a controller makes one per decision).
+        """
+        out = object.__new__(Budget)
+        out.__dict__.update({name: self.__dict__[name] for name in _FIELDS})
+        out.__dict__.update(lower=lower, upper=upper, total=total)
+        return out
+
     def _repair_capped(self, w: np.ndarray) -> np.ndarray:
         lb, ub = self.lower, self.upper
+        if self.kind == "link":
+            kern = _jit.kernel("repair_link_capped")
+            if kern is not None:  # the numpy operations below, in one compiled call
+                return kern(np.ascontiguousarray(w, dtype=np.float64), lb, ub, self.pair, self.rows, self.cols,
+                            self.mu)
         w = np.clip(w, lb, ub)
         if self.n_edges == 0:
             return w
@@ -395,6 +415,9 @@ class Budget:
         if self.kind == "link":
             return max(v, float(np.max(tot - self.mu[nodes], initial=0.0)), float(np.max(np.abs(w - w[self.pair]))))
         return max(v, float(np.max(np.abs(tot - self.total[nodes]))))
+
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(Budget))
 
 
 def _levels(groups: np.ndarray, caps: np.ndarray, totals: np.ndarray, n: int) -> np.ndarray:

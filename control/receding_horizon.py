@@ -214,6 +214,7 @@ class RecedingHorizonController:
         self._initial_superset = pattern | pattern.T
         self._superset = self._initial_superset
         self._topo: Program | None = None  # compiled at the first decide with a topology
+        self._topo_index: tuple | None = None  # (superset budget, its edge of every i * n + j)
 
     # ------------------------------------------------------------------ set-up
     @property
@@ -292,7 +293,18 @@ class RecedingHorizonController:
                 warm[where[where >= 0]] = old.last_omega[where >= 0]
                 self._topo.last_omega = warm
         prog = self._topo
-        capped = prog.budget.capped(topology_caps(prog.budget, topology), self.omega_min)
+        sup = prog.budget
+        kern = _jit.kernel("link_caps") if sup.kind == "link" else None
+        if kern is None:
+            capped = sup.capped(topology_caps(sup, topology), self.omega_min)
+        else:  # the same bounds in one compiled call (the topology is validated: caps >= 0)
+            if self._topo_index is None or self._topo_index[0] is not sup:
+                index = np.full(self.n * self.n, -1, dtype=np.int64)
+                index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
+                self._topo_index = (sup, index)
+            lb, ub = kern(self._topo_index[1], topology.rows, topology.cols, topology.omega_max, self.n, sup.pair,
+                          sup.rows, sup.cols, sup.mu, sup.omega_max, self.omega_min)
+            capped = sup.with_bounds(lb, ub, sup.mu.copy())
         prog.set_bounds(capped)
         return prog, capped
 
@@ -428,7 +440,10 @@ class RecedingHorizonController:
         iterations, message, solved_once = 0, "max_iter reached", False
         broyden = self.jacobian_updates == "broyden"
         mask, rows = self._model_rows(prog, bud, x)
-        pattern = np.nonzero(mask) if mask.flags.c_contiguous else None  # the entries SCP updates
+        pattern = None
+        if mask.flags.c_contiguous:  # the entries SCP updates, and their flat positions
+            pr, pc = np.nonzero(mask)
+            pattern = (pr, pc, pr * mask.shape[1] + pc)
         Jm = self._model_jacobian(J, x, mask, rows, pattern)
         lin = self._linearization(omega, q, Jm, x, b, rows)
         while iterations < self.max_iter:
@@ -528,16 +543,27 @@ class RecedingHorizonController:
     def _model_jacobian(self, J, x, mask, rows, pattern=None) -> np.ndarray:
         """The model rows of ``J`` on the pattern ``mask``, +0.0 off it.
 
-        ``pattern``: ``np.nonzero(mask)`` of a C-ordered mask, to copy just those entries
-        (the pattern is sparse at 100 nodes; the same array as through ``np.where``).
+        ``pattern``: ``np.nonzero(mask)`` of a C-ordered mask (optionally with the entries' flat
+        positions, see :meth:`_flat`), to copy just those entries (the pattern is sparse at
+        100 nodes; the same array as through ``np.where``).
         """
         if pattern is not None and self.constraint == "per-node":
             Jm = np.zeros(mask.shape)
-            pr, pc = pattern
-            Jm[pr, pc] = J[rows[pr], pc]
+            pr, pc, flat = self._flat(pattern, mask)
+            Jm.reshape(-1)[flat] = J[rows[pr], pc]
             return Jm
         Jm = J[rows] if self.constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
         return np.where(mask, Jm, 0.0)
+
+    @staticmethod
+    def _flat(pattern, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(rows, cols, flat positions)`` of a pattern given as ``np.nonzero(mask)``, with or
+        without its flat positions ``rows * mask.shape[1] + cols`` (``_decide_scp`` adds them
+        once per step)."""
+        if len(pattern) == 3:
+            return pattern
+        pr, pc = pattern
+        return pr, pc, pr * mask.shape[1] + pc
 
     def _linearization(self, omega, q, Jm, x, b, rows) -> Linearization:
         qr = q[rows] if self.constraint == "per-node" else np.array([q[~x].sum()])
@@ -565,9 +591,10 @@ class RecedingHorizonController:
         if pattern is None:
             S = np.where(mask, s[None, :], 0.0)
         else:
-            pr, pc = pattern
+            pr, pc, flat = self._flat(pattern, mask)
+            s_p = s[pc]
             S = np.zeros(mask.shape)
-            S[pr, pc] = s[pc]
+            S.reshape(-1)[flat] = s_p
         norm2 = np.einsum("ij,ij->i", S, S)
         resid = dqr - Jm @ s
         ok = norm2 > 0
@@ -576,7 +603,7 @@ class RecedingHorizonController:
             return Jm + scale[:, None] * S
         # off the pattern +0.0 + scale * 0.0 is +0.0: only the pattern's entries change
         out = Jm.copy()
-        out[pr, pc] = Jm[pr, pc] + scale[pr] * S[pr, pc]
+        out.reshape(-1)[flat] = Jm.reshape(-1)[flat] + scale[pr] * s_p
         return out
 
     def _finish(self, prog, bud, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
@@ -587,10 +614,13 @@ class RecedingHorizonController:
         if status is None:
             status = "optimal" if slack <= self.feas_tol else "relaxed"
         act = bud.active
+        kern = _jit.kernel("unreached")
+        lost = (unreachable(bud.rows[act], bud.cols[act], x) if kern is None
+                else tuple(kern(bud.rows, bud.cols, act, x).tolist()))
         return Decision(t=float(t), W=bud.to_matrix(omega), omega=omega.copy(), edges=prog.edges, status=status,
                         slack=slack, q=q, target=b, cost=prog.cost(omega), iterations=iterations,
                         solve_time=time.perf_counter() - start, message=message,
-                        unreachable=unreachable(bud.rows[act], bud.cols[act], x), timings=dict(self._clock))
+                        unreachable=lost, timings=dict(self._clock))
 
     def _fallback(self, prog, bud, t, x, b, start, message, iterations=0) -> Decision:
         omega = bud.auxiliary(x)

@@ -476,7 +476,8 @@ KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "jac_accumulate", "qp_link", "pair_max", "feedback_gains", "coverage_count", "table_separations",
                 "pair_index", "observe_sums", "motion_control", "motion_push", "motion_settle", "project_discs",
                 "link_update", "gather_refresh", "rebuild_pairs", "fp_delays", "fp_search", "frontier_size",
-                "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live")
+                "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live",
+                "link_caps", "repair_link_capped", "unreached")
 #: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
 BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds")
 
