@@ -107,7 +107,7 @@ def _compile() -> dict:
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
             "rmc_live": _jit_kernels.rmc_live,
             "link_caps": _jit_kernels.link_caps, "repair_link_capped": _jit_kernels.repair_link_capped,
-            "unreached": _jit_kernels.unreached}
+            "unreached": _jit_kernels.unreached, "broyden_pattern": _jit_kernels.broyden_pattern}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

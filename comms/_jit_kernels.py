@@ -5227,3 +5227,20 @@ def unreached(rows, cols, active, x):
             out[k] = i
             k += 1
     return out
+
+
+@_njit
+def broyden_pattern(Jm, s, norm2, resid, pr, pc, flat):
+    """The end of ``RecedingHorizonController._broyden`` on a pattern: the rows' scales
+    ``resid / norm2`` (0 where ``norm2 > 0`` fails) and ``Jm`` with ``scale[pr] * s[pc]``
+    added at the pattern's flat positions (a new array; every other entry as in ``Jm``)."""
+    k = norm2.size
+    scale = np.empty(k)
+    for i in range(k):
+        scale[i] = resid[i] / norm2[i] if norm2[i] > 0 else 0.0
+    out = Jm.copy()
+    o = out.reshape(-1)
+    J = Jm.reshape(-1)
+    for q in range(flat.size):
+        o[flat[q]] = J[flat[q]] + scale[pr[q]] * s[pc[q]]
+    return out

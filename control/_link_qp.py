@@ -316,6 +316,18 @@ def solve_reduced_numpy(lo, hi, c, c0, o_K, ent_var, ent_row, ent_val, mu_b, nbb
     return None, it
 
 
+def _as_i8(a) -> np.ndarray:
+    if type(a) is np.ndarray and a.dtype == np.int64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def _as_f8(a) -> np.ndarray:
+    if type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
 def solve_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu, *,
                tol: float = TOL, max_iter: int = MAX_ITER):
     """Solve one ``link`` subproblem (module docstring) from its edge-list data.
@@ -333,8 +345,8 @@ def solve_link(act, lb, ub, center, radius, pair, rows, cols, jac, off, rho, mu,
     """
     kern = _jit.kernel("qp_link")
     if kern is not None:
-        i8 = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731 - one argument layout: one
-        f8 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731 - compiled specialization
+        # one argument layout (C-ordered int64 / float64, writable): one compiled specialization
+        i8, f8 = _as_i8, _as_f8
         ok, w, it = kern(i8(act), f8(lb), f8(ub), f8(center), float(radius), i8(pair), i8(rows), i8(cols), f8(jac),
                          f8(off), float(rho), f8(mu), float(tol), int(max_iter), float(STEP), float(POLISH_GAP))
         return (w if ok else None), int(it)

@@ -84,7 +84,7 @@ def solve_qp(bud: Budget, center: np.ndarray, radius: float, jac: np.ndarray, of
         the reason.
     """
     E = bud.n_edges
-    act = np.flatnonzero(bud.active)
+    act = bud.active_edges
     lb = np.full(E, bud.omega_min) if bud.lower is None else bud.lower
     ub = np.full(E, bud.omega_max) if bud.upper is None else bud.upper
     off = np.asarray(offset, dtype=np.float64)

@@ -32,6 +32,7 @@ lies in the capped set, and is exactly 0 on edges with cap 0.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -172,12 +173,21 @@ class Budget:
         """True for a budget made by :meth:`capped` (per-edge bounds)."""
         return self.upper is not None
 
-    @property
+    @functools.cached_property
     def active(self) -> np.ndarray:
-        """``(E,)`` edges that may carry a positive rate (upper bound > 0)."""
+        """``(E,)`` edges that may carry a positive rate (upper bound > 0).
+
+        Computed once per budget (a controller asks for it some ten times per decision): the
+        same array every time, not to be modified.
+        """
         if self.upper is None:
             return np.full(self.n_edges, self.omega_max > 0)
         return self.upper > 0
+
+    @functools.cached_property
+    def active_edges(self) -> np.ndarray:
+        """``np.flatnonzero(active)``: the indices of the active edges (once per budget, not to be modified)."""
+        return np.flatnonzero(self.active)
 
     # ------------------------------------------------------------------ structure
     @property

@@ -597,6 +597,10 @@ class RecedingHorizonController:
             S.reshape(-1)[flat] = s_p
         norm2 = np.einsum("ij,ij->i", S, S)
         resid = dqr - Jm @ s
+        if pattern is not None and Jm.flags.c_contiguous:
+            kern = _jit.kernel("broyden_pattern")
+            if kern is not None:  # the operations below, in one compiled call
+                return kern(Jm, s, norm2, resid, pr, pc, flat)
         ok = norm2 > 0
         scale = np.where(ok, resid / np.where(ok, norm2, 1.0), 0.0)
         if pattern is None:

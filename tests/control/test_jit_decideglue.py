@@ -215,3 +215,29 @@ def test_moving_team_decisions_with_kernels_on_and_off():
             _same(getattr(a, f), getattr(b, f))
         for f in ("status", "iterations", "message", "unreachable", "slack", "cost"):
             assert getattr(a, f) == getattr(b, f)
+
+
+@needs_kernels
+@pytest.mark.parametrize("constraint", ["per-node", "network"])
+def test_broyden_on_the_pattern_with_kernels_on_and_off(constraint):
+    A = np.ones((7, 7)) - np.eye(7)
+    ctrl = RecedingHorizonController(A, mu=2.0, r=0.5, dt=0.5, budget="link", predictor="rmc",
+                                     constraint=constraint)
+    prog, bud = ctrl._fixed, ctrl.budget
+    rng = np.random.default_rng(18)
+    for trial in range(20):
+        x = rng.random(7) < 0.4
+        x[0] = True
+        mask, rows = ctrl._model_rows(prog, bud, x)
+        pr, pc = np.nonzero(mask)
+        pattern = (pr, pc, pr * mask.shape[1] + pc)
+        Jm = np.zeros(mask.shape)
+        Jm[pr, pc] = rng.normal(size=pr.size)
+        Jm[rng.random(Jm.shape) < 0.1] = 0.0
+        s = rng.normal(size=bud.n_edges)
+        s[rng.random(s.size) < 0.3] = 0.0
+        s[rng.random(s.size) < 0.1] = -0.0
+        dq = rng.normal(size=7)
+        got = ctrl._broyden(Jm, mask, rows, s, dq, x, pattern)
+        _same(got, _numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern))
+        _same(got, ctrl._broyden(Jm, mask, rows, s, dq, x))  # the dense update
