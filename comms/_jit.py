@@ -107,7 +107,9 @@ def _compile() -> dict:
             "rmc_jacobian": _jit_kernels.rmc_jacobian, "rmc_q_edges": _jit_kernels.rmc_q_edges,
             "rmc_live": _jit_kernels.rmc_live,
             "link_caps": _jit_kernels.link_caps, "repair_link_capped": _jit_kernels.repair_link_capped,
-            "unreached": _jit_kernels.unreached, "broyden_pattern": _jit_kernels.broyden_pattern}
+            "unreached": _jit_kernels.unreached, "broyden_pattern": _jit_kernels.broyden_pattern,
+            "model_merit": _jit_kernels.model_merit if _jit_kernels.NUMPY_BLAS else None,
+            "rmc_q_violation": _jit_kernels.rmc_q_violation}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

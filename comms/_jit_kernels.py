@@ -5244,3 +5244,29 @@ def broyden_pattern(Jm, s, norm2, resid, pr, pc, flat):
     for q in range(flat.size):
         o[flat[q]] = J[flat[q]] + scale[pr[q]] * s[pc[q]]
     return out
+
+
+@_njit
+def model_merit(jac, offset, w):
+    """``(model violation, cost)`` of an SCP candidate ``w``: ``np.maximum(jac @ w + offset,
+    0.0).sum()`` (``jac @ w`` by numpy's BLAS, :func:`numpy_matvec`; numpy's pairwise sum) and
+    ``np.dot(w, w)`` (:func:`numpy_ddot`). Needs ``NUMPY_BLAS``; ``jac`` C-ordered."""
+    v = numpy_matvec(jac, w)
+    k = v.size
+    for r in range(k):
+        v[r] = _np_max(v[r] + offset[r], 0.0)
+    return _pairwise_sum(v, 0, k), numpy_ddot(w, w)
+
+
+@_njit
+def rmc_q_violation(n, rows, cols, w, x, dt, rate_step, min_steps, b):
+    """``q`` of :func:`rmc_q_edges` with whether it is finite everywhere and, if so, the
+    per-node violation ``np.maximum(q - b, 0.0).sum()`` (numpy's pairwise sum; 0.0 otherwise)."""
+    q = rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps)
+    for i in range(n):
+        if not np.isfinite(q[i]):
+            return q, False, 0.0
+    d = np.empty(n)
+    for i in range(n):
+        d[i] = _np_max(q[i] - b[i], 0.0)
+    return q, True, _pairwise_sum(d, 0, n)

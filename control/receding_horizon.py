@@ -46,6 +46,7 @@ import numpy as np
 
 from rhcast.comms import _jit
 from rhcast.comms._validate import check_positive
+from rhcast.comms.closure_sensitivity import DEFAULT_RATE_STEP, MIN_STEPS
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
 from rhcast.control._qp import prime as _qp_prime
@@ -383,6 +384,31 @@ class RecedingHorizonController:
         self._tick("predict", start)
         return q
 
+    def _fused_kernels(self, prog) -> tuple | None:
+        """The compiled ``(model_merit, rmc_q_violation)`` for SCP's candidates, or None.
+
+        For the default cost on the direct QPs with ``rmc`` and the per-node constraint: the
+        model's violation and cost, and the predictor's ``q``, finiteness and violation, each
+        in one call with the numpy code's operations (:meth:`_model_violation`,
+        ``prog.cost``, :meth:`_q`, :meth:`_violation`).
+        """
+        if not (prog.direct and self.predictor == "rmc" and self.constraint == "per-node"):
+            return None
+        model, qv = _jit.kernel("model_merit"), _jit.kernel("rmc_q_violation")
+        return None if model is None or qv is None else (model, qv)
+
+    def _q_violation(self, prog, bud, omega, x, b, fused) -> tuple[np.ndarray, bool, float]:
+        """``(q, all finite, violation)`` at ``omega`` (the violation only when finite, else 0.0)."""
+        if fused is None:
+            q = self._q(prog, bud, omega, x)
+            if not np.all(np.isfinite(q)):
+                return q, False, 0.0
+            return q, True, self._violation(q, b)
+        start = time.perf_counter()
+        out = fused[1](prog.n, bud.rows, bud.cols, omega, x, float(prog.dt), DEFAULT_RATE_STEP, MIN_STEPS, b)
+        self._tick("predict", start)
+        return out
+
     def _qJ(self, prog, bud, omega, x):
         start = time.perf_counter()
         q, J = prog.predict(bud, omega, x)
@@ -446,6 +472,7 @@ class RecedingHorizonController:
             pattern = (pr, pc, pr * mask.shape[1] + pc)
         Jm = self._model_jacobian(J, x, mask, rows, pattern)
         lin = self._linearization(omega, q, Jm, x, b, rows)
+        fused = self._fused_kernels(prog)
         while iterations < self.max_iter:
             cand, msg = self._solve(prog, bud, lin, radius)
             iterations += 1
@@ -455,18 +482,19 @@ class RecedingHorizonController:
                 message = f"stopped: {msg}"
                 break
             solved_once = True
-            model_viol = self._model_violation(lin, cand)
-            model = prog.cost(cand) + rho * model_viol
+            if fused is not None and lin.jac.flags.c_contiguous:
+                model_viol, cost_new = fused[0](lin.jac, lin.offset, cand)
+            else:
+                model_viol, cost_new = self._model_violation(lin, cand), prog.cost(cand)
+            model = cost_new + rho * model_viol
             predicted = merit - model
             if predicted <= self.tol * (1.0 + abs(merit)):
                 message = "converged"
                 break
-            q_new = self._q(prog, bud, cand, x)
-            if not np.all(np.isfinite(q_new)):
+            q_new, finite, viol_new = self._q_violation(prog, bud, cand, x, b, fused)
+            if not finite:
                 radius *= 0.25
                 continue
-            cost_new = prog.cost(cand)
-            viol_new = self._violation(q_new, b)
             merit_new = cost_new + rho * viol_new
             if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
                 best = (cost_new, cand, q_new)
@@ -482,10 +510,9 @@ class RecedingHorizonController:
                     cand2, _ = self._solve(prog, bud, lin2, radius)
                     iterations += 1
                     if cand2 is not None:
-                        q2 = self._q(prog, bud, cand2, x)
-                        if np.all(np.isfinite(q2)):
+                        q2, finite2, viol2 = self._q_violation(prog, bud, cand2, x, b, fused)
+                        if finite2:
                             cost2 = prog.cost(cand2)
-                            viol2 = self._violation(q2, b)
                             if viol2 <= self.feas_tol and (best is None or cost2 < best[0]):
                                 best = (cost2, cand2, q2)
                             if broyden:

@@ -241,3 +241,46 @@ def test_broyden_on_the_pattern_with_kernels_on_and_off(constraint):
         got = ctrl._broyden(Jm, mask, rows, s, dq, x, pattern)
         _same(got, _numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern))
         _same(got, ctrl._broyden(Jm, mask, rows, s, dq, x))  # the dense update
+
+
+@pytest.mark.skipif(_jit.kernel("model_merit") is None, reason="needs the compiled kernels and numpy's BLAS")
+def test_model_merit_equals_the_numpy_expressions():
+    rng = np.random.default_rng(19)
+    kern = _jit.kernel("model_merit")
+    for trial in range(60):
+        k, E = int(rng.integers(0, 16)), int(rng.integers(1, 200))
+        jac = rng.normal(size=(k, E)) * (rng.random((k, E)) < 0.4)
+        off = rng.normal(size=k)
+        w = rng.uniform(0.0, 2.0, E) * (rng.random(E) < 0.8)
+        viol, cost = kern(jac, off, w)
+        assert float_bits_equal(viol, float(np.maximum(jac @ w + off, 0.0).sum()))
+        assert float_bits_equal(cost, float(np.dot(w, w)))
+
+
+@needs_kernels
+def test_q_violation_equals_q_and_its_violation():
+    from rhcast.comms.closure_sensitivity import DEFAULT_RATE_STEP, MIN_STEPS, q_upper_on_edges
+
+    rng = np.random.default_rng(20)
+    kern = _jit.kernel("rmc_q_violation")
+    for trial in range(30):
+        n = int(rng.integers(2, 12))
+        A = rng.random((n, n)) < 0.4
+        np.fill_diagonal(A, False)
+        rows, cols = (v.astype(np.int64) for v in np.nonzero(A))
+        w = rng.uniform(0.0, 3.0, rows.size) * (rng.random(rows.size) < 0.8)
+        x = rng.random(n) < 0.3
+        x[0] = True
+        b = (~x) * np.exp(-0.5) + 0.0
+        q, finite, viol = kern(n, rows, cols, w, x, 1.0, DEFAULT_RATE_STEP, MIN_STEPS, b)
+        ref = q_upper_on_edges(n, rows, cols, w, x, 1.0)
+        _same(q, ref)
+        assert finite
+        assert float_bits_equal(viol, float(np.maximum(ref - b, 0.0).sum()))
+    w[0] = np.nan  # a non-finite q is reported, with no violation
+    q, finite, viol = kern(n, rows, cols, w, x, 1.0, DEFAULT_RATE_STEP, MIN_STEPS, b)
+    assert finite == bool(np.all(np.isfinite(q))) and (finite or viol == 0.0)
+
+
+def float_bits_equal(a: float, b: float) -> bool:
+    return np.float64(a).tobytes() == np.float64(b).tobytes()
