@@ -109,7 +109,8 @@ def _compile() -> dict:
             "link_caps": _jit_kernels.link_caps, "repair_link_capped": _jit_kernels.repair_link_capped,
             "unreached": _jit_kernels.unreached, "broyden_pattern": _jit_kernels.broyden_pattern,
             "model_merit": _jit_kernels.model_merit if _jit_kernels.NUMPY_BLAS else None,
-            "rmc_q_violation": _jit_kernels.rmc_q_violation}
+            "rmc_q_violation": _jit_kernels.rmc_q_violation,
+            "water_levels": _jit_kernels.water_levels, "state_i8": _jit_kernels.state_i8}
 
 
 def closure_rk4(y0: np.ndarray, n: int, rows: np.ndarray, cols: np.ndarray, w: np.ndarray | None,

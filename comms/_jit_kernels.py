@@ -5137,7 +5137,8 @@ def _np_clip_arr(x, lo, hi):
 @_njit
 def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omega_min):
     """``Budget.capped(topology_caps(budget, topology), omega_min)`` of a ``link`` budget in one
-    call: ``(lower, upper)``.
+    call: ``(lower, upper, outside)``, ``outside`` True when a candidate with a positive bound
+    is not on the budget's list.
 
     ``index[i * n + j]``: the budget's edge ``(i, j)``, or -1. The caps are the smallest bound
     of each listed edge (``np.minimum.at`` in the topology's order), 0 off the list; then the
@@ -5147,10 +5148,13 @@ def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omeg
     """
     E = rows.size
     caps = np.full(E, np.inf)
+    outside = False
     for t in range(trows.size):
         e = index[trows[t] * n + tcols[t]]
         if e >= 0:
             caps[e] = _np_min(caps[e], tub[t])
+        elif tub[t] > 0:
+            outside = True
     ub0 = np.empty(E)
     for e in range(E):
         c = caps[e]
@@ -5170,7 +5174,7 @@ def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omeg
             lb[e] = _np_min(_np_min(omega_min, ub[e]), _np_min(share[rows[e]], share[cols[e]]))
         else:
             lb[e] = 0.0
-    return lb, ub
+    return lb, ub, outside
 
 
 @_njit
@@ -5270,3 +5274,60 @@ def rmc_q_violation(n, rows, cols, w, x, dt, rate_step, min_steps, b):
     for i in range(n):
         d[i] = _np_max(q[i] - b[i], 0.0)
     return q, True, _pairwise_sum(d, 0, n)
+
+
+@_njit
+def water_levels(groups, caps, totals, n):
+    """``control.budget._levels``: each group's edges sorted by cap (ties in edge order, as
+    ``np.lexsort`` orders them), then the level that spends the group's total, in the numpy
+    code's operations."""
+    E = groups.size
+    cnt = np.zeros(n + 1, dtype=np.int64)
+    for e in range(E):
+        cnt[groups[e] + 1] += 1
+    for v in range(n):
+        cnt[v + 1] += cnt[v]
+    fill = cnt[:n].copy()
+    c = np.empty(E)
+    for e in range(E):  # by group, in edge order
+        v = groups[e]
+        c[fill[v]] = caps[e]
+        fill[v] += 1
+    lam = np.zeros(n)
+    for v in range(n):
+        lo = cnt[v]
+        hi = cnt[v + 1]
+        for a in range(lo + 1, hi):  # stable insertion sort of the group's caps
+            t = c[a]
+            b = a - 1
+            while b >= lo and c[b] > t:
+                c[b + 1] = c[b]
+                b -= 1
+            c[b + 1] = t
+        if hi > lo and totals[v] > 0:
+            k = hi - lo
+            below = 0.0
+            lam[v] = c[hi - 1]
+            for m in range(k):
+                level = (totals[v] - below) / (k - m)
+                if level <= c[lo + m]:
+                    lam[v] = level
+                    break
+                below += c[lo + m]
+    return lam
+
+
+@_njit
+def state_i8(x):
+    """``control._validate.check_state`` of an int64 vector: ``(code, x != 0)`` with ``code`` 0
+    (valid), 1 (an entry other than 0 and 1) or 2 (no 1)."""
+    out = np.empty(x.size, dtype=np.bool_)
+    code = 2
+    for i in range(x.size):
+        v = x[i]
+        if v != 0 and v != 1:
+            return 1, out
+        out[i] = v == 1
+        if v == 1:
+            code = 0
+    return code, out

@@ -13,6 +13,7 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
+from rhcast.comms import _jit
 from rhcast.errors import ConfigError, InputError, PatternWarning
 
 __all__ = ["entries", "check_time", "check_state", "adjacency_pattern", "unreachable"]
@@ -51,8 +52,11 @@ def check_time(t) -> float:
     return tf
 
 
-def check_state(x, n: int) -> np.ndarray:
+def check_state(x, n: int, *, compiled: bool = False) -> np.ndarray:
     """An informed state: a 0/1 (or boolean) vector of length ``n`` with at least one 1.
+
+    ``compiled=True`` checks an int64 vector by a compiled kernel when the kernels are on
+    (for callers that load them anyway; the same result and errors).
 
     Returns:
         A boolean array of length ``n``.
@@ -60,6 +64,12 @@ def check_state(x, n: int) -> np.ndarray:
     Raises:
         InputError: wrong type or length, entries other than 0 and 1 (listed), or no 1.
     """
+    if compiled and type(x) is np.ndarray and x.dtype == np.int64 and x.shape == (n,):
+        kern = _jit.kernel("state_i8")
+        if kern is not None:  # the checks below in one compiled call (what a co-simulation passes)
+            code, xb = kern(x)
+            if code == 0:
+                return xb
     if isinstance(x, (str, bytes)):
         raise InputError(f"x must be a 0/1 vector of length n = {n} (1 = informed); got {x!r}")
     try:

@@ -436,6 +436,10 @@ def _levels(groups: np.ndarray, caps: np.ndarray, totals: np.ndarray, n: int) ->
     ``totals_v`` must not exceed the sum of the group's caps; a group with no edge (or a
     total of 0) gets level 0. Caps may be ``inf``.
     """
+    kern = _jit.kernel("water_levels")
+    if kern is not None:  # the loop below, compiled
+        return kern(np.ascontiguousarray(groups, dtype=np.int64), np.ascontiguousarray(caps, dtype=np.float64),
+                    np.ascontiguousarray(totals, dtype=np.float64), int(n))
     lam = np.zeros(n)
     order = np.lexsort((caps, groups))
     g_sorted, c_sorted = groups[order], caps[order]

@@ -277,8 +277,20 @@ class RecedingHorizonController:
             raise InputError(f"topology must be a rhcast.control.Topology or None; got {type(topology).__name__}")
         if topology.n != self.n:
             raise InputError(f"topology.n must equal the controller's n = {self.n}; got {topology.n}")
-        live = topology.omega_max > 0
-        if self._topo is None or not np.all(self._superset[topology.rows[live], topology.cols[live]]):
+        # link budgets: the caps in one compiled call, which also tells whether a live
+        # candidate lies outside the superset
+        kern = _jit.kernel("link_caps") if self.budget.kind == "link" else None
+        bounds = None
+        if self._topo is None:
+            rebuild = True
+        elif kern is not None:
+            bounds = self._link_caps(kern, self._topo.budget, topology)
+            rebuild = bounds[2]
+        else:
+            live = topology.omega_max > 0
+            rebuild = not np.all(self._superset[topology.rows[live], topology.cols[live]])
+        if rebuild:
+            bounds = None
             listed = self._initial_superset.copy()
             listed[topology.rows, topology.cols] = True
             listed |= listed.T
@@ -295,19 +307,23 @@ class RecedingHorizonController:
                 self._topo.last_omega = warm
         prog = self._topo
         sup = prog.budget
-        kern = _jit.kernel("link_caps") if sup.kind == "link" else None
         if kern is None:
             capped = sup.capped(topology_caps(sup, topology), self.omega_min)
-        else:  # the same bounds in one compiled call (the topology is validated: caps >= 0)
-            if self._topo_index is None or self._topo_index[0] is not sup:
-                index = np.full(self.n * self.n, -1, dtype=np.int64)
-                index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
-                self._topo_index = (sup, index)
-            lb, ub = kern(self._topo_index[1], topology.rows, topology.cols, topology.omega_max, self.n, sup.pair,
-                          sup.rows, sup.cols, sup.mu, sup.omega_max, self.omega_min)
-            capped = sup.with_bounds(lb, ub, sup.mu.copy())
+        else:  # the same bounds (the topology is validated: caps >= 0)
+            if bounds is None:
+                bounds = self._link_caps(kern, sup, topology)
+            capped = sup.with_bounds(bounds[0], bounds[1], sup.mu.copy())
         prog.set_bounds(capped)
         return prog, capped
+
+    def _link_caps(self, kern, sup: Budget, topology) -> tuple:
+        """``link_caps`` of ``topology`` on the superset budget ``sup``: ``(lower, upper, outside)``."""
+        if self._topo_index is None or self._topo_index[0] is not sup:
+            index = np.full(self.n * self.n, -1, dtype=np.int64)
+            index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
+            self._topo_index = (sup, index)
+        return kern(self._topo_index[1], topology.rows, topology.cols, topology.omega_max, self.n, sup.pair,
+                    sup.rows, sup.cols, sup.mu, sup.omega_max, self.omega_min)
 
     # ------------------------------------------------------------------ helpers
     def _targets(self, x: np.ndarray) -> np.ndarray:
@@ -343,7 +359,7 @@ class RecedingHorizonController:
         start = time.perf_counter()
         self._clock = {}
         t = check_time(t)
-        x = check_state(x, self.n)
+        x = check_state(x, self.n, compiled=self.predictor == "rmc" or self._direct)
         if topology is None:
             prog, bud = self._fixed, self.budget
             omega = prog.last_omega if prog.last_omega is not None else bud.even_split()
@@ -458,10 +474,11 @@ class RecedingHorizonController:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
             return self._fallback(prog, bud, t, x, b, start, "predictor returned non-finite values")
         cost = prog.cost(omega)
-        merit = cost + rho * self._violation(q, b)
+        viol = self._violation(q, b)
+        merit = cost + rho * viol
         # SCP iterates approach the (curved) constraint from outside: remember the cheapest
         # iterate that meets it, and return it if the last iterate still needs slack.
-        best = (cost, omega, q) if self._violation(q, b) <= self.feas_tol else None
+        best = (cost, omega, q) if viol <= self.feas_tol else None
         radius = self.trust_radius
         iterations, message, solved_once = 0, "max_iter reached", False
         broyden = self.jacobian_updates == "broyden"

@@ -477,7 +477,8 @@ KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "pair_index", "observe_sums", "motion_control", "motion_push", "motion_settle", "project_discs",
                 "link_update", "gather_refresh", "rebuild_pairs", "fp_delays", "fp_search", "frontier_size",
                 "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live",
-                "link_caps", "repair_link_capped", "unreached", "broyden_pattern", "rmc_q_violation")
+                "link_caps", "repair_link_capped", "unreached", "broyden_pattern", "rmc_q_violation",
+                "water_levels", "state_i8")
 #: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
 BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds", "model_merit")
 

@@ -75,8 +75,10 @@ def test_link_caps_equal_capped_of_topology_caps():
         ref = bud.capped(topology_caps(bud, topo), omega_min)
         index = np.full(n * n, -1, dtype=np.int64)
         index[bud.rows * n + bud.cols] = np.arange(bud.n_edges)
-        lb, ub = kern(index, topo.rows, topo.cols, topo.omega_max, n, bud.pair, bud.rows, bud.cols, bud.mu,
-                      bud.omega_max, omega_min)
+        lb, ub, outside = kern(index, topo.rows, topo.cols, topo.omega_max, n, bud.pair, bud.rows, bud.cols,
+                               bud.mu, bud.omega_max, omega_min)
+        on_list = np.isin(topo.rows * n + topo.cols, bud.rows * n + bud.cols)
+        assert outside == bool(np.any(~on_list & (topo.omega_max > 0)))
         _same(lb, ref.lower)
         _same(ub, ref.upper)
         fast = bud.with_bounds(lb, ub, bud.mu.copy())
@@ -284,3 +286,30 @@ def test_q_violation_equals_q_and_its_violation():
 
 def float_bits_equal(a: float, b: float) -> bool:
     return np.float64(a).tobytes() == np.float64(b).tobytes()
+
+
+@needs_kernels
+def test_water_levels_equal_the_numpy_loop():
+    from rhcast.control.budget import _levels
+
+    rng = np.random.default_rng(21)
+    for trial in range(60):
+        n = int(rng.integers(1, 10))
+        E = int(rng.integers(0, 30))
+        groups = rng.integers(0, n, E).astype(np.int64)
+        caps = rng.choice([0.0, -0.0, 0.5, 1.0, 2.0, np.inf], E) * rng.choice([1.0, 1.0, 0.3], E)
+        tot = np.bincount(groups, weights=np.where(np.isinf(caps), 3.0, caps), minlength=n)
+        totals = tot * rng.choice([0.0, 0.5, 1.0], n)
+        _same(_levels(groups, caps, totals, n), _numpy(_levels, groups, caps, totals, n))
+
+
+@needs_kernels
+def test_compiled_state_check_equals_the_numpy_checks():
+    for x in ([1, 0, 0], [0, 1, 1], [1, 1, 1]):
+        xa = np.array(x, dtype=np.int64)
+        got = check_state(xa, 3, compiled=True)
+        assert got.dtype == bool
+        np.testing.assert_array_equal(got, check_state(xa, 3))
+    for x, match in (([1, 2, 0], "only 0 and 1"), ([0, 0, 0], "at least one informed"), ([1, -1, 0], "only 0")):
+        with pytest.raises(InputError, match=match):
+            check_state(np.array(x, dtype=np.int64), 3, compiled=True)
