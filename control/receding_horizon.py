@@ -487,6 +487,9 @@ class RecedingHorizonController:
         if mask.flags.c_contiguous:  # the entries SCP updates, and their flat positions
             pr, pc = np.nonzero(mask)
             pattern = (pr, pc, pr * mask.shape[1] + pc)
+        # a dense pattern keeps every active column in every row: Broyden's row norms are
+        # then one norm
+        uniform = pattern is not None and prog.hops is None and mask.shape[0] > 0
         Jm = self._model_jacobian(J, x, mask, rows, pattern)
         lin = self._linearization(omega, q, Jm, x, b, rows)
         fused = self._fused_kernels(prog)
@@ -516,7 +519,7 @@ class RecedingHorizonController:
             if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
                 best = (cost_new, cand, q_new)
             if broyden:  # the model now reproduces q along the trial step
-                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x, pattern)
+                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x, pattern, uniform)
             if (viol_new > self.feas_tol >= model_viol and iterations < self.max_iter
                     and merit - merit_new < 0.5 * predicted):
                 # second-order correction: shift the rows by the model's error at the
@@ -533,7 +536,7 @@ class RecedingHorizonController:
                             if viol2 <= self.feas_tol and (best is None or cost2 < best[0]):
                                 best = (cost2, cand2, q2)
                             if broyden:
-                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x, pattern)
+                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x, pattern, uniform)
                             if cost2 + rho * viol2 < merit_new:
                                 cand, q_new, cost_new, viol_new = cand2, q2, cost2, viol2
                                 merit_new = cost2 + rho * viol2
@@ -622,7 +625,7 @@ class RecedingHorizonController:
     def _model_violation(self, lin: Linearization, w: np.ndarray) -> float:
         return float(np.maximum(lin.value(w), 0.0).sum())
 
-    def _broyden(self, Jm, mask, rows, s, dq, x, pattern=None) -> np.ndarray:
+    def _broyden(self, Jm, mask, rows, s, dq, x, pattern=None, uniform: bool = False) -> np.ndarray:
         """Broyden's update of the model rows on their pattern: ``Jm s`` becomes ``dq`` exactly.
 
         Row by row (Schubert's sparse form): the residual ``dq_r - Jm_r s`` is spread over the
@@ -630,6 +633,9 @@ class RecedingHorizonController:
         row reproduce the observed change. ``Jm`` is +0.0 off the pattern (as
         :meth:`_model_jacobian` makes it) and stays so; ``pattern`` (``np.nonzero`` of a
         C-ordered ``mask``) computes only the pattern's entries, with the same arithmetic.
+        ``uniform`` (with ``pattern``): every row of ``mask`` is the same, so every row of the
+        masked step and its squared norm are too; the norm is computed on the first row by
+        the same ``einsum`` (the same inner loop on the same numbers) and repeated.
         """
         dqr = dq[rows] if self.constraint == "per-node" else np.array([dq[~x].sum()])
         if pattern is None:
@@ -637,9 +643,14 @@ class RecedingHorizonController:
         else:
             pr, pc, flat = self._flat(pattern, mask)
             s_p = s[pc]
-            S = np.zeros(mask.shape)
-            S.reshape(-1)[flat] = s_p
-        norm2 = np.einsum("ij,ij->i", S, S)
+            if not uniform:
+                S = np.zeros(mask.shape)
+                S.reshape(-1)[flat] = s_p
+        if uniform:
+            S1 = np.where(mask[:1], s[None, :], 0.0)
+            norm2 = np.repeat(np.einsum("ij,ij->i", S1, S1), mask.shape[0])
+        else:
+            norm2 = np.einsum("ij,ij->i", S, S)
         resid = dqr - Jm @ s
         if pattern is not None and Jm.flags.c_contiguous:
             kern = _jit.kernel("broyden_pattern")

@@ -313,3 +313,26 @@ def test_compiled_state_check_equals_the_numpy_checks():
     for x, match in (([1, 2, 0], "only 0 and 1"), ([0, 0, 0], "at least one informed"), ([1, -1, 0], "only 0")):
         with pytest.raises(InputError, match=match):
             check_state(np.array(x, dtype=np.int64), 3, compiled=True)
+
+
+@pytest.mark.parametrize("E", [7, 40, 130, 1500])
+def test_broyden_with_uniform_rows_equals_the_row_by_row_update(E):
+    # a dense pattern: every row keeps the same columns, so one row's norm is every row's
+    ctrl = RecedingHorizonController(np.ones((3, 3)) - np.eye(3), mu=1.0, r=0.5, dt=1.0, predictor="rmc")
+    rng = np.random.default_rng(22 + E)
+    for trial in range(30):
+        k = int(rng.integers(1, 15))
+        col = rng.random(E) < 0.8
+        mask = np.repeat(col[None, :], k, axis=0)
+        pr, pc = np.nonzero(mask)
+        pattern = (pr, pc, pr * E + pc)
+        rows = np.arange(k)
+        x = np.zeros(k, dtype=bool)
+        Jm = np.zeros((k, E))
+        Jm[pr, pc] = rng.normal(size=pr.size)
+        s = rng.normal(size=E) * rng.choice([1e-8, 1.0, 1e3], E)
+        s[rng.random(E) < 0.1] = -0.0
+        dq = rng.normal(size=k)
+        ref = ctrl._broyden(Jm, mask, rows, s, dq, x, pattern)
+        _same(ctrl._broyden(Jm, mask, rows, s, dq, x, pattern, True), ref)
+        _same(_numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern, True), ref)
