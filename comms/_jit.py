@@ -174,4 +174,29 @@ def warm_up() -> bool:
     q_upper_on_edges(3, rows, cols, w, x, 0.5)
     q_upper_jacobian_on_edges(3, rows, cols, w, x, 0.5, rows, cols, nodes=np.array([1, 2]), columns=np.array([0, 1]))
     kernel("rmc_live")(rows, cols, w, np.ones(2, dtype=bool), x)
+    _warm_controller_glue()
     return True
+
+
+def _warm_controller_glue() -> None:
+    """Load the controller's per-decision kernels with the argument types of its calls (the
+    capped link bounds, repair and water levels, the state check, reachability, Broyden's
+    pattern update, and the candidates' merit), so that a first decision does not load them."""
+    i8 = np.array([1, 0], dtype=np.int64)  # the link 0 <-> 1: edges (0, 1), (1, 0)
+    rows, cols, pair = np.array([0, 1], dtype=np.int64), np.array([1, 0], dtype=np.int64), np.array([1, 0], dtype=np.int64)
+    mu, ub = np.ones(2), np.ones(2)
+    index = np.array([-1, 0, 1, -1], dtype=np.int64)
+    lb, ub, _ = kernel("link_caps")(index, rows, cols, ub, 2, pair, rows, cols, mu, 1.0, 0.0)
+    kernel("repair_link_capped")(np.full(2, 0.5), lb, ub, pair, rows, cols, mu)
+    kernel("water_levels")(rows, ub, mu, 2)
+    code, x = kernel("state_i8")(i8)
+    act = ub > 0
+    kernel("unreached")(rows, cols, act, x)
+    mask = np.ones((1, 2), dtype=bool)
+    pr, pc = np.nonzero(mask)
+    kernel("broyden_pattern")(np.zeros((1, 2)), np.ones(2), np.ones(1), np.ones(1), pr, pc, pr * 2 + pc)
+    if kernel("model_merit") is not None:
+        kernel("model_merit")(np.ones((1, 2)), np.zeros(1), np.ones(2))
+    from rhcast.comms.closure_sensitivity import DEFAULT_RATE_STEP, MIN_STEPS
+
+    kernel("rmc_q_violation")(2, rows, cols, np.ones(2), x, 0.5, DEFAULT_RATE_STEP, MIN_STEPS, np.zeros(2))

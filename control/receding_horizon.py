@@ -322,8 +322,9 @@ class RecedingHorizonController:
             index = np.full(self.n * self.n, -1, dtype=np.int64)
             index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
             self._topo_index = (sup, index)
-        return kern(self._topo_index[1], topology.rows, topology.cols, topology.omega_max, self.n, sup.pair,
-                    sup.rows, sup.cols, sup.mu, sup.omega_max, self.omega_min)
+        c = np.ascontiguousarray  # one argument layout: one compiled specialization (nonzero's rows are strided)
+        return kern(self._topo_index[1], c(topology.rows), c(topology.cols), c(topology.omega_max), self.n, sup.pair,
+                    sup.rows, sup.cols, c(sup.mu), sup.omega_max, self.omega_min)
 
     # ------------------------------------------------------------------ helpers
     def _targets(self, x: np.ndarray) -> np.ndarray:
