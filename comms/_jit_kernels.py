@@ -134,18 +134,41 @@ def _offsets(counts):
     """
     nkeep, nta, ntb, na, nb, ncc, nd = counts[0], counts[1], counts[2], counts[3], counts[4], counts[5], counts[6]
     no, nl, nh, K = counts[7], counts[8], counts[9], counts[10]
-    il = (nkeep, nkeep, nta, ntb, na, na, na, nb, nb, nb, ncc, ncc, nd, nd, no, nl, nh)
-    fl = (nkeep, 4 * K, nta, ntb, na, nb, ncc, nd)
-    bl = (na, na, nb, nb)
-    io = np.zeros(18, dtype=np.int64)
-    for k in range(17):
-        io[k + 1] = io[k] + il[k]
-    fo = np.zeros(9, dtype=np.int64)
-    for k in range(8):
-        fo[k + 1] = fo[k] + fl[k]
-    bo = np.zeros(5, dtype=np.int64)
-    for k in range(4):
-        bo[k + 1] = bo[k] + bl[k]
+    # tuples, not arrays: this runs three times per stage (record, need, tangent), and three
+    # small allocations each time were ~8 % of the whole Jacobian's time (15 robots)
+    z = nkeep - nkeep
+    i1 = nkeep
+    i2 = i1 + nkeep
+    i3 = i2 + nta
+    i4 = i3 + ntb
+    i5 = i4 + na
+    i6 = i5 + na
+    i7 = i6 + na
+    i8 = i7 + nb
+    i9 = i8 + nb
+    i10 = i9 + nb
+    i11 = i10 + ncc
+    i12 = i11 + ncc
+    i13 = i12 + nd
+    i14 = i13 + nd
+    i15 = i14 + no
+    i16 = i15 + nl
+    i17 = i16 + nh
+    io = (z, i1, i2, i3, i4, i5, i6, i7, i8, i9, i10, i11, i12, i13, i14, i15, i16, i17)
+    f1 = nkeep
+    f2 = f1 + 4 * K
+    f3 = f2 + nta
+    f4 = f3 + ntb
+    f5 = f4 + na
+    f6 = f5 + nb
+    f7 = f6 + ncc
+    f8 = f7 + nd
+    fo = (z, f1, f2, f3, f4, f5, f6, f7, f8)
+    b1 = na
+    b2 = b1 + na
+    b3 = b2 + nb
+    b4 = b3 + nb
+    bo = (z, b1, b2, b3, b4)
     return io, fo, bo
 
 
