@@ -120,7 +120,7 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
         y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
         pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, np.empty(4 * n), np.empty((7, M)), np.empty(nnz),
         np.empty((5, m)), np.empty(4 * M + 3 * 4 * m, dtype=np.int64), np.empty(4 * m + 1, dtype=np.bool_),
-        np.empty((2, m), dtype=np.bool_))
+        np.empty((2, m), dtype=np.bool_), np.empty((2, m)))
     return ints, floats, bools, counts, any_nz, nzK
 
 
@@ -4434,6 +4434,7 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
         ties = np.empty(4 * M + 3 * D, dtype=np.int64)
         nzw = np.empty(D + 1, dtype=np.bool_)
         tnode = np.empty((2, m), dtype=np.bool_)
+        nodew = np.empty((2, m))
         coef = (half, half, hh)
         for _ in range(steps):
             # stage i's input is y + c_i k_(i-1), its tangent support the step's plus stage i-1's
@@ -4451,7 +4452,7 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
                         nz_in[i] = nzS[i] or zk[st - 1, i]
                 recs.append(_jf_stage(src, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
                                       full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol,
-                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode))
+                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode, nodew))
             for i in range(4 * n):
                 y[i] = y[i] + sixth * (fk[0, i] + 2.0 * fk[1, i] + 2.0 * fk[2, i] + fk[3, i])
             for i in range(D + 1):
@@ -4734,7 +4735,7 @@ def _jf_segments(lr, m):
 
 @_njit
 def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
-              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode):
+              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode, nodew):
     """One recorded stage (``_Propagator._stage``): ``f(y)`` into ``f``, the tangent's support
     into ``nzK``, and the packed record ``(ints, floats, bools, counts, any_nz)``.
 
@@ -4745,7 +4746,8 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
     ``(10, M)`` masks sums them (each slot belongs to one of the ten groups, and adding a
     zero term to a sum that starts at 0.0 changes nothing, so zero terms are skipped). Work
     arrays: ``yc`` (4n), ``ev`` (7, M), ``acc`` (nnz), ``nodev`` (5, m), ``ties``
-    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool).
+    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool), ``nodew`` (2, m: the
+    inner ties' weights, by node).
     """
     D = 4 * m
     M = r.size
@@ -4832,11 +4834,6 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
     # branch selections, edge-level ties, and the linear part's entries per pattern slot
     for s in range(nnz):
         acc[s] = 0.0
-    ta_n = np.empty(nta, dtype=np.int64)
-    ta_w = np.empty(nta)
-    tb_n = np.empty(ntb, dtype=np.int64)
-    tb_w = np.empty(ntb)
-    pa = pb = 0
     na = nb = ncc = nd = 0
     for k in range(m):
         ta = tnode[0, k]
@@ -4895,13 +4892,9 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
             else:
                 acc[slot[8 * M + e]] += wcoef[8, e]
         if ta:
-            ta_n[pa] = k
-            ta_w[pa] = -suma
-            pa += 1
+            nodew[0, k] = -suma
         if tb:
-            tb_n[pb] = k
-            tb_w[pb] = -sumb
-            pb += 1
+            nodew[1, k] = -sumb
     nkeep = 0
     for s in range(nnz):
         if acc[s] != 0.0:
@@ -4955,14 +4948,19 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
         floats[fo[1] + K + q] = gb
         floats[fo[1] + 2 * K + q] = -gc
         floats[fo[1] + 3 * K + q] = -gd
-    for q in range(nta):
-        ints[io[2] + q] = ta_n[q]
-        floats[fo[2] + q] = ta_w[q]
-        nzK[ta_n[q]] = True
-    for q in range(ntb):
-        ints[io[3] + q] = tb_n[q]
-        floats[fo[3] + q] = tb_w[q]
-        nzK[m + tb_n[q]] = True
+    qa = 0
+    qb = 0
+    for k in range(m):  # the tied nodes in increasing order, as they were found
+        if tnode[0, k]:
+            ints[io[2] + qa] = k
+            floats[fo[2] + qa] = nodew[0, k]
+            nzK[k] = True
+            qa += 1
+        if tnode[1, k]:
+            ints[io[3] + qb] = k
+            floats[fo[3] + qb] = nodew[1, k]
+            nzK[m + k] = True
+            qb += 1
     for q in range(na):
         e = ties[ia0 + q]
         k = lr[e]
