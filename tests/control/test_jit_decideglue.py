@@ -188,7 +188,6 @@ def test_check_state_rejects_other_vectors(x):
 
 @needs_kernels
 def test_moving_team_decisions_with_kernels_on_and_off():
-    rng = np.random.default_rng(16)
     n = 8
     A = np.ones((n, n)) - np.eye(n)
 
@@ -211,7 +210,6 @@ def test_moving_team_decisions_with_kernels_on_and_off():
 
     on = run()
     off = _numpy(run)
-    assert rng is not None
     for a, b in zip(on, off):
         for f in ("W", "omega", "q", "target"):
             _same(getattr(a, f), getattr(b, f))
