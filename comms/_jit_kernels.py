@@ -120,7 +120,7 @@ def stage_record(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin
         y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
         pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, np.empty(4 * n), np.empty((7, M)), np.empty(nnz),
         np.empty((5, m)), np.empty(4 * M + 3 * 4 * m, dtype=np.int64), np.empty(4 * m + 1, dtype=np.bool_),
-        np.empty((2, m), dtype=np.bool_))
+        np.empty((2, m), dtype=np.bool_), np.empty((2, m)))
     return ints, floats, bools, counts, any_nz, nzK
 
 
@@ -134,18 +134,41 @@ def _offsets(counts):
     """
     nkeep, nta, ntb, na, nb, ncc, nd = counts[0], counts[1], counts[2], counts[3], counts[4], counts[5], counts[6]
     no, nl, nh, K = counts[7], counts[8], counts[9], counts[10]
-    il = (nkeep, nkeep, nta, ntb, na, na, na, nb, nb, nb, ncc, ncc, nd, nd, no, nl, nh)
-    fl = (nkeep, 4 * K, nta, ntb, na, nb, ncc, nd)
-    bl = (na, na, nb, nb)
-    io = np.zeros(18, dtype=np.int64)
-    for k in range(17):
-        io[k + 1] = io[k] + il[k]
-    fo = np.zeros(9, dtype=np.int64)
-    for k in range(8):
-        fo[k + 1] = fo[k] + fl[k]
-    bo = np.zeros(5, dtype=np.int64)
-    for k in range(4):
-        bo[k + 1] = bo[k] + bl[k]
+    # tuples, not arrays: this runs three times per stage (record, need, tangent), and three
+    # small allocations each time were ~8 % of the whole Jacobian's time (15 robots)
+    z = nkeep - nkeep
+    i1 = nkeep
+    i2 = i1 + nkeep
+    i3 = i2 + nta
+    i4 = i3 + ntb
+    i5 = i4 + na
+    i6 = i5 + na
+    i7 = i6 + na
+    i8 = i7 + nb
+    i9 = i8 + nb
+    i10 = i9 + nb
+    i11 = i10 + ncc
+    i12 = i11 + ncc
+    i13 = i12 + nd
+    i14 = i13 + nd
+    i15 = i14 + no
+    i16 = i15 + nl
+    i17 = i16 + nh
+    io = (z, i1, i2, i3, i4, i5, i6, i7, i8, i9, i10, i11, i12, i13, i14, i15, i16, i17)
+    f1 = nkeep
+    f2 = f1 + 4 * K
+    f3 = f2 + nta
+    f4 = f3 + ntb
+    f5 = f4 + na
+    f6 = f5 + nb
+    f7 = f6 + ncc
+    f8 = f7 + nd
+    fo = (z, f1, f2, f3, f4, f5, f6, f7, f8)
+    b1 = na
+    b2 = b1 + na
+    b3 = b2 + nb
+    b4 = b3 + nb
+    bo = (z, b1, b2, b3, b4)
     return io, fo, bo
 
 
@@ -4411,6 +4434,7 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
         ties = np.empty(4 * M + 3 * D, dtype=np.int64)
         nzw = np.empty(D + 1, dtype=np.bool_)
         tnode = np.empty((2, m), dtype=np.bool_)
+        nodew = np.empty((2, m))
         coef = (half, half, hh)
         for _ in range(steps):
             # stage i's input is y + c_i k_(i-1), its tangent support the step's plus stage i-1's
@@ -4428,7 +4452,7 @@ def rmc_run(n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local
                         nz_in[i] = nzS[i] or zk[st - 1, i]
                 recs.append(_jf_stage(src, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin,
                                       full_of_local, slot, nnz, pat_row, pat_col, wcoef, dir_edge, dir_rows, tol,
-                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode))
+                                      seg, fk[st], zk[st], yc, ev, accs, nodev, ties, nzw, tnode, nodew))
             for i in range(4 * n):
                 y[i] = y[i] + sixth * (fk[0, i] + 2.0 * fk[1, i] + 2.0 * fk[2, i] + fk[3, i])
             for i in range(D + 1):
@@ -4711,7 +4735,7 @@ def _jf_segments(lr, m):
 
 @_njit
 def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, full_of_local, slot, nnz, pat_row,
-              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode):
+              pat_col, wcoef, col_edge, dir_rows, tol, seg, f, nzK, yc, ev, acc, nodev, ties, nz, tnode, nodew):
     """One recorded stage (``_Propagator._stage``): ``f(y)`` into ``f``, the tangent's support
     into ``nzK``, and the packed record ``(ints, floats, bools, counts, any_nz)``.
 
@@ -4722,7 +4746,8 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
     ``(10, M)`` masks sums them (each slot belongs to one of the ten groups, and adding a
     zero term to a sum that starts at 0.0 changes nothing, so zero terms are skipped). Work
     arrays: ``yc`` (4n), ``ev`` (7, M), ``acc`` (nnz), ``nodev`` (5, m), ``ties``
-    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool).
+    (4M + 3 * 4m, int), ``nz`` (4m + 1, bool), ``tnode`` (2, m, bool), ``nodew`` (2, m: the
+    inner ties' weights, by node).
     """
     D = 4 * m
     M = r.size
@@ -4809,11 +4834,6 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
     # branch selections, edge-level ties, and the linear part's entries per pattern slot
     for s in range(nnz):
         acc[s] = 0.0
-    ta_n = np.empty(nta, dtype=np.int64)
-    ta_w = np.empty(nta)
-    tb_n = np.empty(ntb, dtype=np.int64)
-    tb_w = np.empty(ntb)
-    pa = pb = 0
     na = nb = ncc = nd = 0
     for k in range(m):
         ta = tnode[0, k]
@@ -4872,13 +4892,9 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
             else:
                 acc[slot[8 * M + e]] += wcoef[8, e]
         if ta:
-            ta_n[pa] = k
-            ta_w[pa] = -suma
-            pa += 1
+            nodew[0, k] = -suma
         if tb:
-            tb_n[pb] = k
-            tb_w[pb] = -sumb
-            pb += 1
+            nodew[1, k] = -sumb
     nkeep = 0
     for s in range(nnz):
         if acc[s] != 0.0:
@@ -4932,14 +4948,19 @@ def _jf_stage(y, nz_in, n, m, r, c, w, lr, UIr, LIr, UNr, LNr, UIc, LIc, unin, f
         floats[fo[1] + K + q] = gb
         floats[fo[1] + 2 * K + q] = -gc
         floats[fo[1] + 3 * K + q] = -gd
-    for q in range(nta):
-        ints[io[2] + q] = ta_n[q]
-        floats[fo[2] + q] = ta_w[q]
-        nzK[ta_n[q]] = True
-    for q in range(ntb):
-        ints[io[3] + q] = tb_n[q]
-        floats[fo[3] + q] = tb_w[q]
-        nzK[m + tb_n[q]] = True
+    qa = 0
+    qb = 0
+    for k in range(m):  # the tied nodes in increasing order, as they were found
+        if tnode[0, k]:
+            ints[io[2] + qa] = k
+            floats[fo[2] + qa] = nodew[0, k]
+            nzK[k] = True
+            qa += 1
+        if tnode[1, k]:
+            ints[io[3] + qb] = k
+            floats[fo[3] + qb] = nodew[1, k]
+            nzK[m + k] = True
+            qb += 1
     for q in range(na):
         e = ties[ia0 + q]
         k = lr[e]
@@ -5345,3 +5366,229 @@ def team_targets(t, lo, hi, table, inv, nx, ny, cx, cy, rr, reach, margin, old, 
             best[k] = np.inf
             stuck_for[k] = 0.0
     return q, rest, 1, moved
+
+
+# --- the controller's per-decision glue (capped link budgets, repair, reachability) ---
+
+
+@_njit
+def _np_min(a, b):
+    """``np.minimum`` of two floats: NaN propagates, the second operand at a tie (so the
+    sign of a zero is numpy's)."""
+    return a if (a < b or a != a) else b
+
+
+@_njit
+def _np_max(a, b):
+    """``np.maximum`` of two floats: NaN propagates, the second operand at a tie."""
+    return a if (a > b or a != a) else b
+
+
+@_njit
+def _np_clip_arr(x, lo, hi):
+    """``np.clip`` of a float with array bounds as numpy's loop: the lower bound only when
+    strictly above ``x`` (``x`` kept at a tie), then the upper bound unless strictly above
+    (the bound at a tie); NaN kept."""
+    if x != x:
+        return x
+    v = lo if lo > x else x
+    return v if v < hi else hi
+
+
+@_njit
+def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omega_min):
+    """``Budget.capped(topology_caps(budget, topology), omega_min)`` of a ``link`` budget in one
+    call: ``(lower, upper, outside)``, ``outside`` True when a candidate with a positive bound
+    is not on the budget's list.
+
+    ``index[i * n + j]``: the budget's edge ``(i, j)``, or -1. The caps are the smallest bound
+    of each listed edge (``np.minimum.at`` in the topology's order), 0 off the list; then the
+    numpy code's operations: ``ub = min(min(c, omega_max), ub[pair])``, the degrees counted
+    as ``np.bincount`` sums the 0/1 weights, ``share = mu / max(deg, 1)`` and
+    ``lb = min(min(omega_min, ub), min(share_i, share_j))`` on the edges with ``ub > 0``.
+    """
+    E = rows.size
+    caps = np.full(E, np.inf)
+    outside = False
+    for t in range(trows.size):
+        e = index[trows[t] * n + tcols[t]]
+        if e >= 0:
+            caps[e] = _np_min(caps[e], tub[t])
+        elif tub[t] > 0:
+            outside = True
+    ub0 = np.empty(E)
+    for e in range(E):
+        c = caps[e]
+        c = 0.0 if c == np.inf else c
+        ub0[e] = _np_min(c, omega_max)
+    ub = np.empty(E)
+    deg = np.zeros(n)
+    for e in range(E):
+        ub[e] = _np_min(ub0[e], ub0[pair[e]])
+        deg[rows[e]] += 1.0 if ub[e] > 0 else 0.0
+    share = np.empty(n)
+    for i in range(n):
+        share[i] = mu[i] / _np_max(deg[i], 1.0)
+    lb = np.empty(E)
+    for e in range(E):
+        if ub[e] > 0:
+            lb[e] = _np_min(_np_min(omega_min, ub[e]), _np_min(share[rows[e]], share[cols[e]]))
+        else:
+            lb[e] = 0.0
+    return lb, ub, outside
+
+
+@_njit
+def repair_link_capped(w, lb, ub, pair, rows, cols, mu):
+    """``Budget._repair_capped`` of a ``link`` budget: clip, symmetrise, and shrink the excess
+    over the lower bounds of every row over budget, in the numpy code's operations (the row
+    sums in edge order from 0.0, as ``np.bincount`` adds them)."""
+    E = w.size
+    n = mu.size
+    v = np.empty(E)
+    for e in range(E):
+        v[e] = _np_clip_arr(w[e], lb[e], ub[e])
+    tot = np.zeros(n)
+    low = np.zeros(n)
+    excess = np.empty(E)
+    for e in range(E):
+        s = 0.5 * (v[e] + v[pair[e]])
+        excess[e] = s - lb[e]
+        tot[rows[e]] += excess[e]
+        low[rows[e]] += lb[e]
+    f = np.empty(n)
+    for i in range(n):
+        room = mu[i] - low[i]
+        if tot[i] > room:
+            f[i] = _np_max(room, 0.0) / _np_max(tot[i], 1e-300)
+        else:
+            f[i] = 1.0
+    out = np.empty(E)
+    for e in range(E):
+        out[e] = _np_clip_arr(lb[e] + excess[e] * _np_min(f[rows[e]], f[cols[e]]), lb[e], ub[e])
+    return out
+
+
+@_njit
+def unreached(rows, cols, active, x):
+    """``control._validate.unreachable(rows[active], cols[active], x)`` as an array: the
+    uninformed nodes with no path from the informed ones along the active edges (sorted)."""
+    reach = x.copy()
+    changed = True
+    while changed:
+        changed = False
+        for e in range(rows.size):
+            if active[e] and reach[cols[e]] and not reach[rows[e]]:
+                reach[rows[e]] = True
+                changed = True
+    k = 0
+    for i in range(x.size):
+        if not reach[i]:
+            k += 1
+    out = np.empty(k, dtype=np.int64)
+    k = 0
+    for i in range(x.size):
+        if not reach[i]:
+            out[k] = i
+            k += 1
+    return out
+
+
+@_njit
+def broyden_pattern(Jm, s, norm2, resid, pr, pc, flat):
+    """The end of ``RecedingHorizonController._broyden`` on a pattern: the rows' scales
+    ``resid / norm2`` (0 where ``norm2 > 0`` fails) and ``Jm`` with ``scale[pr] * s[pc]``
+    added at the pattern's flat positions (a new array; every other entry as in ``Jm``)."""
+    k = norm2.size
+    scale = np.empty(k)
+    for i in range(k):
+        scale[i] = resid[i] / norm2[i] if norm2[i] > 0 else 0.0
+    out = Jm.copy()
+    o = out.reshape(-1)
+    J = Jm.reshape(-1)
+    for q in range(flat.size):
+        o[flat[q]] = J[flat[q]] + scale[pr[q]] * s[pc[q]]
+    return out
+
+
+@_njit
+def model_merit(jac, offset, w):
+    """``(model violation, cost)`` of an SCP candidate ``w``: ``np.maximum(jac @ w + offset,
+    0.0).sum()`` (``jac @ w`` by numpy's BLAS, :func:`numpy_matvec`; numpy's pairwise sum) and
+    ``np.dot(w, w)`` (:func:`numpy_ddot`). Needs ``NUMPY_BLAS``; ``jac`` C-ordered."""
+    v = numpy_matvec(jac, w)
+    k = v.size
+    for r in range(k):
+        v[r] = _np_max(v[r] + offset[r], 0.0)
+    return _pairwise_sum(v, 0, k), numpy_ddot(w, w)
+
+
+@_njit
+def rmc_q_violation(n, rows, cols, w, x, dt, rate_step, min_steps, b):
+    """``q`` of :func:`rmc_q_edges` with whether it is finite everywhere and, if so, the
+    per-node violation ``np.maximum(q - b, 0.0).sum()`` (numpy's pairwise sum; 0.0 otherwise)."""
+    q = rmc_q_edges(n, rows, cols, w, x, dt, rate_step, min_steps)
+    for i in range(n):
+        if not np.isfinite(q[i]):
+            return q, False, 0.0
+    d = np.empty(n)
+    for i in range(n):
+        d[i] = _np_max(q[i] - b[i], 0.0)
+    return q, True, _pairwise_sum(d, 0, n)
+
+
+@_njit
+def water_levels(groups, caps, totals, n):
+    """``control.budget._levels``: each group's edges sorted by cap (ties in edge order, as
+    ``np.lexsort`` orders them), then the level that spends the group's total, in the numpy
+    code's operations."""
+    E = groups.size
+    cnt = np.zeros(n + 1, dtype=np.int64)
+    for e in range(E):
+        cnt[groups[e] + 1] += 1
+    for v in range(n):
+        cnt[v + 1] += cnt[v]
+    fill = cnt[:n].copy()
+    c = np.empty(E)
+    for e in range(E):  # by group, in edge order
+        v = groups[e]
+        c[fill[v]] = caps[e]
+        fill[v] += 1
+    lam = np.zeros(n)
+    for v in range(n):
+        lo = cnt[v]
+        hi = cnt[v + 1]
+        for a in range(lo + 1, hi):  # stable insertion sort of the group's caps
+            t = c[a]
+            b = a - 1
+            while b >= lo and c[b] > t:
+                c[b + 1] = c[b]
+                b -= 1
+            c[b + 1] = t
+        if hi > lo and totals[v] > 0:
+            k = hi - lo
+            below = 0.0
+            lam[v] = c[hi - 1]
+            for m in range(k):
+                level = (totals[v] - below) / (k - m)
+                if level <= c[lo + m]:
+                    lam[v] = level
+                    break
+                below += c[lo + m]
+    return lam
+
+
+@_njit
+def state_i8(x):
+    """``control._validate.check_state`` of an int64 vector: ``(code, x != 0)`` with ``code`` 0
+    (valid), 1 (an entry other than 0 and 1) or 2 (no 1)."""
+    out = np.empty(x.size, dtype=np.bool_)
+    code = 2
+    for i in range(x.size):
+        v = x[i]
+        if v != 0 and v != 1:
+            return 1, out
+        out[i] = v == 1
+        if v == 1:
+            code = 0
+    return code, out

@@ -46,6 +46,7 @@ import numpy as np
 
 from rhcast.comms import _jit
 from rhcast.comms._validate import check_positive
+from rhcast.comms.closure_sensitivity import DEFAULT_RATE_STEP, MIN_STEPS
 from rhcast.comms.exact import EXACT_MAX_UNINFORMED
 from rhcast.control._program import DirectProgram, Linearization, Program
 from rhcast.control._qp import prime as _qp_prime
@@ -214,6 +215,7 @@ class RecedingHorizonController:
         self._initial_superset = pattern | pattern.T
         self._superset = self._initial_superset
         self._topo: Program | None = None  # compiled at the first decide with a topology
+        self._topo_index: tuple | None = None  # (superset budget, its edge of every i * n + j)
 
     # ------------------------------------------------------------------ set-up
     @property
@@ -275,8 +277,20 @@ class RecedingHorizonController:
             raise InputError(f"topology must be a rhcast.control.Topology or None; got {type(topology).__name__}")
         if topology.n != self.n:
             raise InputError(f"topology.n must equal the controller's n = {self.n}; got {topology.n}")
-        live = topology.omega_max > 0
-        if self._topo is None or not np.all(self._superset[topology.rows[live], topology.cols[live]]):
+        # link budgets: the caps in one compiled call, which also tells whether a live
+        # candidate lies outside the superset
+        kern = _jit.kernel("link_caps") if self.budget.kind == "link" else None
+        bounds = None
+        if self._topo is None:
+            rebuild = True
+        elif kern is not None:
+            bounds = self._link_caps(kern, self._topo.budget, topology)
+            rebuild = bounds[2]
+        else:
+            live = topology.omega_max > 0
+            rebuild = not np.all(self._superset[topology.rows[live], topology.cols[live]])
+        if rebuild:
+            bounds = None
             listed = self._initial_superset.copy()
             listed[topology.rows, topology.cols] = True
             listed |= listed.T
@@ -292,9 +306,25 @@ class RecedingHorizonController:
                 warm[where[where >= 0]] = old.last_omega[where >= 0]
                 self._topo.last_omega = warm
         prog = self._topo
-        capped = prog.budget.capped(topology_caps(prog.budget, topology), self.omega_min)
+        sup = prog.budget
+        if kern is None:
+            capped = sup.capped(topology_caps(sup, topology), self.omega_min)
+        else:  # the same bounds (the topology is validated: caps >= 0)
+            if bounds is None:
+                bounds = self._link_caps(kern, sup, topology)
+            capped = sup.with_bounds(bounds[0], bounds[1], sup.mu.copy())
         prog.set_bounds(capped)
         return prog, capped
+
+    def _link_caps(self, kern, sup: Budget, topology) -> tuple:
+        """``link_caps`` of ``topology`` on the superset budget ``sup``: ``(lower, upper, outside)``."""
+        if self._topo_index is None or self._topo_index[0] is not sup:
+            index = np.full(self.n * self.n, -1, dtype=np.int64)
+            index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
+            self._topo_index = (sup, index)
+        c = np.ascontiguousarray  # one argument layout: one compiled specialization (nonzero's rows are strided)
+        return kern(self._topo_index[1], c(topology.rows), c(topology.cols), c(topology.omega_max), self.n, sup.pair,
+                    sup.rows, sup.cols, c(sup.mu), sup.omega_max, self.omega_min)
 
     # ------------------------------------------------------------------ helpers
     def _targets(self, x: np.ndarray) -> np.ndarray:
@@ -330,7 +360,7 @@ class RecedingHorizonController:
         start = time.perf_counter()
         self._clock = {}
         t = check_time(t)
-        x = check_state(x, self.n)
+        x = check_state(x, self.n, compiled=self.predictor == "rmc" or self._direct)
         if topology is None:
             prog, bud = self._fixed, self.budget
             omega = prog.last_omega if prog.last_omega is not None else bud.even_split()
@@ -370,6 +400,31 @@ class RecedingHorizonController:
         q = prog.predict(bud, omega, x, jacobian=False)[0]
         self._tick("predict", start)
         return q
+
+    def _fused_kernels(self, prog) -> tuple | None:
+        """The compiled ``(model_merit, rmc_q_violation)`` for SCP's candidates, or None.
+
+        For the default cost on the direct QPs with ``rmc`` and the per-node constraint: the
+        model's violation and cost, and the predictor's ``q``, finiteness and violation, each
+        in one call with the numpy code's operations (:meth:`_model_violation`,
+        ``prog.cost``, :meth:`_q`, :meth:`_violation`).
+        """
+        if not (prog.direct and self.predictor == "rmc" and self.constraint == "per-node"):
+            return None
+        model, qv = _jit.kernel("model_merit"), _jit.kernel("rmc_q_violation")
+        return None if model is None or qv is None else (model, qv)
+
+    def _q_violation(self, prog, bud, omega, x, b, fused) -> tuple[np.ndarray, bool, float]:
+        """``(q, all finite, violation)`` at ``omega`` (the violation only when finite, else 0.0)."""
+        if fused is None:
+            q = self._q(prog, bud, omega, x)
+            if not np.all(np.isfinite(q)):
+                return q, False, 0.0
+            return q, True, self._violation(q, b)
+        start = time.perf_counter()
+        out = fused[1](prog.n, bud.rows, bud.cols, omega, x, float(prog.dt), DEFAULT_RATE_STEP, MIN_STEPS, b)
+        self._tick("predict", start)
+        return out
 
     def _qJ(self, prog, bud, omega, x):
         start = time.perf_counter()
@@ -420,17 +475,25 @@ class RecedingHorizonController:
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(J))):
             return self._fallback(prog, bud, t, x, b, start, "predictor returned non-finite values")
         cost = prog.cost(omega)
-        merit = cost + rho * self._violation(q, b)
+        viol = self._violation(q, b)
+        merit = cost + rho * viol
         # SCP iterates approach the (curved) constraint from outside: remember the cheapest
         # iterate that meets it, and return it if the last iterate still needs slack.
-        best = (cost, omega, q) if self._violation(q, b) <= self.feas_tol else None
+        best = (cost, omega, q) if viol <= self.feas_tol else None
         radius = self.trust_radius
         iterations, message, solved_once = 0, "max_iter reached", False
         broyden = self.jacobian_updates == "broyden"
         mask, rows = self._model_rows(prog, bud, x)
-        pattern = np.nonzero(mask) if mask.flags.c_contiguous else None  # the entries SCP updates
+        pattern = None
+        if mask.flags.c_contiguous:  # the entries SCP updates, and their flat positions
+            pr, pc = np.nonzero(mask)
+            pattern = (pr, pc, pr * mask.shape[1] + pc)
+        # a dense pattern keeps every active column in every row: Broyden's row norms are
+        # then one norm
+        uniform = pattern is not None and prog.hops is None and mask.shape[0] > 0
         Jm = self._model_jacobian(J, x, mask, rows, pattern)
         lin = self._linearization(omega, q, Jm, x, b, rows)
+        fused = self._fused_kernels(prog)
         while iterations < self.max_iter:
             cand, msg = self._solve(prog, bud, lin, radius)
             iterations += 1
@@ -440,23 +503,24 @@ class RecedingHorizonController:
                 message = f"stopped: {msg}"
                 break
             solved_once = True
-            model_viol = self._model_violation(lin, cand)
-            model = prog.cost(cand) + rho * model_viol
+            if fused is not None and lin.jac.flags.c_contiguous:
+                model_viol, cost_new = fused[0](lin.jac, lin.offset, cand)
+            else:
+                model_viol, cost_new = self._model_violation(lin, cand), prog.cost(cand)
+            model = cost_new + rho * model_viol
             predicted = merit - model
             if predicted <= self.tol * (1.0 + abs(merit)):
                 message = "converged"
                 break
-            q_new = self._q(prog, bud, cand, x)
-            if not np.all(np.isfinite(q_new)):
+            q_new, finite, viol_new = self._q_violation(prog, bud, cand, x, b, fused)
+            if not finite:
                 radius *= 0.25
                 continue
-            cost_new = prog.cost(cand)
-            viol_new = self._violation(q_new, b)
             merit_new = cost_new + rho * viol_new
             if viol_new <= self.feas_tol and (best is None or cost_new < best[0]):
                 best = (cost_new, cand, q_new)
             if broyden:  # the model now reproduces q along the trial step
-                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x, pattern)
+                Jm = self._broyden(Jm, mask, rows, cand - omega, q_new - q, x, pattern, uniform)
             if (viol_new > self.feas_tol >= model_viol and iterations < self.max_iter
                     and merit - merit_new < 0.5 * predicted):
                 # second-order correction: shift the rows by the model's error at the
@@ -467,14 +531,13 @@ class RecedingHorizonController:
                     cand2, _ = self._solve(prog, bud, lin2, radius)
                     iterations += 1
                     if cand2 is not None:
-                        q2 = self._q(prog, bud, cand2, x)
-                        if np.all(np.isfinite(q2)):
+                        q2, finite2, viol2 = self._q_violation(prog, bud, cand2, x, b, fused)
+                        if finite2:
                             cost2 = prog.cost(cand2)
-                            viol2 = self._violation(q2, b)
                             if viol2 <= self.feas_tol and (best is None or cost2 < best[0]):
                                 best = (cost2, cand2, q2)
                             if broyden:
-                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x, pattern)
+                                Jm = self._broyden(Jm, mask, rows, cand2 - omega, q2 - q, x, pattern, uniform)
                             if cost2 + rho * viol2 < merit_new:
                                 cand, q_new, cost_new, viol_new = cand2, q2, cost2, viol2
                                 merit_new = cost2 + rho * viol2
@@ -528,16 +591,27 @@ class RecedingHorizonController:
     def _model_jacobian(self, J, x, mask, rows, pattern=None) -> np.ndarray:
         """The model rows of ``J`` on the pattern ``mask``, +0.0 off it.
 
-        ``pattern``: ``np.nonzero(mask)`` of a C-ordered mask, to copy just those entries
-        (the pattern is sparse at 100 nodes; the same array as through ``np.where``).
+        ``pattern``: ``np.nonzero(mask)`` of a C-ordered mask (optionally with the entries' flat
+        positions, see :meth:`_flat`), to copy just those entries (the pattern is sparse at
+        100 nodes; the same array as through ``np.where``).
         """
         if pattern is not None and self.constraint == "per-node":
             Jm = np.zeros(mask.shape)
-            pr, pc = pattern
-            Jm[pr, pc] = J[rows[pr], pc]
+            pr, pc, flat = self._flat(pattern, mask)
+            Jm.reshape(-1)[flat] = J[rows[pr], pc]
             return Jm
         Jm = J[rows] if self.constraint == "per-node" else J[~x].sum(axis=0, keepdims=True)
         return np.where(mask, Jm, 0.0)
+
+    @staticmethod
+    def _flat(pattern, mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(rows, cols, flat positions)`` of a pattern given as ``np.nonzero(mask)``, with or
+        without its flat positions ``rows * mask.shape[1] + cols`` (``_decide_scp`` adds them
+        once per step)."""
+        if len(pattern) == 3:
+            return pattern
+        pr, pc = pattern
+        return pr, pc, pr * mask.shape[1] + pc
 
     def _linearization(self, omega, q, Jm, x, b, rows) -> Linearization:
         qr = q[rows] if self.constraint == "per-node" else np.array([q[~x].sum()])
@@ -552,7 +626,7 @@ class RecedingHorizonController:
     def _model_violation(self, lin: Linearization, w: np.ndarray) -> float:
         return float(np.maximum(lin.value(w), 0.0).sum())
 
-    def _broyden(self, Jm, mask, rows, s, dq, x, pattern=None) -> np.ndarray:
+    def _broyden(self, Jm, mask, rows, s, dq, x, pattern=None, uniform: bool = False) -> np.ndarray:
         """Broyden's update of the model rows on their pattern: ``Jm s`` becomes ``dq`` exactly.
 
         Row by row (Schubert's sparse form): the residual ``dq_r - Jm_r s`` is spread over the
@@ -560,23 +634,36 @@ class RecedingHorizonController:
         row reproduce the observed change. ``Jm`` is +0.0 off the pattern (as
         :meth:`_model_jacobian` makes it) and stays so; ``pattern`` (``np.nonzero`` of a
         C-ordered ``mask``) computes only the pattern's entries, with the same arithmetic.
+        ``uniform`` (with ``pattern``): every row of ``mask`` is the same, so every row of the
+        masked step and its squared norm are too; the norm is computed on the first row by
+        the same ``einsum`` (the same inner loop on the same numbers) and repeated.
         """
         dqr = dq[rows] if self.constraint == "per-node" else np.array([dq[~x].sum()])
         if pattern is None:
             S = np.where(mask, s[None, :], 0.0)
         else:
-            pr, pc = pattern
-            S = np.zeros(mask.shape)
-            S[pr, pc] = s[pc]
-        norm2 = np.einsum("ij,ij->i", S, S)
+            pr, pc, flat = self._flat(pattern, mask)
+            s_p = s[pc]
+            if not uniform:
+                S = np.zeros(mask.shape)
+                S.reshape(-1)[flat] = s_p
+        if uniform:
+            S1 = np.where(mask[:1], s[None, :], 0.0)
+            norm2 = np.repeat(np.einsum("ij,ij->i", S1, S1), mask.shape[0])
+        else:
+            norm2 = np.einsum("ij,ij->i", S, S)
         resid = dqr - Jm @ s
+        if pattern is not None and Jm.flags.c_contiguous:
+            kern = _jit.kernel("broyden_pattern")
+            if kern is not None:  # the operations below, in one compiled call
+                return kern(Jm, s, norm2, resid, pr, pc, flat)
         ok = norm2 > 0
         scale = np.where(ok, resid / np.where(ok, norm2, 1.0), 0.0)
         if pattern is None:
             return Jm + scale[:, None] * S
         # off the pattern +0.0 + scale * 0.0 is +0.0: only the pattern's entries change
         out = Jm.copy()
-        out[pr, pc] = Jm[pr, pc] + scale[pr] * S[pr, pc]
+        out.reshape(-1)[flat] = Jm.reshape(-1)[flat] + scale[pr] * s_p
         return out
 
     def _finish(self, prog, bud, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
@@ -587,10 +674,13 @@ class RecedingHorizonController:
         if status is None:
             status = "optimal" if slack <= self.feas_tol else "relaxed"
         act = bud.active
+        kern = _jit.kernel("unreached")
+        lost = (unreachable(bud.rows[act], bud.cols[act], x) if kern is None
+                else tuple(kern(bud.rows, bud.cols, act, x).tolist()))
         return Decision(t=float(t), W=bud.to_matrix(omega), omega=omega.copy(), edges=prog.edges, status=status,
                         slack=slack, q=q, target=b, cost=prog.cost(omega), iterations=iterations,
                         solve_time=time.perf_counter() - start, message=message,
-                        unreachable=unreachable(bud.rows[act], bud.cols[act], x), timings=dict(self._clock))
+                        unreachable=lost, timings=dict(self._clock))
 
     def _fallback(self, prog, bud, t, x, b, start, message, iterations=0) -> Decision:
         omega = bud.auxiliary(x)

@@ -479,10 +479,12 @@ KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live",
                 "settle_step", "link_step",
                 # the mapping's glue (tests/control/test_jit_mapglue.py, tests/sim/test_targets_glue.py)
-                "pairs_within", "topology_arrays", "observe_feedback", "team_targets")
+                "pairs_within", "topology_arrays", "observe_feedback", "team_targets",
+                # the controller's per-decision glue (tests/control/test_jit_decideglue.py)
+                "link_caps", "repair_link_capped", "unreached", "broyden_pattern", "rmc_q_violation",
+                "water_levels", "state_i8")
 #: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
-BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds",
-                     "separation_solve")
+BLAS_KERNEL_NAMES = ("formation_newton", "formation_bounds", "separation_solve", "model_merit")
 
 
 def test_every_registered_kernel_is_named_here():
