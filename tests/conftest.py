@@ -50,3 +50,10 @@ def on_numpy_path(fn, *args, **kwargs):
 def float_bits(a) -> np.ndarray:
     """The float64 bit patterns of ``a`` (compares NaNs and signed zeros exactly)."""
     return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
+
+
+def assert_same_bits(a, b) -> None:
+    """``a`` and ``b`` have the same shape and the same float64 bits (NaNs, signed zeros)."""
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(float_bits(a), float_bits(b))

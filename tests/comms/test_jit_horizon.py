@@ -19,7 +19,7 @@ from rhcast.comms import _jit
 from rhcast.comms import closure_sensitivity as cs
 from rhcast.comms._validate import check_rates
 from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_jacobian_on_edges, q_upper_on_edges
-from tests.conftest import float_bits as _bits
+from tests.conftest import assert_same_bits as _same_bits
 from tests.conftest import on_numpy_path as _numpy
 from tests.conftest import random_rates
 
@@ -29,12 +29,6 @@ pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="needs the comp
 @pytest.fixture(autouse=True)
 def _kernels_on(kernels_on):
     """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
-
-
-def _assert_same_bits(a, b) -> None:
-    a, b = np.asarray(a), np.asarray(b)
-    assert a.shape == b.shape
-    np.testing.assert_array_equal(_bits(a), _bits(b))
 
 
 def _symmetric_case(rng, n, p, zero_frac):
@@ -114,8 +108,8 @@ def test_whole_horizon_jacobian_equals_the_numpy_passes_bit_for_bit(seed):
     for W, x0, dt, rows, cols, kwargs in _cases(200 + seed, 30):
         q1, J1 = q_upper_jacobian(W, x0, dt, rows, cols, **kwargs)
         q0, J0 = _numpy(q_upper_jacobian, W, x0, dt, rows, cols, **kwargs)
-        _assert_same_bits(q1, q0)
-        _assert_same_bits(J1, J0)
+        _same_bits(q1, q0)
+        _same_bits(J1, J0)
 
 
 def test_no_live_column_and_no_decision_edge():
@@ -130,8 +124,8 @@ def test_no_live_column_and_no_decision_edge():
                      (none, none, {"nodes": none})):
         q1, J1 = q_upper_jacobian(W, x0, 0.7, r, c, **kw)
         q0, J0 = _numpy(q_upper_jacobian, W, x0, 0.7, r, c, **kw)
-        _assert_same_bits(q1, q0)
-        _assert_same_bits(J1, J0)
+        _same_bits(q1, q0)
+        _same_bits(J1, J0)
         assert not J1.any()
 
 
@@ -157,8 +151,8 @@ def test_the_edge_list_form_equals_the_matrix_form(seed):
                 got = q_upper_jacobian_on_edges(W.shape[0], er, ec, w, x, dt, rows, cols, **kw)
             finally:
                 _jit.use_jit(True)
-            _assert_same_bits(got[0], ref[0])
-            _assert_same_bits(got[1], ref[1])
+            _same_bits(got[0], ref[0])
+            _same_bits(got[1], ref[1])
 
 
 def test_the_edge_list_form_at_the_ends():
@@ -192,7 +186,7 @@ def test_q_on_edges_equals_the_numpy_q(seed):
         dt = [0.0, 0.05, 1.0, 3.0, 0.7][trial % 5]
         expected = _numpy(q_upper_jacobian, W, x.astype(int), dt, none, none)[0]
         got = q_upper_on_edges(n, rows, cols, W[rows, cols], x, dt)
-        _assert_same_bits(got, expected)
+        _same_bits(got, expected)
     assert _numpy(q_upper_on_edges, 2, np.array([1]), np.array([0]), np.ones(1), np.array([True, False]), 1.0) is None
 
 
@@ -306,7 +300,7 @@ def test_a_recorded_stage_equals_the_numpy_stage(seed):
             out = kern(y, nz, n, P.m, P.r, P.c, P.w, P.lr, P.UIr, P.LIr, P.UNr, P.LNr, P.UIc, P.LIc, P.unin,
                        P.full_of_local, P.slot, P.nnz, P.pat_row, P.pat_col, P.wcoef, P.dir_edge, P.dir_rows,
                        cs.TIE_TOL, f1)
-            _assert_same_bits(f1, f0)
+            _same_bits(f1, f0)
             np.testing.assert_array_equal(out[5], z0)
             got = _unpack(out[:5])
             for name, value in got.items():
@@ -315,13 +309,13 @@ def test_a_recorded_stage_equals_the_numpy_stage(seed):
                     for a, b in zip(value, ref):
                         np.testing.assert_array_equal(a, b, err_msg=name)
                         if np.asarray(b).dtype.kind == "f":
-                            _assert_same_bits(a, b)
+                            _same_bits(a, b)
                 elif name == "any_nz":
                     assert value == ref
                 else:
                     np.testing.assert_array_equal(value, ref, err_msg=name)
                     if np.asarray(ref).dtype.kind == "f":
-                        _assert_same_bits(value, ref)
+                        _same_bits(value, ref)
 
 
 def test_work_arrays_too_small_are_replaced():
@@ -338,8 +332,8 @@ def test_work_arrays_too_small_are_replaced():
         small = [np.full(1, np.nan) for _ in range(5)]
         q0, J0 = kern(*args, *big, cs.DEFAULT_RATE_STEP, cs.MIN_STEPS)
         q1, J1 = kern(*args, *small, cs.DEFAULT_RATE_STEP, cs.MIN_STEPS)
-        _assert_same_bits(q1, q0)
-        _assert_same_bits(J1, J0)
+        _same_bits(q1, q0)
+        _same_bits(J1, J0)
         assert all(np.isnan(s).all() for s in small)
 
 

@@ -17,6 +17,7 @@ import pytest
 from rhcast.comms import _jit
 from rhcast.control import RecedingHorizonController
 from rhcast.control._program import hop_mask
+from tests.conftest import assert_same_bits as _same_bits
 from tests.conftest import float_bits as _bits
 from tests.conftest import on_numpy_path as _numpy
 
@@ -26,11 +27,6 @@ needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the c
 @pytest.fixture(autouse=True)
 def _kernels_on(kernels_on):
     """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
-
-
-def _assert_same_bits(a, b) -> None:
-    assert np.shape(a) == np.shape(b)
-    np.testing.assert_array_equal(_bits(a), _bits(b))
 
 
 def _hops_from(n, rows, cols, on, a):
@@ -160,7 +156,7 @@ def test_controller_decisions_are_the_same_with_and_without_the_kernels():
             _jit.use_jit(True)
     assert len(runs[True]) == len(runs[False])
     for a, b in zip(runs[True], runs[False]):
-        _assert_same_bits(a.omega, b.omega)
-        _assert_same_bits(a.q, b.q)
+        _same_bits(a.omega, b.omega)
+        _same_bits(a.q, b.q)
         assert (a.status, a.iterations, a.message) == (b.status, b.iterations, b.message)
     assert sum(d.iterations for d in runs[True]) > len(runs[True])  # SCP iterated (Broyden, merits)

@@ -22,7 +22,7 @@ from rhcast.control._program import hop_mask
 from rhcast.control._validate import check_state, unreachable
 from rhcast.control.policy import topology_caps
 from rhcast.errors import InputError
-from tests.conftest import float_bits as _bits
+from tests.conftest import assert_same_bits as _same_bits
 from tests.conftest import on_numpy_path as _numpy
 
 needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the compiled kernels")
@@ -31,11 +31,6 @@ needs_kernels = pytest.mark.skipif(not _jit.jit_available(), reason="needs the c
 @pytest.fixture(autouse=True)
 def _kernels_on(kernels_on):
     """Every test here starts with the kernels on (``kernels_on`` in tests/conftest.py)."""
-
-
-def _same(a, b) -> None:
-    assert np.shape(a) == np.shape(b)
-    np.testing.assert_array_equal(_bits(a), _bits(b))
 
 
 def _link_budget(rng, n, p=0.5, mu=None):
@@ -79,14 +74,14 @@ def test_link_caps_equal_capped_of_topology_caps():
                                bud.mu, bud.omega_max, omega_min)
         on_list = np.isin(topo.rows * n + topo.cols, bud.rows * n + bud.cols)
         assert outside == bool(np.any(~on_list & (topo.omega_max > 0)))
-        _same(lb, ref.lower)
-        _same(ub, ref.upper)
+        _same_bits(lb, ref.lower)
+        _same_bits(ub, ref.upper)
         fast = bud.with_bounds(lb, ub, bud.mu.copy())
         for f in dataclasses.fields(Budget):  # every field, the totals included
             a, b = getattr(fast, f.name), getattr(ref, f.name)
             if isinstance(a, np.ndarray):
                 assert a.dtype == b.dtype
-                _same(a, b) if a.dtype == np.float64 else np.testing.assert_array_equal(a, b)
+                _same_bits(a, b) if a.dtype == np.float64 else np.testing.assert_array_equal(a, b)
             else:
                 assert a == b
         assert fast.is_capped and not bud.is_capped
@@ -118,8 +113,8 @@ def test_capped_link_repair_equals_the_numpy_operations():
         if trial % 10 == 0 and w.size:
             w[0] = np.nan
         with np.errstate(invalid="ignore"):
-            _same(capped.repair(w), _repair_numpy(capped, w))
-            _same(capped.repair(w), _numpy(capped.repair, w))
+            _same_bits(capped.repair(w), _repair_numpy(capped, w))
+            _same_bits(capped.repair(w), _numpy(capped.repair, w))
 
 
 @needs_kernels
@@ -212,7 +207,7 @@ def test_moving_team_decisions_with_kernels_on_and_off():
     off = _numpy(run)
     for a, b in zip(on, off):
         for f in ("W", "omega", "q", "target"):
-            _same(getattr(a, f), getattr(b, f))
+            _same_bits(getattr(a, f), getattr(b, f))
         for f in ("status", "iterations", "message", "unreachable", "slack", "cost"):
             assert getattr(a, f) == getattr(b, f)
 
@@ -239,8 +234,8 @@ def test_broyden_on_the_pattern_with_kernels_on_and_off(constraint):
         s[rng.random(s.size) < 0.1] = -0.0
         dq = rng.normal(size=7)
         got = ctrl._broyden(Jm, mask, rows, s, dq, x, pattern)
-        _same(got, _numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern))
-        _same(got, ctrl._broyden(Jm, mask, rows, s, dq, x))  # the dense update
+        _same_bits(got, _numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern))
+        _same_bits(got, ctrl._broyden(Jm, mask, rows, s, dq, x))  # the dense update
 
 
 @pytest.mark.skipif(_jit.kernel("model_merit") is None, reason="needs the compiled kernels and numpy's BLAS")
@@ -274,7 +269,7 @@ def test_q_violation_equals_q_and_its_violation():
         b = (~x) * np.exp(-0.5) + 0.0
         q, finite, viol = kern(n, rows, cols, w, x, 1.0, DEFAULT_RATE_STEP, MIN_STEPS, b)
         ref = q_upper_on_edges(n, rows, cols, w, x, 1.0)
-        _same(q, ref)
+        _same_bits(q, ref)
         assert finite
         assert float_bits_equal(viol, float(np.maximum(ref - b, 0.0).sum()))
     w[0] = np.nan  # a non-finite q is reported, with no violation
@@ -298,7 +293,7 @@ def test_water_levels_equal_the_numpy_loop():
         caps = rng.choice([0.0, -0.0, 0.5, 1.0, 2.0, np.inf], E) * rng.choice([1.0, 1.0, 0.3], E)
         tot = np.bincount(groups, weights=np.where(np.isinf(caps), 3.0, caps), minlength=n)
         totals = tot * rng.choice([0.0, 0.5, 1.0], n)
-        _same(_levels(groups, caps, totals, n), _numpy(_levels, groups, caps, totals, n))
+        _same_bits(_levels(groups, caps, totals, n), _numpy(_levels, groups, caps, totals, n))
 
 
 @needs_kernels
@@ -332,5 +327,5 @@ def test_broyden_with_uniform_rows_equals_the_row_by_row_update(E):
         s[rng.random(E) < 0.1] = -0.0
         dq = rng.normal(size=k)
         ref = ctrl._broyden(Jm, mask, rows, s, dq, x, pattern)
-        _same(ctrl._broyden(Jm, mask, rows, s, dq, x, pattern, True), ref)
-        _same(_numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern, True), ref)
+        _same_bits(ctrl._broyden(Jm, mask, rows, s, dq, x, pattern, True), ref)
+        _same_bits(_numpy(ctrl._broyden, Jm, mask, rows, s, dq, x, pattern, True), ref)
