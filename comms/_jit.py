@@ -151,9 +151,7 @@ def kernel(name: str):
     For callers that pass their own arrays (the closure's Jacobian: ``rmc_jacobian``,
     ``rmc_q_edges``; the controller: ``rmc_live``).
     """
-    if not _STATE["enabled"]:
-        return None
-    k = _kernels()
+    k = kernels()
     return None if k is None else k[name]
 
 

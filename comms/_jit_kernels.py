@@ -5244,7 +5244,7 @@ def topology_arrays(P, near, pairs, wmax, n):
     order; ``near < 0``: none), as the directed edges of both directions. Returns ``(rows,
     cols, ub, edges, edge_code)``: ``rows = [i, j]``, ``cols = [j, i]``, ``ub = [w, w]``,
     ``edges = [rows, cols]`` column-wise and ``edge_code = min n + max`` of every edge
-    (``sim.cosim._topology_arrays_numpy`` is its twin)."""
+    (the numpy branch of ``sim.cosim._topology_arrays`` is its twin)."""
     L0 = pairs.shape[0]
     extra = np.zeros((0, 2), dtype=np.int64)
     if near >= 0.0:

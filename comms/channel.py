@@ -705,7 +705,7 @@ class LinkLayer:
         # gathering a hair wider than the validity tests keeps rounding on the safe side
         self._pad = 1e-6
         self._grid = _tree_grid(C, self._rmax + self.margin + self._pad)
-        self._par_of: tuple = (None, None)  # the (beta, margin) that _par describes (see _link_par)
+        self._par_of: tuple = (None,)  # the (beta, margin, R, planning range) that _par describes
         self.reset()
 
     @classmethod
@@ -786,7 +786,6 @@ class LinkLayer:
         self._work = (np.zeros(V, dtype=bool), np.zeros((V, 2), dtype=np.int64))  # the compiled update's
         self._ref = P.copy()
         self._stats[1] += 1
-        self._pack = None
 
     def _gather(self, ax, ay, bx, by) -> tuple[np.ndarray, np.ndarray]:
         """(row, tree) of the trees within ``radius + margin`` of each segment ``row``."""
@@ -827,21 +826,16 @@ class LinkLayer:
         # update then sees one array type whatever the caller passed (read-only views too)
         return self._update(np.array(_positions(positions), order="C") if check else positions)
 
-    def _step(self, P: np.ndarray, K: dict | None) -> LinkState:
-        """:meth:`update` ``(P, check=False)`` for a caller that has the compiled kernels ``K``
-        (:func:`rhcast.comms._jit.kernels`; ``None``: the numpy path) at hand: the world, at
-        every physics step."""
-        if K is None or P.shape[0] != self._n:
-            return self._update(P)
-        return self._update_compiled(P, K)
-
-    def _update(self, P: np.ndarray) -> LinkState:
-        """:meth:`update` on validated ``(n, 2)`` float64 positions."""
+    def _update(self, P: np.ndarray, K: dict | None | bool = False) -> LinkState:
+        """:meth:`update` on validated ``(n, 2)`` float64 positions; ``K``: the compiled kernels
+        when the caller has them at hand (:func:`rhcast.comms._jit.kernels`, ``None`` for the
+        numpy path; the world, at every physics step), ``False`` to look them up."""
         n = P.shape[0]
         if n != self._n:  # robots are indexed anew: the caches start over
             self._clear()
             self._n = n
-        K = _jit.kernels()
+        if K is False:
+            K = _jit.kernels()
         if K is not None:
             return self._update_compiled(P, K)
         m2 = self.margin * self.margin
@@ -917,8 +911,11 @@ class LinkLayer:
         """The constants of :func:`~rhcast.comms._jit_kernels.link_step`: ``(m2, R,
         planning_range, beta_code, beta0, beta_len)``, with the code of a beta model whose
         arithmetic the kernel repeats (0 constant, 1 inverse-square), else -1 (the caller
-        evaluates the model)."""
+        evaluates the model). Built once per beta model, margin, range and planning range."""
         b = self.beta
+        key = self._par_of
+        if key[0] is b and key[1:] == (self.margin, self.R, self.planning_range):
+            return self._par
         if type(b) is ConstantBeta:
             code, beta0, length = 0, b.beta0, 1.0
         elif type(b) is InverseSquareBeta:
@@ -926,7 +923,7 @@ class LinkLayer:
         else:
             code, beta0, length = -1, 0.0, 1.0
         self._par = np.array([self.margin * self.margin, self.R, self.planning_range, code, beta0, length])
-        self._par_of = (b, self.margin)
+        self._par_of = (b, self.margin, self.R, self.planning_range)
         return self._par
 
     def _packed(self) -> tuple[np.ndarray, np.ndarray]:
@@ -953,7 +950,7 @@ class LinkLayer:
         if self._ref is None:
             self._rebuild(P)
             stage = 1
-        par = self._par if self._par_of[0] is self.beta and self._par_of[1] == self.margin else self._link_par()
+        par = self._link_par()
         pack = self._pack or self._packed()
         kern = K["link_step"]
         while True:

@@ -33,7 +33,7 @@ from rhcast import records as rec
 from rhcast.comms import _jit, moment_closure
 from rhcast.control.decision import Decision
 from rhcast.control.mapping import FormationMapping, MotionMapping, PatrolMapping, coverage_anchors, coverage_fraction
-from rhcast.control.mapping import _pairs_within as _mapping_pairs_within
+from rhcast.control.mapping import _pairs_within
 from rhcast.control.policy import Topology
 from rhcast.control.realised import RateRatio, ReliabilityTable, rate_ratio, reliability_from_intervals
 from rhcast.errors import ConfigError, InputError, is_interrupt
@@ -346,11 +346,6 @@ def build_policy(config: ScenarioConfig, n: int, adjacency, *, superset=None):
                                      constraint=p.constraint, omega_min=p.omega_min,
                                      slack_weight=p.slack_weight, max_iter=p.max_iter, superset=superset,
                                      jacobian_hops=None if p.jacobian_hops == "dense" else p.jacobian_hops)
-
-
-def _pairs_within(P: np.ndarray, r: float) -> np.ndarray:
-    """The pairs ``i < j`` within ``r`` (``cKDTree.query_pairs``'s), sorted."""
-    return _mapping_pairs_within(np.asarray(P, dtype=np.float64), float(r))
 
 
 def _topology_arrays(P: np.ndarray, near: float | None, pairs: np.ndarray, wmax: np.ndarray, n: int):

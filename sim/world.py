@@ -86,15 +86,6 @@ class StepInfo:
         return self.link_state.to_record(self.t)
 
 
-def _step_info(t, step, positions, velocities, contacts, informed, link_state, transmissions) -> StepInfo:
-    """``StepInfo(...)`` at every physics step, for half the cost: the fields set directly, as
-    the frozen dataclass's ``__init__`` would (it has no checks and no ``__post_init__``)."""
-    info = object.__new__(StepInfo)
-    info.__dict__.update(t=t, step=step, positions=positions, velocities=velocities, contacts=contacts,
-                         informed=informed, link_state=link_state, transmissions=transmissions)
-    return info
-
-
 def _seed_sequence(seed: Any) -> np.random.SeedSequence:
     if seed is None:
         return np.random.SeedSequence()
@@ -208,7 +199,7 @@ class World:
         # t = k h exactly (no accumulated rounding), so samples at multiples of dt line up.
         self._t = self._step * h
         t_l = perf_counter()
-        self._state = self._links._step(team._p, K)
+        self._state = self._links._update(team._p, K)
         self._link_seconds += perf_counter() - t_l
         return self._info(contacts, records_)
 
@@ -384,7 +375,9 @@ class World:
         vv = last[1] if last[0] is v else self._view(1, v)
         last = views[2]
         cv = last[1] if last[0] is contacts else self._view(2, contacts)
-        info = object.__new__(StepInfo)  # as _step_info
+        # StepInfo(...) for half the cost: the fields set directly, as the frozen dataclass's
+        # __init__ would (it has no checks and no __post_init__)
+        info = object.__new__(StepInfo)
         info.__dict__.update(t=self._t, step=self._step, positions=pv, velocities=vv, contacts=cv,
                              informed=self._informed_view, link_state=self._state, transmissions=transmissions)
         return info
