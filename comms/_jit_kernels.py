@@ -5385,17 +5385,6 @@ def _np_max(a, b):
 
 
 @_njit
-def _np_clip_arr(x, lo, hi):
-    """``np.clip`` of a float with array bounds as numpy's loop: the lower bound only when
-    strictly above ``x`` (``x`` kept at a tie), then the upper bound unless strictly above
-    (the bound at a tie); NaN kept."""
-    if x != x:
-        return x
-    v = lo if lo > x else x
-    return v if v < hi else hi
-
-
-@_njit
 def link_caps(index, trows, tcols, tub, n, pair, rows, cols, mu, omega_max, omega_min):
     """``Budget.capped(topology_caps(budget, topology), omega_min)`` of a ``link`` budget in one
     call: ``(lower, upper, outside)``, ``outside`` True when a candidate with a positive bound
@@ -5447,7 +5436,7 @@ def repair_link_capped(w, lb, ub, pair, rows, cols, mu):
     n = mu.size
     v = np.empty(E)
     for e in range(E):
-        v[e] = _np_clip_arr(w[e], lb[e], ub[e])
+        v[e] = _np_clip(w[e], lb[e], ub[e])
     tot = np.zeros(n)
     low = np.zeros(n)
     excess = np.empty(E)
@@ -5465,7 +5454,7 @@ def repair_link_capped(w, lb, ub, pair, rows, cols, mu):
             f[i] = 1.0
     out = np.empty(E)
     for e in range(E):
-        out[e] = _np_clip_arr(lb[e] + excess[e] * _np_min(f[rows[e]], f[cols[e]]), lb[e], ub[e])
+        out[e] = _np_clip(lb[e] + excess[e] * _np_min(f[rows[e]], f[cols[e]]), lb[e], ub[e])
     return out
 
 

@@ -148,7 +148,6 @@ class _Base:
         self.edges.setflags(write=False)
         self._mask_key: bytes | None = None
         self._mask: np.ndarray | None = None
-        self._lead: tuple | None = None  # (pair array, the first edge of every pair)
 
     def pattern_mask(self, bud: Budget) -> np.ndarray:
         """``(n, E)`` Jacobian entries kept in the per-node subproblem for ``bud``'s active edges.
@@ -165,21 +164,16 @@ class _Base:
         pairs = self._pair_columns(bud)
         key = act.tobytes() + bytes([pairs])
         if key != self._mask_key:
-            if pairs and (self._lead is None or self._lead[0] is not bud.pair):
-                self._lead = (bud.pair, np.flatnonzero(np.arange(bud.n_edges) < bud.pair))
-            if self.hops is None:
-                # every row keeps every active column: one row, repeated
-                col = act.copy()
-                if pairs:  # the pair's column (on its first edge) keeps either direction's rows
-                    lead = self._lead[1]
-                    col[lead] |= col[bud.pair[lead]]
-                m = np.repeat(col[None, :], self.n, axis=0)
+            if self.hops is None:  # every row keeps every active column: one row, repeated below
+                m = act[None, :].copy()
             else:
                 m = hop_mask(self.n, bud.rows, bud.cols, self.hops, act)
                 m[:, ~act] = False
-                if pairs:
-                    lead = self._lead[1]
-                    m[:, lead] |= m[:, bud.pair[lead]]
+            if pairs:  # the pair's column (on its first edge) keeps either direction's rows
+                lead = np.flatnonzero(np.arange(bud.n_edges) < bud.pair)
+                m[:, lead] |= m[:, bud.pair[lead]]
+            if self.hops is None:
+                m = np.repeat(m, self.n, axis=0)
             self._mask, self._mask_key = m, key
         return self._mask
 

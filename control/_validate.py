@@ -149,8 +149,16 @@ def adjacency_pattern(adjacency, *, name: str = "adjacency") -> np.ndarray:
     return P
 
 
-def unreachable(rows: np.ndarray, cols: np.ndarray, x: np.ndarray) -> tuple[int, ...]:
-    """Uninformed nodes with no path from the informed set along the edges ``cols[e] -> rows[e]``."""
+def unreachable(rows: np.ndarray, cols: np.ndarray, x: np.ndarray, *,
+                active: np.ndarray | None = None) -> tuple[int, ...]:
+    """Uninformed nodes with no path from the informed set along the edges ``cols[e] -> rows[e]``
+    (only the edges where the boolean ``active`` is True, if given: then in one compiled call,
+    ``unreached``, when the kernels are on)."""
+    if active is not None:
+        kern = _jit.kernel("unreached")
+        if kern is not None:
+            return tuple(kern(rows, cols, active, np.asarray(x, dtype=bool)).tolist())
+        rows, cols = rows[active], cols[active]
     reached = np.asarray(x, dtype=bool).copy()
     while True:  # breadth-first, one hop per pass: at most the graph's depth in passes
         step = reached[cols] & ~reached[rows]

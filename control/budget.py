@@ -166,7 +166,7 @@ class Budget:
             total = np.minimum(self.mu, np.bincount(g, weights=ub, minlength=self.n))
             room = (total / np.maximum(deg, 1))[g]
         lb = np.where(on, np.minimum(np.minimum(float(omega_min), ub), room), 0.0)
-        return dataclasses.replace(self, lower=lb, upper=ub, total=total)
+        return self.with_bounds(lb, ub, total)
 
     @property
     def is_capped(self) -> bool:
@@ -380,11 +380,11 @@ class Budget:
         return self._repair_capped(np.where(cnt[g] > 0, w, self._even_split_capped()))
 
     def with_bounds(self, lower: np.ndarray, upper: np.ndarray, total: np.ndarray) -> "Budget":
-        """This budget with the per-edge bounds and row totals of a :meth:`capped` budget
-        computed elsewhere (trusted: the same arrays :meth:`capped` would make).
+        """This budget with the per-edge bounds and row totals ``lower``, ``upper``, ``total``
+        (trusted: what :meth:`capped` computes, or the compiled ``link_caps`` of a topology).
 
-        The copy of :meth:`capped` without ``dataclasses.replace``'s field-by-field rebuild
-        (a controller makes one per decision).
+        The fields are copied directly, without ``dataclasses.replace``'s field-by-field
+        rebuild (a controller makes one per decision); cached properties are not carried over.
         """
         out = object.__new__(Budget)
         out.__dict__.update({name: self.__dict__[name] for name in _FIELDS})

@@ -81,11 +81,10 @@ class OpenLoop:
             omega = b.even_split()
             W = b.to_matrix(omega)
             edges = np.column_stack([b.rows, b.cols]).astype(np.int64)
-        act = b.active
         return Decision(t=t, W=W, omega=omega, edges=edges, status="optimal", slack=0.0,
                         q=onehop_q(W, xb, self.dt), target=np.zeros(self.n),
                         cost=float(np.sum(omega**2)), iterations=0, solve_time=0.0, message="open loop",
-                        unreachable=unreachable(b.rows[act], b.cols[act], xb))
+                        unreachable=unreachable(b.rows, b.cols, xb, active=b.active))
 
     __call__ = decide
 

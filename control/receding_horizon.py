@@ -215,7 +215,7 @@ class RecedingHorizonController:
         self._initial_superset = pattern | pattern.T
         self._superset = self._initial_superset
         self._topo: Program | None = None  # compiled at the first decide with a topology
-        self._topo_index: tuple | None = None  # (superset budget, its edge of every i * n + j)
+        self._topo_index: np.ndarray | None = None  # the superset's edge of every i * n + j (-1: none)
 
     # ------------------------------------------------------------------ set-up
     @property
@@ -298,10 +298,11 @@ class RecedingHorizonController:
             self._superset = listed
             sup = Budget.on_edges(self.n, *np.nonzero(listed), mu=self.budget.mu, kind=self.budget.kind)
             self._topo = self._program(sup, parametric=True)
+            index = np.full(self.n * self.n, -1, dtype=np.int64)
+            index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
+            self._topo_index = index
             if old is not None and old.last_omega is not None:  # carry the warm start over
-                index = -np.ones((self.n, self.n), dtype=np.int64)
-                index[sup.rows, sup.cols] = np.arange(sup.n_edges)
-                where = index[old.budget.rows, old.budget.cols]
+                where = index[old.budget.rows * self.n + old.budget.cols]
                 warm = np.zeros(sup.n_edges)
                 warm[where[where >= 0]] = old.last_omega[where >= 0]
                 self._topo.last_omega = warm
@@ -317,13 +318,10 @@ class RecedingHorizonController:
         return prog, capped
 
     def _link_caps(self, kern, sup: Budget, topology) -> tuple:
-        """``link_caps`` of ``topology`` on the superset budget ``sup``: ``(lower, upper, outside)``."""
-        if self._topo_index is None or self._topo_index[0] is not sup:
-            index = np.full(self.n * self.n, -1, dtype=np.int64)
-            index[sup.rows * self.n + sup.cols] = np.arange(sup.n_edges)
-            self._topo_index = (sup, index)
+        """``link_caps`` of ``topology`` on the superset budget ``sup`` (the current ``_topo``'s,
+        indexed by ``_topo_index``): ``(lower, upper, outside)``."""
         c = np.ascontiguousarray  # one argument layout: one compiled specialization (nonzero's rows are strided)
-        return kern(self._topo_index[1], c(topology.rows), c(topology.cols), c(topology.omega_max), self.n, sup.pair,
+        return kern(self._topo_index, c(topology.rows), c(topology.cols), c(topology.omega_max), self.n, sup.pair,
                     sup.rows, sup.cols, c(sup.mu), sup.omega_max, self.omega_min)
 
     # ------------------------------------------------------------------ helpers
@@ -643,10 +641,9 @@ class RecedingHorizonController:
             S = np.where(mask, s[None, :], 0.0)
         else:
             pr, pc, flat = self._flat(pattern, mask)
-            s_p = s[pc]
             if not uniform:
                 S = np.zeros(mask.shape)
-                S.reshape(-1)[flat] = s_p
+                S.reshape(-1)[flat] = s[pc]
         if uniform:
             S1 = np.where(mask[:1], s[None, :], 0.0)
             norm2 = np.repeat(np.einsum("ij,ij->i", S1, S1), mask.shape[0])
@@ -663,7 +660,7 @@ class RecedingHorizonController:
             return Jm + scale[:, None] * S
         # off the pattern +0.0 + scale * 0.0 is +0.0: only the pattern's entries change
         out = Jm.copy()
-        out.reshape(-1)[flat] = Jm.reshape(-1)[flat] + scale[pr] * s_p
+        out.reshape(-1)[flat] = Jm.reshape(-1)[flat] + scale[pr] * s[pc]
         return out
 
     def _finish(self, prog, bud, t, omega, x, b, iterations, start, message, q=None, status=None) -> Decision:
@@ -673,10 +670,7 @@ class RecedingHorizonController:
         slack = self._violation(q, b)
         if status is None:
             status = "optimal" if slack <= self.feas_tol else "relaxed"
-        act = bud.active
-        kern = _jit.kernel("unreached")
-        lost = (unreachable(bud.rows[act], bud.cols[act], x) if kern is None
-                else tuple(kern(bud.rows, bud.cols, act, x).tolist()))
+        lost = unreachable(bud.rows, bud.cols, x, active=bud.active)
         return Decision(t=float(t), W=bud.to_matrix(omega), omega=omega.copy(), edges=prog.edges, status=status,
                         slack=slack, q=q, target=b, cost=prog.cost(omega), iterations=iterations,
                         solve_time=time.perf_counter() - start, message=message,
