@@ -478,9 +478,9 @@ KERNEL_NAMES = ("stage_record", "packed_dep", "moved_beyond", "min_disc_gap",
                 "link_update", "gather_refresh", "rebuild_pairs", "fp_delays", "fp_search", "frontier_size",
                 "frontier_fires", "ledger_add", "points_equal", "rmc_jacobian", "rmc_q_edges", "rmc_live",
                 "settle_step", "link_step",
-                # the mapping's glue (tests/control/test_jit_mapglue.py, tests/sim/test_targets_glue.py)
+                # the mapping's glue (tests/control/test_jit_mapping_glue.py, tests/sim/test_targets_glue.py)
                 "pairs_within", "topology_arrays", "observe_feedback", "team_targets",
-                # the controller's per-decision glue (tests/control/test_jit_decideglue.py)
+                # the controller's per-decision glue (tests/control/test_jit_controller_glue.py)
                 "link_caps", "repair_link_capped", "unreached", "broyden_pattern", "rmc_q_violation",
                 "water_levels", "state_i8")
 #: Kernels that need numpy's own BLAS symbols (``_jit_kernels.NUMPY_BLAS``; ``None`` without them).
