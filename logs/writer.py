@@ -293,7 +293,6 @@ class McapLogger:
         self._summary_seen = False
         self._positions: np.ndarray | None = None
         self._informed: np.ndarray | None = None
-        self._forest_z = 0.1
         if protect_sigint:
             self._shield.install()
 
