@@ -631,7 +631,7 @@ def read_log(path: str | PathLike[str], *, topics: Iterable[str] | None = None) 
 
     meta_env = scan.metadata.get(METADATA_RHCAST, {})
     if not environment and meta_env:
-        environment = {k: _maybe_json(v) for k, v in meta_env.items()}
+        environment = _environment_from_metadata(meta_env)
     version = _int_or_none(meta_env.get("schema_version"))
     run = decoded[RunInfo.TOPIC][0] if decoded[RunInfo.TOPIC] else None
     if run is None and METADATA_RUN in scan.metadata and (topics is None or RunInfo.TOPIC in wanted):
@@ -654,11 +654,22 @@ def read_log(path: str | PathLike[str], *, topics: Iterable[str] | None = None) 
         recovery=recovery, _run=run)
 
 
-def _maybe_json(value: str) -> Any:
-    try:
-        return json.loads(value)
-    except ValueError:
-        return value
+def _environment_from_metadata(meta: Mapping[str, str]) -> dict[str, Any]:
+    """The run environment from the file's ``rhcast`` metadata, where the writer stores strings
+    as they are and everything else as JSON: only the entries that are not strings are parsed
+    (a Python version ``"3.11"`` or an all-digit git hash stays a string)."""
+    out: dict[str, Any] = {}
+    for k, v in meta.items():
+        if k in ("schema_version", "versions"):
+            try:
+                out[k] = json.loads(v)
+            except ValueError:
+                out[k] = v
+        elif k == "git_describe":  # a string, or None (written as JSON null)
+            out[k] = None if v == "null" else v
+        else:
+            out[k] = v
+    return out
 
 
 def _int_or_none(value: Any) -> int | None:
