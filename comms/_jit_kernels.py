@@ -4094,7 +4094,8 @@ def points_equal(a, b):
 
 @_njit
 def _jf_sort(a):
-    """A sorted copy of a 1-D integer array (bottom-up merge sort).
+    """A sorted copy of a 1-D integer array, by the QP's own sort (``_qp_sort_group`` on the
+    positions, keyed by the values).
 
     Written out rather than ``np.sort``: with ``np.sort`` here, the set-up was once seen to
     return wrong keys, then crash, in a process where ``transmit_edges`` (numba's cached
@@ -4102,33 +4103,12 @@ def _jf_sort(a):
     not happen again after a recompile, and a sort of our own cannot meet it.
     """
     n = a.size
-    src = a.copy()
-    dst = np.empty(n, dtype=a.dtype)
-    width = 1
-    while width < n:
-        for lo in range(0, n, 2 * width):
-            mid = min(lo + width, n)
-            hi = min(lo + 2 * width, n)
-            i, j, k = lo, mid, lo
-            while i < mid and j < hi:
-                if src[j] < src[i]:
-                    dst[k] = src[j]
-                    j += 1
-                else:
-                    dst[k] = src[i]
-                    i += 1
-                k += 1
-            while i < mid:
-                dst[k] = src[i]
-                i += 1
-                k += 1
-            while j < hi:
-                dst[k] = src[j]
-                j += 1
-                k += 1
-        src, dst = dst, src
-        width *= 2
-    return src
+    perm = np.arange(n)
+    _qp_sort_group(a, perm, np.empty(n, dtype=np.int64), 0, n)
+    out = np.empty(n, dtype=a.dtype)
+    for i in range(n):
+        out[i] = a[perm[i]]
+    return out
 
 
 @_njit

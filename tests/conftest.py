@@ -57,3 +57,16 @@ def assert_same_bits(a, b) -> None:
     a, b = np.asarray(a), np.asarray(b)
     assert a.shape == b.shape
     np.testing.assert_array_equal(float_bits(a), float_bits(b))
+
+
+def run_in_fresh_process(code: str, *, no_jit: str = "") -> list[str]:
+    """The words ``code`` prints, run by a new Python process with this process's import path
+    (so that it imports the same rhcast) and ``RHCAST_NO_JIT=no_jit``: for state that is per
+    process (the kernel loader, numba's cache)."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RHCAST_NO_JIT=no_jit)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return out.stdout.split()

@@ -8,7 +8,7 @@ import pytest
 from rhcast.comms import _jit
 from rhcast.comms import moment_closure as mc
 from rhcast.comms.closure_sensitivity import q_upper_jacobian
-from tests.conftest import on_numpy_path, random_rates
+from tests.conftest import on_numpy_path, random_rates, run_in_fresh_process
 
 
 @pytest.fixture(autouse=True)
@@ -493,12 +493,7 @@ def test_every_registered_kernel_is_named_here():
 
 
 def test_a_fresh_process_loads_every_kernel_by_name():
-    # the loader's state is per process, so it is judged in new ones (with this process's
-    # import path, so that they import the same rhcast)
-    import os
-    import subprocess
-    import sys
-
+    # the loader's state is per process, so it is judged in new ones
     code = (
         "import numpy as np\n"
         "from rhcast.comms import _jit\n"
@@ -510,16 +505,12 @@ def test_a_fresh_process_loads_every_kernel_by_name():
         "print(y is not None and y.shape == y0.shape and bool(np.all(np.isfinite(y))) and y[1] > 0)\n"
         "print(_jit.warm_up(), _jit.warm_up(), _jit.kernel('rk4') is not None)\n"
     )
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RHCAST_NO_JIT="")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["True", "True", "True", "True", "True", "True", "True"], out.stdout + out.stderr
-    env["RHCAST_NO_JIT"] = "1"
+    assert run_in_fresh_process(code) == ["True", "True", "True", "True", "True", "True", "True"]
     code_off = ("from rhcast.comms import _jit\n"
                 f"names = {KERNEL_NAMES!r}\n"
                 "print(_jit.jit_active(), _jit.jit_available(), any(_jit.kernel(n) is not None for n in names), "
                 "_jit.warm_up())\n")
-    out = subprocess.run([sys.executable, "-c", code_off], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["False", "True", "False", "False"], out.stdout + out.stderr
+    assert run_in_fresh_process(code_off, no_jit="1") == ["False", "True", "False", "False"]
 
 
 def test_the_loader_in_this_process_from_a_fresh_state():

@@ -21,7 +21,7 @@ from rhcast.comms._validate import check_rates
 from rhcast.comms.closure_sensitivity import q_upper_jacobian, q_upper_jacobian_on_edges, q_upper_on_edges
 from tests.conftest import assert_same_bits as _same_bits
 from tests.conftest import on_numpy_path as _numpy
-from tests.conftest import random_rates
+from tests.conftest import random_rates, run_in_fresh_process
 
 pytestmark = pytest.mark.skipif(not _jit.jit_available(), reason="needs the compiled kernels")
 
@@ -342,10 +342,6 @@ def test_after_the_other_sorting_kernels_in_a_fresh_process():
     # process (the set-up's keys came out wrong after transmit_edges had run): the set-up
     # sorts with its own merge sort, and a fresh process that ran the link layer's
     # transmissions first still gets the numpy numbers
-    import os
-    import subprocess
-    import sys
-
     code = (
         "import numpy as np\n"
         "from rhcast.comms import _jit\n"
@@ -368,6 +364,4 @@ def test_after_the_other_sorting_kernels_in_a_fresh_process():
         "    ok = ok and all(np.array_equal(u.view(np.int64), v.view(np.int64)) for u, v in zip(a, b))\n"
         "print(_jit.jit_active(), ok)\n"
     )
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), RHCAST_NO_JIT="")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["True", "True"], out.stdout + out.stderr
+    assert run_in_fresh_process(code) == ["True", "True"]
